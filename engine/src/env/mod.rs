@@ -1,0 +1,93 @@
+//! Environments behind one trait, so that training can step built-in tasks and, later, external
+//! simulators through the same interface.
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::space::{Action, ActionSpace};
+
+pub mod cartpole;
+pub mod fetch_the_key;
+
+/// The seeded random number generator used everywhere in the engine.
+pub type Rng = rand_chacha::ChaCha8Rng;
+
+/// What one step returned.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Step {
+    /// The (already task-scaled) reward.
+    pub reward: f32,
+    /// The episode ended in a terminal state (no bootstrapping).
+    pub terminated: bool,
+    /// The episode was cut off by a step limit (bootstrapping from the value is right).
+    pub truncated: bool,
+}
+
+/// An episodic environment with a fixed observation size and action space.
+pub trait Environment: Send {
+    /// Length of the observation vector.
+    fn observation_size(&self) -> usize;
+    /// The action space.
+    fn action_space(&self) -> ActionSpace;
+    /// Starts a new episode and writes its first observation into `obs`.
+    fn reset(&mut self, rng: &mut Rng, obs: &mut [f32]);
+    /// Applies `action` and writes the following observation into `obs`.
+    fn step(&mut self, action: &Action, rng: &mut Rng, obs: &mut [f32]) -> Step;
+    /// The largest return an episode can have (after reward scaling), if known.
+    fn max_return(&self) -> Option<f32> {
+        None
+    }
+    /// A human-readable picture of the current state.
+    fn render(&self) -> String {
+        String::new()
+    }
+}
+
+/// A built-in environment and its parameters, e.g. `fetch-the-key` with `keys=3`.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    /// `fetch-the-key` or `cartpole`.
+    pub id: String,
+    /// Parameters by name, as strings (`keys = "3"`).
+    #[serde(default)]
+    pub params: BTreeMap<String, String>,
+}
+
+impl EnvSpec {
+    /// A spec with no parameters.
+    pub fn new(id: &str) -> Self {
+        EnvSpec { id: id.to_string(), params: BTreeMap::new() }
+    }
+    /// Adds a parameter.
+    pub fn with(mut self, name: &str, value: impl ToString) -> Self {
+        self.params.insert(name.to_string(), value.to_string());
+        self
+    }
+    /// Builds the environment, checking every parameter.
+    pub fn make(&self) -> Result<Box<dyn Environment>> {
+        match self.id.as_str() {
+            fetch_the_key::ID => {
+                Ok(Box::new(fetch_the_key::FetchTheKey::new(fetch_the_key::Config::from_params(&self.params)?)))
+            }
+            cartpole::ID => Ok(Box::new(cartpole::CartPole::new(cartpole::Config::from_params(&self.params)?))),
+            other => Err(Error::UnknownEnvironment(other.to_string())),
+        }
+    }
+}
+
+/// Reads an optional parameter, parsing it; unknown names are the caller's check.
+pub fn parse_param<T: std::str::FromStr>(params: &BTreeMap<String, String>, name: &str) -> Result<Option<T>>
+where
+    T::Err: std::fmt::Display,
+{
+    params.get(name).map(|v| v.parse::<T>().map_err(|e| Error::param(name, format!("`{v}`: {e}")))).transpose()
+}
+
+/// Rejects parameter names outside `known`.
+pub fn check_param_names(params: &BTreeMap<String, String>, known: &[&str]) -> Result<()> {
+    match params.keys().find(|k| !known.contains(&k.as_str())) {
+        Some(k) => Err(Error::param(k, format!("unknown parameter; known: {}", known.join(", ")))),
+        None => Ok(()),
+    }
+}

@@ -1,0 +1,222 @@
+//! A plain-Rust multi-layer perceptron: the stored form of a module, the fast path for rollouts,
+//! and the source of the ONNX export. Training copies it into `tch` and back.
+use rand::Rng as _;
+use serde::{Deserialize, Serialize};
+
+use crate::env::Rng;
+
+/// The nonlinearity between hidden layers (none after the last layer).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// Hyperbolic tangent, the paper's and the default.
+    #[default]
+    Tanh,
+    /// max(0, x).
+    Relu,
+}
+
+impl Activation {
+    /// Applies the nonlinearity in place.
+    pub fn apply(self, xs: &mut [f32]) {
+        match self {
+            Activation::Tanh => xs.iter_mut().for_each(|x| *x = x.tanh()),
+            Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
+        }
+    }
+}
+
+/// One affine layer: `y = W x + b`, `W` stored row-major as `[output][input]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Layer {
+    /// Input width.
+    pub input: usize,
+    /// Output width.
+    pub output: usize,
+    /// `output * input` numbers, row-major.
+    pub weight: Vec<f32>,
+    /// `output` numbers.
+    pub bias: Vec<f32>,
+}
+
+/// Affine layers with `activation` between them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Mlp {
+    /// The layers, input first.
+    pub layers: Vec<Layer>,
+    /// The nonlinearity after every layer but the last.
+    pub activation: Activation,
+}
+
+impl Mlp {
+    /// Orthogonal initialisation (as CleanRL's PPO): hidden layers with gain sqrt(2), the output
+    /// layer with `out_gain`, zero biases. Deterministic for a given `rng` state.
+    pub fn orthogonal(sizes: &[usize], out_gain: f32, activation: Activation, rng: &mut Rng) -> Self {
+        assert!(sizes.len() >= 2, "an MLP needs an input and an output size");
+        let n = sizes.len() - 1;
+        let layers = (0..n)
+            .map(|i| {
+                let (input, output) = (sizes[i], sizes[i + 1]);
+                let gain = if i + 1 == n { out_gain } else { std::f32::consts::SQRT_2 };
+                Layer { input, output, weight: orthogonal_matrix(output, input, gain, rng), bias: vec![0.0; output] }
+            })
+            .collect();
+        Mlp { layers, activation }
+    }
+
+    /// Input width.
+    pub fn input_size(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.input)
+    }
+
+    /// Output width.
+    pub fn output_size(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.output)
+    }
+
+    /// Widths of the hidden layers.
+    pub fn hidden_sizes(&self) -> Vec<usize> {
+        self.layers.iter().take(self.layers.len().saturating_sub(1)).map(|l| l.output).collect()
+    }
+
+    /// Number of parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.layers.iter().map(|l| l.weight.len() + l.bias.len()).sum()
+    }
+
+    /// Forward pass of `batch` rows of `x` (row-major `[batch][input]`) into `out`
+    /// (`[batch][output]`, resized). `scratch` is reused between calls to avoid allocation.
+    pub fn forward(&self, x: &[f32], batch: usize, out: &mut Vec<f32>, scratch: &mut Scratch) {
+        debug_assert_eq!(x.len(), batch * self.input_size());
+        let Some((last, hidden)) = self.layers.split_last() else {
+            return;
+        };
+        let (mut cur, mut next) = (std::mem::take(&mut scratch.a), std::mem::take(&mut scratch.b));
+        cur.clear();
+        cur.extend_from_slice(x);
+        for layer in hidden {
+            affine(layer, &cur, batch, &mut next);
+            self.activation.apply(&mut next);
+            std::mem::swap(&mut cur, &mut next);
+        }
+        affine(last, &cur, batch, out);
+        (scratch.a, scratch.b) = (cur, next);
+    }
+
+    /// Convenience forward pass that allocates.
+    pub fn forward_vec(&self, x: &[f32], batch: usize) -> Vec<f32> {
+        let (mut out, mut scratch) = (Vec::new(), Scratch::default());
+        self.forward(x, batch, &mut out, &mut scratch);
+        out
+    }
+}
+
+/// Reusable buffers for [`Mlp::forward`].
+#[derive(Default, Debug, Clone)]
+pub struct Scratch {
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+/// `dst = x W^T + b` for `batch` rows.
+fn affine(layer: &Layer, x: &[f32], batch: usize, dst: &mut Vec<f32>) {
+    dst.clear();
+    dst.resize(batch * layer.output, 0.0);
+    for (row, y) in x.chunks_exact(layer.input).zip(dst.chunks_exact_mut(layer.output)).take(batch) {
+        for (o, yo) in y.iter_mut().enumerate() {
+            *yo = layer.bias[o] + dot(&layer.weight[o * layer.input..(o + 1) * layer.input], row);
+        }
+    }
+}
+
+/// Dot product with eight independent accumulators, so that the compiler vectorises it.
+#[inline]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
+}
+
+/// A standard normal sample (Box-Muller), from our own seeded RNG.
+pub fn standard_normal(rng: &mut Rng) -> f32 {
+    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+    let u2: f64 = rng.random::<f64>();
+    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+}
+
+/// A `rows x cols` matrix with orthonormal rows or columns (whichever are fewer), times `gain`.
+fn orthogonal_matrix(rows: usize, cols: usize, gain: f32, rng: &mut Rng) -> Vec<f32> {
+    // Gram-Schmidt on the `k = max(rows, cols)`-long vectors, `m = min(rows, cols)` of them.
+    let (m, k) = (rows.min(cols), rows.max(cols));
+    let mut q: Vec<Vec<f64>> = Vec::with_capacity(m);
+    while q.len() < m {
+        let mut v: Vec<f64> = (0..k).map(|_| standard_normal(rng) as f64).collect();
+        for u in &q {
+            let p: f64 = v.iter().zip(u).map(|(a, b)| a * b).sum();
+            v.iter_mut().zip(u).for_each(|(a, b)| *a -= p * b);
+        }
+        let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+        if norm > 1e-6 {
+            v.iter_mut().for_each(|a| *a /= norm);
+            q.push(v);
+        }
+    }
+    let mut w = vec![0.0f32; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            // rows <= cols: row r is q[r]; otherwise column c is q[c].
+            let x = if rows <= cols { q[r][c] } else { q[c][r] };
+            w[r * cols + c] = gain * x as f32;
+        }
+    }
+    w
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn orthogonal_rows_are_orthonormal() {
+        let mut rng = Rng::seed_from_u64(3);
+        let w = orthogonal_matrix(4, 9, 1.0, &mut rng);
+        for i in 0..4 {
+            for j in 0..4 {
+                let d = dot(&w[i * 9..i * 9 + 9], &w[j * 9..j * 9 + 9]);
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((d - want).abs() < 1e-5, "row {i}.{j} = {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn forward_matches_hand_computation() {
+        let mlp = Mlp {
+            layers: vec![
+                Layer { input: 2, output: 2, weight: vec![1.0, 2.0, -1.0, 0.5], bias: vec![0.1, -0.2] },
+                Layer { input: 2, output: 1, weight: vec![2.0, -3.0], bias: vec![0.5] },
+            ],
+            activation: Activation::Tanh,
+        };
+        let x = [0.3f32, -0.4, 1.0, 2.0];
+        let out = mlp.forward_vec(&x, 2);
+        for b in 0..2 {
+            let (x0, x1) = (x[2 * b], x[2 * b + 1]);
+            let h0 = (x0 + 2.0 * x1 + 0.1).tanh();
+            let h1 = (-x0 + 0.5 * x1 - 0.2).tanh();
+            let y = 2.0 * h0 - 3.0 * h1 + 0.5;
+            assert!((out[b] - y).abs() < 1e-6);
+        }
+    }
+}

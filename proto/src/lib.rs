@@ -1,0 +1,1 @@
+//! Generated gRPC code for `prr.v1` (being written).

@@ -4,6 +4,23 @@ use std::path::PathBuf;
 
 fn main() {
     native_paths();
+    onnx_schema();
+}
+
+/// Generates `$OUT_DIR/onnx.rs` from `proto/onnx/onnx.proto` (prr's subset of the ONNX schema),
+/// with the protoc binary that `protoc-bin-vendored` ships, so that no system protoc is needed.
+fn onnx_schema() {
+    let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("engine/ lives inside the workspace")
+        .join("proto");
+    let proto = root.join("onnx").join("onnx.proto");
+    println!("cargo:rerun-if-changed={}", proto.display());
+    println!("cargo:rerun-if-changed=build.rs");
+    let protoc = protoc_bin_vendored::protoc_bin_path().expect("protoc-bin-vendored has no protoc for this platform");
+    let mut config = prost_build::Config::new();
+    config.protoc_executable(protoc);
+    config.compile_protos(&[&proto], &[&root]).unwrap_or_else(|e| panic!("compiling {}: {e}", proto.display()));
 }
 
 /// rpath for libtorch and a compile-time default for the ONNX Runtime library, so the built

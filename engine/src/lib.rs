@@ -7,9 +7,18 @@
 //! - [`runner`]: the FetchTheKey experiment of section 4.1.
 
 pub mod env;
+pub mod torch;
+pub mod ppo;
+pub mod algo;
+pub mod bench;
+pub mod runner;
 pub mod error;
 pub mod mlp;
+pub mod plot;
 pub mod space;
 pub mod stack;
+pub mod onnx;
+pub mod artifact;
+pub mod runtime;
 
 pub use error::{Error, Result};

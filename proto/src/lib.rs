@@ -1,1 +1,12 @@
-//! Generated gRPC code for `prr.v1` (being written).
+//! prr's gRPC API, package `prr.v1`: the generated messages and services, and the encoded file
+//! descriptor set that server reflection serves. Generated code only; conversions to and from
+//! engine types live in the server.
+
+/// Package `prr.v1`: `Policy` (actions) and `Models` (registry administration).
+pub mod v1 {
+    #![allow(missing_docs, clippy::all, clippy::pedantic)]
+    tonic::include_proto!("prr.v1");
+}
+
+/// The encoded `FileDescriptorSet` of `prr.v1` and its imports, for `tonic-reflection`.
+pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("prr_v1_descriptor");

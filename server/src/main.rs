@@ -1,1 +1,4 @@
-fn main() {}
+//! `prrd`: see [`prr_server::cli`].
+fn main() -> std::process::ExitCode {
+    prr_server::cli::main()
+}

@@ -1,47 +1,377 @@
-//! CartPole-v1. Placeholder: being written.
+//! CartPole-v1, exactly as Gymnasium defines it.
+//!
+//! A pole hinged on a cart; push the cart left (action 0) or right (action 1) with 10 N to keep
+//! the pole up. The state `[x, x_dot, theta, theta_dot]` is integrated in f64 with explicit Euler
+//! steps of 0.02 s (Gymnasium's default "euler" kinematics) and observed as 4 f32. A reset draws
+//! every state variable uniformly from [-0.05, 0.05). Every step gives reward 1, the terminating
+//! one included; the episode terminates when |x| > 2.4 or |theta| > 12 degrees and is truncated
+//! after `max_steps` (500) steps. Unlike Gymnasium's `TimeLimit`, which reports both flags when
+//! the pole falls on the last allowed step, a terminating step is never also `truncated`.
+//! Stepping again after termination (without a reset) gives reward 0, as in Gymnasium.
 use std::collections::BTreeMap;
 
-use crate::env::{Environment, Rng, Step};
-use crate::error::Result;
+use rand::Rng as _;
+
+use crate::env::{Environment, Rng, Step, check_param_names, parse_param};
+use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
 /// The environment id.
 pub const ID: &str = "cartpole";
 
-/// Parameters.
-#[derive(Clone, Debug)]
-pub struct Config {}
+/// Length of the observation.
+pub const OBS_SIZE: usize = 4;
+/// Gravity, m/s^2.
+pub const GRAVITY: f64 = 9.8;
+/// Mass of the cart, kg.
+pub const MASS_CART: f64 = 1.0;
+/// Mass of the pole, kg.
+pub const MASS_POLE: f64 = 0.1;
+/// Half the pole's length, m.
+pub const HALF_LENGTH: f64 = 0.5;
+/// The push, N.
+pub const FORCE_MAG: f64 = 10.0;
+/// Seconds per step.
+pub const TAU: f64 = 0.02;
+/// |theta| above this (12 degrees, in radians) terminates.
+pub const THETA_THRESHOLD: f64 = 12.0 * 2.0 * std::f64::consts::PI / 360.0;
+/// |x| above this terminates.
+pub const X_THRESHOLD: f64 = 2.4;
+/// Reset draws each state variable from [-RESET_BOUND, RESET_BOUND).
+pub const RESET_BOUND: f64 = 0.05;
 
-impl Config {
-    /// From string parameters.
-    pub fn from_params(_p: &BTreeMap<String, String>) -> Result<Self> {
-        Ok(Config {})
+/// Parameters (`max_steps`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Config {
+    /// Steps after which an episode is truncated, at least 1 (default 500, as CartPole-v1).
+    pub max_steps: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config { max_steps: 500 }
     }
 }
 
-/// The environment.
+impl Config {
+    /// The parameter names `from_params` accepts.
+    pub const PARAMS: &'static [&'static str] = &["max_steps"];
+
+    /// From string parameters; rejects unknown names and bad values, naming the parameter.
+    pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
+        check_param_names(p, Self::PARAMS)?;
+        let cfg = Config { max_steps: parse_param(p, "max_steps")?.unwrap_or(Config::default().max_steps) };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks that `max_steps` is at least 1.
+    pub fn validate(&self) -> Result<()> {
+        if self.max_steps == 0 {
+            return Err(Error::param("max_steps", "must be at least 1, got 0"));
+        }
+        Ok(())
+    }
+}
+
+/// The CartPole environment; see the module documentation.
+#[derive(Clone, Debug)]
 pub struct CartPole {
-    _cfg: Config,
+    cfg: Config,
+    /// `[x, x_dot, theta, theta_dot]`.
+    state: [f64; 4],
+    steps: usize,
+    terminated: bool,
 }
 
 impl CartPole {
-    /// A new environment.
+    /// A new environment; call `reset` before stepping.
+    ///
+    /// # Panics
+    /// If `cfg` fails [`Config::validate`] (`from_params` never returns such a config).
     pub fn new(cfg: Config) -> Self {
-        CartPole { _cfg: cfg }
+        if let Err(e) = cfg.validate() {
+            panic!("cartpole: {e}");
+        }
+        CartPole { cfg, state: [0.0; 4], steps: 0, terminated: false }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// The state `[x, x_dot, theta, theta_dot]`.
+    pub fn state(&self) -> [f64; 4] {
+        self.state
+    }
+
+    /// Steps since the last reset (or `set_state`).
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Sets the state `[x, x_dot, theta, theta_dot]` and restarts the step count (for tests and
+    /// demonstrations).
+    pub fn set_state(&mut self, state: [f64; 4]) {
+        self.state = state;
+        self.steps = 0;
+        self.terminated = false;
+    }
+
+    /// Writes the observation (the state as f32) into `obs`.
+    ///
+    /// # Panics
+    /// If `obs` is not 4 long.
+    pub fn observe(&self, obs: &mut [f32]) {
+        assert_eq!(obs.len(), OBS_SIZE, "cartpole observations are {OBS_SIZE} numbers");
+        for (o, &s) in obs.iter_mut().zip(self.state.iter()) {
+            *o = s as f32;
+        }
+    }
+
+    /// Whether `state` is out of bounds (the episode's end).
+    pub fn out_of_bounds(state: &[f64; 4]) -> bool {
+        let [x, _, theta, _] = *state;
+        !(-X_THRESHOLD..=X_THRESHOLD).contains(&x) || !(-THETA_THRESHOLD..=THETA_THRESHOLD).contains(&theta)
+    }
+
+    /// One Euler step of the dynamics from `state` with the push of `action` (0 left, 1 right).
+    pub fn dynamics(state: [f64; 4], action: usize) -> [f64; 4] {
+        let [x, x_dot, theta, theta_dot] = state;
+        let force = if action == 1 { FORCE_MAG } else { -FORCE_MAG };
+        let total_mass = MASS_CART + MASS_POLE;
+        let polemass_length = MASS_POLE * HALF_LENGTH;
+        let (sintheta, costheta) = theta.sin_cos();
+        let temp = (force + polemass_length * theta_dot * theta_dot * sintheta) / total_mass;
+        let thetaacc = (GRAVITY * sintheta - costheta * temp)
+            / (HALF_LENGTH * (4.0 / 3.0 - MASS_POLE * costheta * costheta / total_mass));
+        let xacc = temp - polemass_length * thetaacc * costheta / total_mass;
+        [x + TAU * x_dot, x_dot + TAU * xacc, theta + TAU * theta_dot, theta_dot + TAU * thetaacc]
     }
 }
 
 impl Environment for CartPole {
     fn observation_size(&self) -> usize {
-        4
+        OBS_SIZE
     }
+
     fn action_space(&self) -> ActionSpace {
         ActionSpace::Discrete { n: 2 }
     }
-    fn reset(&mut self, _rng: &mut Rng, _obs: &mut [f32]) {
-        todo!()
+
+    fn reset(&mut self, rng: &mut Rng, obs: &mut [f32]) {
+        for s in &mut self.state {
+            *s = rng.random_range(-RESET_BOUND..RESET_BOUND);
+        }
+        self.steps = 0;
+        self.terminated = false;
+        self.observe(obs);
     }
-    fn step(&mut self, _action: &Action, _rng: &mut Rng, _obs: &mut [f32]) -> Step {
-        todo!()
+
+    /// # Panics
+    /// If `action` is not `Discrete(0..2)` or `obs` is not 4 long.
+    fn step(&mut self, action: &Action, _rng: &mut Rng, obs: &mut [f32]) -> Step {
+        let a = match action {
+            Action::Discrete(a) if *a < 2 => *a,
+            other => panic!("cartpole takes Discrete(0..2) actions, got {other:?}"),
+        };
+        let was_terminated = self.terminated;
+        self.state = Self::dynamics(self.state, a);
+        self.steps += 1;
+        let terminated = Self::out_of_bounds(&self.state);
+        self.terminated = terminated;
+        let reward = if was_terminated { 0.0 } else { 1.0 };
+        let truncated = !terminated && self.steps >= self.cfg.max_steps;
+        self.observe(obs);
+        Step { reward, terminated, truncated }
+    }
+
+    fn max_return(&self) -> Option<f32> {
+        Some(self.cfg.max_steps as f32)
+    }
+
+    /// One line of state, then a 61-column track with the cart `C` and the pole's lean.
+    fn render(&self) -> String {
+        let [x, x_dot, theta, theta_dot] = self.state;
+        let cols = 61usize;
+        let pos = ((x + X_THRESHOLD) / (2.0 * X_THRESHOLD) * (cols - 1) as f64).round().clamp(0.0, (cols - 1) as f64);
+        let lean = if theta > 0.02 {
+            '/'
+        } else if theta < -0.02 {
+            '\\'
+        } else {
+            '|'
+        };
+        let mut pole = vec![' '; cols];
+        let mut track = vec!['-'; cols];
+        pole[pos as usize] = lean;
+        track[pos as usize] = 'C';
+        format!(
+            "x={x:.4} x_dot={x_dot:.4} theta={theta:.4} theta_dot={theta_dot:.4} step={}\n{}\n{}\n",
+            self.steps,
+            pole.into_iter().collect::<String>(),
+            track.into_iter().collect::<String>()
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+
+    use super::*;
+
+    fn rng(seed: u64) -> Rng {
+        Rng::seed_from_u64(seed)
+    }
+
+    fn step(e: &mut CartPole, a: usize) -> Step {
+        let mut obs = [0.0; OBS_SIZE];
+        e.step(&Action::Discrete(a), &mut rng(0), &mut obs)
+    }
+
+    #[test]
+    fn one_step_matches_hand_computed_dynamics() {
+        // Computed with Gymnasium's formulas in float64:
+        // temp = (F + ml th'^2 sin th) / M, th'' = (g sin th - cos th temp) / (l (4/3 - m cos^2 th / M)),
+        // x'' = temp - ml th'' cos th / M, then Euler.
+        let mut e = CartPole::new(Config::default());
+        e.set_state([0.01, -0.02, 0.03, 0.04]);
+        let mut obs = [0.0; OBS_SIZE];
+        let s = e.step(&Action::Discrete(0), &mut rng(0), &mut obs);
+        let expected = [0.009600000000000001, -0.21553901710278936, 0.030799999999999998, 0.34199522377603914];
+        for (got, want) in e.state().iter().zip(expected) {
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        }
+        assert_eq!(obs, expected.map(|v| v as f32));
+        assert_eq!(s, Step { reward: 1.0, terminated: false, truncated: false });
+        // From rest, a push right: x'' = 9.7561, th'' = -14.6341 (= -(10/1.1) / (0.5 (4/3 - 0.1/1.1))).
+        e.set_state([0.0; 4]);
+        step(&mut e, 1);
+        let want = [0.0, 0.1951219512195122, 0.0, -0.2926829268292683];
+        for (got, want) in e.state().iter().zip(want) {
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn terminates_by_angle() {
+        let mut e = CartPole::new(Config::default());
+        // Just inside the threshold and falling right.
+        e.set_state([0.0, 0.0, THETA_THRESHOLD - 0.001, 1.0]);
+        let s = step(&mut e, 1);
+        assert!(s.terminated && !s.truncated);
+        assert_eq!(s.reward, 1.0, "the terminating step is rewarded");
+        assert!(e.state()[2] > THETA_THRESHOLD);
+        assert_eq!(step(&mut e, 1).reward, 0.0, "stepping past the end gives nothing");
+        e.set_state([0.0, 0.0, -THETA_THRESHOLD + 0.001, -1.0]);
+        assert!(step(&mut e, 0).terminated);
+        // Left alone the pole falls within the limit: always pushing right tips it over.
+        let mut obs = [0.0; OBS_SIZE];
+        e.reset(&mut rng(1), &mut obs);
+        let mut n = 0;
+        loop {
+            n += 1;
+            let s = step(&mut e, 1);
+            if s.terminated {
+                break;
+            }
+            assert!(n < 100);
+        }
+        assert!(e.state()[2].abs() > THETA_THRESHOLD);
+        assert!(e.state()[0].abs() <= X_THRESHOLD);
+        const { assert!(THETA_THRESHOLD > 0.2094 && THETA_THRESHOLD < 0.2095) };
+    }
+
+    #[test]
+    fn terminates_by_position() {
+        let mut e = CartPole::new(Config::default());
+        e.set_state([2.39, 1.0, 0.0, 0.0]);
+        let s = step(&mut e, 1);
+        assert!(e.state()[0] > X_THRESHOLD);
+        assert!(e.state()[2].abs() < THETA_THRESHOLD);
+        assert!(s.terminated && !s.truncated);
+        assert_eq!(s.reward, 1.0);
+        e.set_state([-2.39, -1.0, 0.0, 0.0]);
+        assert!(step(&mut e, 0).terminated);
+        e.set_state([2.3, 1.0, 0.0, 0.0]);
+        assert!(!step(&mut e, 0).terminated);
+    }
+
+    #[test]
+    fn truncates_at_500() {
+        let mut e = CartPole::new(Config::from_params(&BTreeMap::new()).unwrap());
+        assert_eq!(e.max_return(), Some(500.0));
+        let mut obs = [0.0; OBS_SIZE];
+        e.reset(&mut rng(5), &mut obs);
+        // A balancing controller (push toward where the pole leans, damped).
+        let mut ret = 0.0;
+        for i in 1..=500 {
+            let [x, x_dot, th, th_dot] = e.state();
+            let a = usize::from(th + 0.5 * th_dot + 0.01 * x + 0.05 * x_dot > 0.0);
+            let s = step(&mut e, a);
+            ret += s.reward;
+            assert!(!s.terminated, "fell at step {i}");
+            assert_eq!(s.truncated, i == 500, "step {i}");
+        }
+        assert_eq!(ret, 500.0);
+        let mut short = CartPole::new(Config { max_steps: 3 });
+        short.reset(&mut rng(5), &mut obs);
+        assert!(!step(&mut short, 0).truncated);
+        assert!(!step(&mut short, 1).truncated);
+        assert!(step(&mut short, 0).truncated);
+    }
+
+    #[test]
+    fn reset_range_and_determinism() {
+        let run = |seed: u64| {
+            let mut e = CartPole::new(Config::default());
+            let mut r = rng(seed);
+            let mut obs = [0.0; OBS_SIZE];
+            let mut trace = Vec::new();
+            e.reset(&mut r, &mut obs);
+            for _ in 0..300 {
+                trace.extend_from_slice(&obs);
+                let s = e.step(&Action::Discrete(r.random_range(0..2)), &mut r, &mut obs);
+                if s.terminated || s.truncated {
+                    e.reset(&mut r, &mut obs);
+                    assert!(obs.iter().all(|v| v.abs() <= 0.05));
+                }
+            }
+            trace
+        };
+        assert_eq!(run(11), run(11));
+        assert_ne!(run(11), run(12));
+        let mut e = CartPole::new(Config::default());
+        let mut r = rng(0);
+        let mut obs = [0.0; OBS_SIZE];
+        let (mut lo, mut hi) = (f64::MAX, f64::MIN);
+        for _ in 0..1000 {
+            e.reset(&mut r, &mut obs);
+            for v in e.state() {
+                assert!((-0.05..0.05).contains(&v));
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+        }
+        assert!(lo < -0.049 && hi > 0.049);
+        assert_eq!(e.steps(), 0);
+        assert!(e.render().contains('C'));
+    }
+
+    #[test]
+    fn params_are_checked() {
+        let p = |k: &str, v: &str| BTreeMap::from([(k.to_string(), v.to_string())]);
+        assert_eq!(Config::from_params(&p("max_steps", "200")).unwrap().max_steps, 200);
+        for (k, v) in [("max_steps", "0"), ("max_steps", "x"), ("keys", "1")] {
+            match Config::from_params(&p(k, v)) {
+                Err(Error::InvalidParameter { name, .. }) => assert_eq!(name, k),
+                other => panic!("{k}={v}: {other:?}"),
+            }
+        }
+        let e = crate::env::EnvSpec::new(ID).make().unwrap();
+        assert_eq!(e.observation_size(), 4);
+        assert_eq!(e.action_space(), ActionSpace::Discrete { n: 2 });
     }
 }

@@ -1,0 +1,259 @@
+//! The paper's algorithms on top of [`ppo::train`](crate::ppo::train):
+//! Algorithm 1 ([`train_module`]), Algorithm 2 ([`acquire`]), Algorithm 3 ([`transfer_residual`]),
+//! the weights-only reuse ([`transfer_weights`]) and the two baselines of section 4.1
+//! ([`finetune_l0`], "L0-only", and [`ppo_scratch`]).
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use crate::env::Rng;
+use crate::error::{Error, Result};
+use crate::mlp::Mlp;
+use crate::ppo::{self, Budget, Hooks, Outcome, PpoConfig, Setup, TaskEnv};
+use crate::stack::{Module, Stack, Task};
+
+/// How a new task reuses a stack, or which baseline runs instead.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TransferKind {
+    /// Algorithm 3: append a residual module with mask `[0, ..., 0, 1]` and learn it with `w`.
+    Residual,
+    /// Learn only the weight vector, every module frozen.
+    WeightsOnly,
+    /// Baseline: continue training `L0` alone on the new task.
+    FinetuneL0,
+    /// Baseline: PPO from scratch, one module, no stack.
+    Scratch,
+}
+
+impl TransferKind {
+    /// Every kind, in the order the experiment reports them.
+    pub const ALL: [TransferKind; 4] =
+        [TransferKind::Residual, TransferKind::WeightsOnly, TransferKind::FinetuneL0, TransferKind::Scratch];
+
+    /// The method's name in reports.
+    pub fn method_name(self) -> &'static str {
+        match self {
+            TransferKind::Residual => "prr",
+            TransferKind::WeightsOnly => "prr-weights-only",
+            TransferKind::FinetuneL0 => "prr-l0-only",
+            TransferKind::Scratch => "ppo-scratch",
+        }
+    }
+}
+
+/// One phase of Algorithm 2: a new module at `level` trained on the tasks of its mask.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MaskPhase {
+    /// The module's level (0 for `L0`).
+    pub level: u32,
+    /// The mask: the tasks (and their environments) the module is trained on.
+    pub tasks: Vec<TaskEnv>,
+    /// Training budget of this module.
+    pub budget: Budget,
+}
+
+/// The weight vector a new module starts from: the latest task's (the stack's most recent
+/// training), one entry per module.
+pub fn latest_weights(stack: &Stack) -> Vec<f32> {
+    stack.tasks.last().map(|t| t.weights.clone()).unwrap_or_else(|| vec![1.0; stack.modules.len()])
+}
+
+fn check_spaces(stack: &Stack, tasks: &[TaskEnv]) -> Result<()> {
+    if tasks.is_empty() {
+        return Err(Error::param("tasks", "the mask selects no task"));
+    }
+    for t in tasks {
+        let env = t.env.make()?;
+        if !stack.modules.is_empty()
+            && (env.observation_size() != stack.observation_size || env.action_space() != stack.action_space)
+        {
+            return Err(Error::FailedPrecondition(format!(
+                "task {}: environment {} has observation size {} and action space {:?}; the stack has {} and {:?}",
+                t.name,
+                t.env.id,
+                env.observation_size(),
+                env.action_space(),
+                stack.observation_size,
+                stack.action_space
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn check_new_task(stack: &Stack, task: &TaskEnv) -> Result<()> {
+    if stack.tasks.iter().any(|t| t.name == task.name) {
+        return Err(Error::FailedPrecondition(format!("the model already has a task named `{}`", task.name)));
+    }
+    if task.name.is_empty() {
+        return Err(Error::param("task", "must not be empty"));
+    }
+    check_spaces(stack, std::slice::from_ref(task))
+}
+
+fn new_module_mlp(obs: usize, out: usize, cfg: &PpoConfig, seed: u64) -> Mlp {
+    let mut rng = Rng::seed_from_u64(seed);
+    rng.set_stream(7);
+    // Small output gain (CleanRL's 0.01): a new residual starts near zero.
+    Mlp::orthogonal(&[&[obs][..], &cfg.hidden, &[out]].concat(), 0.01, cfg.activation, &mut rng)
+}
+
+/// Algorithm 1: trains a new module at `level` with mask `tasks`, every existing module frozen,
+/// learning the module and `w` (the new module's weight starts at 0; the first module's at 1).
+/// Every task of the mask gets the learned weight vector.
+pub fn train_module(
+    stack: &Stack,
+    level: u32,
+    tasks: &[TaskEnv],
+    budget: Budget,
+    seed: u64,
+    cfg: &PpoConfig,
+    hooks: Hooks<'_>,
+) -> Result<(Stack, Outcome)> {
+    check_spaces(stack, tasks)?;
+    let probe = tasks[0].env.make()?;
+    let mut stack = if stack.modules.is_empty() {
+        Stack::new(probe.observation_size(), probe.action_space())
+    } else {
+        stack.clone()
+    };
+    let mut weights = latest_weights(&stack);
+    weights.push(if stack.modules.is_empty() { 1.0 } else { 0.0 });
+    let log_std = stack.tasks.last().and_then(|t| t.log_std.clone());
+    let setup = Setup {
+        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
+        trainable: Some(new_module_mlp(stack.observation_size, stack.action_space.output_size(), cfg, seed)),
+        weights,
+        train_weights: true,
+        log_std,
+        tasks: tasks.to_vec(),
+        budget,
+        seed,
+        config: cfg.clone(),
+    };
+    let outcome = ppo::train(setup, hooks)?;
+    let id = stack.next_module_id(level);
+    let mlp = outcome.trainable.clone().ok_or_else(|| Error::FailedPrecondition("no module was trained".into()))?;
+    stack.push_module(Module { level, id, mask: tasks.iter().map(|t| t.name.clone()).collect(), mlp });
+    for t in tasks {
+        stack.set_task(Task { name: t.name.clone(), weights: outcome.weights.clone(), log_std: outcome.log_std.clone() });
+    }
+    Ok((stack, outcome))
+}
+
+/// Algorithm 2: experience acquisition, one module per mask, coarse to fine. `on_phase` gets
+/// each phase's index before it starts, and the hooks for it.
+pub fn acquire(
+    phases: &[MaskPhase],
+    seed: u64,
+    cfg: &PpoConfig,
+    mut hooks_for: impl FnMut(usize) -> Hooks<'static>,
+) -> Result<(Stack, Vec<Outcome>)> {
+    let first = phases.first().ok_or_else(|| Error::param("masks", "at least one mask is needed"))?;
+    let probe = first.tasks.first().ok_or_else(|| Error::param("masks", "a mask selects no task"))?.env.make()?;
+    let mut stack = Stack::new(probe.observation_size(), probe.action_space());
+    let mut outcomes = Vec::with_capacity(phases.len());
+    for (i, p) in phases.iter().enumerate() {
+        let (s, o) = train_module(&stack, p.level, &p.tasks, p.budget, phase_seed(seed, i as u64), cfg, hooks_for(i))?;
+        stack = s;
+        outcomes.push(o);
+    }
+    Ok((stack, outcomes))
+}
+
+/// A distinct, reproducible seed for sub-run `k` of a run seeded with `seed`.
+pub fn phase_seed(seed: u64, k: u64) -> u64 {
+    // SplitMix64 step: decorrelates neighbouring seeds.
+    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(k + 1));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Algorithm 3: a new task reuses the stack through a new residual module (mask `[0, ..., 1]`)
+/// at the finest level, learned with `w`; all existing modules stay frozen.
+pub fn transfer_residual(
+    stack: &Stack,
+    task: &TaskEnv,
+    budget: Budget,
+    seed: u64,
+    cfg: &PpoConfig,
+    hooks: Hooks<'_>,
+) -> Result<(Stack, Outcome)> {
+    if stack.modules.is_empty() {
+        return Err(Error::FailedPrecondition("the model has no module to reuse".into()));
+    }
+    check_new_task(stack, task)?;
+    let level = stack.modules.iter().map(|m| m.level).max().unwrap_or(0).max(1);
+    train_module(stack, level, std::slice::from_ref(task), budget, seed, cfg, hooks)
+}
+
+/// Weights-only reuse: every module frozen, only the new task's weight vector is learned.
+pub fn transfer_weights(
+    stack: &Stack,
+    task: &TaskEnv,
+    budget: Budget,
+    seed: u64,
+    cfg: &PpoConfig,
+    hooks: Hooks<'_>,
+) -> Result<(Stack, Outcome)> {
+    if stack.modules.is_empty() {
+        return Err(Error::FailedPrecondition("the model has no module to reuse".into()));
+    }
+    check_new_task(stack, task)?;
+    let setup = Setup {
+        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
+        trainable: None,
+        weights: latest_weights(stack),
+        train_weights: true,
+        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
+        tasks: vec![task.clone()],
+        budget,
+        seed,
+        config: cfg.clone(),
+    };
+    let outcome = ppo::train(setup, hooks)?;
+    let mut stack = stack.clone();
+    stack.set_task(Task { name: task.name.clone(), weights: outcome.weights.clone(), log_std: outcome.log_std.clone() });
+    Ok((stack, outcome))
+}
+
+/// Baseline "L0-only": `L0` alone, trained further on the new task. Returns a one-module stack.
+pub fn finetune_l0(
+    stack: &Stack,
+    task: &TaskEnv,
+    budget: Budget,
+    seed: u64,
+    cfg: &PpoConfig,
+    hooks: Hooks<'_>,
+) -> Result<(Stack, Outcome)> {
+    let l0 = stack
+        .modules
+        .iter()
+        .find(|m| m.level == 0)
+        .ok_or_else(|| Error::FailedPrecondition("the model has no L0 module".into()))?;
+    check_new_task(stack, task)?;
+    let setup = Setup {
+        frozen: vec![],
+        trainable: Some(l0.mlp.clone()),
+        weights: vec![1.0],
+        train_weights: false,
+        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
+        tasks: vec![task.clone()],
+        budget,
+        seed,
+        config: cfg.clone(),
+    };
+    let outcome = ppo::train(setup, hooks)?;
+    let mut out = Stack::new(stack.observation_size, stack.action_space);
+    let mlp = outcome.trainable.clone().ok_or_else(|| Error::FailedPrecondition("no module was trained".into()))?;
+    // Only the new task is served: the fine-tuned L0 no longer is the old tasks' policy.
+    out.push_module(Module { level: 0, id: "L0".into(), mask: vec![task.name.clone()], mlp });
+    out.set_task(Task { name: task.name.clone(), weights: vec![1.0], log_std: outcome.log_std.clone() });
+    Ok((out, outcome))
+}
+
+/// Baseline: PPO from scratch on the new task, one module, no stack.
+pub fn ppo_scratch(task: &TaskEnv, budget: Budget, seed: u64, cfg: &PpoConfig, hooks: Hooks<'_>) -> Result<(Stack, Outcome)> {
+    train_module(&Stack::new(0, crate::space::ActionSpace::Discrete { n: 1 }), 0, std::slice::from_ref(task), budget, seed, cfg, hooks)
+}

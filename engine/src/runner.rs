@@ -1,0 +1,396 @@
+//! The FetchTheKey experiment of the paper's section 4.1: acquisition on key=1 and key=2
+//! (L0 on both, L1.1 on key=1, L1.2 on key=2), then key=3 with each method, over many seeds.
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+
+use serde::{Deserialize, Serialize};
+
+use crate::algo::{self, MaskPhase, TransferKind, phase_seed};
+use crate::env::EnvSpec;
+use crate::env::fetch_the_key;
+use crate::error::{Error, Result};
+use crate::plot::{Chart, Series, write_png};
+use crate::ppo::{Budget, Episode, Hooks, Outcome, PpoConfig, Progress, TaskEnv};
+use crate::stack::Stack;
+
+/// The experiment's protocol: episode budgets from the paper, times `scale`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Protocol {
+    /// Number of seeds (0, 1, ..., seeds-1).
+    pub seeds: u64,
+    /// Multiplies every episode budget (1.0 = the paper's).
+    pub scale: f64,
+    /// L0 on key=1 and key=2 (paper: 3000).
+    pub l0_episodes: u64,
+    /// L1.1 on key=1 (paper: 1500).
+    pub l11_episodes: u64,
+    /// L1.2 on key=2 (paper: 4000).
+    pub l12_episodes: u64,
+    /// Each method on key=3 (paper: 7000).
+    pub transfer_episodes: u64,
+    /// PPO hyperparameters, the same for every method.
+    pub ppo: PpoConfig,
+    /// Worker threads (seeds run in parallel).
+    pub workers: usize,
+}
+
+impl Protocol {
+    /// The paper's protocol with `seeds` seeds and budgets times `scale`.
+    pub fn paper(seeds: u64, scale: f64) -> Result<Self> {
+        if seeds == 0 {
+            return Err(Error::param("seeds", "must be at least 1"));
+        }
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(Error::param("scale", "must be a positive number"));
+        }
+        let s = |e: f64| ((e * scale).round() as u64).max(1);
+        Ok(Protocol {
+            seeds,
+            scale,
+            l0_episodes: s(3000.0),
+            l11_episodes: s(1500.0),
+            l12_episodes: s(4000.0),
+            transfer_episodes: s(7000.0),
+            ppo: PpoConfig::default(),
+            workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        })
+    }
+
+    /// Episodes of one seed over all phases and methods.
+    pub fn episodes_per_seed(&self) -> u64 {
+        self.l0_episodes + self.l11_episodes + self.l12_episodes + 4 * self.transfer_episodes
+    }
+}
+
+/// A FetchTheKey task with `keys` keys: named `key{keys}`.
+pub fn key_task(keys: usize) -> TaskEnv {
+    TaskEnv { name: format!("key{keys}"), env: EnvSpec::new(fetch_the_key::ID).with("keys", keys) }
+}
+
+/// The acquisition phases of the paper (Algorithm 2 with masks m0=[1,1], m11=[1,0], m12=[0,1]).
+pub fn acquisition_phases(p: &Protocol) -> Vec<MaskPhase> {
+    vec![
+        MaskPhase { level: 0, tasks: vec![key_task(1), key_task(2)], budget: Budget::Episodes(p.l0_episodes) },
+        MaskPhase { level: 1, tasks: vec![key_task(1)], budget: Budget::Episodes(p.l11_episodes) },
+        MaskPhase { level: 1, tasks: vec![key_task(2)], budget: Budget::Episodes(p.l12_episodes) },
+    ]
+}
+
+/// Everything one seed produced.
+#[derive(Clone, Debug)]
+pub struct SeedResult {
+    /// The seed.
+    pub seed: u64,
+    /// The acquired stack (tasks key1 and key2).
+    pub stack: Stack,
+    /// (phase name, episodes, weight history) of the acquisition phases.
+    pub acquisition: Vec<(String, Vec<Episode>, Vec<(u64, Vec<f32>)>)>,
+    /// (method, episodes on key=3, weight history) per method.
+    pub transfer: Vec<(TransferKind, Vec<Episode>, Vec<(u64, Vec<f32>)>)>,
+    /// Environment steps over all phases.
+    pub steps: u64,
+}
+
+/// Runs one seed of the protocol; `tick` is called with the number of episodes just finished.
+pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<SeedResult> {
+    let phases = acquisition_phases(p);
+    let done = AtomicU64::new(0);
+    let mut counter = |pr: &Progress| {
+        let prev = done.swap(pr.episodes, Ordering::Relaxed);
+        tick(pr.episodes.saturating_sub(prev));
+    };
+    let mut stack = Stack::new(0, crate::space::ActionSpace::Discrete { n: 1 });
+    let mut acquisition = Vec::new();
+    let mut steps = 0;
+    let names = ["L0", "L1.1", "L1.2"];
+    for (i, ph) in phases.iter().enumerate() {
+        done.store(0, Ordering::Relaxed);
+        let hooks = Hooks { progress: Some(&mut counter), cancel: None };
+        let (s, o) = algo::train_module(&stack, ph.level, &ph.tasks, ph.budget, phase_seed(seed, i as u64), &p.ppo, hooks)?;
+        finish_tick(&done, &o, tick);
+        stack = s;
+        steps += o.steps;
+        acquisition.push((names[i].to_string(), o.episodes, o.weight_history));
+    }
+    let task = key_task(3);
+    let budget = Budget::Episodes(p.transfer_episodes);
+    let mut transfer = Vec::new();
+    for (k, kind) in TransferKind::ALL.into_iter().enumerate() {
+        done.store(0, Ordering::Relaxed);
+        let s = phase_seed(seed, 100 + k as u64);
+        let hooks = Hooks { progress: Some(&mut counter), cancel: None };
+        let (_, o) = run_transfer(kind, &stack, &task, budget, s, &p.ppo, hooks)?;
+        finish_tick(&done, &o, tick);
+        steps += o.steps;
+        transfer.push((kind, o.episodes, o.weight_history));
+    }
+    Ok(SeedResult { seed, stack, acquisition, transfer, steps })
+}
+
+fn finish_tick(done: &AtomicU64, o: &Outcome, tick: &(dyn Fn(u64) + Sync)) {
+    let prev = done.swap(o.episodes.len() as u64, Ordering::Relaxed);
+    tick((o.episodes.len() as u64).saturating_sub(prev));
+}
+
+/// Runs one transfer method (or baseline) on a new task.
+pub fn run_transfer(
+    kind: TransferKind,
+    stack: &Stack,
+    task: &TaskEnv,
+    budget: Budget,
+    seed: u64,
+    cfg: &PpoConfig,
+    hooks: Hooks<'_>,
+) -> Result<(Stack, Outcome)> {
+    match kind {
+        TransferKind::Residual => algo::transfer_residual(stack, task, budget, seed, cfg, hooks),
+        TransferKind::WeightsOnly => algo::transfer_weights(stack, task, budget, seed, cfg, hooks),
+        TransferKind::FinetuneL0 => algo::finetune_l0(stack, task, budget, seed, cfg, hooks),
+        TransferKind::Scratch => algo::ppo_scratch(task, budget, seed, cfg, hooks),
+    }
+}
+
+/// Runs every seed, `p.workers` at a time; `tick` gets finished-episode counts from all threads.
+pub fn run_all(p: &Protocol, tick: &(dyn Fn(u64) + Sync)) -> Result<Vec<SeedResult>> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Result<SeedResult>>> = Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..p.workers.clamp(1, p.seeds as usize) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed) as u64;
+                    if i >= p.seeds {
+                        break;
+                    }
+                    let r = run_seed(p, i, tick);
+                    let failed = r.is_err();
+                    results.lock().unwrap_or_else(|e| e.into_inner()).push(r);
+                    if failed {
+                        next.store(usize::MAX / 2, Ordering::Relaxed);
+                    }
+                }
+            });
+        }
+    });
+    let mut out = results.into_inner().unwrap_or_else(|e| e.into_inner()).into_iter().collect::<Result<Vec<_>>>()?;
+    out.sort_by_key(|r| r.seed);
+    Ok(out)
+}
+
+/// Mean and sample standard deviation.
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+    if xs.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = xs.iter().sum::<f64>() / xs.len() as f64;
+    let v = if xs.len() > 1 { xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (xs.len() - 1) as f64 } else { 0.0 };
+    (m, v.sqrt())
+}
+
+/// Moving mean over a trailing window (shorter at the start).
+pub fn moving_mean(xs: &[f32], window: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(xs.len());
+    let mut sum = 0.0f64;
+    for (i, x) in xs.iter().enumerate() {
+        sum += *x as f64;
+        if i >= window {
+            sum -= xs[i - window] as f64;
+        }
+        out.push(sum / (i + 1).min(window) as f64);
+    }
+    out
+}
+
+/// The figures of one method on key=3, over seeds.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MethodSummary {
+    /// Method name.
+    pub method: String,
+    /// Mean return over the first 500 episodes: (mean, std) over seeds.
+    pub first500: (f64, f64),
+    /// Mean return over the last 500 episodes: (mean, std) over seeds.
+    pub last500: (f64, f64),
+    /// Episodes until the 100-episode moving mean first reaches 9, over the seeds that reached it.
+    pub episodes_to_9: (f64, f64),
+    /// How many seeds reached 9.
+    pub reached_9: usize,
+    /// Number of seeds.
+    pub seeds: usize,
+}
+
+/// Per-method summary of the key=3 phase.
+pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
+    TransferKind::ALL
+        .iter()
+        .map(|kind| {
+            let runs: Vec<&Vec<Episode>> =
+                results.iter().filter_map(|r| r.transfer.iter().find(|t| t.0 == *kind).map(|t| &t.1)).collect();
+            let window_mean = |eps: &[Episode]| eps.iter().map(|e| e.ret as f64).sum::<f64>() / eps.len().max(1) as f64;
+            let first: Vec<f64> = runs.iter().map(|e| window_mean(&e[..e.len().min(500)])).collect();
+            let last: Vec<f64> = runs.iter().map(|e| window_mean(&e[e.len().saturating_sub(500)..])).collect();
+            let reach: Vec<f64> = runs
+                .iter()
+                .filter_map(|e| {
+                    let rets: Vec<f32> = e.iter().map(|x| x.ret).collect();
+                    // A full window of 100 is required before the moving mean counts.
+                    moving_mean(&rets, 100).iter().enumerate().skip(99).find(|(_, m)| **m >= 9.0).map(|(i, _)| (i + 1) as f64)
+                })
+                .collect();
+            MethodSummary {
+                method: kind.method_name().to_string(),
+                first500: mean_std(&first),
+                last500: mean_std(&last),
+                episodes_to_9: mean_std(&reach),
+                reached_9: reach.len(),
+                seeds: runs.len(),
+            }
+        })
+        .collect()
+}
+
+/// The summary as a Markdown table.
+pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) -> String {
+    let mut s = String::new();
+    let steps: u64 = results.iter().map(|r| r.steps).sum();
+    let _ = writeln!(
+        s,
+        "FetchTheKey key=3, {} seeds, budgets x{} (L0 {}, L1.1 {}, L1.2 {}, key=3 {} episodes); {} environment steps in {:.0} s.\n",
+        p.seeds, p.scale, p.l0_episodes, p.l11_episodes, p.l12_episodes, p.transfer_episodes, steps, wall_secs
+    );
+    let _ = writeln!(s, "| method | first 500 episodes | last 500 episodes | episodes to moving mean 9 | seeds reaching 9 |");
+    let _ = writeln!(s, "|---|---|---|---|---|");
+    for m in summarise(results) {
+        let reach = if m.reached_9 == 0 {
+            "never".to_string()
+        } else {
+            format!("{:.0} ± {:.0}", m.episodes_to_9.0, m.episodes_to_9.1)
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {} | {}/{} |",
+            m.method, m.first500.0, m.first500.1, m.last500.0, m.last500.1, reach, m.reached_9, m.seeds
+        );
+    }
+    let _ = writeln!(s, "\nMean ± standard deviation over seeds; returns are scaled so that the best episode returns 10.");
+    s
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Writes `returns.csv`, `weights.csv`, `summary.md`, `key3.png` and `weights.png` into `out`.
+pub fn write_report(p: &Protocol, results: &[SeedResult], out: &Path, wall_secs: f64) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut returns = String::from("method,seed,phase,episode,return\n");
+    let mut weights = String::from("method,seed,phase,episode,weights\n");
+    for r in results {
+        for (phase, eps, wh) in &r.acquisition {
+            push_rows(&mut returns, &mut weights, "acquire", r.seed, phase, eps, wh);
+        }
+        for (kind, eps, wh) in &r.transfer {
+            push_rows(&mut returns, &mut weights, kind.method_name(), r.seed, "key3", eps, wh);
+        }
+    }
+    let paths = [out.join("returns.csv"), out.join("weights.csv"), out.join("summary.md")];
+    write_atomic(&paths[0], returns.as_bytes())?;
+    write_atomic(&paths[1], weights.as_bytes())?;
+    write_atomic(&paths[2], summary_markdown(p, results, wall_secs).as_bytes())?;
+    let curve = out.join("key3.png");
+    write_png(&curve_chart(results), &curve, 900, 540)?;
+    let wplot = out.join("weights.png");
+    write_png(&weights_chart(results), &wplot, 900, 540)?;
+    Ok(vec![paths[0].clone(), paths[1].clone(), paths[2].clone(), curve, wplot])
+}
+
+fn push_rows(
+    returns: &mut String,
+    weights: &mut String,
+    method: &str,
+    seed: u64,
+    phase: &str,
+    eps: &[Episode],
+    wh: &[(u64, Vec<f32>)],
+) {
+    for (i, e) in eps.iter().enumerate() {
+        let _ = writeln!(returns, "{method},{seed},{phase},{},{}", i + 1, e.ret);
+    }
+    for (ep, w) in wh {
+        let ws: Vec<String> = w.iter().map(|x| format!("{x:.5}")).collect();
+        let _ = writeln!(weights, "{method},{seed},{phase},{ep},{}", ws.join(" "));
+    }
+}
+
+/// Key=3 learning curves: 100-episode moving mean per seed, then mean and spread over seeds.
+fn curve_chart(results: &[SeedResult]) -> Chart {
+    let series = TransferKind::ALL
+        .iter()
+        .map(|kind| {
+            let curves: Vec<Vec<f64>> = results
+                .iter()
+                .filter_map(|r| r.transfer.iter().find(|t| t.0 == *kind))
+                .map(|t| moving_mean(&t.1.iter().map(|e| e.ret).collect::<Vec<_>>(), 100))
+                .collect();
+            let len = curves.iter().map(Vec::len).min().unwrap_or(0);
+            let stride = (len / 300).max(1);
+            let (mut x, mut mean, mut spread) = (Vec::new(), Vec::new(), Vec::new());
+            for i in (0..len).step_by(stride) {
+                let col: Vec<f64> = curves.iter().map(|c| c[i]).collect();
+                let (m, s) = mean_std(&col);
+                x.push((i + 1) as f64);
+                mean.push(m);
+                spread.push(s);
+            }
+            Series { name: kind.method_name().to_string(), x, mean, spread: Some(spread) }
+        })
+        .collect();
+    Chart {
+        title: "FetchTheKey key=3: 100-episode moving mean return (mean ± std over seeds)".into(),
+        x_label: "episode on key=3".into(),
+        y_label: "return".into(),
+        series,
+        y_range: Some((0.0, 10.5)),
+    }
+}
+
+/// The paper's figure 6: normalised weights over L1.1, L1.2 and weights-only key=3 training,
+/// mean over seeds, on one episode axis.
+fn weights_chart(results: &[SeedResult]) -> Chart {
+    let module_names = ["w0 (L0)", "w1.1 (L1.1)", "w1.2 (L1.2)"];
+    let mut series: Vec<Series> =
+        module_names.iter().map(|n| Series { name: n.to_string(), x: vec![], mean: vec![], spread: None }).collect();
+    let mut offset = 0.0;
+    let segments: Vec<Vec<&Vec<(u64, Vec<f32>)>>> = vec![
+        results.iter().filter_map(|r| r.acquisition.get(1).map(|a| &a.2)).collect(),
+        results.iter().filter_map(|r| r.acquisition.get(2).map(|a| &a.2)).collect(),
+        results.iter().filter_map(|r| r.transfer.iter().find(|t| t.0 == TransferKind::WeightsOnly).map(|t| &t.2)).collect(),
+    ];
+    for seg in segments {
+        let len = seg.iter().map(|h| h.len()).min().unwrap_or(0);
+        let mut last_ep = 0.0;
+        for i in 0..len {
+            let ep = seg.iter().map(|h| h[i].0 as f64).sum::<f64>() / seg.len() as f64;
+            for (k, s) in series.iter_mut().enumerate() {
+                let vals: Vec<f64> = seg.iter().filter_map(|h| h[i].1.get(k).map(|x| *x as f64)).collect();
+                if vals.len() == seg.len() {
+                    s.x.push(offset + ep);
+                    s.mean.push(mean_std(&vals).0);
+                }
+            }
+            last_ep = ep;
+        }
+        offset += last_ep;
+    }
+    series.retain(|s| !s.x.is_empty());
+    Chart {
+        title: "Normalised weights: L1.1 on key=1, L1.2 on key=2, then weights-only on key=3".into(),
+        x_label: "episode (phases in sequence)".into(),
+        y_label: "normalised weight".into(),
+        series,
+        y_range: Some((0.0, 1.0)),
+    }
+}

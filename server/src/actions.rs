@@ -1,0 +1,134 @@
+//! The Policy domain: an action query in engine terms, checked against the model version it
+//! resolves to, queued for inference, and answered.
+use std::sync::Arc;
+use std::time::Instant;
+
+use prr_engine::space::ActionSpace;
+
+use crate::batcher::{Job, Rows, Sampling};
+use crate::error::{Result, ServeError};
+use crate::registry::{Registry, ServedModel};
+
+/// How many observations a query carries, and the request field that holds them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Shape {
+    /// Exactly one observation, in field `observation`.
+    One,
+    /// One or more, row-major, in field `observations`.
+    Many,
+}
+
+impl Shape {
+    /// The request field holding the observations.
+    pub fn field(self) -> &'static str {
+        match self {
+            Shape::One => "observation",
+            Shape::Many => "observations",
+        }
+    }
+}
+
+/// A request for actions, in engine terms.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionQuery {
+    /// The model's name.
+    pub model: String,
+    /// Its version; 0 for latest.
+    pub version: u32,
+    /// The task.
+    pub task: String,
+    /// The observations, row-major, all finite.
+    pub observations: Vec<f32>,
+    /// One or many observations.
+    pub shape: Shape,
+    /// How actions are chosen.
+    pub sampling: Sampling,
+    /// Whether to return the distributions.
+    pub include_distribution: bool,
+}
+
+/// Checks that every number is finite, naming the first that is not.
+pub fn check_finite(field: &str, values: &[f32]) -> Result<()> {
+    match values.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(ServeError::invalid(
+            format!("{field}[{i}]"),
+            format!("is {}; every value must be a finite number", values[i]),
+        )),
+    }
+}
+
+/// Actions, with what the response reports beside them.
+#[derive(Debug)]
+pub struct Acted {
+    /// The actions and their log-probabilities (and distributions when asked).
+    pub rows: Rows,
+    /// The version that served them.
+    pub version: u32,
+    /// The action space.
+    pub action_space: ActionSpace,
+    /// The task's normalised weights, in module order.
+    pub weights: Vec<f32>,
+    /// The task's log-std (continuous action spaces).
+    pub log_std: Option<Vec<f32>>,
+}
+
+/// A query in the model's queue.
+pub struct Pending {
+    model: Arc<ServedModel>,
+    task: usize,
+    deadline: Option<Instant>,
+    rx: tokio::sync::oneshot::Receiver<Result<Rows>>,
+    /// When it was queued.
+    pub queued: Instant,
+}
+
+/// Resolves the model version, checks the observations against it and queues the query.
+pub fn submit(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) -> Result<Pending> {
+    let model = registry.resolve(&q.model, q.version)?;
+    let task = model.task_index(&q.task)?;
+    let size = model.model.stack.observation_size;
+    let n = q.observations.len();
+    let rows = match q.shape {
+        Shape::One if n == size => 1,
+        Shape::One => {
+            return Err(ServeError::invalid("observation", format!("has {n} values, expected {size}")));
+        }
+        Shape::Many if n > 0 && n % size == 0 => n / size,
+        Shape::Many => {
+            return Err(ServeError::invalid(
+                "observations",
+                format!("has {n} values, expected a positive multiple of the observation size {size}"),
+            ));
+        }
+    };
+    let (job, rx) = Job::new(q.observations, rows, task, q.sampling, q.include_distribution, deadline);
+    model.batcher.submit(job)?;
+    Ok(Pending { model, task, deadline, rx, queued: Instant::now() })
+}
+
+impl Pending {
+    /// Waits for the answer, up to the deadline.
+    pub async fn wait(self) -> Result<Acted> {
+        let answer = match self.deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), self.rx)
+                .await
+                .map_err(|_| ServeError::DeadlineExceeded("waiting for inference"))?,
+            None => self.rx.await,
+        };
+        let rows = answer.map_err(|_| ServeError::Internal("an inference thread dropped a request".into()))??;
+        let task = &self.model.head.tasks[self.task];
+        Ok(Acted {
+            rows,
+            version: self.model.version(),
+            action_space: self.model.head.action_space,
+            weights: task.w_hat.clone(),
+            log_std: task.log_std.clone(),
+        })
+    }
+}
+
+/// Queues a query and waits for its actions.
+pub async fn act(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) -> Result<Acted> {
+    submit(registry, q, deadline)?.wait().await
+}

@@ -1,0 +1,246 @@
+//! A tower layer around every gRPC call: counts calls by method and status code (also those
+//! tonic answers itself, like oversize messages), times unary calls, tracks the calls in flight
+//! for draining, and refuses new application calls while the daemon shuts down.
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::task::{Context, Poll};
+use std::time::Instant;
+
+use http_body::{Body, Frame, SizeHint};
+use tonic::codegen::Bytes;
+use tonic::{Code, Status};
+
+use crate::metrics::{Metrics, STREAM_ACTIONS};
+
+/// Every method the daemon serves, as metric labels.
+const METHODS: &[&str] = &[
+    "prr.v1.Policy/GetAction",
+    "prr.v1.Policy/GetActions",
+    STREAM_ACTIONS,
+    "prr.v1.Models/ListModels",
+    "prr.v1.Models/GetModel",
+    "prr.v1.Models/LoadModel",
+    "prr.v1.Models/UnloadModel",
+    "prr.v1.Models/ReloadModel",
+    "grpc.health.v1.Health/Check",
+    "grpc.health.v1.Health/Watch",
+    "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+];
+
+/// Streaming methods: their calls last as long as the stream, so the layer does not time them.
+const STREAMING: &[&str] =
+    &[STREAM_ACTIONS, "grpc.health.v1.Health/Watch", "grpc.reflection.v1.ServerReflection/ServerReflectionInfo"];
+
+/// The gRPC status code names, by number.
+const CODE_NAMES: [&str; 17] = [
+    "OK",
+    "CANCELLED",
+    "UNKNOWN",
+    "INVALID_ARGUMENT",
+    "DEADLINE_EXCEEDED",
+    "NOT_FOUND",
+    "ALREADY_EXISTS",
+    "PERMISSION_DENIED",
+    "RESOURCE_EXHAUSTED",
+    "FAILED_PRECONDITION",
+    "ABORTED",
+    "OUT_OF_RANGE",
+    "UNIMPLEMENTED",
+    "INTERNAL",
+    "UNAVAILABLE",
+    "DATA_LOSS",
+    "UNAUTHENTICATED",
+];
+
+fn code_name(headers: &http::HeaderMap) -> Option<&'static str> {
+    let n: usize = headers.get("grpc-status")?.to_str().ok()?.parse().ok()?;
+    Some(CODE_NAMES.get(n).copied().unwrap_or("UNKNOWN"))
+}
+
+/// State shared by the layer and the daemon: in-flight calls and the draining flag.
+#[derive(Default)]
+pub struct Calls {
+    draining: AtomicBool,
+    in_flight: AtomicUsize,
+    idle: tokio::sync::Notify,
+}
+
+impl Calls {
+    /// Refuses new application calls from now on (health and reflection still answer).
+    pub fn start_draining(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+    }
+
+    /// Application calls in flight (streams count until they end).
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.load(Ordering::SeqCst)
+    }
+
+    /// Returns once no application call is in flight.
+    pub async fn idle(&self) {
+        loop {
+            let notified = self.idle.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            if self.in_flight() == 0 {
+                return;
+            }
+            notified.await;
+        }
+    }
+}
+
+/// Decrements the in-flight count when the call ends.
+struct InFlight(Arc<Calls>);
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        if self.0.in_flight.fetch_sub(1, Ordering::SeqCst) == 1 {
+            self.0.idle.notify_waiters();
+        }
+    }
+}
+
+/// Records a call when its response ends (or is dropped: CANCELLED unless a status was seen).
+struct Recorder {
+    metrics: Arc<Metrics>,
+    method: &'static str,
+    started: Option<Instant>,
+    code: Option<&'static str>,
+    _in_flight: Option<InFlight>,
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        let code = self.code.unwrap_or("CANCELLED");
+        self.metrics.record_call(self.method, code, self.started.map(|s| s.elapsed()));
+    }
+}
+
+/// The layer; see the module docs.
+#[derive(Clone)]
+pub struct RpcLayer {
+    metrics: Arc<Metrics>,
+    calls: Arc<Calls>,
+}
+
+impl RpcLayer {
+    /// A layer recording into `metrics` and tracking `calls`.
+    pub fn new(metrics: Arc<Metrics>, calls: Arc<Calls>) -> Self {
+        RpcLayer { metrics, calls }
+    }
+}
+
+impl<S> tower::Layer<S> for RpcLayer {
+    type Service = Rpc<S>;
+    fn layer(&self, inner: S) -> Rpc<S> {
+        Rpc { inner, metrics: self.metrics.clone(), calls: self.calls.clone() }
+    }
+}
+
+/// The service the layer wraps around the router.
+#[derive(Clone)]
+pub struct Rpc<S> {
+    inner: S,
+    metrics: Arc<Metrics>,
+    calls: Arc<Calls>,
+}
+
+type BoxFuture<T> = Pin<Box<dyn Future<Output = T> + Send>>;
+
+impl<S, B> tower::Service<http::Request<B>> for Rpc<S>
+where
+    S: tower::Service<http::Request<B>, Response = http::Response<tonic::body::Body>> + Clone + Send + 'static,
+    S::Future: Send + 'static,
+    S::Error: Send + 'static,
+    B: Send + 'static,
+{
+    type Response = http::Response<ObservedBody>;
+    type Error = S::Error;
+    type Future = BoxFuture<Result<Self::Response, S::Error>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+        let path = req.uri().path().trim_start_matches('/');
+        let method = METHODS.iter().copied().find(|m| *m == path).unwrap_or("unknown");
+        let application = path.starts_with("prr.");
+        let timed = !STREAMING.contains(&method);
+        let mut recorder = Recorder {
+            metrics: self.metrics.clone(),
+            method,
+            started: timed.then(Instant::now),
+            code: None,
+            _in_flight: None,
+        };
+        if application && self.calls.draining.load(Ordering::SeqCst) {
+            recorder.code = Some("UNAVAILABLE");
+            let response = Status::new(Code::Unavailable, "prrd is shutting down").into_http::<tonic::body::Body>();
+            let (parts, body) = response.into_parts();
+            let body = ObservedBody { inner: body, recorder: Some(recorder) };
+            return Box::pin(std::future::ready(Ok(http::Response::from_parts(parts, body))));
+        }
+        if application {
+            self.calls.in_flight.fetch_add(1, Ordering::SeqCst);
+            recorder._in_flight = Some(InFlight(self.calls.clone()));
+        }
+        // The clone that was made ready handles this call (tower's convention).
+        let clone = self.inner.clone();
+        let mut inner = std::mem::replace(&mut self.inner, clone);
+        Box::pin(async move {
+            let response = inner.call(req).await?;
+            // A trailers-only answer (every error) carries its status in the headers.
+            recorder.code = code_name(response.headers());
+            let (parts, body) = response.into_parts();
+            Ok(http::Response::from_parts(parts, ObservedBody { inner: body, recorder: Some(recorder) }))
+        })
+    }
+}
+
+/// A response body that records the call's status from its trailers when it ends.
+pub struct ObservedBody {
+    inner: tonic::body::Body,
+    recorder: Option<Recorder>,
+}
+
+impl Body for ObservedBody {
+    type Data = Bytes;
+    type Error = Status;
+
+    fn poll_frame(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<Bytes>, Status>>> {
+        let this = self.get_mut();
+        let polled = Pin::new(&mut this.inner).poll_frame(cx);
+        if let Poll::Ready(frame) = &polled {
+            match frame {
+                Some(Ok(f)) => {
+                    if let Some(trailers) = f.trailers_ref() {
+                        if let Some(r) = this.recorder.as_mut() {
+                            r.code = code_name(trailers).or(r.code);
+                        }
+                        this.recorder = None;
+                    }
+                }
+                Some(Err(_)) => {
+                    if let Some(r) = this.recorder.as_mut() {
+                        r.code = Some("INTERNAL");
+                    }
+                    this.recorder = None;
+                }
+                None => this.recorder = None,
+            }
+        }
+        polled
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner.size_hint()
+    }
+}

@@ -1,0 +1,544 @@
+//! Micro-batching of inference per model version, on dedicated threads (never on the async
+//! workers).
+//!
+//! Requests queue their observation rows; a worker thread takes as many queued requests as fit
+//! in `max_batch_rows`, runs every module once on the whole batch, and applies each request's
+//! task weight vector to its own rows (so requests for different tasks share a batch). A worker
+//! that finds one request and saw no concurrent load in its last batch runs it at once; only
+//! when its last batch held several requests does it linger, up to `max_queue_delay` after the
+//! oldest request arrived, for as many requests as that batch had.
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use prr_engine::env::Rng;
+use prr_engine::space::{Action, ActionSpace};
+use prr_engine::stack::{Distribution, Stack, combine, normalise};
+use rand::SeedableRng;
+use tokio::sync::oneshot;
+
+use crate::config::BatchConfig;
+use crate::error::{Result, ServeError};
+use crate::metrics::Metrics;
+
+/// One run of every module of a stack on a batch: per-module outputs `[batch][width]`, in module
+/// order. Implemented by the ONNX Runtime session; tests may use a plain-Rust stand-in.
+pub trait Inference {
+    /// Runs `batch` observations (row-major).
+    fn run(&mut self, obs: &[f32], batch: usize) -> prr_engine::Result<Vec<Vec<f32>>>;
+}
+
+impl Inference for prr_engine::runtime::StackSession {
+    fn run(&mut self, obs: &[f32], batch: usize) -> prr_engine::Result<Vec<Vec<f32>>> {
+        prr_engine::runtime::StackSession::run(self, obs, batch)
+    }
+}
+
+/// How an action is chosen from its distribution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sampling {
+    /// The most likely action.
+    Greedy,
+    /// A sample from a generator seeded with this value (rows drawn in order).
+    Seeded(u64),
+    /// A sample from the worker's entropy-seeded generator.
+    Entropy,
+}
+
+/// A task's weights as serving applies them.
+#[derive(Clone, Debug)]
+pub struct TaskWeights {
+    /// The task's name.
+    pub name: String,
+    /// The normalised weight vector `w_hat`, in module order.
+    pub w_hat: Vec<f32>,
+    /// Per-dimension log-std (continuous action spaces).
+    pub log_std: Option<Vec<f32>>,
+}
+
+/// What turns module outputs into actions: the action space and every task's `w_hat`.
+#[derive(Clone, Debug)]
+pub struct Head {
+    /// The action space.
+    pub action_space: ActionSpace,
+    /// Number of modules.
+    pub modules: usize,
+    /// Tasks in stack order.
+    pub tasks: Vec<TaskWeights>,
+}
+
+impl Head {
+    /// The head of a stack.
+    pub fn new(stack: &Stack) -> Self {
+        Head {
+            action_space: stack.action_space,
+            modules: stack.modules.len(),
+            tasks: stack
+                .tasks
+                .iter()
+                .map(|t| TaskWeights { name: t.name.clone(), w_hat: normalise(&t.weights), log_std: t.log_std.clone() })
+                .collect(),
+        }
+    }
+
+    /// Actions for `rows` rows starting at `first` of a batch's module outputs.
+    fn act(&self, outputs: &[Vec<f32>], first: usize, job: &Job, rng: &mut Rng) -> Rows {
+        let width = self.action_space.output_size();
+        let task = &self.tasks[job.task];
+        let span = first * width..(first + job.rows) * width;
+        let parts: Vec<&[f32]> = outputs.iter().map(|o| &o[span.clone()]).collect();
+        let mut combined = vec![0.0; job.rows * width];
+        combine(&task.w_hat, &parts, &mut combined);
+        let mut seeded;
+        let rng = match job.sampling {
+            Sampling::Seeded(seed) => {
+                seeded = Rng::seed_from_u64(seed);
+                &mut seeded
+            }
+            Sampling::Greedy | Sampling::Entropy => rng,
+        };
+        let no_std = Vec::new();
+        let log_std = task.log_std.as_ref().unwrap_or(&no_std);
+        let mut actions = Vec::with_capacity(job.rows);
+        let mut log_probs = Vec::with_capacity(job.rows);
+        for row in combined.chunks_exact(width) {
+            let dist = match self.action_space {
+                ActionSpace::Discrete { .. } => Distribution::Categorical { logits: row },
+                ActionSpace::Continuous { .. } => Distribution::Gaussian { mean: row, log_std },
+            };
+            let action = match job.sampling {
+                Sampling::Greedy => dist.mode(),
+                Sampling::Seeded(_) | Sampling::Entropy => dist.sample(rng),
+            };
+            log_probs.push(dist.log_prob(&action));
+            actions.push(action);
+        }
+        Rows { actions, log_probs, combined: job.include_distribution.then_some(combined) }
+    }
+}
+
+/// The answer to one job.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rows {
+    /// One action per row.
+    pub actions: Vec<Action>,
+    /// log pi(action) per row.
+    pub log_probs: Vec<f32>,
+    /// The combined module outputs (logits or means), `[rows][width]`, when asked for.
+    pub combined: Option<Vec<f32>>,
+}
+
+/// One request's rows, waiting for a batch.
+pub struct Job {
+    /// `rows * observation_size` numbers, validated.
+    pub obs: Vec<f32>,
+    /// Number of rows.
+    pub rows: usize,
+    /// Index of the task in the head.
+    pub task: usize,
+    /// How actions are chosen.
+    pub sampling: Sampling,
+    /// Whether to return the combined outputs.
+    pub include_distribution: bool,
+    /// After this instant the answer is DEADLINE_EXCEEDED.
+    pub deadline: Option<Instant>,
+    enqueued: Instant,
+    reply: oneshot::Sender<Result<Rows>>,
+}
+
+impl Job {
+    /// A job and the receiver of its answer.
+    pub fn new(
+        obs: Vec<f32>,
+        rows: usize,
+        task: usize,
+        sampling: Sampling,
+        include_distribution: bool,
+        deadline: Option<Instant>,
+    ) -> (Job, oneshot::Receiver<Result<Rows>>) {
+        let (reply, rx) = oneshot::channel();
+        (Job { obs, rows, task, sampling, include_distribution, deadline, enqueued: Instant::now(), reply }, rx)
+    }
+}
+
+struct State {
+    jobs: VecDeque<Job>,
+    rows: usize,
+    closed: bool,
+    /// Workers waiting for a first job.
+    idle: usize,
+    /// Workers lingering for more jobs, and the job count they wait for.
+    lingering: usize,
+    want: usize,
+}
+
+struct Shared {
+    label: String,
+    config: BatchConfig,
+    state: Mutex<State>,
+    wake: Condvar,
+    metrics: Arc<Metrics>,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A worker panic poisons nothing we cannot read: the queue stays consistent.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// The queue and inference threads of one model version. Dropping it lets the threads finish
+/// the queued work and exit.
+pub struct Batcher {
+    shared: Arc<Shared>,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for Batcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Batcher").field("label", &self.shared.label).field("threads", &self.threads.len()).finish()
+    }
+}
+
+impl Batcher {
+    /// Starts `config.inference_threads` workers, each building its own inference session with
+    /// `make` on its own thread; blocks until all are ready (call it off the async workers).
+    pub fn start<I, F>(label: String, head: Head, config: BatchConfig, metrics: Arc<Metrics>, make: F) -> Result<Self>
+    where
+        I: Inference + 'static,
+        F: Fn() -> prr_engine::Result<I> + Send + Sync + 'static,
+    {
+        let shared = Arc::new(Shared {
+            label: label.clone(),
+            config,
+            state: Mutex::new(State {
+                jobs: VecDeque::new(),
+                rows: 0,
+                closed: false,
+                idle: 0,
+                lingering: 0,
+                want: usize::MAX,
+            }),
+            wake: Condvar::new(),
+            metrics,
+        });
+        let (head, make) = (Arc::new(head), Arc::new(make));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let mut threads = Vec::new();
+        for i in 0..config.inference_threads {
+            let (mine, head, make, ready) = (shared.clone(), head.clone(), make.clone(), ready_tx.clone());
+            let spawned = std::thread::Builder::new().name(format!("prrd-infer-{i}")).spawn(move || {
+                let engine = match make() {
+                    Ok(e) => {
+                        let _ = ready.send(Ok(()));
+                        e
+                    }
+                    Err(e) => {
+                        let _ = ready.send(Err(e));
+                        return;
+                    }
+                };
+                drop(ready);
+                worker(&mine, &head, engine);
+            });
+            match spawned {
+                Ok(t) => threads.push(t),
+                Err(e) => {
+                    let batcher = Batcher { shared, threads };
+                    drop(batcher);
+                    return Err(ServeError::Internal(format!("cannot start an inference thread: {e}")));
+                }
+            }
+        }
+        drop(ready_tx);
+        let batcher = Batcher { shared, threads };
+        for _ in 0..batcher.threads.len() {
+            match ready_rx.recv() {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => return Err(ServeError::Engine(e)),
+                Err(_) => return Err(ServeError::Internal(format!("{label}: an inference thread died at start"))),
+            }
+        }
+        Ok(batcher)
+    }
+
+    /// Queues a job; RESOURCE_EXHAUSTED when the queue already holds its capacity of rows (a
+    /// job always fits into an empty queue, whatever its size).
+    pub fn submit(&self, job: Job) -> Result<()> {
+        let s = &self.shared;
+        let mut st = s.lock();
+        if st.closed {
+            return Err(ServeError::ShuttingDown);
+        }
+        if st.rows > 0 && st.rows + job.rows > s.config.queue_capacity_rows {
+            return Err(ServeError::QueueFull { model: s.label.clone(), capacity: s.config.queue_capacity_rows });
+        }
+        st.rows += job.rows;
+        st.jobs.push_back(job);
+        // Wake a worker only when it can act: one waiting for work, or one lingering whose
+        // batch is now full enough. Spurious wake-ups cost a context switch each.
+        if st.idle > 0 {
+            s.wake.notify_one();
+        } else if st.lingering > 0 && (st.jobs.len() >= st.want || st.rows >= s.config.max_batch_rows) {
+            s.wake.notify_all();
+        }
+        Ok(())
+    }
+
+    /// Rows waiting in the queue.
+    pub fn queued_rows(&self) -> usize {
+        self.shared.lock().rows
+    }
+}
+
+impl Drop for Batcher {
+    fn drop(&mut self) {
+        self.shared.lock().closed = true;
+        self.shared.wake.notify_all();
+        // The threads finish on their own; joining here could block an async worker.
+    }
+}
+
+fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
+    let mut rng = Rng::from_os_rng();
+    let mut batch: Vec<Job> = Vec::new();
+    let mut obs: Vec<f32> = Vec::new();
+    let mut last_jobs = 0usize;
+    let max_rows = shared.config.max_batch_rows;
+    let delay = shared.config.max_queue_delay;
+    loop {
+        {
+            let mut st = shared.lock();
+            while st.jobs.is_empty() {
+                if st.closed {
+                    return;
+                }
+                st.idle += 1;
+                st = shared.wake.wait(st).unwrap_or_else(|p| p.into_inner());
+                st.idle -= 1;
+            }
+            if last_jobs > 1 && !delay.is_zero() {
+                let until = st.jobs.front().map_or_else(Instant::now, |j| j.enqueued) + delay;
+                while st.jobs.len() < last_jobs && st.rows < max_rows && !st.closed {
+                    let now = Instant::now();
+                    if now >= until {
+                        break;
+                    }
+                    st.lingering += 1;
+                    st.want = st.want.min(last_jobs);
+                    st = shared.wake.wait_timeout(st, until - now).unwrap_or_else(|p| p.into_inner()).0;
+                    st.lingering -= 1;
+                    if st.lingering == 0 {
+                        st.want = usize::MAX;
+                    }
+                }
+            }
+            let mut rows = 0;
+            while let Some(front) = st.jobs.front() {
+                if !batch.is_empty() && rows + front.rows > max_rows {
+                    break;
+                }
+                rows += front.rows;
+                batch.extend(st.jobs.pop_front());
+            }
+            st.rows -= rows;
+        }
+        last_jobs = batch.len();
+        run_batch(shared, head, &mut engine, &mut batch, &mut obs, &mut rng);
+    }
+}
+
+fn run_batch<I: Inference>(
+    shared: &Shared,
+    head: &Head,
+    engine: &mut I,
+    batch: &mut Vec<Job>,
+    obs: &mut Vec<f32>,
+    rng: &mut Rng,
+) {
+    let now = Instant::now();
+    // Work nobody waits for any more is skipped: the caller went away or its deadline passed.
+    batch.retain_mut(|job| {
+        if job.reply.is_closed() {
+            return false;
+        }
+        if job.deadline.is_some_and(|d| d <= now) {
+            let (reply, _) = oneshot::channel();
+            let reply = std::mem::replace(&mut job.reply, reply);
+            let _ = reply.send(Err(ServeError::DeadlineExceeded("while queued for inference")));
+            return false;
+        }
+        true
+    });
+    if batch.is_empty() {
+        return;
+    }
+    obs.clear();
+    let mut rows = 0;
+    for job in batch.iter() {
+        obs.extend_from_slice(&job.obs);
+        rows += job.rows;
+        shared.metrics.queue_wait.observe(now.duration_since(job.enqueued).as_secs_f64());
+    }
+    shared.metrics.batch_rows.observe(rows as f64);
+    shared.metrics.batch_requests.observe(batch.len() as f64);
+    let width = head.action_space.output_size();
+    let outputs = engine.run(obs, rows).and_then(|outputs| {
+        if outputs.len() != head.modules || outputs.iter().any(|o| o.len() != rows * width) {
+            return Err(prr_engine::Error::Runtime(format!(
+                "inference returned {} outputs of sizes {:?}, expected {} of {}",
+                outputs.len(),
+                outputs.iter().map(Vec::len).collect::<Vec<_>>(),
+                head.modules,
+                rows * width
+            )));
+        }
+        Ok(outputs)
+    });
+    match outputs {
+        Ok(outputs) => {
+            let mut first = 0;
+            for job in batch.drain(..) {
+                let answer = head.act(&outputs, first, &job, rng);
+                first += job.rows;
+                let _ = job.reply.send(Ok(answer));
+            }
+        }
+        Err(e) => {
+            tracing::error!(model = %shared.label, rows, error = %e, "inference failed");
+            for job in batch.drain(..) {
+                let _ = job.reply.send(Err(ServeError::Internal(format!("{}: inference failed: {e}", shared.label))));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prr_engine::mlp::{Activation, Mlp};
+    use prr_engine::stack::{Module, Task};
+    use std::time::Duration;
+
+    /// The plain-Rust forward pass of the stack, standing in for ONNX Runtime.
+    struct Plain(Arc<Stack>);
+
+    impl Inference for Plain {
+        fn run(&mut self, obs: &[f32], batch: usize) -> prr_engine::Result<Vec<Vec<f32>>> {
+            Ok(self.0.module_outputs(obs, batch))
+        }
+    }
+
+    fn stack() -> Stack {
+        let mut rng = Rng::seed_from_u64(5);
+        let mut s = Stack::new(3, ActionSpace::Discrete { n: 4 });
+        s.tasks.push(Task { name: "a".into(), weights: vec![], log_std: None });
+        s.tasks.push(Task { name: "b".into(), weights: vec![], log_std: None });
+        for (i, id) in ["L0", "L1.1"].iter().enumerate() {
+            s.push_module(Module {
+                level: i as u32,
+                id: id.to_string(),
+                mask: vec!["a".into()],
+                mlp: Mlp::orthogonal(&[3, 8, 4], 1.0, Activation::Tanh, &mut rng),
+            });
+        }
+        s.tasks[0].weights = vec![1.0, 0.0];
+        s.tasks[1].weights = vec![0.5, 1.0];
+        s
+    }
+
+    fn batcher(config: BatchConfig) -> (Batcher, Arc<Stack>) {
+        let s = Arc::new(stack());
+        let s2 = s.clone();
+        let b = Batcher::start("test".into(), Head::new(&s), config, Metrics::new(), move || Ok(Plain(s2.clone())))
+            .unwrap();
+        (b, s)
+    }
+
+    #[test]
+    fn rows_of_different_tasks_in_one_batch_get_their_own_weights() {
+        let config = BatchConfig { max_queue_delay: Duration::from_millis(50), ..BatchConfig::default() };
+        let (b, s) = batcher(config);
+        let obs = [0.1f32, -0.4, 0.9, 0.3, 0.2, -0.7];
+        let mut rxs = Vec::new();
+        for task in [0, 1, 0, 1] {
+            let (job, rx) = Job::new(obs.to_vec(), 2, task, Sampling::Greedy, true, None);
+            b.submit(job).unwrap();
+            rxs.push((task, rx));
+        }
+        for (task, rx) in rxs {
+            let rows = rx.blocking_recv().unwrap().unwrap();
+            let want = s.forward(&s.tasks[task].name, &obs, 2).unwrap();
+            let got = rows.combined.unwrap();
+            assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6), "{got:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn same_seed_same_actions() {
+        let (b, _) = batcher(BatchConfig::default());
+        let obs: Vec<f32> = (0..60).map(|i| (i as f32 * 0.37).sin()).collect();
+        let run = |seed| {
+            let (job, rx) = Job::new(obs.clone(), 20, 1, Sampling::Seeded(seed), false, None);
+            b.submit(job).unwrap();
+            rx.blocking_recv().unwrap().unwrap()
+        };
+        let (x, y, z) = (run(9), run(9), run(10));
+        assert_eq!(x, y);
+        assert_ne!(x.actions, z.actions);
+    }
+
+    /// Inference that signals when a batch starts and waits for permission to finish.
+    struct Gate {
+        entered: std::sync::mpsc::Sender<()>,
+        release: Arc<Mutex<std::sync::mpsc::Receiver<()>>>,
+    }
+
+    impl Inference for Gate {
+        fn run(&mut self, _obs: &[f32], batch: usize) -> prr_engine::Result<Vec<Vec<f32>>> {
+            let _ = self.entered.send(());
+            let _ = self.release.lock().unwrap().recv();
+            Ok(vec![vec![0.0; batch * 4]; 2])
+        }
+    }
+
+    #[test]
+    fn a_full_queue_is_refused() {
+        let (entered_tx, entered) = std::sync::mpsc::channel();
+        let (release, release_rx) = std::sync::mpsc::channel();
+        let release_rx = Arc::new(Mutex::new(release_rx));
+        let config = BatchConfig { queue_capacity_rows: 4, ..BatchConfig::default() };
+        let b = Batcher::start("test".into(), Head::new(&stack()), config, Metrics::new(), move || {
+            Ok(Gate { entered: entered_tx.clone(), release: release_rx.clone() })
+        })
+        .unwrap();
+        let job = || Job::new(vec![0.0; 3], 1, 0, Sampling::Entropy, false, None);
+        let (first, first_rx) = job();
+        b.submit(first).unwrap();
+        entered.recv().unwrap();
+        let mut queued = Vec::new();
+        for _ in 0..4 {
+            let (j, rx) = job();
+            b.submit(j).unwrap();
+            queued.push(rx);
+        }
+        assert!(matches!(b.submit(job().0), Err(ServeError::QueueFull { capacity: 4, .. })));
+        for _ in 0..2 {
+            release.send(()).unwrap();
+        }
+        assert_eq!(first_rx.blocking_recv().unwrap().unwrap().actions.len(), 1);
+        for rx in queued {
+            assert_eq!(rx.blocking_recv().unwrap().unwrap().actions.len(), 1);
+        }
+    }
+
+    #[test]
+    fn expired_deadline_is_answered_without_inference() {
+        let (b, _) = batcher(BatchConfig::default());
+        let past = Instant::now() - Duration::from_millis(1);
+        let (job, rx) = Job::new(vec![0.0; 3], 1, 0, Sampling::Greedy, false, Some(past));
+        b.submit(job).unwrap();
+        assert!(matches!(rx.blocking_recv().unwrap(), Err(ServeError::DeadlineExceeded(_))));
+    }
+}

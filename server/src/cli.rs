@@ -1,0 +1,112 @@
+//! The `prrd` command line: `serve` plus the engine subcommands of [`crate::engine_cmds`].
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use crate::config::ServeArgs;
+use crate::daemon::{Daemon, StartError};
+use crate::engine_cmds::{self, EngineCommand};
+
+/// `EX_USAGE`: the exit code of configuration errors.
+pub const EXIT_CONFIG: u8 = 64;
+
+/// prrd: the Policy Residual Representation daemon.
+#[derive(Debug, Parser)]
+#[command(name = "prrd", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// prrd's subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serves PRR models over gRPC (prr.v1.Policy, prr.v1.Models, health, reflection) and
+    /// Prometheus metrics. Options come from flags, then PRRD_* variables, then --config.
+    Serve(ServeArgs),
+    /// Engine work run locally, without a daemon.
+    #[command(flatten)]
+    Engine(EngineCommand),
+}
+
+/// Parses the process arguments and runs; usage and configuration errors exit with 64.
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) if e.use_stderr() => {
+            let _ = e.print();
+            return ExitCode::from(EXIT_CONFIG);
+        }
+        Err(e) => {
+            // --help and --version.
+            let _ = e.print();
+            return ExitCode::SUCCESS;
+        }
+    };
+    match cli.command {
+        Command::Serve(args) => serve(args),
+        Command::Engine(cmd) => match engine_cmds::run(cmd) {
+            Ok(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
+            Err(e) => {
+                eprintln!("prrd: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
+    }
+}
+
+/// `prrd serve`.
+pub fn serve(args: ServeArgs) -> ExitCode {
+    let config = match args.resolve() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("prrd: {e}");
+            return ExitCode::from(EXIT_CONFIG);
+        }
+    };
+    if let Err(e) = crate::logging::init(&config.log, config.log_format) {
+        eprintln!("prrd: {e}");
+        return ExitCode::from(EXIT_CONFIG);
+    }
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().thread_name("prrd-io").build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("prrd: cannot start the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let outcome = runtime.block_on(async move {
+        // Signals are registered before loading so that an early SIGTERM is not lost.
+        let shutdown = shutdown_signal().map_err(|e| StartError::Other(e.into()))?;
+        let daemon = Daemon::bind(config).await?;
+        tracing::info!(listen = %daemon.local_addr(), "prrd serving");
+        daemon.run(shutdown).await.map_err(StartError::Other)
+    });
+    match outcome {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(StartError::Config(e)) => {
+            tracing::error!("{e}");
+            eprintln!("prrd: {e}");
+            ExitCode::from(EXIT_CONFIG)
+        }
+        Err(StartError::Other(e)) => {
+            tracing::error!("{e:#}");
+            eprintln!("prrd: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Resolves on the first SIGTERM or SIGINT.
+fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()> + Send> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate())?;
+    let mut int = signal(SignalKind::interrupt())?;
+    Ok(async move {
+        tokio::select! {
+            _ = term.recv() => tracing::info!("SIGTERM"),
+            _ = int.recv() => tracing::info!("SIGINT"),
+        }
+    })
+}

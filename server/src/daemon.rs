@@ -1,0 +1,204 @@
+//! `prrd serve`: binds the listeners, loads the registry, serves Policy, Models, health and
+//! reflection (and the metrics endpoint), rescans on SIGHUP and drains on shutdown.
+//!
+//! [`AppState`] is what every service shares; a later service (e.g. `Training`) takes it too and
+//! keeps its own state under `config.data_dir`.
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use prr_proto::v1::models_server::ModelsServer;
+use prr_proto::v1::policy_server::PolicyServer;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tonic_health::ServingStatus;
+use tonic_health::server::HealthReporter;
+
+use crate::api::layer::{Calls, RpcLayer};
+use crate::api::models::ModelsApi;
+use crate::api::policy::PolicyApi;
+use crate::config::{ConfigError, ServeConfig};
+use crate::metrics::{self, Metrics};
+use crate::registry::Registry;
+
+/// What every service of the daemon shares.
+pub struct AppState {
+    /// The resolved configuration.
+    pub config: ServeConfig,
+    /// The served models.
+    pub registry: Arc<Registry>,
+    /// The metrics.
+    pub metrics: Arc<Metrics>,
+    /// Cancelled when shutdown starts: long-lived streams end on it.
+    pub shutdown: CancellationToken,
+}
+
+/// Why the daemon could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// A configuration that cannot work (exit code 64).
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// Anything else.
+    #[error(transparent)]
+    Other(#[from] anyhow::Error),
+}
+
+/// Names of the services whose health is reported (besides the overall `""`).
+const SERVICES: [&str; 2] = ["prr.v1.Policy", "prr.v1.Models"];
+
+/// A daemon with its listeners bound and its models loaded, ready to run.
+pub struct Daemon {
+    state: Arc<AppState>,
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
+}
+
+impl Daemon {
+    /// Checks the folders, loads ONNX Runtime and every valid model version, and binds the
+    /// listeners.
+    pub async fn bind(config: ServeConfig) -> Result<Daemon, StartError> {
+        if !config.models.is_dir() {
+            return Err(ConfigError(format!("the models root {} is not a folder", config.models.display())).into());
+        }
+        std::fs::create_dir_all(&config.data_dir).map_err(|e| {
+            ConfigError(format!("cannot create the data folder {}: {e}", config.data_dir.display()))
+        })?;
+        prr_engine::runtime::init().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let metrics = Metrics::new();
+        let registry = Arc::new(Registry::new(&config.models, config.batch, metrics.clone()));
+        let statuses = registry.rescan(None).await.map_err(|e| anyhow::anyhow!("scanning {}: {e}", config.models.display()))?;
+        let served = registry.snapshot().version_count();
+        let failed: usize = statuses.iter().map(|s| s.failures.len()).sum();
+        tracing::info!(root = %config.models.display(), served, failed, "models loaded");
+        if served == 0 {
+            tracing::warn!(root = %config.models.display(), "no model is served; add one and call ReloadModel or send SIGHUP");
+        }
+        let listener = TcpListener::bind(config.listen)
+            .await
+            .map_err(|e| ConfigError(format!("cannot listen on {}: {e}", config.listen)))?;
+        let metrics_listener = match config.metrics_listen {
+            Some(a) => {
+                Some(TcpListener::bind(a).await.map_err(|e| ConfigError(format!("cannot listen on {a} for metrics: {e}")))?)
+            }
+            None => None,
+        };
+        let state = Arc::new(AppState { config, registry, metrics, shutdown: CancellationToken::new() });
+        Ok(Daemon { state, listener, metrics_listener })
+    }
+
+    /// The gRPC address actually bound.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener.local_addr().unwrap_or(self.state.config.listen)
+    }
+
+    /// The metrics address actually bound, if enabled.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_listener.as_ref().and_then(|l| l.local_addr().ok())
+    }
+
+    /// The shared state (for embedding and tests).
+    pub fn state(&self) -> Arc<AppState> {
+        self.state.clone()
+    }
+
+    /// Serves until `shutdown` resolves, then drains: health goes NOT_SERVING, new application
+    /// calls get UNAVAILABLE, streams end after their queued requests, and calls in flight get
+    /// the grace period to finish.
+    pub async fn run(self, shutdown: impl Future<Output = ()> + Send) -> anyhow::Result<()> {
+        let Daemon { state, listener, metrics_listener } = self;
+        let config = &state.config;
+        let (health, health_service) = tonic_health::server::health_reporter();
+        set_health(&health, ServingStatus::Serving).await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(prr_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()?;
+        let limit = config.max_message_bytes;
+        let policy = PolicyServer::new(PolicyApi::new(state.clone()))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
+        let models = ModelsServer::new(ModelsApi::new(state.clone()))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
+        let calls = Arc::new(Calls::default());
+        let stop = CancellationToken::new();
+        let server = tonic::transport::Server::builder()
+            .tcp_nodelay(true)
+            .layer(RpcLayer::new(state.metrics.clone(), calls.clone()))
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(policy)
+            .add_service(models)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop.clone().cancelled_owned());
+        let mut server = tokio::spawn(server);
+        let metrics_task = metrics_listener.map(|l| {
+            tracing::info!(endpoint = %metrics::describe(l.local_addr().ok()), "metrics");
+            tokio::spawn(metrics::serve(l, state.metrics.clone(), stop.clone()))
+        });
+        let rescans = tokio::spawn(rescan_on_hangup(state.clone()));
+
+        tokio::select! {
+            _ = shutdown => {}
+            ended = &mut server => {
+                rescans.abort();
+                return match ended {
+                    Ok(Ok(())) => Ok(()),
+                    Ok(Err(e)) => Err(anyhow::anyhow!("the gRPC server stopped: {e}")),
+                    Err(e) => Err(anyhow::anyhow!("the gRPC server task failed: {e}")),
+                };
+            }
+        }
+        let grace = tokio::time::Instant::now() + config.grace_period;
+        tracing::info!(in_flight = calls.in_flight(), grace_secs = config.grace_period.as_secs_f64(), "shutting down");
+        set_health(&health, ServingStatus::NotServing).await;
+        calls.start_draining();
+        state.shutdown.cancel();
+        rescans.abort();
+        if tokio::time::timeout_at(grace, calls.idle()).await.is_err() {
+            tracing::warn!(abandoned = calls.in_flight(), "grace period over; abandoning calls in flight");
+        }
+        // Only health watches and reflection streams can remain: give them a moment, no more.
+        stop.cancel();
+        let last = grace.min(tokio::time::Instant::now() + Duration::from_secs(1));
+        if tokio::time::timeout_at(last, &mut server).await.is_err() {
+            server.abort();
+        }
+        if let Some(t) = metrics_task {
+            let _ = tokio::time::timeout(Duration::from_secs(1), t).await;
+        }
+        tracing::info!("stopped");
+        Ok(())
+    }
+}
+
+async fn set_health(health: &HealthReporter, status: ServingStatus) {
+    health.set_service_status("", status).await;
+    for s in SERVICES {
+        health.set_service_status(s, status).await;
+    }
+}
+
+/// Rescans the models root on every SIGHUP.
+async fn rescan_on_hangup(state: Arc<AppState>) {
+    let mut hangups = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::warn!(error = %e, "cannot listen for SIGHUP; rescans only through ReloadModel");
+            return;
+        }
+    };
+    while hangups.recv().await.is_some() {
+        tracing::info!("SIGHUP: rescanning the models root");
+        match state.registry.rescan(None).await {
+            Ok(statuses) => {
+                for s in statuses.iter().filter(|s| !s.loaded.is_empty() || !s.failures.is_empty()) {
+                    tracing::info!(model = %s.name, loaded = ?s.loaded, failed = s.failures.len(), latest = s.latest(), "rescanned");
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "rescan failed"),
+        }
+    }
+}

@@ -1,0 +1,24 @@
+//! Logging through `tracing`: one filter (EnvFilter syntax) and a plain or JSON format. h2,
+//! hyper, tower and tonic's transport stay at `warn` unless the filter names them.
+use tracing_subscriber::EnvFilter;
+
+use crate::config::{ConfigError, LogFormat};
+
+/// Targets that are noisy at `info` and below.
+const QUIET: [&str; 5] = ["h2", "hyper", "hyper_util", "tower", "tonic"];
+
+/// Installs the global subscriber (writing to stderr); a no-op if one is already installed.
+pub fn init(filter: &str, format: LogFormat) -> Result<(), ConfigError> {
+    let mut directives: Vec<String> =
+        QUIET.iter().filter(|t| !filter.contains(*t)).map(|t| format!("{t}=warn")).collect();
+    directives.push(filter.to_string());
+    let filter = EnvFilter::try_new(directives.join(","))
+        .map_err(|e| ConfigError(format!("log filter `{filter}`: {e}")))?;
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Already initialised (tests, embedding) is fine.
+    let _ = match format {
+        LogFormat::Plain => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+    Ok(())
+}

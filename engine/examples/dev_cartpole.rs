@@ -7,5 +7,12 @@ fn main() {
     let mut cfg = cleanrl_cartpole();
     cfg.num_envs = envs;
     let t = time_training(&cartpole_task(), &cfg, Budget::Steps(steps), seed).unwrap();
-    println!("seed {seed} steps {} in {:.2}s = {:.0} steps/s; to475 {:?}; last100 {}", t.steps, t.seconds, t.steps_per_sec(), steps_to_mean(&t.episodes, 475.0), prr_engine::ppo::recent_mean(&t.episodes, 100));
+    println!(
+        "seed {seed} steps {} in {:.2}s = {:.0} steps/s; to475 {:?}; last100 {}",
+        t.steps,
+        t.seconds,
+        t.steps_per_sec(),
+        steps_to_mean(&t.episodes, 475.0),
+        prr_engine::ppo::recent_mean(&t.episodes, 100)
+    );
 }

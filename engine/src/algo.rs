@@ -136,7 +136,11 @@ pub fn train_module(
     let mlp = outcome.trainable.clone().ok_or_else(|| Error::FailedPrecondition("no module was trained".into()))?;
     stack.push_module(Module { level, id, mask: tasks.iter().map(|t| t.name.clone()).collect(), mlp });
     for t in tasks {
-        stack.set_task(Task { name: t.name.clone(), weights: outcome.weights.clone(), log_std: outcome.log_std.clone() });
+        stack.set_task(Task {
+            name: t.name.clone(),
+            weights: outcome.weights.clone(),
+            log_std: outcome.log_std.clone(),
+        });
     }
     Ok((stack, outcome))
 }
@@ -214,7 +218,11 @@ pub fn transfer_weights(
     };
     let outcome = ppo::train(setup, hooks)?;
     let mut stack = stack.clone();
-    stack.set_task(Task { name: task.name.clone(), weights: outcome.weights.clone(), log_std: outcome.log_std.clone() });
+    stack.set_task(Task {
+        name: task.name.clone(),
+        weights: outcome.weights.clone(),
+        log_std: outcome.log_std.clone(),
+    });
     Ok((stack, outcome))
 }
 
@@ -254,6 +262,123 @@ pub fn finetune_l0(
 }
 
 /// Baseline: PPO from scratch on the new task, one module, no stack.
-pub fn ppo_scratch(task: &TaskEnv, budget: Budget, seed: u64, cfg: &PpoConfig, hooks: Hooks<'_>) -> Result<(Stack, Outcome)> {
-    train_module(&Stack::new(0, crate::space::ActionSpace::Discrete { n: 1 }), 0, std::slice::from_ref(task), budget, seed, cfg, hooks)
+pub fn ppo_scratch(
+    task: &TaskEnv,
+    budget: Budget,
+    seed: u64,
+    cfg: &PpoConfig,
+    hooks: Hooks<'_>,
+) -> Result<(Stack, Outcome)> {
+    train_module(
+        &Stack::new(0, crate::space::ActionSpace::Discrete { n: 1 }),
+        0,
+        std::slice::from_ref(task),
+        budget,
+        seed,
+        cfg,
+        hooks,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::EnvSpec;
+
+    fn key(k: usize) -> TaskEnv {
+        TaskEnv { name: format!("key{k}"), env: EnvSpec::new("fetch-the-key").with("keys", k) }
+    }
+
+    fn tiny() -> PpoConfig {
+        PpoConfig { num_envs: 4, num_steps: 32, epochs: 2, minibatches: 2, hidden: vec![16], ..PpoConfig::default() }
+    }
+
+    fn small_stack(seed: u64) -> Stack {
+        let phases = vec![
+            MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
+            MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
+            MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
+        ];
+        acquire(&phases, seed, &tiny(), |_| Hooks::default()).unwrap().0
+    }
+
+    fn bits(m: &Mlp) -> Vec<u32> {
+        m.layers.iter().flat_map(|l| l.weight.iter().chain(&l.bias)).map(|x| x.to_bits()).collect()
+    }
+
+    #[test]
+    fn acquisition_builds_levels_masks_and_weights() {
+        let s = small_stack(1);
+        let ids: Vec<&str> = s.modules.iter().map(|m| m.id.as_str()).collect();
+        assert_eq!(ids, ["L0", "L1.1", "L1.2"]);
+        assert_eq!(s.modules[0].mask, ["key1", "key2"]);
+        assert_eq!(s.modules[1].mask, ["key1"]);
+        assert_eq!(s.modules[2].mask, ["key2"]);
+        // key1's weights come from L1.1's training: L1.2 (added later) has weight 0 for it.
+        assert_eq!(s.task("key1").unwrap().weights.len(), 3);
+        assert_eq!(s.task("key1").unwrap().weights[2], 0.0);
+        assert!(s.task("key2").unwrap().weights.iter().all(|w| (0.0..=1.0).contains(w)));
+        s.validate().unwrap();
+    }
+
+    #[test]
+    fn frozen_modules_stay_bitwise_identical() {
+        let base = small_stack(2);
+        let before: Vec<Vec<u32>> = base.modules.iter().map(|m| bits(&m.mlp)).collect();
+        let (res, _) = transfer_residual(&base, &key(3), Budget::Episodes(6), 9, &tiny(), Hooks::default()).unwrap();
+        assert_eq!(res.modules.len(), 4);
+        assert_eq!(res.modules[3].id, "L1.3");
+        assert_eq!(res.modules[3].mask, ["key3"]);
+        for (k, b) in before.iter().enumerate() {
+            assert_eq!(&bits(&res.modules[k].mlp), b, "module {k} changed");
+        }
+        // The old tasks keep their weight vectors (plus a 0 for the new module).
+        for t in &base.tasks {
+            let after = res.task(&t.name).unwrap();
+            assert_eq!(&after.weights[..3], &t.weights[..]);
+            assert_eq!(after.weights[3], 0.0);
+        }
+        // The new module did train.
+        assert_ne!(bits(&res.modules[3].mlp), bits(&new_module_mlp(27, 4, &tiny(), 9)));
+        let (wo, _) = transfer_weights(&base, &key(3), Budget::Episodes(6), 9, &tiny(), Hooks::default()).unwrap();
+        assert_eq!(wo.modules.len(), 3);
+        for (k, b) in before.iter().enumerate() {
+            assert_eq!(&bits(&wo.modules[k].mlp), b, "module {k} changed by weights-only training");
+        }
+        assert_eq!(wo.task("key3").unwrap().weights.len(), 3);
+    }
+
+    #[test]
+    fn same_seed_same_result() {
+        let a = small_stack(7);
+        let b = small_stack(7);
+        assert_eq!(a, b);
+        let c = small_stack(8);
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn transfers_check_the_new_task() {
+        let base = small_stack(3);
+        let err = transfer_residual(&base, &key(2), Budget::Episodes(2), 1, &tiny(), Hooks::default()).unwrap_err();
+        assert!(matches!(err, Error::FailedPrecondition(ref m) if m.contains("already has a task")), "{err}");
+        let cart = TaskEnv { name: "cart".into(), env: EnvSpec::new("cartpole") };
+        let err = transfer_weights(&base, &cart, Budget::Episodes(2), 1, &tiny(), Hooks::default()).unwrap_err();
+        assert!(matches!(err, Error::FailedPrecondition(ref m) if m.contains("observation size")), "{err}");
+        let err = transfer_residual(&base, &key(3), Budget::Episodes(0), 1, &tiny(), Hooks::default()).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "budget"), "{err}");
+        let bad = TaskEnv { name: "x".into(), env: EnvSpec::new("nope") };
+        assert!(matches!(
+            ppo_scratch(&bad, Budget::Episodes(1), 1, &tiny(), Hooks::default()),
+            Err(Error::UnknownEnvironment(_))
+        ));
+    }
+
+    #[test]
+    fn cancel_stops_training() {
+        let flag = std::sync::atomic::AtomicBool::new(true);
+        let hooks = Hooks { progress: None, cancel: Some(&flag) };
+        let err = ppo_scratch(&key(1), Budget::Episodes(100), 1, &tiny(), hooks).unwrap_err();
+        assert!(matches!(err, Error::Cancelled));
+    }
 }

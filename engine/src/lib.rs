@@ -6,19 +6,19 @@
 //! - [`artifact`], [`onnx`], [`runtime`]: model folders, ONNX export, ONNX Runtime inference.
 //! - [`runner`]: the FetchTheKey experiment of section 4.1.
 
-pub mod env;
-pub mod torch;
-pub mod ppo;
 pub mod algo;
+pub mod artifact;
 pub mod bench;
-pub mod runner;
+pub mod env;
 pub mod error;
 pub mod mlp;
+pub mod onnx;
 pub mod plot;
+pub mod ppo;
+pub mod runner;
+pub mod runtime;
 pub mod space;
 pub mod stack;
-pub mod onnx;
-pub mod artifact;
-pub mod runtime;
+pub mod torch;
 
 pub use error::{Error, Result};

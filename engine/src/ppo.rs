@@ -277,7 +277,10 @@ pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
     for t in &setup.tasks {
         let e = t.env.make()?;
         if e.observation_size() != obs_size || e.action_space() != space {
-            return Err(Error::FailedPrecondition(format!("task {} has other spaces than task {}", t.name, setup.tasks[0].name)));
+            return Err(Error::FailedPrecondition(format!(
+                "task {} has other spaces than task {}",
+                t.name, setup.tasks[0].name
+            )));
         }
     }
     for m in setup.frozen.iter().chain(&setup.trainable) {
@@ -371,10 +374,10 @@ pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
             for (k, m) in setup.frozen.iter().chain(cur_module.as_ref()).enumerate() {
                 m.forward(&obs, n, &mut outs[k], &mut scratch);
             }
-            for k in 0..kf {
+            for (k, out_k) in outs.iter().enumerate().take(kf) {
                 for e in 0..n {
                     let dst = ((base + e) * kf + k) * width;
-                    buf.frozen[dst..dst + width].copy_from_slice(&outs[k][e * width..(e + 1) * width]);
+                    buf.frozen[dst..dst + width].copy_from_slice(&out_k[e * width..(e + 1) * width]);
                 }
             }
             let refs: Vec<&[f32]> = outs.iter().map(Vec::as_slice).collect();
@@ -440,7 +443,14 @@ pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
             &buf,
             &adv,
             &ret,
-            UpdateVars { theta: &theta, module: module.as_ref(), critic: &critic, w: w_var.as_ref(), fixed_w: &w, log_std: log_std_at },
+            UpdateVars {
+                theta: &theta,
+                module: module.as_ref(),
+                critic: &critic,
+                w: w_var.as_ref(),
+                fixed_w: &w,
+                log_std: log_std_at,
+            },
             Dims { rows, obs_size, kf, width, continuous },
             &mut opt,
             &mut policy_rng,
@@ -519,11 +529,11 @@ fn budget_fraction(b: Budget, episodes: u64, steps: u64) -> f64 {
 /// Generalised advantage estimation over a step-major buffer; `last_values` are V(s_T).
 fn gae(buf: &Buffer, last_values: &[f32], n: usize, t_len: usize, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
     let mut adv = vec![0.0f32; n * t_len];
-    for e in 0..n {
+    for (e, &bootstrap) in last_values.iter().enumerate().take(n) {
         let mut last = 0.0f32;
         for t in (0..t_len).rev() {
             let row = t * n + e;
-            let next_v = if t + 1 == t_len { last_values[e] } else { buf.values[row + n] };
+            let next_v = if t + 1 == t_len { bootstrap } else { buf.values[row + n] };
             let live = 1.0 - buf.dones[row];
             let delta = buf.rewards[row] + gamma * next_v * live - buf.values[row];
             last = delta + gamma * lambda * live * last;
@@ -630,7 +640,8 @@ fn update(
                 }
             };
             let tail = m.narrow(1, c_tail, 4);
-            let (logp_old, v_old, mut a, r) = (tail.select(1, 0), tail.select(1, 1), tail.select(1, 2), tail.select(1, 3));
+            let (logp_old, v_old, mut a, r) =
+                (tail.select(1, 0), tail.select(1, 1), tail.select(1, 2), tail.select(1, 3));
             if cfg.normalize_advantages && mb > 1 {
                 a = (&a - a.mean(Kind::Float)) / (a.std(true) + 1e-8);
             }
@@ -658,5 +669,45 @@ fn update(
     match last {
         Some((p, v, e)) => Ok((f32::try_from(&p)?, f32::try_from(&v)?, f32::try_from(&e)?)),
         None => Ok((0.0, 0.0, 0.0)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bench::{cartpole_task, cleanrl_cartpole};
+
+    #[test]
+    fn ppo_learns_cartpole_within_a_small_budget() {
+        let (_, o) =
+            crate::algo::ppo_scratch(&cartpole_task(), Budget::Steps(80_000), 1, &cleanrl_cartpole(), Hooks::default())
+                .unwrap();
+        let last = recent_mean(&o.episodes, 50);
+        assert!(last >= 195.0, "mean return of the last 50 episodes: {last}");
+        // Returns climbed from the random policy's ~20.
+        assert!(recent_mean(&o.episodes[..20], 20) < 60.0);
+    }
+
+    #[test]
+    fn progress_is_reported_and_budget_is_exact() {
+        let mut seen = Vec::new();
+        let mut cb = |p: &Progress| seen.push(p.clone());
+        let cfg = PpoConfig { num_envs: 2, num_steps: 64, hidden: vec![8], ..PpoConfig::default() };
+        let hooks = Hooks { progress: Some(&mut cb), cancel: None };
+        let (_, o) = crate::algo::ppo_scratch(&cartpole_task(), Budget::Episodes(30), 3, &cfg, hooks).unwrap();
+        assert_eq!(o.episodes.len(), 30);
+        assert!(!seen.is_empty());
+        assert!(seen.windows(2).all(|w| w[0].episodes <= w[1].episodes && w[0].steps < w[1].steps));
+        assert!(seen.iter().all(|p| p.weights == vec![1.0] && p.fraction <= 1.0));
+    }
+
+    #[test]
+    fn bad_config_is_rejected_with_the_field() {
+        let cfg = PpoConfig { minibatches: 0, ..PpoConfig::default() };
+        assert!(matches!(cfg.validate(), Err(Error::InvalidParameter { ref name, .. }) if name == "minibatches"));
+        let cfg = PpoConfig { gamma: 1.5, ..PpoConfig::default() };
+        assert!(matches!(cfg.validate(), Err(Error::InvalidParameter { ref name, .. }) if name == "gamma"));
+        let cfg: std::result::Result<PpoConfig, _> = serde_json::from_str(r#"{"learning_rat": 1}"#);
+        assert!(cfg.is_err(), "unknown hyperparameter names are refused");
     }
 }

@@ -78,6 +78,9 @@ pub fn acquisition_phases(p: &Protocol) -> Vec<MaskPhase> {
     ]
 }
 
+/// (episodes finished, normalised weight vector) after each update.
+pub type WeightHistory = Vec<(u64, Vec<f32>)>;
+
 /// Everything one seed produced.
 #[derive(Clone, Debug)]
 pub struct SeedResult {
@@ -86,9 +89,9 @@ pub struct SeedResult {
     /// The acquired stack (tasks key1 and key2).
     pub stack: Stack,
     /// (phase name, episodes, weight history) of the acquisition phases.
-    pub acquisition: Vec<(String, Vec<Episode>, Vec<(u64, Vec<f32>)>)>,
+    pub acquisition: Vec<(String, Vec<Episode>, WeightHistory)>,
     /// (method, episodes on key=3, weight history) per method.
-    pub transfer: Vec<(TransferKind, Vec<Episode>, Vec<(u64, Vec<f32>)>)>,
+    pub transfer: Vec<(TransferKind, Vec<Episode>, WeightHistory)>,
     /// Environment steps over all phases.
     pub steps: u64,
 }
@@ -108,7 +111,8 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
     for (i, ph) in phases.iter().enumerate() {
         done.store(0, Ordering::Relaxed);
         let hooks = Hooks { progress: Some(&mut counter), cancel: None };
-        let (s, o) = algo::train_module(&stack, ph.level, &ph.tasks, ph.budget, phase_seed(seed, i as u64), &p.ppo, hooks)?;
+        let (s, o) =
+            algo::train_module(&stack, ph.level, &ph.tasks, ph.budget, phase_seed(seed, i as u64), &p.ppo, hooks)?;
         finish_tick(&done, &o, tick);
         stack = s;
         steps += o.steps;
@@ -235,7 +239,12 @@ pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
                 .filter_map(|e| {
                     let rets: Vec<f32> = e.iter().map(|x| x.ret).collect();
                     // A full window of 100 is required before the moving mean counts.
-                    moving_mean(&rets, 100).iter().enumerate().skip(99).find(|(_, m)| **m >= 9.0).map(|(i, _)| (i + 1) as f64)
+                    moving_mean(&rets, 100)
+                        .iter()
+                        .enumerate()
+                        .skip(99)
+                        .find(|(_, m)| **m >= 9.0)
+                        .map(|(i, _)| (i + 1) as f64)
                 })
                 .collect();
             MethodSummary {
@@ -259,7 +268,10 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
         "FetchTheKey key=3, {} seeds, budgets x{} (L0 {}, L1.1 {}, L1.2 {}, key=3 {} episodes); {} environment steps in {:.0} s.\n",
         p.seeds, p.scale, p.l0_episodes, p.l11_episodes, p.l12_episodes, p.transfer_episodes, steps, wall_secs
     );
-    let _ = writeln!(s, "| method | first 500 episodes | last 500 episodes | episodes to moving mean 9 | seeds reaching 9 |");
+    let _ = writeln!(
+        s,
+        "| method | first 500 episodes | last 500 episodes | episodes to moving mean 9 | seeds reaching 9 |"
+    );
     let _ = writeln!(s, "|---|---|---|---|---|");
     for m in summarise(results) {
         let reach = if m.reached_9 == 0 {
@@ -273,7 +285,8 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
             m.method, m.first500.0, m.first500.1, m.last500.0, m.last500.1, reach, m.reached_9, m.seeds
         );
     }
-    let _ = writeln!(s, "\nMean ± standard deviation over seeds; returns are scaled so that the best episode returns 10.");
+    let _ =
+        writeln!(s, "\nMean ± standard deviation over seeds; returns are scaled so that the best episode returns 10.");
     s
 }
 
@@ -314,7 +327,7 @@ fn push_rows(
     seed: u64,
     phase: &str,
     eps: &[Episode],
-    wh: &[(u64, Vec<f32>)],
+    wh: &WeightHistory,
 ) {
     for (i, e) in eps.iter().enumerate() {
         let _ = writeln!(returns, "{method},{seed},{phase},{},{}", i + 1, e.ret);
@@ -364,10 +377,13 @@ fn weights_chart(results: &[SeedResult]) -> Chart {
     let mut series: Vec<Series> =
         module_names.iter().map(|n| Series { name: n.to_string(), x: vec![], mean: vec![], spread: None }).collect();
     let mut offset = 0.0;
-    let segments: Vec<Vec<&Vec<(u64, Vec<f32>)>>> = vec![
+    let segments: Vec<Vec<&WeightHistory>> = vec![
         results.iter().filter_map(|r| r.acquisition.get(1).map(|a| &a.2)).collect(),
         results.iter().filter_map(|r| r.acquisition.get(2).map(|a| &a.2)).collect(),
-        results.iter().filter_map(|r| r.transfer.iter().find(|t| t.0 == TransferKind::WeightsOnly).map(|t| &t.2)).collect(),
+        results
+            .iter()
+            .filter_map(|r| r.transfer.iter().find(|t| t.0 == TransferKind::WeightsOnly).map(|t| &t.2))
+            .collect(),
     ];
     for seg in segments {
         let len = seg.iter().map(|h| h.len()).min().unwrap_or(0);
@@ -392,5 +408,88 @@ fn weights_chart(results: &[SeedResult]) -> Chart {
         y_label: "normalised weight".into(),
         series,
         y_range: Some((0.0, 1.0)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(workers: usize) -> Protocol {
+        let mut p = Protocol::paper(2, 0.002).unwrap();
+        p.ppo = PpoConfig {
+            num_envs: 2,
+            num_steps: 32,
+            epochs: 1,
+            minibatches: 2,
+            hidden: vec![8],
+            ..PpoConfig::default()
+        };
+        p.workers = workers;
+        p
+    }
+
+    #[test]
+    fn paper_budgets_scale() {
+        let p = Protocol::paper(10, 1.0).unwrap();
+        assert_eq!((p.l0_episodes, p.l11_episodes, p.l12_episodes, p.transfer_episodes), (3000, 1500, 4000, 7000));
+        assert_eq!(p.episodes_per_seed(), 3000 + 1500 + 4000 + 4 * 7000);
+        assert!(
+            Protocol::paper(0, 1.0).is_err()
+                && Protocol::paper(1, 0.0).is_err()
+                && Protocol::paper(1, f64::NAN).is_err()
+        );
+    }
+
+    #[test]
+    fn same_seeds_same_results_whatever_the_workers() {
+        let ticks = AtomicU64::new(0);
+        let tick = |n: u64| {
+            ticks.fetch_add(n, Ordering::Relaxed);
+        };
+        let a = run_all(&tiny(2), &tick).unwrap();
+        assert_eq!(ticks.load(Ordering::Relaxed), 2 * tiny(1).episodes_per_seed(), "progress counts every episode");
+        let b = run_all(&tiny(1), &|_| {}).unwrap();
+        assert_eq!(a.len(), 2);
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.seed, y.seed);
+            assert_eq!(x.stack, y.stack);
+            assert_eq!(
+                x.transfer.iter().map(|t| &t.1).collect::<Vec<_>>(),
+                y.transfer.iter().map(|t| &t.1).collect::<Vec<_>>()
+            );
+        }
+        assert_ne!(a[0].stack, a[1].stack, "different seeds differ");
+        let dir = tempfile::tempdir().unwrap();
+        let files = write_report(&tiny(1), &a, dir.path(), 1.0).unwrap();
+        assert_eq!(files.len(), 5);
+        let csv = std::fs::read_to_string(dir.path().join("returns.csv")).unwrap();
+        assert!(csv.starts_with("method,seed,phase,episode,return\n"));
+        let per_method = csv.lines().filter(|l| l.starts_with("prr,1,key3,")).count() as u64;
+        assert_eq!(per_method, tiny(1).transfer_episodes);
+        let md = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
+        for m in TransferKind::ALL {
+            assert!(md.contains(&format!("| {} |", m.method_name())), "{md}");
+        }
+    }
+
+    #[test]
+    fn summary_figures_match_a_hand_computation() {
+        let eps = |rets: &[f32]| rets.iter().map(|r| Episode { task: 0, ret: *r, length: 1 }).collect::<Vec<_>>();
+        // 600 episodes: 0 for the first 100, then 9.5: the 100-episode mean reaches 9 at episode 195.
+        let rets: Vec<f32> = (0..600).map(|i| if i < 100 { 0.0 } else { 9.5 }).collect();
+        let r = SeedResult {
+            seed: 0,
+            stack: Stack::new(1, crate::space::ActionSpace::Discrete { n: 2 }),
+            acquisition: vec![],
+            transfer: vec![(TransferKind::Residual, eps(&rets), vec![])],
+            steps: 600,
+        };
+        let s = &summarise(&[r])[0];
+        assert!((s.first500.0 - (400.0 * 9.5 / 500.0)).abs() < 1e-9);
+        assert!((s.last500.0 - 9.5).abs() < 1e-9);
+        assert_eq!(s.reached_9, 1);
+        // mean over (i-99..=i) >= 9 <=> (i - 99) * 0 + ... : count of 9.5s k with 9.5 k / 100 >= 9 -> k >= 95 -> i = 194 (1-based 195).
+        assert_eq!(s.episodes_to_9.0, 195.0);
     }
 }

@@ -323,7 +323,7 @@ mod tests {
     #[test]
     fn normalise_and_project() {
         let w = normalise(&[0.2, 0.6, 0.2]);
-        assert_eq!(w, vec![0.2, 0.6, 0.2].iter().map(|x| x / 1.0).collect::<Vec<f32>>());
+        assert_eq!(w, [0.2, 0.6, 0.2]);
         let w = normalise(&[0.5, 0.5, 1.0]);
         assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6 && (w[2] - 0.5).abs() < 1e-6);
         let mut p = vec![-0.3, 0.4, 1.7];

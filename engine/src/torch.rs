@@ -99,7 +99,8 @@ pub fn stack_forward(stack: &Stack, task: &str, obs: &[f32], batch: usize) -> Re
     let x = Tensor::from_slice(obs).view([batch as i64, stack.observation_size as i64]);
     let w_hat = normalise(&t.weights);
     tch::no_grad(|| {
-        let mut out = Tensor::zeros([batch as i64, stack.action_space.output_size() as i64], (Kind::Float, tch::Device::Cpu));
+        let mut out =
+            Tensor::zeros([batch as i64, stack.action_space.output_size() as i64], (Kind::Float, tch::Device::Cpu));
         for (i, (m, w)) in stack.modules.iter().zip(&w_hat).enumerate() {
             let tm = TorchMlp::from_mlp(&(vs.root() / format!("m{i}")), &m.mlp);
             out += tm.forward(&x) * (*w as f64);
@@ -111,7 +112,10 @@ pub fn stack_forward(stack: &Stack, task: &str, obs: &[f32], batch: usize) -> Re
 /// log pi(a | s) for each row, as the engine's `tch` computation gives it.
 pub fn stack_log_probs(stack: &Stack, task: &str, obs: &[f32], batch: usize, actions: &[Action]) -> Result<Vec<f32>> {
     if actions.len() != batch {
-        return Err(Error::InvalidInput { field: "actions".into(), reason: format!("expected {batch}, got {}", actions.len()) });
+        return Err(Error::InvalidInput {
+            field: "actions".into(),
+            reason: format!("expected {batch}, got {}", actions.len()),
+        });
     }
     let out = stack_forward(stack, task, obs, batch)?;
     let t = stack.task(task)?;
@@ -121,7 +125,9 @@ pub fn stack_log_probs(stack: &Stack, task: &str, obs: &[f32], batch: usize, act
                 .iter()
                 .map(|a| match a {
                     Action::Discrete(i) if *i < n => Ok(*i as i64),
-                    _ => Err(Error::InvalidInput { field: "actions".into(), reason: format!("need indices below {n}") }),
+                    _ => {
+                        Err(Error::InvalidInput { field: "actions".into(), reason: format!("need indices below {n}") })
+                    }
                 })
                 .collect::<Result<Vec<i64>>>()?;
             let lp = out.log_softmax(-1, Kind::Float).gather(1, &Tensor::from_slice(&idx).unsqueeze(1), false);
@@ -132,7 +138,12 @@ pub fn stack_log_probs(stack: &Stack, task: &str, obs: &[f32], batch: usize, act
             for a in actions {
                 match a {
                     Action::Continuous(x) if x.len() == dim => xs.extend_from_slice(x),
-                    _ => return Err(Error::InvalidInput { field: "actions".into(), reason: format!("need vectors of {dim}") }),
+                    _ => {
+                        return Err(Error::InvalidInput {
+                            field: "actions".into(),
+                            reason: format!("need vectors of {dim}"),
+                        });
+                    }
                 }
             }
             let log_std = Tensor::from_slice(t.log_std.as_deref().unwrap_or(&[])).view([1, dim as i64]);
@@ -213,5 +224,91 @@ impl FlatMlp {
             l.weight.copy_from_slice(&flat[off..off + out * inp]);
             l.bias.copy_from_slice(&flat[off + out * inp..off + out * inp + out]);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::Rng;
+    use crate::onnx::{module_from_onnx, module_to_onnx};
+    use crate::runtime::{self, ModuleSession};
+    use crate::stack::{Module, Task};
+    use rand::SeedableRng;
+
+    fn random_mlp(seed: u64) -> Mlp {
+        let mut rng = Rng::seed_from_u64(seed);
+        let mut m = Mlp::orthogonal(&[27, 64, 64, 4], 1.0, Activation::Tanh, &mut rng);
+        for (i, l) in m.layers.iter_mut().enumerate() {
+            l.bias.iter_mut().enumerate().for_each(|(j, b)| *b = 0.01 * (i + j) as f32 - 0.2);
+        }
+        m
+    }
+
+    #[test]
+    fn module_round_trip_tch_onnx_ort() {
+        runtime::init().unwrap();
+        let mlp = random_mlp(5);
+        let batch = 13;
+        let obs: Vec<f32> = (0..batch * 27).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+        // Stored ONNX file -> back into an Mlp -> into tch (for further training).
+        let bytes = module_to_onnx(&mlp, "L0");
+        let back = module_from_onnx(&bytes).unwrap();
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let tm = TorchMlp::from_mlp(&vs.root(), &back);
+        let x = Tensor::from_slice(&obs).view([batch as i64, 27]);
+        let from_tch = to_vec(&tch::no_grad(|| tm.forward(&x)));
+        assert_eq!(from_tch.len(), batch * 4);
+        // Identical outputs after the round trip, the tch copy agreeing with the original.
+        assert_eq!(tm.to_mlp(), mlp);
+        let plain = mlp.forward_vec(&obs, batch);
+        for (a, b) in from_tch.iter().zip(&plain) {
+            assert!((a - b).abs() < 1e-5, "tch {a} vs plain {b}");
+        }
+        // ONNX Runtime on the same file agrees with tch within 1e-5.
+        let mut s = ModuleSession::from_bytes(&bytes, 1).unwrap();
+        let from_ort = s.run(&obs, batch).unwrap();
+        for (a, b) in from_tch.iter().zip(&from_ort) {
+            assert!((a - b).abs() < 1e-5, "tch {a} vs ort {b}");
+        }
+    }
+
+    #[test]
+    fn flat_mlp_matches_torch_mlp() {
+        let (a, b) = (random_mlp(1), random_mlp(2));
+        let mut fb = FlatBuilder::default();
+        let fa = fb.push_mlp(&a);
+        let fbm = fb.push_mlp(&b);
+        let theta = Tensor::from_slice(&fb.values);
+        let x = Tensor::from_slice(&vec![0.3f32; 2 * 27]).view([2, 27]);
+        let ya = to_vec(&fa.forward(&theta, &x));
+        let yb = to_vec(&fbm.forward(&theta, &x));
+        assert_eq!(ya.len(), 8);
+        let (pa, pb) = (a.forward_vec(&[0.3; 54], 2), b.forward_vec(&[0.3; 54], 2));
+        assert!(ya.iter().zip(&pa).all(|(u, v)| (u - v).abs() < 1e-5));
+        assert!(yb.iter().zip(&pb).all(|(u, v)| (u - v).abs() < 1e-5));
+        let mut back = b.clone();
+        back.layers.iter_mut().for_each(|l| l.weight.iter_mut().for_each(|w| *w = 0.0));
+        fbm.copy_into(&fb.values, &mut back);
+        assert_eq!(back, b);
+    }
+
+    #[test]
+    fn stack_log_probs_match_plain_combination() {
+        let mut s = Stack::new(27, ActionSpace::Discrete { n: 4 });
+        s.tasks.push(Task { name: "t".into(), weights: vec![], log_std: None });
+        s.push_module(Module { level: 0, id: "L0".into(), mask: vec!["t".into()], mlp: random_mlp(3) });
+        s.push_module(Module { level: 1, id: "L1.1".into(), mask: vec!["t".into()], mlp: random_mlp(4) });
+        s.tasks[0].weights = vec![0.3, 0.9];
+        let obs: Vec<f32> = (0..3 * 27).map(|i| (i as f32 * 0.07).sin()).collect();
+        let actions = vec![Action::Discrete(0), Action::Discrete(3), Action::Discrete(2)];
+        let lp = stack_log_probs(&s, "t", &obs, 3, &actions).unwrap();
+        let out = s.forward("t", &obs, 3).unwrap();
+        for (b, a) in actions.iter().enumerate() {
+            let d = crate::stack::Distribution::Categorical { logits: &out[b * 4..b * 4 + 4] };
+            assert!((d.log_prob(a) - lp[b]).abs() < 1e-5);
+        }
+        assert!(matches!(stack_log_probs(&s, "nope", &obs, 3, &actions), Err(Error::UnknownTask(_))));
+        assert!(matches!(stack_log_probs(&s, "t", &obs[1..], 3, &actions), Err(Error::InvalidInput { .. })));
     }
 }

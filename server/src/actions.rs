@@ -94,7 +94,7 @@ pub fn submit(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) ->
         Shape::One => {
             return Err(ServeError::invalid("observation", format!("has {n} values, expected {size}")));
         }
-        Shape::Many if n > 0 && n % size == 0 => n / size,
+        Shape::Many if n > 0 && n.is_multiple_of(size) => n / size,
         Shape::Many => {
             return Err(ServeError::invalid(
                 "observations",

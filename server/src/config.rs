@@ -193,10 +193,15 @@ impl ServeArgs {
             Some(a) => a,
             None => DEFAULT_LISTEN.parse().map_err(|e| ConfigError(format!("default listen address: {e}")))?,
         };
-        let metrics_listen =
-            parse_metrics_listen(&self.metrics_listen.or(file.metrics_listen).unwrap_or(DEFAULT_METRICS_LISTEN.into()))?;
+        let metrics_listen = parse_metrics_listen(
+            &self.metrics_listen.or(file.metrics_listen).unwrap_or(DEFAULT_METRICS_LISTEN.into()),
+        )?;
         let batch = BatchConfig {
-            max_batch_rows: positive("max_batch_rows", self.max_batch_rows.or(file.max_batch_rows), DEFAULT_MAX_BATCH_ROWS)?,
+            max_batch_rows: positive(
+                "max_batch_rows",
+                self.max_batch_rows.or(file.max_batch_rows),
+                DEFAULT_MAX_BATCH_ROWS,
+            )?,
             max_queue_delay: Duration::from_micros(
                 self.max_queue_delay_us.or(file.max_queue_delay_us).unwrap_or(DEFAULT_MAX_QUEUE_DELAY_US),
             ),
@@ -214,8 +219,11 @@ impl ServeArgs {
         if batch.inference_threads > 64 {
             return Err(ConfigError(format!("inference_threads is {}, at most 64", batch.inference_threads)));
         }
-        let max_message_bytes =
-            positive("max_message_bytes", self.max_message_bytes.or(file.max_message_bytes), DEFAULT_MAX_MESSAGE_BYTES)?;
+        let max_message_bytes = positive(
+            "max_message_bytes",
+            self.max_message_bytes.or(file.max_message_bytes),
+            DEFAULT_MAX_MESSAGE_BYTES,
+        )?;
         let grace = self.grace_period_secs.or(file.grace_period_secs).unwrap_or(DEFAULT_GRACE_PERIOD_SECS);
         let grace_period = Duration::try_from_secs_f64(grace)
             .map_err(|_| ConfigError(format!("grace_period_secs is {grace}, must be a number of seconds >= 0")))?;

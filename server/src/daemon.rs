@@ -63,13 +63,13 @@ impl Daemon {
         if !config.models.is_dir() {
             return Err(ConfigError(format!("the models root {} is not a folder", config.models.display())).into());
         }
-        std::fs::create_dir_all(&config.data_dir).map_err(|e| {
-            ConfigError(format!("cannot create the data folder {}: {e}", config.data_dir.display()))
-        })?;
+        std::fs::create_dir_all(&config.data_dir)
+            .map_err(|e| ConfigError(format!("cannot create the data folder {}: {e}", config.data_dir.display())))?;
         prr_engine::runtime::init().map_err(|e| anyhow::anyhow!("{e}"))?;
         let metrics = Metrics::new();
         let registry = Arc::new(Registry::new(&config.models, config.batch, metrics.clone()));
-        let statuses = registry.rescan(None).await.map_err(|e| anyhow::anyhow!("scanning {}: {e}", config.models.display()))?;
+        let statuses =
+            registry.rescan(None).await.map_err(|e| anyhow::anyhow!("scanning {}: {e}", config.models.display()))?;
         let served = registry.snapshot().version_count();
         let failed: usize = statuses.iter().map(|s| s.failures.len()).sum();
         tracing::info!(root = %config.models.display(), served, failed, "models loaded");
@@ -80,9 +80,11 @@ impl Daemon {
             .await
             .map_err(|e| ConfigError(format!("cannot listen on {}: {e}", config.listen)))?;
         let metrics_listener = match config.metrics_listen {
-            Some(a) => {
-                Some(TcpListener::bind(a).await.map_err(|e| ConfigError(format!("cannot listen on {a} for metrics: {e}")))?)
-            }
+            Some(a) => Some(
+                TcpListener::bind(a)
+                    .await
+                    .map_err(|e| ConfigError(format!("cannot listen on {a} for metrics: {e}")))?,
+            ),
             None => None,
         };
         let state = Arc::new(AppState { config, registry, metrics, shutdown: CancellationToken::new() });

@@ -100,7 +100,10 @@ mod tests {
         let s = Status::from(ServeError::Internal("/secret/path broke".into()));
         assert_eq!(s.code(), Code::Internal);
         assert!(!s.message().contains("secret"));
-        assert_eq!(Status::from(ServeError::QueueFull { model: "m".into(), capacity: 1 }).code(), Code::ResourceExhausted);
+        assert_eq!(
+            Status::from(ServeError::QueueFull { model: "m".into(), capacity: 1 }).code(),
+            Code::ResourceExhausted
+        );
         assert_eq!(Status::from(ServeError::DeadlineExceeded("in queue")).code(), Code::DeadlineExceeded);
     }
 }

@@ -12,8 +12,8 @@ pub fn init(filter: &str, format: LogFormat) -> Result<(), ConfigError> {
     let mut directives: Vec<String> =
         QUIET.iter().filter(|t| !filter.contains(*t)).map(|t| format!("{t}=warn")).collect();
     directives.push(filter.to_string());
-    let filter = EnvFilter::try_new(directives.join(","))
-        .map_err(|e| ConfigError(format!("log filter `{filter}`: {e}")))?;
+    let filter =
+        EnvFilter::try_new(directives.join(",")).map_err(|e| ConfigError(format!("log filter `{filter}`: {e}")))?;
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
     // Already initialised (tests, embedding) is fine.
     let _ = match format {

@@ -108,7 +108,10 @@ pub async fn serve(listener: TcpListener, metrics: Arc<Metrics>, stop: Cancellat
         get(move || {
             let metrics = metrics.clone();
             async move {
-                ([(http::header::CONTENT_TYPE, prometheus_client::encoding::prometheus_text::CONTENT_TYPE)], metrics.encode())
+                (
+                    [(http::header::CONTENT_TYPE, prometheus_client::encoding::prometheus_text::CONTENT_TYPE)],
+                    metrics.encode(),
+                )
             }
         }),
     );

@@ -54,6 +54,19 @@ const CODE_NAMES: [&str; 17] = [
     "UNAUTHENTICATED",
 ];
 
+/// tonic refuses a message over the configured size limit with OUT_OF_RANGE; gRPC's own
+/// implementations, and the daemon's documentation, say RESOURCE_EXHAUSTED. The daemon itself
+/// never answers OUT_OF_RANGE, so the rewrite touches nothing else.
+fn oversize_to_resource_exhausted(headers: &mut http::HeaderMap) {
+    let out_of_range = headers.get("grpc-status").is_some_and(|v| v.as_bytes() == b"11");
+    let oversize = headers
+        .get("grpc-message")
+        .is_some_and(|m| m.to_str().is_ok_and(|m| m.contains("too%20large") || m.contains("too large")));
+    if out_of_range && oversize {
+        headers.insert("grpc-status", http::HeaderValue::from_static("8"));
+    }
+}
+
 fn code_name(headers: &http::HeaderMap) -> Option<&'static str> {
     let n: usize = headers.get("grpc-status")?.to_str().ok()?.parse().ok()?;
     Some(CODE_NAMES.get(n).copied().unwrap_or("UNKNOWN"))
@@ -192,8 +205,9 @@ where
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
         Box::pin(async move {
-            let response = inner.call(req).await?;
+            let mut response = inner.call(req).await?;
             // A trailers-only answer (every error) carries its status in the headers.
+            oversize_to_resource_exhausted(response.headers_mut());
             recorder.code = code_name(response.headers());
             let (parts, body) = response.into_parts();
             Ok(http::Response::from_parts(parts, ObservedBody { inner: body, recorder: Some(recorder) }))
@@ -213,11 +227,12 @@ impl Body for ObservedBody {
 
     fn poll_frame(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<Bytes>, Status>>> {
         let this = self.get_mut();
-        let polled = Pin::new(&mut this.inner).poll_frame(cx);
-        if let Poll::Ready(frame) = &polled {
+        let mut polled = Pin::new(&mut this.inner).poll_frame(cx);
+        if let Poll::Ready(frame) = &mut polled {
             match frame {
                 Some(Ok(f)) => {
-                    if let Some(trailers) = f.trailers_ref() {
+                    if let Some(trailers) = f.trailers_mut() {
+                        oversize_to_resource_exhausted(trailers);
                         if let Some(r) = this.recorder.as_mut() {
                             r.code = code_name(trailers).or(r.code);
                         }

@@ -49,7 +49,10 @@ impl Models for ModelsApi {
         Ok(Response::new(status.into()))
     }
 
-    async fn unload_model(&self, request: Request<pb::UnloadModelRequest>) -> Result<Response<pb::ModelStatus>, Status> {
+    async fn unload_model(
+        &self,
+        request: Request<pb::UnloadModelRequest>,
+    ) -> Result<Response<pb::ModelStatus>, Status> {
         let r = request.into_inner();
         let status = self.state.registry.unload(&name_of(r.name)?, r.version).await?;
         Ok(Response::new(status.into()))

@@ -61,6 +61,10 @@ pub struct PpoConfig {
     pub activation: Activation,
     /// Initial log-std of a new continuous task (default 0).
     pub init_log_std: f32,
+    /// Floor of the trained module's weight after each projection (default 0.01). The new
+    /// module's weight starts at 0 (Algorithm 1), but a weight held at exactly 0 passes no
+    /// gradient to the module, so the residual could never start to learn; 0 disables the floor.
+    pub min_trained_weight: f32,
 }
 
 impl Default for PpoConfig {
@@ -84,6 +88,7 @@ impl Default for PpoConfig {
             hidden: vec![64, 64],
             activation: Activation::Tanh,
             init_log_std: 0.0,
+            min_trained_weight: 0.01,
         }
     }
 }
@@ -122,6 +127,9 @@ impl PpoConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(Error::param(name, "must be a finite number >= 0"));
             }
+        }
+        if !(0.0..=1.0).contains(&self.min_trained_weight) {
+            return Err(Error::param("min_trained_weight", "must be in [0, 1]"));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
             return Err(Error::param("learning_rate", "must be > 0"));
@@ -458,6 +466,9 @@ pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
         tch::no_grad(|| {
             if let Some(wv) = &w_var {
                 let _ = wv.shallow_clone().clamp_(0.0, 1.0);
+                if module.is_some() && cfg.min_trained_weight > 0.0 {
+                    let _ = wv.narrow(0, kf as i64, 1).clamp_min_(cfg.min_trained_weight as f64);
+                }
             }
         });
         if let Some(wv) = &w_var {

@@ -362,9 +362,9 @@ fn curve_chart(results: &[SeedResult]) -> Chart {
         })
         .collect();
     Chart {
-        title: "FetchTheKey key=3: 100-episode moving mean return (mean ± std over seeds)".into(),
+        title: "FetchTheKey key=3 (mean ± std over seeds)".into(),
         x_label: "episode on key=3".into(),
-        y_label: "return".into(),
+        y_label: "100-episode moving mean return".into(),
         series,
         y_range: Some((0.0, 10.5)),
     }
@@ -403,7 +403,7 @@ fn weights_chart(results: &[SeedResult]) -> Chart {
     }
     series.retain(|s| !s.x.is_empty());
     Chart {
-        title: "Normalised weights: L1.1 on key=1, L1.2 on key=2, then weights-only on key=3".into(),
+        title: "Weights: L1.1, L1.2, then weights-only key=3".into(),
         x_label: "episode (phases in sequence)".into(),
         y_label: "normalised weight".into(),
         series,

@@ -33,6 +33,8 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// Cancelled when shutdown starts: long-lived streams end on it.
     pub shutdown: CancellationToken,
+    /// Application calls in flight, and the draining flag.
+    pub calls: Arc<Calls>,
 }
 
 /// Why the daemon could not start.
@@ -87,7 +89,13 @@ impl Daemon {
             ),
             None => None,
         };
-        let state = Arc::new(AppState { config, registry, metrics, shutdown: CancellationToken::new() });
+        let state = Arc::new(AppState {
+            config,
+            registry,
+            metrics,
+            shutdown: CancellationToken::new(),
+            calls: Arc::new(Calls::default()),
+        });
         Ok(Daemon { state, listener, metrics_listener })
     }
 
@@ -114,10 +122,13 @@ impl Daemon {
         let config = &state.config;
         let (health, health_service) = tonic_health::server::health_reporter();
         set_health(&health, ServingStatus::Serving).await;
-        let reflection = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(prr_proto::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-            .build_v1()?;
+        let reflection = || {
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(prr_proto::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        // v1, and v1alpha for older clients (grpcurl 1.8 asks only v1alpha).
+        let (reflection, reflection_alpha) = (reflection().build_v1()?, reflection().build_v1alpha()?);
         let limit = config.max_message_bytes;
         let policy = PolicyServer::new(PolicyApi::new(state.clone()))
             .max_decoding_message_size(limit)
@@ -125,13 +136,14 @@ impl Daemon {
         let models = ModelsServer::new(ModelsApi::new(state.clone()))
             .max_decoding_message_size(limit)
             .max_encoding_message_size(limit);
-        let calls = Arc::new(Calls::default());
+        let calls = state.calls.clone();
         let stop = CancellationToken::new();
         let server = tonic::transport::Server::builder()
             .tcp_nodelay(true)
             .layer(RpcLayer::new(state.metrics.clone(), calls.clone()))
             .add_service(health_service)
             .add_service(reflection)
+            .add_service(reflection_alpha)
             .add_service(policy)
             .add_service(models)
             .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop.clone().cancelled_owned());

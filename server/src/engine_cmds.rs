@@ -49,6 +49,9 @@ pub struct ExperimentArgs {
     /// Worker threads (default: the number of cores).
     #[arg(long)]
     pub workers: Option<usize>,
+    /// PPO hyperparameter overrides as JSON, e.g. '{"weight_lr_scale": 10}' (names as in PpoConfig).
+    #[arg(long, value_name = "JSON")]
+    pub ppo: Option<String>,
 }
 
 /// `prrd env ...`.
@@ -121,6 +124,18 @@ fn experiment(a: ExperimentArgs) -> anyhow::Result<i32> {
     let mut p = Protocol::paper(a.seeds, a.scale)?;
     if let Some(w) = a.workers {
         p.workers = w.max(1);
+    }
+    if let Some(json) = &a.ppo {
+        let mut v = serde_json::to_value(&p.ppo)?;
+        let overrides: serde_json::Value = serde_json::from_str(json).context("--ppo: not JSON")?;
+        let (Some(base), Some(over)) = (v.as_object_mut(), overrides.as_object()) else {
+            bail!("--ppo: expected a JSON object");
+        };
+        for (k, x) in over {
+            base.insert(k.clone(), x.clone());
+        }
+        p.ppo = serde_json::from_value(v).context("--ppo")?;
+        p.ppo.validate()?;
     }
     let total = p.seeds * p.episodes_per_seed();
     let bar = ProgressBar::new(total);

@@ -14,7 +14,9 @@ pub fn init(filter: &str, format: LogFormat) -> Result<(), ConfigError> {
     directives.push(filter.to_string());
     let filter =
         EnvFilter::try_new(directives.join(",")).map_err(|e| ConfigError(format!("log filter `{filter}`: {e}")))?;
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Colours only on a terminal: log files and collectors get plain text.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
     // Already initialised (tests, embedding) is fine.
     let _ = match format {
         LogFormat::Plain => builder.try_init(),

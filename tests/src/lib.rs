@@ -1,1 +1,157 @@
-//! Integration test helpers.
+//! Integration test helpers: models of the shipped model's shape, and a daemon on an ephemeral
+//! port with real clients.
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use prr_engine::artifact::{self, Model, Provenance};
+use prr_engine::env::Rng;
+use prr_engine::mlp::{Activation, Mlp};
+use prr_engine::space::ActionSpace;
+use prr_engine::stack::{Module, Stack, Task};
+use prr_proto::v1::models_client::ModelsClient;
+use prr_proto::v1::policy_client::PolicyClient;
+use prr_server::config::ServeConfig;
+use prr_server::daemon::{AppState, Daemon};
+use rand::{Rng as _, SeedableRng};
+use tokio::sync::oneshot;
+use tonic::transport::Channel;
+use tonic_health::pb::health_client::HealthClient;
+
+/// The shipped model's name.
+pub const SHIPPED: &str = "fetch-the-key";
+/// Observation length of the shipped model.
+pub const OBS: usize = 27;
+
+/// A random model of the shipped model's shape: 27 observations, Discrete{4}, modules L0
+/// (mask key1, key2), L1.1 (key1) and L1.2 (key2), tasks key1 and key2.
+pub fn test_model(name: &str, version: u32, seed: u64) -> Model {
+    let mut rng = Rng::seed_from_u64(seed);
+    let mut stack = Stack::new(OBS, ActionSpace::Discrete { n: 4 });
+    for t in ["key1", "key2"] {
+        stack.tasks.push(Task { name: t.into(), weights: vec![], log_std: None });
+    }
+    let modules: [(u32, &str, &[&str]); 3] =
+        [(0, "L0", &["key1", "key2"]), (1, "L1.1", &["key1"]), (1, "L1.2", &["key2"])];
+    for (level, id, mask) in modules {
+        // Output gain 1 (not the usual 0.01) so that the distributions are far from uniform.
+        let mlp = Mlp::orthogonal(&[OBS, 64, 64, 4], 1.0, Activation::Tanh, &mut rng);
+        stack.push_module(Module { level, id: id.into(), mask: mask.iter().map(|s| s.to_string()).collect(), mlp });
+    }
+    stack.tasks[0].weights = vec![0.6, 0.9, 0.0];
+    stack.tasks[1].weights = vec![0.5, 0.0, 0.8];
+    let provenance = Provenance { seeds: vec![seed], notes: "random test model".into(), ..Provenance::default() };
+    Model { name: name.into(), version, stack, provenance }
+}
+
+/// Saves [`test_model`] under `root`.
+pub fn save_test_model(root: &Path, name: &str, version: u32, seed: u64) -> prr_engine::Result<PathBuf> {
+    artifact::save(&test_model(name, version, seed), root)
+}
+
+/// The workspace folder.
+pub fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf)
+}
+
+/// The shipped models root (`<workspace>/models`) if it holds `fetch-the-key` with a version.
+pub fn shipped_models_root() -> Option<PathBuf> {
+    let root = workspace().join("models");
+    (!artifact::versions(&root, SHIPPED).ok()?.is_empty()).then_some(root)
+}
+
+/// `n` observations of length `width`, uniform in [-2, 2], row-major.
+pub fn observations(seed: u64, n: usize, width: usize) -> Vec<f32> {
+    let mut rng = Rng::seed_from_u64(seed);
+    (0..n * width).map(|_| rng.random_range(-2.0f32..2.0)).collect()
+}
+
+/// A daemon serving in this process on an ephemeral port.
+pub struct TestDaemon {
+    /// The gRPC address.
+    pub addr: SocketAddr,
+    /// The metrics address, if enabled.
+    pub metrics_addr: Option<SocketAddr>,
+    /// A channel to it.
+    pub channel: Channel,
+    /// Its shared state.
+    pub state: Arc<AppState>,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+    _data: tempfile::TempDir,
+}
+
+impl TestDaemon {
+    /// Starts a daemon over `models` with the test defaults, changed by `tweak`.
+    pub async fn start(models: &Path, tweak: impl FnOnce(&mut ServeConfig)) -> TestDaemon {
+        let data = tempfile::tempdir().expect("a temporary folder");
+        let mut config = ServeConfig::for_tests(models, data.path());
+        tweak(&mut config);
+        let daemon = Daemon::bind(config).await.expect("the daemon starts");
+        let (addr, metrics_addr, state) = (daemon.local_addr(), daemon.metrics_addr(), daemon.state());
+        let (stop, stopped) = oneshot::channel::<()>();
+        let task = tokio::spawn(daemon.run(async move {
+            let _ = stopped.await;
+        }));
+        let channel = prr_client::connect(&addr.to_string()).await.expect("a client connects");
+        TestDaemon { addr, metrics_addr, channel, state, stop: Some(stop), task: Some(task), _data: data }
+    }
+
+    /// A Policy client.
+    pub fn policy(&self) -> PolicyClient<Channel> {
+        PolicyClient::new(self.channel.clone())
+    }
+
+    /// A Models client.
+    pub fn models(&self) -> ModelsClient<Channel> {
+        ModelsClient::new(self.channel.clone())
+    }
+
+    /// A health client.
+    pub fn health(&self) -> HealthClient<Channel> {
+        HealthClient::new(self.channel.clone())
+    }
+
+    /// Waits until a request holds model version `version` of `name` (it resolved it and is
+    /// queued or running), as seen from the version's reference count.
+    pub async fn wait_for_request_on(&self, name: &str, version: u32) {
+        loop {
+            if let Ok(m) = self.state.registry.resolve(name, version) {
+                // The registry's snapshot, `m` here, and the request.
+                if Arc::strong_count(&m) >= 3 {
+                    return;
+                }
+            }
+            tokio::time::sleep(std::time::Duration::from_micros(200)).await;
+        }
+    }
+
+    /// Starts the shutdown (as SIGTERM does) without waiting for it.
+    pub fn begin_shutdown(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+    }
+
+    /// Shuts down and waits for the daemon to stop; returns what `run` returned.
+    pub async fn stop(mut self) -> anyhow::Result<()> {
+        self.begin_shutdown();
+        match self.task.take() {
+            Some(t) => t.await?,
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for TestDaemon {
+    fn drop(&mut self) {
+        self.begin_shutdown();
+    }
+}
+
+/// A models root in a temporary folder holding `fetch-the-key` version 1.
+pub fn root_with_test_model() -> tempfile::TempDir {
+    let root = tempfile::tempdir().expect("a temporary folder");
+    save_test_model(root.path(), SHIPPED, 1, 1).expect("the test model saves");
+    root
+}

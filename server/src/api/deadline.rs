@@ -1,20 +1,24 @@
 //! The `grpc-timeout` of a call as a deadline.
 //!
-//! tonic's server answers a call whose `grpc-timeout` runs out with CANCELLED; the daemon answers
-//! DEADLINE_EXCEEDED instead, so its own deadline falls [`MARGIN`] before tonic's: the client's
-//! deadline started before the request reached us anyway.
+//! tonic's server answers a call whose `grpc-timeout` runs out with CANCELLED, and tonic's client
+//! gives up by itself at the same moment, also with CANCELLED. The daemon answers
+//! DEADLINE_EXCEEDED instead, so its own deadline falls a little before theirs (see [`margin`]):
+//! the client's clock started before the request reached us anyway.
 use std::time::{Duration, Instant};
 
 use tonic::metadata::MetadataMap;
 
-/// How much earlier than tonic's timer the daemon's deadline falls.
-pub const MARGIN: Duration = Duration::from_millis(2);
+/// How much earlier than the `grpc-timeout` the daemon's deadline falls: 5% of it, between 2 ms
+/// (tokio's timers tick in milliseconds) and 100 ms.
+pub fn margin(timeout: Duration) -> Duration {
+    (timeout / 20).clamp(Duration::from_millis(2), Duration::from_millis(100))
+}
 
 /// The deadline of a call, from its `grpc-timeout` header (none if absent or malformed).
 pub fn of(metadata: &MetadataMap) -> Option<Instant> {
     let now = Instant::now();
     let timeout = parse(metadata.get("grpc-timeout")?.to_str().ok()?)?;
-    Some(now + timeout.saturating_sub(MARGIN))
+    Some(now + timeout.saturating_sub(margin(timeout)))
 }
 
 /// Parses a `grpc-timeout` value: up to 8 digits and a unit among `H M S m u n`.

@@ -27,11 +27,16 @@ const METHODS: &[&str] = &[
     "grpc.health.v1.Health/Check",
     "grpc.health.v1.Health/Watch",
     "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+    "grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
 ];
 
 /// Streaming methods: their calls last as long as the stream, so the layer does not time them.
-const STREAMING: &[&str] =
-    &[STREAM_ACTIONS, "grpc.health.v1.Health/Watch", "grpc.reflection.v1.ServerReflection/ServerReflectionInfo"];
+const STREAMING: &[&str] = &[
+    STREAM_ACTIONS,
+    "grpc.health.v1.Health/Watch",
+    "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+    "grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+];
 
 /// The gRPC status code names, by number.
 const CODE_NAMES: [&str; 17] = [

@@ -110,27 +110,7 @@ pub fn train_module(
     cfg: &PpoConfig,
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
-    check_spaces(stack, tasks)?;
-    let probe = tasks[0].env.make()?;
-    let mut stack = if stack.modules.is_empty() {
-        Stack::new(probe.observation_size(), probe.action_space())
-    } else {
-        stack.clone()
-    };
-    let mut weights = latest_weights(&stack);
-    weights.push(if stack.modules.is_empty() { 1.0 } else { 0.0 });
-    let log_std = stack.tasks.last().and_then(|t| t.log_std.clone());
-    let setup = Setup {
-        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
-        trainable: Some(new_module_mlp(stack.observation_size, stack.action_space.output_size(), cfg, seed)),
-        weights,
-        train_weights: true,
-        log_std,
-        tasks: tasks.to_vec(),
-        budget,
-        seed,
-        config: cfg.clone(),
-    };
+    let (mut stack, setup) = module_setup(stack, tasks, budget, seed, cfg)?;
     let outcome = ppo::train(setup, hooks)?;
     let id = stack.next_module_id(level);
     let mlp = outcome.trainable.clone().ok_or_else(|| Error::FailedPrecondition("no module was trained".into()))?;
@@ -143,6 +123,33 @@ pub fn train_module(
         });
     }
     Ok((stack, outcome))
+}
+
+/// The PPO run of Algorithm 1: existing modules frozen, a fresh module trainable, the latest
+/// weight vector extended with 0 for the new module (1 when it is the first). Also returns the
+/// stack the module will join (empty stacks take the environment's spaces).
+pub fn module_setup(stack: &Stack, tasks: &[TaskEnv], budget: Budget, seed: u64, cfg: &PpoConfig) -> Result<(Stack, Setup)> {
+    check_spaces(stack, tasks)?;
+    let probe = tasks[0].env.make()?;
+    let stack = if stack.modules.is_empty() {
+        Stack::new(probe.observation_size(), probe.action_space())
+    } else {
+        stack.clone()
+    };
+    let mut weights = latest_weights(&stack);
+    weights.push(if stack.modules.is_empty() { 1.0 } else { 0.0 });
+    let setup = Setup {
+        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
+        trainable: Some(new_module_mlp(stack.observation_size, stack.action_space.output_size(), cfg, seed)),
+        weights,
+        train_weights: true,
+        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
+        tasks: tasks.to_vec(),
+        budget,
+        seed,
+        config: cfg.clone(),
+    };
+    Ok((stack, setup))
 }
 
 /// Algorithm 2: experience acquisition, one module per mask, coarse to fine. `on_phase` gets
@@ -338,6 +345,12 @@ mod tests {
             assert_eq!(&after.weights[..3], &t.weights[..]);
             assert_eq!(after.weights[3], 0.0);
         }
+        // The new module's weight started at 0 and was kept at the floor or above.
+        let (_, setup) = module_setup(&base, &[key(3)], Budget::Episodes(6), 9, &tiny()).unwrap();
+        assert_eq!(setup.weights.len(), 4);
+        assert_eq!(setup.weights[3], 0.0);
+        assert_eq!(&setup.weights[..3], &base.tasks.last().unwrap().weights[..]);
+        assert!(res.task("key3").unwrap().weights[3] >= tiny().min_trained_weight);
         // The new module did train.
         assert_ne!(bits(&res.modules[3].mlp), bits(&new_module_mlp(27, 4, &tiny(), 9)));
         let (wo, _) = transfer_weights(&base, &key(3), Budget::Episodes(6), 9, &tiny(), Hooks::default()).unwrap();

@@ -79,9 +79,16 @@ pub struct Pending {
     task: usize,
     deadline: Option<Instant>,
     rx: tokio::sync::oneshot::Receiver<Result<Rows>>,
+    /// Whether it found the model idle and is small: its answer comes in microseconds.
+    quick: bool,
     /// When it was queued.
     pub queued: Instant,
 }
+
+/// Rows of a job whose answer is awaited by polling when it found the model idle.
+const QUICK_ROWS: usize = 16;
+/// How long such a job is polled for before its task sleeps until woken.
+const QUICK_POLL: std::time::Duration = std::time::Duration::from_micros(150);
 
 /// Resolves the model version, checks the observations against it and queues the query.
 pub fn submit(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) -> Result<Pending> {
@@ -103,20 +110,37 @@ pub fn submit(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) ->
         }
     };
     let (job, rx) = Job::new(q.observations, rows, task, q.sampling, q.include_distribution, deadline);
-    model.batcher.submit(job)?;
-    Ok(Pending { model, task, deadline, rx, queued: Instant::now() })
+    let idle = model.batcher.submit(job)?;
+    Ok(Pending { model, task, deadline, rx, quick: idle && rows <= QUICK_ROWS && std::env::var_os("PRRD_NO_QUICK").is_none(), queued: Instant::now() })
 }
 
 impl Pending {
     /// Waits for the answer, up to the deadline.
-    pub async fn wait(self) -> Result<Acted> {
+    pub async fn wait(mut self) -> Result<Acted> {
+        if self.quick {
+            // A lone small job is answered in microseconds. Polling for it (yielding to every
+            // other task in between) keeps this async worker awake, which saves the wake-up of
+            // a parked worker: a large share of a single client's latency.
+            let until = Instant::now() + QUICK_POLL;
+            while Instant::now() < until {
+                match self.rx.try_recv() {
+                    Ok(answer) => return self.acted(answer),
+                    Err(tokio::sync::oneshot::error::TryRecvError::Empty) => tokio::task::yield_now().await,
+                    Err(tokio::sync::oneshot::error::TryRecvError::Closed) => break,
+                }
+            }
+        }
         let answer = match self.deadline {
-            Some(d) => tokio::time::timeout_at(d.into(), self.rx)
+            Some(d) => tokio::time::timeout_at(d.into(), &mut self.rx)
                 .await
                 .map_err(|_| ServeError::DeadlineExceeded("waiting for inference"))?,
-            None => self.rx.await,
+            None => (&mut self.rx).await,
         };
-        let rows = answer.map_err(|_| ServeError::Internal("an inference thread dropped a request".into()))??;
+        self.acted(answer.map_err(|_| ServeError::Internal("an inference thread dropped a request".into()))?)
+    }
+
+    fn acted(&self, answer: Result<Rows>) -> Result<Acted> {
+        let rows = answer?;
         let task = &self.model.head.tasks[self.task];
         Ok(Acted {
             rows,

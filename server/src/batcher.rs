@@ -264,8 +264,9 @@ impl Batcher {
     }
 
     /// Queues a job; RESOURCE_EXHAUSTED when the queue already holds its capacity of rows (a
-    /// job always fits into an empty queue, whatever its size).
-    pub fn submit(&self, job: Job) -> Result<()> {
+    /// job always fits into an empty queue, whatever its size). Returns whether the job found
+    /// the model idle (an empty queue and a waiting worker): it then runs at once, alone.
+    pub fn submit(&self, job: Job) -> Result<bool> {
         let s = &self.shared;
         let mut st = s.lock();
         if st.closed {
@@ -276,6 +277,7 @@ impl Batcher {
         }
         st.rows += job.rows;
         st.jobs.push_back(job);
+        let idle = st.idle > 0 && st.jobs.len() == 1;
         // Wake a worker only when it can act: one waiting for work, or one lingering whose
         // batch is now full enough. Spurious wake-ups cost a context switch each.
         if st.idle > 0 {
@@ -283,7 +285,7 @@ impl Batcher {
         } else if st.lingering > 0 && (st.jobs.len() >= st.want || st.rows >= s.config.max_batch_rows) {
             s.wake.notify_all();
         }
-        Ok(())
+        Ok(idle)
     }
 
     /// Rows waiting in the queue.

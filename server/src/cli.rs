@@ -86,13 +86,12 @@ pub fn serve(args: ServeArgs) -> ExitCode {
     match outcome {
         Ok(()) => ExitCode::SUCCESS,
         Err(StartError::Config(e)) => {
-            tracing::error!("{e}");
             eprintln!("prrd: {e}");
             ExitCode::from(EXIT_CONFIG)
         }
         Err(StartError::Other(e)) => {
+            // Logging is set up by now; JSON log collectors get this too.
             tracing::error!("{e:#}");
-            eprintln!("prrd: {e:#}");
             ExitCode::FAILURE
         }
     }

@@ -9,3 +9,4 @@ mod policy;
 mod process;
 mod reload;
 mod shutdown;
+mod tmp_probe;

@@ -1,7 +1,9 @@
 //! `prrctl bench`: closed-loop load on a running daemon. `concurrency` workers each keep one call
-//! in flight over `connections` HTTP/2 connections; first a bare `grpc.health.v1.Health/Check`
-//! phase (the floor: the cost of a gRPC round trip with no work), then the action phase, each
-//! with a warm-up that is not counted. A benchmark, not a test: it asserts nothing.
+//! in flight over `connections` HTTP/2 connections. Two kinds of calls are measured in the same
+//! run: the action calls, and a bare `grpc.health.v1.Health/Check` (the floor: a gRPC round trip
+//! with no work). They alternate in short slices, so that both see the same machine: on shared
+//! cores the floor itself moves by a factor of two from one second to the next. A warm-up comes
+//! first and is not counted. A benchmark, not a test: it asserts nothing.
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::time::{Duration, Instant};
@@ -26,9 +28,12 @@ pub struct BenchArgs {
     /// Calls kept in flight at once (one per worker).
     #[arg(long, default_value_t = 1)]
     pub concurrency: usize,
-    /// Seconds measured per phase (after the warm-up).
+    /// Seconds measured per kind of call (after the warm-up): the run takes twice this.
     #[arg(long, default_value_t = 10.0)]
     pub duration: f64,
+    /// Seconds of one slice; action and health slices alternate.
+    #[arg(long, default_value_t = 0.5)]
+    pub slice: f64,
     /// Uses GetActions with this many observations per call instead of GetAction.
     #[arg(long, conflicts_with = "stream")]
     pub batch: Option<usize>,
@@ -44,7 +49,7 @@ pub struct BenchArgs {
     /// HTTP/2 connections shared by the workers [default: min(concurrency, 4)].
     #[arg(long)]
     pub connections: Option<usize>,
-    /// Seconds of warm-up per phase, not counted.
+    /// Seconds of warm-up (action calls), not counted.
     #[arg(long, default_value_t = 1.0)]
     pub warmup: f64,
     /// Greedy actions instead of samples.
@@ -121,18 +126,6 @@ struct Tally {
     errors: BTreeMap<String, u64>,
 }
 
-impl Tally {
-    fn record(&mut self, started: Instant, measure_from: Instant, result: Result<(), tonic::Status>) {
-        if started < measure_from {
-            return;
-        }
-        match result {
-            Ok(()) => self.latencies.push(started.elapsed().as_nanos() as u64),
-            Err(s) => *self.errors.entry(format!("{:?}", s.code())).or_default() += 1,
-        }
-    }
-}
-
 /// Everything a worker needs.
 #[derive(Clone)]
 struct Target {
@@ -181,8 +174,7 @@ pub async fn run(addr: &str, as_json: bool, args: BenchArgs, out: &mut dyn Write
         .map(|_| (0..rows * manifest.observation_size as usize).map(|_| rng.random_range(-1.0f32..1.0)).collect())
         .collect();
     let target = Target { channels, model, task, observations: std::sync::Arc::new(observations), greedy: args.greedy };
-    let floor = phase(&target, Load::Health, &args).await?;
-    let main = phase(&target, load, &args).await?;
+    let (floor, main) = measure(&target, load, &args).await?;
     let ratio = main.latency_us[0] / floor.latency_us[0].max(1e-9);
     if as_json {
         let v = serde_json::json!({
@@ -194,8 +186,8 @@ pub async fn run(addr: &str, as_json: bool, args: BenchArgs, out: &mut dyn Write
     } else {
         writeln!(
             out,
-            "prrd at {addr}: model {} v{} task {}, concurrency {}, {} connection(s), {:.1}s per phase",
-            target.model, manifest.version, target.task, args.concurrency, n_conn, args.duration
+            "prrd at {addr}: model {} v{} task {}, concurrency {}, {} connection(s), {:.1}s of each call in {:.2}s slices",
+            target.model, manifest.version, target.task, args.concurrency, n_conn, args.duration, args.slice
         )?;
         writeln!(
             out,
@@ -223,116 +215,169 @@ pub async fn run(addr: &str, as_json: bool, args: BenchArgs, out: &mut dyn Write
     Ok(0)
 }
 
-async fn phase(target: &Target, load: Load, args: &BenchArgs) -> anyhow::Result<Phase> {
-    let measure_from = Instant::now() + Duration::from_secs_f64(args.warmup);
-    let until = measure_from + Duration::from_secs_f64(args.duration);
-    let workers: Vec<_> =
-        (0..args.concurrency).map(|i| tokio::spawn(worker(target.clone(), load, i, measure_from, until))).collect();
-    let mut tally = Tally::default();
-    for w in workers {
-        let t = w.await.context("a bench worker panicked")??;
-        tally.latencies.extend(t.latencies);
-        for (k, v) in t.errors {
-            *tally.errors.entry(k).or_default() += v;
-        }
-    }
-    tally.latencies.sort_unstable();
-    let pct = |q: f64| {
-        let v = &tally.latencies;
-        if v.is_empty() {
-            return 0.0;
-        }
-        let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-        v[i] as f64 / 1000.0
-    };
-    let calls = tally.latencies.len() as u64;
-    Ok(Phase {
-        name: load.name(),
-        calls,
-        actions: calls * load.actions_per_call(),
-        errors: tally.errors,
-        seconds: args.duration,
-        latency_us: [pct(0.5), pct(0.9), pct(0.99), pct(1.0)],
-    })
+/// The schedule every worker follows: a warm-up, then slices alternating action, health, ...
+#[derive(Clone, Copy)]
+struct Schedule {
+    start: Instant,
+    warmup: Duration,
+    slice: Duration,
+    slices: u32,
 }
 
-async fn worker(t: Target, load: Load, index: usize, measure_from: Instant, until: Instant) -> anyhow::Result<Tally> {
-    let channel = t.channels[index % t.channels.len()].clone();
-    let mut tally = Tally::default();
-    let mut k = index;
-    let mut next_obs = || {
-        k = k.wrapping_add(1);
-        t.observations[k % t.observations.len()].clone()
-    };
-    match load {
-        Load::Health => {
-            let mut client = HealthClient::new(channel);
-            while Instant::now() < until {
-                let started = Instant::now();
-                let r = client.check(HealthCheckRequest { service: String::new() }).await.map(|_| ());
-                tally.record(started, measure_from, r);
-            }
+impl Schedule {
+    /// What to call now (`None` when the run is over), and whether it counts.
+    fn at(&self, now: Instant) -> Option<(Kind, bool)> {
+        let t = now.saturating_duration_since(self.start);
+        if t < self.warmup {
+            return Some((Kind::Action, false));
         }
-        Load::Unary => {
-            let mut client = PolicyClient::new(channel);
-            while Instant::now() < until {
-                let request = pb::GetActionRequest {
-                    model: t.model.clone(),
-                    task: t.task.clone(),
-                    observation: next_obs(),
-                    greedy: t.greedy,
-                    ..Default::default()
-                };
-                let started = Instant::now();
-                let r = client.get_action(request).await.map(|_| ());
-                tally.record(started, measure_from, r);
-            }
+        let i = ((t - self.warmup).as_secs_f64() / self.slice.as_secs_f64()) as u32;
+        if i >= 2 * self.slices {
+            return None;
         }
-        Load::Batch(_) => {
-            let mut client = PolicyClient::new(channel).max_decoding_message_size(64 << 20);
-            while Instant::now() < until {
-                let request = pb::GetActionsRequest {
-                    model: t.model.clone(),
-                    task: t.task.clone(),
-                    observations: next_obs(),
-                    greedy: t.greedy,
-                    ..Default::default()
-                };
-                let started = Instant::now();
-                let r = client.get_actions(request).await.map(|_| ());
-                tally.record(started, measure_from, r);
-            }
-        }
-        Load::Stream => {
-            let mut client = PolicyClient::new(channel);
-            let (tx, rx) = mpsc::channel(4);
-            let mut responses = client
-                .stream_actions(ReceiverStream::new(rx))
-                .await
-                .map_err(|s| status_error("StreamActions", s))?
-                .into_inner();
-            while Instant::now() < until {
-                let request = pb::GetActionRequest {
-                    model: t.model.clone(),
-                    task: t.task.clone(),
-                    observation: next_obs(),
-                    greedy: t.greedy,
-                    ..Default::default()
-                };
-                let started = Instant::now();
-                if tx.send(request).await.is_err() {
-                    break;
-                }
-                match responses.message().await {
-                    Ok(Some(_)) => tally.record(started, measure_from, Ok(())),
-                    Ok(None) => break,
-                    Err(s) => {
-                        tally.record(started, measure_from, Err(s));
-                        break;
-                    }
-                }
-            }
+        Some((if i % 2 == 0 { Kind::Action } else { Kind::Health }, true))
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Action,
+    Health,
+}
+
+/// Runs both kinds of calls and returns (floor, load).
+async fn measure(target: &Target, load: Load, args: &BenchArgs) -> anyhow::Result<(Phase, Phase)> {
+    let slice = Duration::from_secs_f64(args.slice.clamp(0.01, args.duration));
+    let slices = ((args.duration / slice.as_secs_f64()).round() as u32).max(1);
+    let schedule = Schedule { start: Instant::now(), warmup: Duration::from_secs_f64(args.warmup), slice, slices };
+    let workers: Vec<_> =
+        (0..args.concurrency).map(|i| tokio::spawn(worker(target.clone(), load, i, schedule))).collect();
+    let (mut floor, mut main) = (Tally::default(), Tally::default());
+    for w in workers {
+        let (f, m) = w.await.context("a bench worker panicked")??;
+        floor.merge(f);
+        main.merge(m);
+    }
+    let seconds = slice.as_secs_f64() * f64::from(slices);
+    Ok((floor.phase(Load::Health, seconds), main.phase(load, seconds)))
+}
+
+impl Tally {
+    fn merge(&mut self, other: Tally) {
+        self.latencies.extend(other.latencies);
+        for (k, v) in other.errors {
+            *self.errors.entry(k).or_default() += v;
         }
     }
-    Ok(tally)
+
+    fn phase(mut self, load: Load, seconds: f64) -> Phase {
+        self.latencies.sort_unstable();
+        let v = &self.latencies;
+        let pct = |q: f64| {
+            if v.is_empty() {
+                return 0.0;
+            }
+            let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+            v[i] as f64 / 1000.0
+        };
+        let calls = v.len() as u64;
+        Phase {
+            name: load.name(),
+            calls,
+            actions: calls * load.actions_per_call(),
+            latency_us: [pct(0.5), pct(0.9), pct(0.99), pct(1.0)],
+            errors: self.errors,
+            seconds,
+        }
+    }
+
+    fn record(&mut self, started: Instant, result: Result<(), tonic::Status>) {
+        match result {
+            Ok(()) => self.latencies.push(started.elapsed().as_nanos() as u64),
+            Err(s) => *self.errors.entry(format!("{:?}", s.code())).or_default() += 1,
+        }
+    }
+}
+
+/// One open `StreamActions` call.
+struct Stream {
+    tx: mpsc::Sender<pb::GetActionRequest>,
+    responses: tonic::Streaming<pb::GetActionResponse>,
+}
+
+async fn worker(t: Target, load: Load, index: usize, schedule: Schedule) -> anyhow::Result<(Tally, Tally)> {
+    let channel = t.channels[index % t.channels.len()].clone();
+    let (mut floor, mut main) = (Tally::default(), Tally::default());
+    let mut health = HealthClient::new(channel.clone());
+    let mut policy = PolicyClient::new(channel).max_decoding_message_size(64 << 20);
+    let mut stream = None;
+    if load == Load::Stream {
+        let (tx, rx) = mpsc::channel(4);
+        let responses = policy
+            .stream_actions(ReceiverStream::new(rx))
+            .await
+            .map_err(|s| status_error("StreamActions", s))?
+            .into_inner();
+        stream = Some(Stream { tx, responses });
+    }
+    let mut k = index;
+    while let Some((kind, counted)) = schedule.at(Instant::now()) {
+        k = k.wrapping_add(1);
+        let obs = t.observations[k % t.observations.len()].clone();
+        let started = Instant::now();
+        let result = match (kind, load) {
+            (Kind::Health, _) | (Kind::Action, Load::Health) => {
+                health.check(HealthCheckRequest { service: String::new() }).await.map(|_| ())
+            }
+            (Kind::Action, Load::Unary) => {
+                let r = pb::GetActionRequest {
+                    model: t.model.clone(),
+                    task: t.task.clone(),
+                    observation: obs,
+                    greedy: t.greedy,
+                    ..Default::default()
+                };
+                policy.get_action(r).await.map(|_| ())
+            }
+            (Kind::Action, Load::Batch(_)) => {
+                let r = pb::GetActionsRequest {
+                    model: t.model.clone(),
+                    task: t.task.clone(),
+                    observations: obs,
+                    greedy: t.greedy,
+                    ..Default::default()
+                };
+                policy.get_actions(r).await.map(|_| ())
+            }
+            (Kind::Action, Load::Stream) => {
+                let Some(s) = stream.as_mut() else { break };
+                let r = pb::GetActionRequest {
+                    model: t.model.clone(),
+                    task: t.task.clone(),
+                    observation: obs,
+                    greedy: t.greedy,
+                    ..Default::default()
+                };
+                if s.tx.send(r).await.is_err() {
+                    break;
+                }
+                match s.responses.message().await {
+                    Ok(Some(_)) => Ok(()),
+                    Ok(None) => Err(tonic::Status::unavailable("the stream ended")),
+                    Err(e) => Err(e),
+                }
+            }
+        };
+        let stream_broke = load == Load::Stream && kind == Kind::Action && result.is_err();
+        if counted {
+            match kind {
+                Kind::Health => floor.record(started, result),
+                Kind::Action => main.record(started, result),
+            }
+        }
+        if stream_broke {
+            break;
+        }
+    }
+    Ok((floor, main))
 }

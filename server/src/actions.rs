@@ -154,19 +154,5 @@ impl Pending {
 
 /// Queues a query and waits for its actions.
 pub async fn act(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) -> Result<Acted> {
-    if let Some(exp) = std::env::var_os("PRRD_EXP") {
-        let model = registry.resolve(&q.model, q.version)?;
-        let task = model.task_index(&q.task)?;
-        let t = &model.head.tasks[task];
-        let rows = if exp == "dummy" {
-            Rows { actions: vec![prr_engine::space::Action::Discrete(1)], log_probs: vec![-1.0], combined: None }
-        } else {
-            let out = model.model.stack.forward(&q.task, &q.observations, 1)?;
-            let d = prr_engine::stack::Distribution::Categorical { logits: &out };
-            let a = d.mode();
-            Rows { log_probs: vec![d.log_prob(&a)], actions: vec![a], combined: None }
-        };
-        return Ok(Acted { rows, version: model.version(), action_space: model.head.action_space, weights: t.w_hat.clone(), log_std: None });
-    }
     submit(registry, q, deadline)?.wait().await
 }

@@ -8,6 +8,7 @@
 //! when its last batch held several requests does it linger, up to `max_queue_delay` after the
 //! oldest request arrived, for as many requests as that batch had.
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::Instant;
@@ -166,7 +167,9 @@ struct State {
     jobs: VecDeque<Job>,
     rows: usize,
     closed: bool,
-    /// Workers waiting for a first job.
+    /// Workers waiting for a first job, spinning or asleep.
+    waiting: usize,
+    /// Workers asleep on the condition variable, waiting for a first job.
     idle: usize,
     /// Workers lingering for more jobs, and the job count they wait for.
     lingering: usize,
@@ -177,6 +180,8 @@ struct Shared {
     label: String,
     config: BatchConfig,
     state: Mutex<State>,
+    /// `state.jobs.len()`, readable without the lock by spinning workers.
+    queued: AtomicUsize,
     wake: Condvar,
     metrics: Arc<Metrics>,
 }
@@ -216,10 +221,12 @@ impl Batcher {
                 jobs: VecDeque::new(),
                 rows: 0,
                 closed: false,
+                waiting: 0,
                 idle: 0,
                 lingering: 0,
                 want: usize::MAX,
             }),
+            queued: AtomicUsize::new(0),
             wake: Condvar::new(),
             metrics,
         });
@@ -277,7 +284,8 @@ impl Batcher {
         }
         st.rows += job.rows;
         st.jobs.push_back(job);
-        let idle = st.idle > 0 && st.jobs.len() == 1;
+        s.queued.store(st.jobs.len(), Ordering::Release);
+        let idle = st.waiting > 0 && st.jobs.len() == 1;
         // Wake a worker only when it can act: one waiting for work, or one lingering whose
         // batch is now full enough. Spurious wake-ups cost a context switch each.
         if st.idle > 0 {
@@ -297,6 +305,8 @@ impl Batcher {
 impl Drop for Batcher {
     fn drop(&mut self) {
         self.shared.lock().closed = true;
+        // Spinning workers look at `queued`; make them look at the lock.
+        self.shared.queued.store(usize::MAX, Ordering::Release);
         self.shared.wake.notify_all();
         // The threads finish on their own; joining here could block an async worker.
     }
@@ -309,16 +319,35 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
     let mut last_jobs = 0usize;
     let max_rows = shared.config.max_batch_rows;
     let delay = shared.config.max_queue_delay;
+    let spin = shared.config.spin;
+    let mut last_end = Instant::now();
     loop {
         {
             let mut st = shared.lock();
-            while st.jobs.is_empty() {
-                if st.closed {
-                    return;
+            if st.jobs.is_empty() {
+                st.waiting += 1;
+                if !spin.is_zero() && last_jobs == 1 && !st.closed {
+                    // Spin (yielding the core to anyone runnable) for a while before sleeping:
+                    // waking a sleeping thread costs tens of microseconds on a VM, more than
+                    // a small batch takes, so a lone client in a request loop never lets it
+                    // sleep. Only after a batch of one request: under concurrent load the
+                    // spinning would take CPU from the threads that bring the requests.
+                    drop(st);
+                    let until = last_end + spin;
+                    while shared.queued.load(Ordering::Acquire) == 0 && Instant::now() < until {
+                        std::thread::yield_now();
+                    }
+                    st = shared.lock();
                 }
-                st.idle += 1;
-                st = shared.wake.wait(st).unwrap_or_else(|p| p.into_inner());
-                st.idle -= 1;
+                while st.jobs.is_empty() {
+                    if st.closed {
+                        return;
+                    }
+                    st.idle += 1;
+                    st = shared.wake.wait(st).unwrap_or_else(|p| p.into_inner());
+                    st.idle -= 1;
+                }
+                st.waiting -= 1;
             }
             if last_jobs > 1 && !delay.is_zero() {
                 let until = st.jobs.front().map_or_else(Instant::now, |j| j.enqueued) + delay;
@@ -345,9 +374,13 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
                 batch.extend(st.jobs.pop_front());
             }
             st.rows -= rows;
+            if !st.closed {
+                shared.queued.store(st.jobs.len(), Ordering::Release);
+            }
         }
         last_jobs = batch.len();
         run_batch(shared, head, &mut engine, &mut batch, &mut obs, &mut rng);
+        last_end = Instant::now();
     }
 }
 

@@ -20,6 +20,8 @@ pub const DEFAULT_MAX_BATCH_ROWS: usize = 1024;
 pub const DEFAULT_MAX_QUEUE_DELAY_US: u64 = 200;
 /// Default number of observation rows an inference queue holds before refusing work.
 pub const DEFAULT_QUEUE_CAPACITY_ROWS: usize = 65_536;
+/// Default time, in microseconds, an idle inference thread spins before it sleeps.
+pub const DEFAULT_INFERENCE_SPIN_US: u64 = 1000;
 /// Default number of inference threads per model version.
 pub const DEFAULT_INFERENCE_THREADS: usize = 1;
 /// Default largest gRPC message, in bytes, that the daemon decodes or sends (16 MiB).
@@ -64,6 +66,12 @@ pub struct ServeArgs {
     /// Inference threads (each with its own ONNX Runtime session) per model version [default: 1].
     #[arg(long, env = "PRRD_INFERENCE_THREADS", value_name = "N")]
     pub inference_threads: Option<usize>,
+    /// Microseconds an inference thread spins (yielding the core) before it sleeps, after a
+    /// batch of a single request; 0 sleeps at once. Spinning spares a lone client in a request
+    /// loop the thread's wake-up, tens of microseconds, at the cost of CPU while it runs
+    /// [default: 1000].
+    #[arg(long, env = "PRRD_INFERENCE_SPIN_US", value_name = "US")]
+    pub inference_spin_us: Option<u64>,
     /// Largest gRPC message in bytes, received or sent; larger ones are refused with
     /// RESOURCE_EXHAUSTED [default: 16777216].
     #[arg(long, env = "PRRD_MAX_MESSAGE_BYTES", value_name = "BYTES")]
@@ -102,6 +110,7 @@ struct FileConfig {
     max_queue_delay_us: Option<u64>,
     queue_capacity_rows: Option<usize>,
     inference_threads: Option<usize>,
+    inference_spin_us: Option<u64>,
     max_message_bytes: Option<usize>,
     grace_period_secs: Option<f64>,
     log: Option<String>,
@@ -119,6 +128,8 @@ pub struct BatchConfig {
     pub queue_capacity_rows: usize,
     /// Inference threads per model version.
     pub inference_threads: usize,
+    /// How long an idle inference thread spins before it sleeps.
+    pub spin: Duration,
 }
 
 impl Default for BatchConfig {
@@ -128,6 +139,7 @@ impl Default for BatchConfig {
             max_queue_delay: Duration::from_micros(DEFAULT_MAX_QUEUE_DELAY_US),
             queue_capacity_rows: DEFAULT_QUEUE_CAPACITY_ROWS,
             inference_threads: DEFAULT_INFERENCE_THREADS,
+            spin: Duration::from_micros(DEFAULT_INFERENCE_SPIN_US),
         }
     }
 }
@@ -215,6 +227,9 @@ impl ServeArgs {
                 self.inference_threads.or(file.inference_threads),
                 DEFAULT_INFERENCE_THREADS,
             )?,
+            spin: Duration::from_micros(
+                self.inference_spin_us.or(file.inference_spin_us).unwrap_or(DEFAULT_INFERENCE_SPIN_US),
+            ),
         };
         if batch.inference_threads > 64 {
             return Err(ConfigError(format!("inference_threads is {}, at most 64", batch.inference_threads)));

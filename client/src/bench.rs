@@ -235,7 +235,7 @@ impl Schedule {
         if i >= 2 * self.slices {
             return None;
         }
-        Some((if i % 2 == 0 { Kind::Action } else { Kind::Health }, true))
+        Some((if i.is_multiple_of(2) { Kind::Action } else { Kind::Health }, true))
     }
 }
 

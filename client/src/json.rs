@@ -53,6 +53,8 @@ pub fn value(v: &Option<prost_types::Value>) -> Value {
     match v.as_ref().and_then(|v| v.kind.as_ref()) {
         None | Some(Kind::NullValue(_)) => Value::Null,
         Some(Kind::BoolValue(b)) => json!(b),
+        // JSON numbers that are integers came from integers: print them so.
+        Some(Kind::NumberValue(n)) if n.fract() == 0.0 && n.abs() < 9e15 => json!(*n as i64),
         Some(Kind::NumberValue(n)) => json!(n),
         Some(Kind::StringValue(s)) => json!(s),
         Some(Kind::ListValue(l)) => Value::Array(l.values.iter().map(|v| value(&Some(v.clone()))).collect()),

@@ -1,4 +1,8 @@
 //! `prrctl`: see [`prr_client`].
+
+// mimalloc, as prrd: `prrctl bench` runs on the same cores as the daemon it measures.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use std::process::ExitCode;
 
 use clap::Parser;

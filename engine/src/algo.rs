@@ -128,7 +128,13 @@ pub fn train_module(
 /// The PPO run of Algorithm 1: existing modules frozen, a fresh module trainable, the latest
 /// weight vector extended with 0 for the new module (1 when it is the first). Also returns the
 /// stack the module will join (empty stacks take the environment's spaces).
-pub fn module_setup(stack: &Stack, tasks: &[TaskEnv], budget: Budget, seed: u64, cfg: &PpoConfig) -> Result<(Stack, Setup)> {
+pub fn module_setup(
+    stack: &Stack,
+    tasks: &[TaskEnv],
+    budget: Budget,
+    seed: u64,
+    cfg: &PpoConfig,
+) -> Result<(Stack, Setup)> {
     check_spaces(stack, tasks)?;
     let probe = tasks[0].env.make()?;
     let stack = if stack.modules.is_empty() {

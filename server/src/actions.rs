@@ -79,13 +79,13 @@ pub struct Pending {
     task: usize,
     deadline: Option<Instant>,
     rx: tokio::sync::oneshot::Receiver<Result<Rows>>,
-    /// Whether it found the model idle and is small: its answer comes in microseconds.
+    /// Whether it is small and found the model lightly loaded: its answer comes in microseconds.
     quick: bool,
     /// When it was queued.
     pub queued: Instant,
 }
 
-/// Rows of a job whose answer is awaited by polling when it found the model idle.
+/// Rows of a job whose answer is awaited by polling when it found the model lightly loaded.
 const QUICK_ROWS: usize = 16;
 /// How long such a job is polled for before its task sleeps until woken.
 const QUICK_POLL: std::time::Duration = std::time::Duration::from_micros(150);
@@ -111,16 +111,17 @@ pub fn submit(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) ->
     };
     let (job, rx) = Job::new(q.observations, rows, task, q.sampling, q.include_distribution, deadline);
     let idle = model.batcher.submit(job)?;
-    Ok(Pending { model, task, deadline, rx, quick: idle && rows <= QUICK_ROWS && std::env::var_os("PRRD_NO_QUICK").is_none(), queued: Instant::now() })
+    Ok(Pending { model, task, deadline, rx, quick: idle && rows <= QUICK_ROWS, queued: Instant::now() })
 }
 
 impl Pending {
     /// Waits for the answer, up to the deadline.
     pub async fn wait(mut self) -> Result<Acted> {
         if self.quick {
-            // A lone small job is answered in microseconds. Polling for it (yielding to every
-            // other task in between) keeps this async worker awake, which saves the wake-up of
-            // a parked worker: a large share of a single client's latency.
+            // A lone small job under light load is answered in microseconds. Polling for it
+            // (yielding to every other task in between) keeps this async worker awake, which
+            // saves the wake-up of a parked worker: a large share of a single client's latency.
+            // Never under heavy load, where every yield would cost the worker an I/O poll.
             let until = Instant::now() + QUICK_POLL;
             while Instant::now() < until {
                 match self.rx.try_recv() {

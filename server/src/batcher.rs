@@ -3,10 +3,13 @@
 //!
 //! Requests queue their observation rows; a worker thread takes as many queued requests as fit
 //! in `max_batch_rows`, runs every module once on the whole batch, and applies each request's
-//! task weight vector to its own rows (so requests for different tasks share a batch). A worker
-//! that finds one request and saw no concurrent load in its last batch runs it at once; only
-//! when its last batch held several requests does it linger, up to `max_queue_delay` after the
-//! oldest request arrived, for as many requests as that batch had.
+//! task weight vector to its own rows (so requests for different tasks share a batch).
+//!
+//! Batches form by themselves under load: whatever queued while a batch ran goes into the next.
+//! A worker that finds the queue idle runs a request at once, with no added delay. Only when its
+//! last batch held many requests (heavy concurrent load) does it linger, up to `max_queue_delay`
+//! after the oldest request arrived, for as many requests as that batch had. Under light load an
+//! idle worker spins briefly before it sleeps (see `BatchConfig::spin`).
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -167,8 +170,8 @@ struct State {
     jobs: VecDeque<Job>,
     rows: usize,
     closed: bool,
-    /// Workers waiting for a first job, spinning or asleep.
-    waiting: usize,
+    /// Workers spinning for a first job (light load).
+    spinning: usize,
     /// Workers asleep on the condition variable, waiting for a first job.
     idle: usize,
     /// Workers lingering for more jobs, and the job count they wait for.
@@ -221,7 +224,7 @@ impl Batcher {
                 jobs: VecDeque::new(),
                 rows: 0,
                 closed: false,
-                waiting: 0,
+                spinning: 0,
                 idle: 0,
                 lingering: 0,
                 want: usize::MAX,
@@ -272,7 +275,8 @@ impl Batcher {
 
     /// Queues a job; RESOURCE_EXHAUSTED when the queue already holds its capacity of rows (a
     /// job always fits into an empty queue, whatever its size). Returns whether the job found
-    /// the model idle (an empty queue and a waiting worker): it then runs at once, alone.
+    /// the model lightly loaded (an empty queue and a spinning worker): it then runs at once,
+    /// alone, and its answer comes within microseconds.
     pub fn submit(&self, job: Job) -> Result<bool> {
         let s = &self.shared;
         let mut st = s.lock();
@@ -285,7 +289,7 @@ impl Batcher {
         st.rows += job.rows;
         st.jobs.push_back(job);
         s.queued.store(st.jobs.len(), Ordering::Release);
-        let idle = st.waiting > 0 && st.jobs.len() == 1;
+        let idle = st.spinning > 0 && st.jobs.len() == 1;
         // Wake a worker only when it can act: one waiting for work, or one lingering whose
         // batch is now full enough. Spurious wake-ups cost a context switch each.
         if st.idle > 0 {
@@ -312,6 +316,13 @@ impl Drop for Batcher {
     }
 }
 
+/// A worker spins for new work only after a batch of at most this many requests: light load,
+/// where the CPU is there to spare and wake-ups dominate latency.
+const SPIN_MAX_JOBS: usize = 2;
+/// A worker lingers for its batch to fill only after a batch of at least this many requests:
+/// below it, waiting costs more latency than the larger batch saves (measured on 2 cores).
+const LINGER_MIN_JOBS: usize = 8;
+
 fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
     let mut rng = Rng::from_os_rng();
     let mut batch: Vec<Job> = Vec::new();
@@ -325,19 +336,20 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
         {
             let mut st = shared.lock();
             if st.jobs.is_empty() {
-                st.waiting += 1;
-                if !spin.is_zero() && last_jobs == 1 && !st.closed {
+                if !spin.is_zero() && last_jobs <= SPIN_MAX_JOBS && !st.closed {
                     // Spin (yielding the core to anyone runnable) for a while before sleeping:
                     // waking a sleeping thread costs tens of microseconds on a VM, more than
                     // a small batch takes, so a lone client in a request loop never lets it
-                    // sleep. Only after a batch of one request: under concurrent load the
-                    // spinning would take CPU from the threads that bring the requests.
+                    // sleep. Only under light load: under heavy load the spinning would take
+                    // CPU from the threads that bring the requests.
+                    st.spinning += 1;
                     drop(st);
                     let until = last_end + spin;
                     while shared.queued.load(Ordering::Acquire) == 0 && Instant::now() < until {
                         std::thread::yield_now();
                     }
                     st = shared.lock();
+                    st.spinning -= 1;
                 }
                 while st.jobs.is_empty() {
                     if st.closed {
@@ -347,9 +359,8 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
                     st = shared.wake.wait(st).unwrap_or_else(|p| p.into_inner());
                     st.idle -= 1;
                 }
-                st.waiting -= 1;
             }
-            if last_jobs > 1 && !delay.is_zero() {
+            if last_jobs >= LINGER_MIN_JOBS && !delay.is_zero() {
                 let until = st.jobs.front().map_or_else(Instant::now, |j| j.enqueued) + delay;
                 while st.jobs.len() < last_jobs && st.rows < max_rows && !st.closed {
                     let now = Instant::now();
@@ -394,18 +405,16 @@ fn run_batch<I: Inference>(
 ) {
     let now = Instant::now();
     // Work nobody waits for any more is skipped: the caller went away or its deadline passed.
-    batch.retain_mut(|job| {
+    for job in std::mem::take(batch) {
         if job.reply.is_closed() {
-            return false;
+            continue;
         }
         if job.deadline.is_some_and(|d| d <= now) {
-            let (reply, _) = oneshot::channel();
-            let reply = std::mem::replace(&mut job.reply, reply);
-            let _ = reply.send(Err(ServeError::DeadlineExceeded("while queued for inference")));
-            return false;
+            let _ = job.reply.send(Err(ServeError::DeadlineExceeded("while queued for inference")));
+            continue;
         }
-        true
-    });
+        batch.push(job);
+    }
     if batch.is_empty() {
         return;
     }

@@ -56,7 +56,7 @@ pub struct ServeArgs {
     #[arg(long, env = "PRRD_MAX_BATCH_ROWS", value_name = "ROWS")]
     pub max_batch_rows: Option<usize>,
     /// Longest time in microseconds a queued request waits for its batch to fill [default: 200].
-    /// Only under concurrent load: a request that finds the model idle runs at once.
+    /// Only under heavy concurrent load: a request that finds the model idle runs at once.
     #[arg(long, env = "PRRD_MAX_QUEUE_DELAY_US", value_name = "US")]
     pub max_queue_delay_us: Option<u64>,
     /// Rows each model version's inference queue holds; past it calls get RESOURCE_EXHAUSTED
@@ -66,8 +66,8 @@ pub struct ServeArgs {
     /// Inference threads (each with its own ONNX Runtime session) per model version [default: 1].
     #[arg(long, env = "PRRD_INFERENCE_THREADS", value_name = "N")]
     pub inference_threads: Option<usize>,
-    /// Microseconds an inference thread spins (yielding the core) before it sleeps, after a
-    /// batch of a single request; 0 sleeps at once. Spinning spares a lone client in a request
+    /// Microseconds an inference thread spins (yielding the core) before it sleeps, when the
+    /// load is light (its last batch held one or two requests); 0 sleeps at once. Spinning spares a lone client in a request
     /// loop the thread's wake-up, tens of microseconds, at the cost of CPU while it runs
     /// [default: 1000].
     #[arg(long, env = "PRRD_INFERENCE_SPIN_US", value_name = "US")]

@@ -11,8 +11,8 @@ use std::time::Duration;
 use prr_proto::v1::models_server::ModelsServer;
 use prr_proto::v1::policy_server::PolicyServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
+use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
@@ -139,14 +139,17 @@ impl Daemon {
         let calls = state.calls.clone();
         let stop = CancellationToken::new();
         let server = tonic::transport::Server::builder()
-            .tcp_nodelay(true)
             .layer(RpcLayer::new(state.metrics.clone(), calls.clone()))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(reflection_alpha)
             .add_service(policy)
             .add_service(models)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stop.clone().cancelled_owned());
+            .serve_with_incoming_shutdown(
+                // TCP_NODELAY: without it Nagle's algorithm and delayed ACKs stall replies by 40 ms.
+                TcpIncoming::from(listener).with_nodelay(Some(true)),
+                stop.clone().cancelled_owned(),
+            );
         let mut server = tokio::spawn(server);
         let metrics_task = metrics_listener.map(|l| {
             tracing::info!(endpoint = %metrics::describe(l.local_addr().ok()), "metrics");

@@ -9,4 +9,3 @@ mod policy;
 mod process;
 mod reload;
 mod shutdown;
-mod tmp_probe;

@@ -179,4 +179,40 @@ fn configuration_errors_exit_64() {
         assert_eq!(out.status.code(), Some(64), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
         assert!(!out.stderr.is_empty(), "{args:?} says nothing");
     }
+    // PRRD_* variables are read, and beat the file.
+    let good_toml = data.path().join("good.toml");
+    std::fs::write(&good_toml, "max_batch_rows = 64\n").unwrap();
+    let out = prrd()
+        .args(["serve", "--models", &models, "--metrics-listen", "off", "--config"])
+        .arg(&good_toml)
+        .arg("--data-dir")
+        .arg(data.path())
+        .env("PRRD_MAX_BATCH_ROWS", "0")
+        .output()
+        .expect("prrd runs");
+    assert_eq!(out.status.code(), Some(64));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("max_batch_rows"));
+}
+
+#[test]
+fn json_logs_are_one_object_per_line() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let mut child = prrd()
+        .args(["serve", "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--log-format", "json", "--models"])
+        .arg(root.path())
+        .arg("--data-dir")
+        .arg(data.path())
+        .env_remove("PRRD_CONFIG")
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("prrd starts");
+    let stderr = child.stderr.take().expect("piped stderr");
+    let mut lines = BufReader::new(stderr).lines().map_while(Result::ok);
+    let serving = lines.find(|l| l.contains("prrd serving")).expect("a serving line");
+    let v: serde_json::Value = serde_json::from_str(&serving).unwrap_or_else(|e| panic!("{e}: {serving}"));
+    assert_eq!(v["level"], "INFO", "{v}");
+    assert!(v["fields"]["listen"].as_str().is_some_and(|a| a.starts_with("127.0.0.1:")), "{v}");
+    let _ = Command::new("kill").args(["-s", "INT", &child.id().to_string()]).status();
+    assert_eq!(child.wait().expect("waitpid").code(), Some(0));
 }

@@ -81,7 +81,11 @@ fn check_spaces(stack: &Stack, tasks: &[TaskEnv]) -> Result<()> {
     Ok(())
 }
 
+/// A transfer needs modules to reuse and a task name the stack does not have yet.
 fn check_new_task(stack: &Stack, task: &TaskEnv) -> Result<()> {
+    if stack.modules.is_empty() {
+        return Err(Error::FailedPrecondition("the model has no module to reuse".into()));
+    }
     if stack.tasks.iter().any(|t| t.name == task.name) {
         return Err(Error::FailedPrecondition(format!("the model already has a task named `{}`", task.name)));
     }
@@ -197,9 +201,6 @@ pub fn transfer_residual(
     cfg: &PpoConfig,
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
-    if stack.modules.is_empty() {
-        return Err(Error::FailedPrecondition("the model has no module to reuse".into()));
-    }
     check_new_task(stack, task)?;
     let level = stack.modules.iter().map(|m| m.level).max().unwrap_or(0).max(1);
     train_module(stack, level, std::slice::from_ref(task), budget, seed, cfg, hooks)
@@ -214,9 +215,6 @@ pub fn transfer_weights(
     cfg: &PpoConfig,
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
-    if stack.modules.is_empty() {
-        return Err(Error::FailedPrecondition("the model has no module to reuse".into()));
-    }
     check_new_task(stack, task)?;
     let setup = Setup {
         frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),

@@ -6,7 +6,7 @@ use clap::Args;
 use prr_proto::v1 as pb;
 use prr_proto::v1::policy_client::PolicyClient;
 
-use crate::{connect, json, parse_numbers, read_observations, status_error};
+use crate::{Remote, json, parse_numbers, read_observations, status_error};
 
 /// Options of `prrctl act`.
 #[derive(Debug, Args)]
@@ -39,13 +39,13 @@ pub struct ActArgs {
 }
 
 /// Runs `act`.
-pub async fn run(addr: &str, as_json: bool, a: ActArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
+pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
     let rows = match (&a.obs, &a.obs_file) {
         (Some(s), _) => vec![parse_numbers(s)?],
         (None, Some(f)) => read_observations(f)?,
         (None, None) => anyhow::bail!("give --obs or --obs-file"),
     };
-    let mut client = PolicyClient::new(connect(addr).await?);
+    let mut client = PolicyClient::new(remote.connect().await?);
     if rows.len() == 1 {
         let request = pb::GetActionRequest {
             model: a.model,

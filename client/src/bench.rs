@@ -16,11 +16,10 @@ use prr_proto::v1::policy_client::PolicyClient;
 use rand::{Rng as _, SeedableRng};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_client::HealthClient;
 
-use crate::{connect, status_error};
+use crate::{AuthedChannel, Remote, status_error};
 
 /// Options of `prrctl bench`.
 #[derive(Debug, Clone, Args)]
@@ -129,7 +128,7 @@ struct Tally {
 /// Everything a worker needs.
 #[derive(Clone)]
 struct Target {
-    channels: Vec<Channel>,
+    channels: Vec<AuthedChannel>,
     model: String,
     task: String,
     observations: std::sync::Arc<Vec<Vec<f32>>>,
@@ -137,7 +136,8 @@ struct Target {
 }
 
 /// Runs the benchmark and prints its report.
-pub async fn run(addr: &str, as_json: bool, args: BenchArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
+pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
+    let addr = &remote.addr;
     anyhow::ensure!(args.concurrency >= 1, "--concurrency must be at least 1");
     anyhow::ensure!(args.duration > 0.0 && args.warmup >= 0.0, "--duration must be positive, --warmup >= 0");
     let load = match (args.batch, args.stream) {
@@ -149,7 +149,7 @@ pub async fn run(addr: &str, as_json: bool, args: BenchArgs, out: &mut dyn Write
     let n_conn = args.connections.unwrap_or(args.concurrency.min(4)).max(1);
     let mut channels = Vec::with_capacity(n_conn);
     for _ in 0..n_conn {
-        channels.push(connect(addr).await?);
+        channels.push(remote.connect().await?);
     }
     let mut models = ModelsClient::new(channels[0].clone());
     let model = match &args.model {

@@ -2,16 +2,19 @@
 //! tests can read it; `main` passes stdout.
 use std::io::Write;
 use std::path::PathBuf;
-use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 
 pub mod act;
 pub mod bench;
+pub mod jobs;
 pub mod json;
 pub mod models;
+pub mod remote;
+
+pub use remote::{AuthedChannel, BearerToken, Remote};
 
 /// The daemon's default address.
 pub const DEFAULT_ADDR: &str = "http://127.0.0.1:50051";
@@ -26,6 +29,22 @@ pub struct Cli {
     /// Prints JSON instead of readable text.
     #[arg(long, global = true)]
     pub json: bool,
+    /// Token sent as `authorization: Bearer` (the admin token for models load/unload/reload;
+    /// the policy token, if prrd needs one, for act and bench). Without --token and --token-file,
+    /// prrctl reads prrd's default token file ($XDG_STATE_HOME/prrd/admin.token, else
+    /// ~/.local/state/prrd/admin.token) for a daemon on a loopback address, if the file exists.
+    #[arg(long, global = true, env = "PRRCTL_TOKEN", hide_env_values = true, value_name = "TOKEN")]
+    pub token: Option<String>,
+    /// File holding the token (e.g. prrd's admin.token); --token wins over it.
+    #[arg(long, global = true, env = "PRRCTL_TOKEN_FILE", value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// PEM certificate(s) to trust for TLS instead of the system's roots: a CA, or prrd's own
+    /// self-signed certificate. A `host:port` address then means https://.
+    #[arg(long, global = true, env = "PRRCTL_TLS_CA", value_name = "FILE")]
+    pub tls_ca: Option<PathBuf>,
+    /// Name to check prrd's TLS certificate against, instead of the address's host.
+    #[arg(long, global = true, env = "PRRCTL_TLS_DOMAIN", value_name = "NAME")]
+    pub tls_domain: Option<String>,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
@@ -48,6 +67,9 @@ pub enum Command {
     /// Puts load on the daemon and reports throughput and latency, with a bare health check
     /// measured in the same run as the floor.
     Bench(bench::BenchArgs),
+    /// Training jobs: submit, ls, show, watch, cancel.
+    #[command(subcommand)]
+    Jobs(jobs::JobsCommand),
 }
 
 /// `prrctl models ...`.
@@ -78,30 +100,31 @@ pub struct NameVersion {
     pub version: u32,
 }
 
-/// Opens a channel to the daemon.
+/// Opens a channel to the daemon, without a token (`https://` trusts the system's roots). The
+/// commands use [`Remote::connect`] instead, which sends the token.
 pub async fn connect(addr: &str) -> anyhow::Result<Channel> {
-    let url = if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") };
-    Endpoint::from_shared(url.clone())
-        .with_context(|| format!("bad address `{addr}`"))?
-        .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true)
-        .connect()
-        .await
-        .with_context(|| format!("cannot connect to prrd at {url}"))
+    Remote::new(addr)?.channel().await
 }
 
 /// Turns a failed call into an error that says which call and why.
 pub fn status_error(what: &str, s: tonic::Status) -> anyhow::Error {
-    anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())
+    let hint = if s.code() == tonic::Code::Unauthenticated {
+        "; give prrctl the token with --token or --token-file (or PRRCTL_TOKEN, PRRCTL_TOKEN_FILE)"
+    } else {
+        ""
+    };
+    anyhow::anyhow!("{what}: {} ({:?}){hint}", s.message(), s.code())
 }
 
 /// Runs a command, writing its output to `out`. The returned code is the process exit code.
 pub async fn run(cli: Cli, out: &mut dyn Write) -> anyhow::Result<i32> {
+    // Every command connects through `remote`: address, TLS and token.
+    let remote = Remote::from_cli(&cli)?;
     match cli.command {
-        Command::Models(cmd) => models::run(&cli.addr, cli.json, cmd, out).await,
-        Command::Act(args) => act::run(&cli.addr, cli.json, args, out).await,
+        Command::Models(cmd) => models::run(&remote, cli.json, cmd, out).await,
+        Command::Act(args) => act::run(&remote, cli.json, args, out).await,
         Command::Health { service } => {
-            let channel = connect(&cli.addr).await?;
+            let channel = remote.connect().await?;
             let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
             let r = health
                 .check(tonic_health::pb::HealthCheckRequest { service: service.clone() })
@@ -116,7 +139,8 @@ pub async fn run(cli: Cli, out: &mut dyn Write) -> anyhow::Result<i32> {
             }
             Ok(if r.status() == tonic_health::pb::health_check_response::ServingStatus::Serving { 0 } else { 1 })
         }
-        Command::Bench(args) => bench::run(&cli.addr, cli.json, args, out).await,
+        Command::Bench(args) => bench::run(&remote, cli.json, args, out).await,
+        Command::Jobs(cmd) => jobs::run(&remote, cli.json, cmd, out).await,
     }
 }
 

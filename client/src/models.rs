@@ -4,11 +4,11 @@ use std::io::Write;
 use prr_proto::v1 as pb;
 use prr_proto::v1::models_client::ModelsClient;
 
-use crate::{ModelsCommand, connect, json, status_error};
+use crate::{ModelsCommand, Remote, json, status_error};
 
 /// Runs a `models` command.
-pub async fn run(addr: &str, as_json: bool, cmd: ModelsCommand, out: &mut dyn Write) -> anyhow::Result<i32> {
-    let mut client = ModelsClient::new(connect(addr).await?);
+pub async fn run(remote: &Remote, as_json: bool, cmd: ModelsCommand, out: &mut dyn Write) -> anyhow::Result<i32> {
+    let mut client = ModelsClient::new(remote.connect().await?);
     match cmd {
         ModelsCommand::Ls => {
             let r = client.list_models(pb::ListModelsRequest {}).await.map_err(|s| status_error("ListModels", s))?;

@@ -82,7 +82,7 @@ fn check_spaces(stack: &Stack, tasks: &[TaskEnv]) -> Result<()> {
 }
 
 /// A transfer needs modules to reuse and a task name the stack does not have yet.
-fn check_new_task(stack: &Stack, task: &TaskEnv) -> Result<()> {
+pub fn check_new_task(stack: &Stack, task: &TaskEnv) -> Result<()> {
     if stack.modules.is_empty() {
         return Err(Error::FailedPrecondition("the model has no module to reuse".into()));
     }
@@ -394,7 +394,7 @@ mod tests {
     #[test]
     fn cancel_stops_training() {
         let flag = std::sync::atomic::AtomicBool::new(true);
-        let hooks = Hooks { progress: None, cancel: Some(&flag) };
+        let hooks = Hooks { cancel: Some(&flag), ..Hooks::default() };
         let err = ppo_scratch(&key(1), Budget::Episodes(100), 1, &tiny(), hooks).unwrap_err();
         assert!(matches!(err, Error::Cancelled));
     }

@@ -110,7 +110,7 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
     let names = ["L0", "L1.1", "L1.2"];
     for (i, ph) in phases.iter().enumerate() {
         done.store(0, Ordering::Relaxed);
-        let hooks = Hooks { progress: Some(&mut counter), cancel: None };
+        let hooks = Hooks { progress: Some(&mut counter), ..Hooks::default() };
         let (s, o) =
             algo::train_module(&stack, ph.level, &ph.tasks, ph.budget, phase_seed(seed, i as u64), &p.ppo, hooks)?;
         finish_tick(&done, &o, tick);
@@ -124,7 +124,7 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
     for (k, kind) in TransferKind::ALL.into_iter().enumerate() {
         done.store(0, Ordering::Relaxed);
         let s = phase_seed(seed, 100 + k as u64);
-        let hooks = Hooks { progress: Some(&mut counter), cancel: None };
+        let hooks = Hooks { progress: Some(&mut counter), ..Hooks::default() };
         let (_, o) = run_transfer(kind, &stack, &task, budget, s, &p.ppo, hooks)?;
         finish_tick(&done, &o, tick);
         steps += o.steps;

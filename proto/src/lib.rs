@@ -2,7 +2,7 @@
 //! descriptor set that server reflection serves. Generated code only; conversions to and from
 //! engine types live in the server.
 
-/// Package `prr.v1`: `Policy` (actions) and `Models` (registry administration).
+/// Package `prr.v1`: `Policy` (actions), `Models` (registry administration) and `Training` (jobs).
 pub mod v1 {
     #![allow(missing_docs, clippy::all, clippy::pedantic)]
     tonic::include_proto!("prr.v1");

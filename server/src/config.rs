@@ -51,6 +51,20 @@ pub struct ServeArgs {
     /// Prometheus metrics address, served at /metrics; `off` disables it [default: 127.0.0.1:9090].
     #[arg(long, env = "PRRD_METRICS_LISTEN", value_name = "ADDR|off")]
     pub metrics_listen: Option<String>,
+    /// The admin token, needed by LoadModel, UnloadModel, ReloadModel and Training calls; written
+    /// with a fresh random token (mode 0600) when the file does not exist
+    /// [default: <data_dir>/admin.token].
+    #[arg(long, env = "PRRD_ADMIN_TOKEN_FILE", value_name = "FILE")]
+    pub admin_token_file: Option<PathBuf>,
+    /// A token that Policy calls then need (the admin token works too); without it Policy is open.
+    #[arg(long, env = "PRRD_POLICY_TOKEN_FILE", value_name = "FILE")]
+    pub policy_token_file: Option<PathBuf>,
+    /// PEM certificate chain: the gRPC listener serves TLS (needs --tls-key). Metrics stay plain.
+    #[arg(long, env = "PRRD_TLS_CERT", value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "PRRD_TLS_KEY", value_name = "FILE")]
+    pub tls_key: Option<PathBuf>,
     /// Largest number of observation rows in one inference batch [default: 1024]. A single
     /// request with more rows runs as a batch of its own.
     #[arg(long, env = "PRRD_MAX_BATCH_ROWS", value_name = "ROWS")]
@@ -85,6 +99,22 @@ pub struct ServeArgs {
     /// Log format: `plain` or `json` [default: plain].
     #[arg(long, env = "PRRD_LOG_FORMAT", value_name = "FORMAT")]
     pub log_format: Option<LogFormat>,
+    /// Training jobs that run at the same time, each on its own thread [default: 1].
+    #[arg(long, env = "PRRD_MAX_CONCURRENT_JOBS", value_name = "N")]
+    pub max_concurrent_jobs: Option<usize>,
+    /// Queued jobs beyond which SubmitJob answers RESOURCE_EXHAUSTED [default: 16].
+    #[arg(long, env = "PRRD_MAX_QUEUED_JOBS", value_name = "N")]
+    pub max_queued_jobs: Option<usize>,
+    /// Largest episode budget of a job, or of one mask of an acquisition [default: 1000000].
+    #[arg(long, env = "PRRD_MAX_JOB_EPISODES", value_name = "EPISODES")]
+    pub max_job_episodes: Option<u64>,
+    /// Seconds between checkpoints of a running job; a restart loses at most this much training
+    /// [default: 10].
+    #[arg(long, env = "PRRD_JOB_CHECKPOINT_SECS", value_name = "SECS")]
+    pub job_checkpoint_secs: Option<f64>,
+    /// Nice value (0-19) of job threads, so that serving threads come first [default: 10].
+    #[arg(long, env = "PRRD_JOB_NICE", value_name = "NICE")]
+    pub job_nice: Option<i32>,
 }
 
 /// How log lines are written.
@@ -106,6 +136,10 @@ struct FileConfig {
     models: Option<PathBuf>,
     data_dir: Option<PathBuf>,
     metrics_listen: Option<String>,
+    admin_token_file: Option<PathBuf>,
+    policy_token_file: Option<PathBuf>,
+    tls_cert: Option<PathBuf>,
+    tls_key: Option<PathBuf>,
     max_batch_rows: Option<usize>,
     max_queue_delay_us: Option<u64>,
     queue_capacity_rows: Option<usize>,
@@ -115,6 +149,11 @@ struct FileConfig {
     grace_period_secs: Option<f64>,
     log: Option<String>,
     log_format: Option<LogFormat>,
+    max_concurrent_jobs: Option<usize>,
+    max_queued_jobs: Option<usize>,
+    max_job_episodes: Option<u64>,
+    job_checkpoint_secs: Option<f64>,
+    job_nice: Option<i32>,
 }
 
 /// How requests are batched for inference.
@@ -155,6 +194,12 @@ pub struct ServeConfig {
     pub data_dir: PathBuf,
     /// Metrics address, or `None` when disabled.
     pub metrics_listen: Option<SocketAddr>,
+    /// The admin token file (created on start if missing).
+    pub admin_token_file: PathBuf,
+    /// The policy token file, if Policy calls need a token.
+    pub policy_token_file: Option<PathBuf>,
+    /// TLS certificate and key of the gRPC listener, if it serves TLS.
+    pub tls: Option<crate::tls::TlsFiles>,
     /// Batching of inference.
     pub batch: BatchConfig,
     /// Largest gRPC message in bytes.
@@ -165,6 +210,8 @@ pub struct ServeConfig {
     pub log: String,
     /// Log format.
     pub log_format: LogFormat,
+    /// Training jobs.
+    pub jobs: crate::jobs::JobsConfig,
 }
 
 /// A configuration that cannot be used; `prrd` exits with code 64 on it.
@@ -181,11 +228,15 @@ impl ServeConfig {
             models: models.to_path_buf(),
             data_dir: data_dir.to_path_buf(),
             metrics_listen: None,
+            admin_token_file: data_dir.join(crate::auth::ADMIN_TOKEN_FILE),
+            policy_token_file: None,
+            tls: None,
             batch: BatchConfig::default(),
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             grace_period: Duration::from_secs_f64(DEFAULT_GRACE_PERIOD_SECS),
             log: DEFAULT_LOG.to_string(),
             log_format: LogFormat::Plain,
+            jobs: crate::jobs::JobsConfig { checkpoint_every: Duration::from_millis(200), ..Default::default() },
         }
     }
 }
@@ -246,16 +297,37 @@ impl ServeArgs {
             Some(d) => d,
             None => default_data_dir()?,
         };
+        let admin_token_file = self
+            .admin_token_file
+            .or(file.admin_token_file)
+            .unwrap_or_else(|| data_dir.join(crate::auth::ADMIN_TOKEN_FILE));
+        let tls = match (self.tls_cert.or(file.tls_cert), self.tls_key.or(file.tls_key)) {
+            (Some(cert), Some(key)) => Some(crate::tls::TlsFiles { cert, key }),
+            (None, None) => None,
+            (Some(_), None) => return Err(ConfigError("tls_cert is given without tls_key (--tls-key)".into())),
+            (None, Some(_)) => return Err(ConfigError("tls_key is given without tls_cert (--tls-cert)".into())),
+        };
+        let jobs = jobs_config(
+            self.max_concurrent_jobs.or(file.max_concurrent_jobs),
+            self.max_queued_jobs.or(file.max_queued_jobs),
+            self.max_job_episodes.or(file.max_job_episodes),
+            self.job_checkpoint_secs.or(file.job_checkpoint_secs),
+            self.job_nice.or(file.job_nice),
+        )?;
         Ok(ServeConfig {
             listen,
             models: self.models.or(file.models).unwrap_or_else(|| PathBuf::from(DEFAULT_MODELS)),
             data_dir,
             metrics_listen,
+            admin_token_file,
+            policy_token_file: self.policy_token_file.or(file.policy_token_file),
+            tls,
             batch,
             max_message_bytes,
             grace_period,
             log: self.log.or(file.log).unwrap_or_else(|| DEFAULT_LOG.to_string()),
             log_format: self.log_format.or(file.log_format).unwrap_or_default(),
+            jobs,
         })
     }
 }
@@ -276,6 +348,36 @@ fn parse_metrics_listen(s: &str) -> Result<Option<SocketAddr>, ConfigError> {
         return Ok(None);
     }
     s.parse().map(Some).map_err(|e| ConfigError(format!("metrics_listen `{s}`: {e} (an address or `off`)")))
+}
+
+fn jobs_config(
+    concurrent: Option<usize>,
+    queued: Option<usize>,
+    episodes: Option<u64>,
+    checkpoint_secs: Option<f64>,
+    nice: Option<i32>,
+) -> Result<crate::jobs::JobsConfig, ConfigError> {
+    use crate::jobs::*;
+    let secs = checkpoint_secs.unwrap_or(DEFAULT_JOB_CHECKPOINT_SECS);
+    let checkpoint_every = Duration::try_from_secs_f64(secs)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .ok_or_else(|| ConfigError(format!("job_checkpoint_secs is {secs}, must be a number of seconds > 0")))?;
+    let nice = nice.unwrap_or(DEFAULT_JOB_NICE);
+    if !(0..=19).contains(&nice) {
+        return Err(ConfigError(format!("job_nice is {nice}, must be in 0..=19")));
+    }
+    let max_episodes = episodes.unwrap_or(DEFAULT_MAX_JOB_EPISODES);
+    if max_episodes == 0 {
+        return Err(ConfigError("max_job_episodes must be at least 1".into()));
+    }
+    Ok(JobsConfig {
+        max_concurrent: positive("max_concurrent_jobs", concurrent, DEFAULT_MAX_CONCURRENT_JOBS)?,
+        max_queued: positive("max_queued_jobs", queued, DEFAULT_MAX_QUEUED_JOBS)?,
+        max_episodes,
+        checkpoint_every,
+        nice,
+    })
 }
 
 fn positive(name: &str, v: Option<usize>, default: usize) -> Result<usize, ConfigError> {
@@ -314,5 +416,21 @@ mod tests {
         let err = ServeArgs { max_batch_rows: Some(0), data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve();
         assert!(err.unwrap_err().0.contains("at least 1"));
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn token_files_default_to_the_data_dir_and_tls_needs_both_files() {
+        let dir = PathBuf::from("/nonexistent/prrd-data");
+        let c = ServeArgs { data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve().unwrap();
+        assert_eq!(c.admin_token_file, dir.join("admin.token"));
+        assert_eq!((c.policy_token_file, c.tls), (None, None));
+        let cert = Some(PathBuf::from("cert.pem"));
+        let err = ServeArgs { data_dir: Some(dir.clone()), tls_cert: cert.clone(), ..ServeArgs::default() }.resolve();
+        assert!(err.unwrap_err().0.contains("--tls-key"));
+        let key = Some(PathBuf::from("key.pem"));
+        let err = ServeArgs { data_dir: Some(dir.clone()), tls_key: key.clone(), ..ServeArgs::default() }.resolve();
+        assert!(err.unwrap_err().0.contains("--tls-cert"));
+        let c = ServeArgs { data_dir: Some(dir), tls_cert: cert, tls_key: key, ..ServeArgs::default() }.resolve();
+        assert_eq!(c.unwrap().tls.unwrap().key, PathBuf::from("key.pem"));
     }
 }

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use prr_proto::v1::models_server::ModelsServer;
 use prr_proto::v1::policy_server::PolicyServer;
+use prr_proto::v1::training_server::TrainingServer;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::server::TcpIncoming;
@@ -19,6 +20,7 @@ use tonic_health::server::HealthReporter;
 use crate::api::layer::{Calls, RpcLayer};
 use crate::api::models::ModelsApi;
 use crate::api::policy::PolicyApi;
+use crate::api::training::TrainingApi;
 use crate::config::{ConfigError, ServeConfig};
 use crate::metrics::{self, Metrics};
 use crate::registry::Registry;
@@ -35,6 +37,10 @@ pub struct AppState {
     pub shutdown: CancellationToken,
     /// Application calls in flight, and the draining flag.
     pub calls: Arc<Calls>,
+    /// The training jobs.
+    pub jobs: Arc<crate::jobs::Jobs>,
+    /// The tokens; the call layer checks them before any service sees a call.
+    pub auth: Arc<crate::auth::Auth>,
 }
 
 /// Why the daemon could not start.
@@ -49,13 +55,14 @@ pub enum StartError {
 }
 
 /// Names of the services whose health is reported (besides the overall `""`).
-const SERVICES: [&str; 2] = ["prr.v1.Policy", "prr.v1.Models"];
+const SERVICES: [&str; 3] = ["prr.v1.Policy", "prr.v1.Models", "prr.v1.Training"];
 
 /// A daemon with its listeners bound and its models loaded, ready to run.
 pub struct Daemon {
     state: Arc<AppState>,
     listener: TcpListener,
     metrics_listener: Option<TcpListener>,
+    tls: Option<tonic::transport::ServerTlsConfig>,
 }
 
 impl Daemon {
@@ -67,6 +74,8 @@ impl Daemon {
         }
         std::fs::create_dir_all(&config.data_dir)
             .map_err(|e| ConfigError(format!("cannot create the data folder {}: {e}", config.data_dir.display())))?;
+        let auth = Arc::new(crate::auth::Auth::load(&config)?);
+        let tls = config.tls.as_ref().map(crate::tls::TlsFiles::load).transpose()?;
         prr_engine::runtime::init().map_err(|e| anyhow::anyhow!("{e}"))?;
         let metrics = Metrics::new();
         let registry = Arc::new(Registry::new(&config.models, config.batch, metrics.clone()));
@@ -89,14 +98,19 @@ impl Daemon {
             ),
             None => None,
         };
+        // Last: the pool's threads start here, and nothing after this may fail.
+        let jobs = crate::jobs::Jobs::open(&config.data_dir, registry.clone(), config.jobs)
+            .map_err(|e| anyhow::anyhow!("the job store in {}: {e:#}", config.data_dir.display()))?;
         let state = Arc::new(AppState {
             config,
             registry,
             metrics,
             shutdown: CancellationToken::new(),
             calls: Arc::new(Calls::default()),
+            auth,
+            jobs,
         });
-        Ok(Daemon { state, listener, metrics_listener })
+        Ok(Daemon { state, listener, metrics_listener, tls })
     }
 
     /// The gRPC address actually bound.
@@ -118,7 +132,7 @@ impl Daemon {
     /// calls get UNAVAILABLE, streams end after their queued requests, and calls in flight get
     /// the grace period to finish.
     pub async fn run(self, shutdown: impl Future<Output = ()> + Send) -> anyhow::Result<()> {
-        let Daemon { state, listener, metrics_listener } = self;
+        let Daemon { state, listener, metrics_listener, tls } = self;
         let config = &state.config;
         let (health, health_service) = tonic_health::server::health_reporter();
         set_health(&health, ServingStatus::Serving).await;
@@ -138,13 +152,22 @@ impl Daemon {
             .max_encoding_message_size(limit);
         let calls = state.calls.clone();
         let stop = CancellationToken::new();
-        let server = tonic::transport::Server::builder()
-            .layer(RpcLayer::new(state.metrics.clone(), calls.clone()))
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(tls) = tls {
+            builder = builder.tls_config(tls)?;
+        }
+        let server = builder
+            .layer(RpcLayer::new(state.metrics.clone(), calls.clone()).with_auth(state.auth.clone()))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(reflection_alpha)
             .add_service(policy)
             .add_service(models)
+            .add_service(
+                TrainingServer::new(TrainingApi::new(state.clone()))
+                    .max_decoding_message_size(limit)
+                    .max_encoding_message_size(limit),
+            )
             .serve_with_incoming_shutdown(
                 // TCP_NODELAY: without it Nagle's algorithm and delayed ACKs stall replies by 40 ms.
                 TcpIncoming::from(listener).with_nodelay(Some(true)),
@@ -177,6 +200,10 @@ impl Daemon {
         if tokio::time::timeout_at(grace, calls.idle()).await.is_err() {
             tracing::warn!(abandoned = calls.in_flight(), "grace period over; abandoning calls in flight");
         }
+        // Running jobs checkpoint and stop; they resume at the next start.
+        let jobs = state.jobs.clone();
+        let left = grace.saturating_duration_since(tokio::time::Instant::now()).max(Duration::from_secs(2));
+        let _ = tokio::task::spawn_blocking(move || jobs.shutdown(left)).await;
         // Only health watches and reflection streams can remain: give them a moment, no more.
         stop.cancel();
         let last = grace.min(tokio::time::Instant::now() + Duration::from_secs(1));

@@ -4,6 +4,8 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use prr_client::remote::TlsOptions;
+use prr_client::{AuthedChannel, BearerToken, Remote};
 use prr_engine::artifact::{self, Model, Provenance};
 use prr_engine::env::Rng;
 use prr_engine::mlp::{Activation, Mlp};
@@ -72,8 +74,12 @@ pub struct TestDaemon {
     pub addr: SocketAddr,
     /// The metrics address, if enabled.
     pub metrics_addr: Option<SocketAddr>,
-    /// A channel to it.
+    /// A channel to it, without a token (over TLS, trusting its certificate, if it serves TLS).
     pub channel: Channel,
+    /// The admin token, read from the token file the daemon wrote at start.
+    pub admin_token: String,
+    /// Where the daemon keeps its admin token.
+    pub admin_token_file: PathBuf,
     /// Its shared state.
     pub state: Arc<AppState>,
     stop: Option<oneshot::Sender<()>>,
@@ -87,14 +93,42 @@ impl TestDaemon {
         let data = tempfile::tempdir().expect("a temporary folder");
         let mut config = ServeConfig::for_tests(models, data.path());
         tweak(&mut config);
+        let admin_token_file = config.admin_token_file.clone();
+        let tls = config.tls.as_ref().map(|t| TlsOptions {
+            ca_pem: Some(std::fs::read(&t.cert).expect("the TLS certificate reads")),
+            domain: Some("localhost".into()),
+        });
         let daemon = Daemon::bind(config).await.expect("the daemon starts");
         let (addr, metrics_addr, state) = (daemon.local_addr(), daemon.metrics_addr(), daemon.state());
+        let admin_token = std::fs::read_to_string(&admin_token_file).expect("the admin token file").trim().to_string();
         let (stop, stopped) = oneshot::channel::<()>();
         let task = tokio::spawn(daemon.run(async move {
             let _ = stopped.await;
         }));
-        let channel = prr_client::connect(&addr.to_string()).await.expect("a client connects");
-        TestDaemon { addr, metrics_addr, channel, state, stop: Some(stop), task: Some(task), _data: data }
+        let remote = Remote::with(&addr.to_string(), tls, BearerToken::none()).expect("a valid address");
+        let channel = remote.channel().await.expect("a client connects");
+        TestDaemon {
+            addr,
+            metrics_addr,
+            channel,
+            admin_token,
+            admin_token_file,
+            state,
+            stop: Some(stop),
+            task: Some(task),
+            _data: data,
+        }
+    }
+
+    /// [`TestDaemon::channel`] sending `token` with every call (no token for `None`).
+    pub fn channel_with(&self, token: Option<&str>) -> AuthedChannel {
+        let token = token.map_or_else(BearerToken::none, |t| BearerToken::new(t).expect("a valid token"));
+        tonic::service::interceptor::InterceptedService::new(self.channel.clone(), token)
+    }
+
+    /// [`TestDaemon::channel`] sending the admin token with every call.
+    pub fn admin_channel(&self) -> AuthedChannel {
+        self.channel_with(Some(&self.admin_token))
     }
 
     /// A Policy client.
@@ -102,9 +136,9 @@ impl TestDaemon {
         PolicyClient::new(self.channel.clone())
     }
 
-    /// A Models client.
-    pub fn models(&self) -> ModelsClient<Channel> {
-        ModelsClient::new(self.channel.clone())
+    /// A Models client that sends the admin token.
+    pub fn models(&self) -> ModelsClient<AuthedChannel> {
+        ModelsClient::new(self.admin_channel())
     }
 
     /// A health client.

@@ -4,8 +4,8 @@ use prr_client::Cli;
 use prr_tests::{TestDaemon, observations, root_with_test_model, save_test_model};
 
 async fn prrctl(d: &TestDaemon, args: &[&str]) -> (i32, String) {
-    let addr = d.addr.to_string();
-    let mut argv = vec!["prrctl", "--addr", addr.as_str()];
+    let (addr, token_file) = (d.addr.to_string(), d.admin_token_file.display().to_string());
+    let mut argv = vec!["prrctl", "--addr", addr.as_str(), "--token-file", token_file.as_str()];
     argv.extend_from_slice(args);
     let cli = Cli::try_parse_from(argv).expect("valid prrctl arguments");
     let mut out = Vec::new();

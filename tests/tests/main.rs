@@ -1,11 +1,14 @@
 //! Integration tests of prrd: one test binary (link time), one module per area. Each test starts
 //! its own daemon on an ephemeral port and talks to it with real clients.
+mod auth;
 mod cli;
 mod correctness;
 mod errors;
 mod grpcurl;
+mod jobs;
 mod models;
 mod policy;
 mod process;
 mod reload;
 mod shutdown;
+mod tls;

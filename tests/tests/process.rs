@@ -114,6 +114,11 @@ async fn prrd_serves_exports_metrics_rescans_on_sighup_and_exits_0_on_sigterm() 
     let metrics = d.wait_for("metrics", "endpoint");
     let addr: SocketAddr = d.wait_for("prrd serving", "listen").parse().expect("an address");
     assert!(data.path().join("state").is_dir(), "the data folder is created");
+    // The admin token is written on the first start; the log says where, never what.
+    let token_file = d.wait_for("wrote a new admin token", "file");
+    assert_eq!(Path::new(&token_file), data.path().join("state/admin.token"));
+    let token = std::fs::read_to_string(&token_file).expect("the token file").trim().to_string();
+    assert!(!d.log.iter().any(|l| l.contains(&token)), "the log shows the token");
     let channel = prr_client::connect(&addr.to_string()).await.unwrap();
     let mut p = prr_proto::v1::policy_client::PolicyClient::new(channel.clone());
     let obs = observations(1, 1, OBS);
@@ -159,6 +164,9 @@ fn configuration_errors_exit_64() {
     let data = tempfile::tempdir().unwrap();
     let bad_toml = data.path().join("prrd.toml");
     std::fs::write(&bad_toml, "max_batch = 3\n").unwrap();
+    let empty_token = data.path().join("empty.token");
+    std::fs::write(&empty_token, "\n").unwrap();
+    let (empty_token, cert) = (empty_token.display().to_string(), bad_toml.display().to_string());
     let models = root.path().to_string_lossy().into_owned();
     let cases: Vec<Vec<String>> = vec![
         vec!["serve".into(), "--models".into(), "/nonexistent/prr-models".into()],
@@ -166,6 +174,10 @@ fn configuration_errors_exit_64() {
         vec!["serve".into(), "--models".into(), models.clone(), "--config".into(), bad_toml.display().to_string()],
         vec!["serve".into(), "--models".into(), models.clone(), "--listen".into(), "not-an-address".into()],
         vec!["serve".into(), "--no-such-flag".into()],
+        vec!["serve".into(), "--models".into(), models.clone(), "--admin-token-file".into(), empty_token],
+        vec!["serve".into(), "--models".into(), models.clone(), "--policy-token-file".into(), "/nonexistent/t".into()],
+        vec!["serve".into(), "--models".into(), models.clone(), "--tls-cert".into(), cert.clone()],
+        ["serve", "--models", &models, "--tls-cert", &cert, "--tls-key", &cert].map(String::from).to_vec(),
     ];
     for args in cases {
         let out = prrd()

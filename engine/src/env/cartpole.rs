@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 
 use rand::Rng as _;
 
-use crate::env::{Environment, Rng, Step, check_param_names, parse_param};
+use crate::env::{Environment, Rng, Step, check_param_names, check_snapshot_len, parse_param, snapshot_count};
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -39,6 +39,8 @@ pub const THETA_THRESHOLD: f64 = 12.0 * 2.0 * std::f64::consts::PI / 360.0;
 pub const X_THRESHOLD: f64 = 2.4;
 /// Reset draws each state variable from [-RESET_BOUND, RESET_BOUND).
 pub const RESET_BOUND: f64 = 0.05;
+/// Length of a [`snapshot`](Environment::snapshot): the 4 state variables, steps, terminated.
+pub const SNAPSHOT_SIZE: usize = 6;
 
 /// Parameters (`max_steps`).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -185,6 +187,36 @@ impl Environment for CartPole {
         let truncated = !terminated && self.steps >= self.cfg.max_steps;
         self.observe(obs);
         Step { reward, terminated, truncated }
+    }
+
+    /// `[x, x_dot, theta, theta_dot, steps, terminated (0 or 1)]`.
+    fn snapshot(&self) -> Vec<f64> {
+        let [x, x_dot, theta, theta_dot] = self.state;
+        vec![x, x_dot, theta, theta_dot, self.steps as f64, f64::from(u8::from(self.terminated))]
+    }
+
+    /// Rejects non-finite state variables, a fractional or negative step count, a `terminated`
+    /// other than 0 or 1, and a terminated episode whose state is within the bounds.
+    fn restore(&mut self, state: &[f64]) -> Result<()> {
+        check_snapshot_len(ID, state, SNAPSHOT_SIZE)?;
+        let bad = |reason: String| Err(Error::InvalidInput { field: "state".into(), reason });
+        if let Some(i) = state[..4].iter().position(|v| !v.is_finite()) {
+            return bad(format!("state variable {i} is {}", state[i]));
+        }
+        let steps = snapshot_count(state, 4)?;
+        let terminated = match state[5] {
+            0.0 => false,
+            1.0 => true,
+            other => return bad(format!("terminated must be 0 or 1, got {other}")),
+        };
+        let s = [state[0], state[1], state[2], state[3]];
+        if terminated && !Self::out_of_bounds(&s) {
+            return bad("terminated, but the cart and pole are within the bounds".into());
+        }
+        self.state = s;
+        self.steps = steps;
+        self.terminated = terminated;
+        Ok(())
     }
 
     fn max_return(&self) -> Option<f32> {
@@ -358,6 +390,76 @@ mod tests {
         assert!(lo < -0.049 && hi > 0.049);
         assert_eq!(e.steps(), 0);
         assert!(e.render().contains('C'));
+    }
+
+    /// Random pushes from `r` for `n` steps, resetting after every episode; the rewards and
+    /// observations along the way.
+    fn random_walk(e: &mut CartPole, r: &mut Rng, obs: &mut [f32; OBS_SIZE], n: usize) -> Vec<f32> {
+        let mut trace = Vec::new();
+        for _ in 0..n {
+            let s = e.step(&Action::Discrete(r.random_range(0..2)), r, obs);
+            trace.push(s.reward);
+            trace.extend_from_slice(obs);
+            if s.terminated || s.truncated {
+                e.reset(r, obs);
+                trace.extend_from_slice(obs);
+            }
+        }
+        trace
+    }
+
+    #[test]
+    fn snapshot_restore_continues_exactly() {
+        for warmup in [0, 1, 13, 700] {
+            let mut e = CartPole::new(Config::default());
+            let mut r = rng(90 + warmup as u64);
+            let mut obs = [0.0; OBS_SIZE];
+            e.reset(&mut r, &mut obs);
+            random_walk(&mut e, &mut r, &mut obs, warmup);
+            let snap = e.snapshot();
+            assert_eq!(snap.len(), SNAPSHOT_SIZE);
+            let mut fresh = CartPole::new(Config::default());
+            fresh.restore(&snap).unwrap();
+            assert_eq!(fresh.snapshot(), snap);
+            assert_eq!(fresh.state().map(f64::to_bits), e.state().map(f64::to_bits));
+            let mut seen = [0.0; OBS_SIZE];
+            fresh.observe(&mut seen);
+            assert_eq!(seen, obs);
+            let (mut r1, mut r2) = (r.clone(), r.clone());
+            let mut obs2 = obs;
+            let a = random_walk(&mut e.clone(), &mut r1, &mut obs, 600);
+            let b = random_walk(&mut fresh, &mut r2, &mut obs2, 600);
+            assert_eq!(a, b, "warmup={warmup}");
+        }
+        // A terminated episode, stepped on without a reset, keeps giving 0 after a restore.
+        let mut e = CartPole::new(Config::default());
+        e.set_state([0.0, 0.0, THETA_THRESHOLD - 0.001, 1.0]);
+        assert!(step(&mut e, 1).terminated);
+        let mut fresh = CartPole::new(Config::default());
+        fresh.restore(&e.snapshot()).unwrap();
+        assert_eq!(step(&mut fresh, 1).reward, 0.0);
+    }
+
+    #[test]
+    fn restore_rejects_bad_states() {
+        let mut e = CartPole::new(Config::default());
+        let mut obs = [0.0; OBS_SIZE];
+        e.reset(&mut rng(2), &mut obs);
+        let good = e.snapshot();
+        let mut bad_states = vec![vec![], good[..5].to_vec(), [&good[..], &[0.0]].concat()];
+        for (i, v) in [(0, f64::NAN), (3, f64::NEG_INFINITY), (4, -1.0), (4, 2.5), (5, 0.5), (5, 2.0)] {
+            let mut s = good.clone();
+            s[i] = v;
+            bad_states.push(s);
+        }
+        // Terminated with the pole upright.
+        bad_states.push(vec![0.0, 0.0, 0.0, 0.0, 3.0, 1.0]);
+        for s in &bad_states {
+            assert!(matches!(e.restore(s), Err(Error::InvalidInput { .. })), "{s:?} was accepted");
+            assert_eq!(e.snapshot(), good, "a rejected state leaves the environment as it was");
+        }
+        e.restore(&[0.0, 0.0, 0.5, 0.0, 7.0, 1.0]).unwrap();
+        assert_eq!(e.steps(), 7);
     }
 
     #[test]

@@ -62,7 +62,7 @@ use std::collections::BTreeMap;
 
 use rand::Rng as _;
 
-use crate::env::{Environment, Rng, Step, check_param_names, parse_param};
+use crate::env::{Environment, Rng, Step, check_param_names, check_snapshot_len, parse_param, snapshot_count};
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -321,6 +321,24 @@ impl FetchTheKey {
     /// keys held than exist, and an agent on a wall, behind a door its keys do not open, on the
     /// next key or on the goal.
     pub fn set_state(&mut self, agent: (usize, usize), keys_held: usize, keys: &[(usize, usize)]) -> Result<()> {
+        self.check_state(agent, keys_held, keys, false)?;
+        let k = self.cfg.keys;
+        self.agent = agent;
+        self.held = keys_held;
+        self.keys[1..=k].copy_from_slice(keys);
+        self.steps = 0;
+        Ok(())
+    }
+
+    /// The checks of [`set_state`](Self::set_state); `goal_ok` lets the agent stand on the goal
+    /// (where a finished episode leaves it).
+    fn check_state(
+        &self,
+        agent: (usize, usize),
+        keys_held: usize,
+        keys: &[(usize, usize)],
+        goal_ok: bool,
+    ) -> Result<()> {
         let k = self.cfg.keys;
         let bad = |field: &str, reason: String| Err(Error::InvalidInput { field: field.into(), reason });
         if keys.len() != k {
@@ -348,16 +366,12 @@ impl FetchTheKey {
         if !reachable {
             return bad("agent", format!("({x}, {y}) is behind a door that {keys_held} keys do not open"));
         }
-        if agent == self.goal {
+        if agent == self.goal && !goal_ok {
             return bad("agent", "on the goal".into());
         }
         if keys_held < k && agent == keys[keys_held] {
             return bad("agent", format!("on key {}, which it has not picked up", keys_held + 1));
         }
-        self.agent = agent;
-        self.held = keys_held;
-        self.keys[1..=k].copy_from_slice(keys);
-        self.steps = 0;
         Ok(())
     }
 
@@ -463,6 +477,32 @@ impl Environment for FetchTheKey {
         let truncated = !terminated && self.steps >= self.cfg.max_steps;
         self.observe(obs);
         Step { reward, terminated, truncated }
+    }
+
+    /// `[agent x, agent y, keys held, steps, key 1 x, key 1 y, ..., key k x, key k y]` (every
+    /// key's cell, taken or not), `4 + 2 keys` numbers.
+    fn snapshot(&self) -> Vec<f64> {
+        let (x, y) = self.agent;
+        let mut s = vec![x as f64, y as f64, self.held as f64, self.steps as f64];
+        for &(kx, ky) in &self.keys[1..=self.cfg.keys] {
+            s.extend_from_slice(&[kx as f64, ky as f64]);
+        }
+        s
+    }
+
+    /// Rejects what [`set_state`](FetchTheKey::set_state) rejects (but an agent on the goal
+    /// holding every key, as a finished episode leaves it), and non-integral numbers.
+    fn restore(&mut self, state: &[f64]) -> Result<()> {
+        let k = self.cfg.keys;
+        check_snapshot_len(ID, state, 4 + 2 * k)?;
+        let n = (0..state.len()).map(|i| snapshot_count(state, i)).collect::<Result<Vec<usize>>>()?;
+        let keys: Vec<(usize, usize)> = n[4..].chunks_exact(2).map(|c| (c[0], c[1])).collect();
+        self.check_state((n[0], n[1]), n[2], &keys, true)?;
+        self.agent = (n[0], n[1]);
+        self.held = n[2];
+        self.steps = n[3];
+        self.keys[1..=k].copy_from_slice(&keys);
+        Ok(())
     }
 
     fn max_return(&self) -> Option<f32> {
@@ -925,6 +965,91 @@ mod tests {
         assert!(e.set_state((1, 1), 0, &keys[..1]).is_err(), "too few key positions");
         assert!(e.set_state((1, 1), 0, &[(3, 3), (15, 1)]).is_err(), "key 1 outside room 1");
         assert!(matches!(e.set_state((0, 0), 0, &keys), Err(Error::InvalidInput { .. })));
+    }
+
+    /// Random actions from `r` for `n` steps, resetting after every episode; the rewards and
+    /// observations along the way.
+    fn random_walk(e: &mut FetchTheKey, r: &mut Rng, obs: &mut [f32; OBS_SIZE], n: usize) -> Vec<f32> {
+        let mut trace = Vec::new();
+        for _ in 0..n {
+            let a = r.random_range(0..4);
+            let s = e.step(&Action::Discrete(a), r, obs);
+            trace.push(s.reward);
+            trace.extend_from_slice(obs);
+            if s.terminated || s.truncated {
+                e.reset(r, obs);
+                trace.extend_from_slice(obs);
+            }
+        }
+        trace
+    }
+
+    #[test]
+    fn snapshot_restore_continues_exactly() {
+        for k in [1, 3, MAX_KEYS] {
+            for warmup in [0, 1, 37, 450] {
+                let mut e = env(k, true);
+                let mut r = rng(40 + k as u64);
+                let mut obs = [0.0; OBS_SIZE];
+                e.reset(&mut r, &mut obs);
+                random_walk(&mut e, &mut r, &mut obs, warmup);
+                let snap = e.snapshot();
+                assert_eq!(snap.len(), 4 + 2 * k);
+                // A fresh environment given the snapshot is the same environment.
+                let mut fresh = env(k, true);
+                fresh.restore(&snap).unwrap();
+                assert_eq!(fresh.snapshot(), snap);
+                assert_eq!((fresh.agent(), fresh.keys_held(), fresh.steps()), (e.agent(), e.keys_held(), e.steps()));
+                let mut seen = [0.0; OBS_SIZE];
+                fresh.observe(&mut seen);
+                assert_eq!(seen, obs, "k={k} warmup={warmup}");
+                let (mut r1, mut r2) = (r.clone(), r.clone());
+                let mut obs2 = obs;
+                let a = random_walk(&mut e.clone(), &mut r1, &mut obs, 400);
+                let b = random_walk(&mut fresh, &mut r2, &mut obs2, 400);
+                assert_eq!(a, b, "k={k} warmup={warmup}");
+            }
+        }
+        // A finished episode (agent on the goal) restores too.
+        let mut e = env(1, true);
+        let (gx, gy) = e.goal();
+        e.set_state((gx - 1, gy), 1, &default_keys(1)).unwrap();
+        assert!(step(&mut e, RIGHT).terminated);
+        let mut fresh = env(1, true);
+        fresh.restore(&e.snapshot()).unwrap();
+        assert_eq!(fresh.agent(), e.goal());
+    }
+
+    #[test]
+    fn restore_rejects_bad_states() {
+        let mut e = env(2, true);
+        let mut obs = [0.0; OBS_SIZE];
+        e.reset(&mut rng(1), &mut obs);
+        let good = e.snapshot();
+        let mut bad_states = vec![vec![], good[..good.len() - 1].to_vec(), [&good[..], &[1.0]].concat()];
+        for (i, v) in [(0, 1.5), (1, -1.0), (2, f64::NAN), (3, f64::INFINITY), (4, 0.5)] {
+            let mut s = good.clone();
+            s[i] = v;
+            bad_states.push(s);
+        }
+        // A wall, behind a locked door, too many keys, key 1 outside room 1, on the next key.
+        let with = |agent: (f64, f64), held: f64, keys: [f64; 4]| {
+            vec![agent.0, agent.1, held, 3.0, keys[0], keys[1], keys[2], keys[3]]
+        };
+        bad_states.push(with((0.0, 0.0), 0.0, [9.0, 1.0, 15.0, 1.0]));
+        bad_states.push(with((13.0, 3.0), 0.0, [9.0, 1.0, 15.0, 1.0]));
+        bad_states.push(with((1.0, 1.0), 3.0, [9.0, 1.0, 15.0, 1.0]));
+        bad_states.push(with((1.0, 1.0), 0.0, [3.0, 1.0, 15.0, 1.0]));
+        bad_states.push(with((9.0, 1.0), 0.0, [9.0, 1.0, 15.0, 1.0]));
+        bad_states.push(with((21.0, 3.0), 1.0, [9.0, 1.0, 15.0, 1.0]));
+        for s in &bad_states {
+            assert!(matches!(e.restore(s), Err(Error::InvalidInput { .. })), "{s:?} was accepted");
+            assert_eq!(e.snapshot(), good, "a rejected state leaves the environment as it was");
+        }
+        e.restore(&with((1.0, 1.0), 0.0, [9.0, 1.0, 15.0, 1.0])).unwrap();
+        assert_eq!((e.agent(), e.steps()), ((1, 1), 3));
+        // A snapshot of a fresh environment (never reset) is a valid state.
+        env(2, true).restore(&env(2, true).snapshot()).unwrap();
     }
 
     #[test]

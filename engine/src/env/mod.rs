@@ -34,6 +34,14 @@ pub trait Environment: Send {
     fn reset(&mut self, rng: &mut Rng, obs: &mut [f32]);
     /// Applies `action` and writes the following observation into `obs`.
     fn step(&mut self, action: &Action, rng: &mut Rng, obs: &mut [f32]) -> Step;
+    /// The environment's whole mutable state, mid-episode or not, as numbers (for checkpoints):
+    /// an environment of the same configuration given it by [`restore`](Environment::restore)
+    /// steps exactly as this one would from here, with the same random numbers.
+    fn snapshot(&self) -> Vec<f64>;
+    /// Puts the environment into a state that [`snapshot`](Environment::snapshot) of an
+    /// environment of the same configuration returned. Rejects a state of the wrong length or one
+    /// the environment cannot be in with [`Error::InvalidInput`], leaving the environment as it was.
+    fn restore(&mut self, state: &[f64]) -> Result<()>;
     /// The largest return an episode can have (after reward scaling), if known.
     fn max_return(&self) -> Option<f32> {
         None
@@ -89,5 +97,30 @@ pub fn check_param_names(params: &BTreeMap<String, String>, known: &[&str]) -> R
     match params.keys().find(|k| !known.contains(&k.as_str())) {
         Some(k) => Err(Error::param(k, format!("unknown parameter; known: {}", known.join(", ")))),
         None => Ok(()),
+    }
+}
+
+/// Reads entry `i` of a snapshot as a count or coordinate: a whole number in 0..=2^53.
+pub(crate) fn snapshot_count(state: &[f64], i: usize) -> Result<usize> {
+    let v = state[i];
+    if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v <= 9_007_199_254_740_992.0 {
+        Ok(v as usize)
+    } else {
+        Err(Error::InvalidInput {
+            field: "state".into(),
+            reason: format!("entry {i} ({v}) is not a whole number >= 0"),
+        })
+    }
+}
+
+/// Rejects a snapshot whose length is not `expected`, naming the environment.
+pub(crate) fn check_snapshot_len(env: &str, state: &[f64], expected: usize) -> Result<()> {
+    if state.len() == expected {
+        Ok(())
+    } else {
+        Err(Error::InvalidInput {
+            field: "state".into(),
+            reason: format!("a {env} state has {expected} numbers, got {}", state.len()),
+        })
     }
 }

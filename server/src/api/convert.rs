@@ -223,7 +223,7 @@ pub fn provenance(p: &Provenance) -> pb::Provenance {
 }
 
 /// A JSON value as a `google.protobuf.Value`.
-fn json_value(v: &serde_json::Value) -> prost_types::Value {
+pub fn json_value(v: &serde_json::Value) -> prost_types::Value {
     use prost_types::value::Kind;
     let kind = match v {
         serde_json::Value::Null => Kind::NullValue(0),
@@ -238,6 +238,35 @@ fn json_value(v: &serde_json::Value) -> prost_types::Value {
         }),
     };
     prost_types::Value { kind: Some(kind) }
+}
+
+/// A `google.protobuf.Value` as JSON. Whole numbers become JSON integers, so that they fill
+/// integer fields (`google.protobuf.Struct` has only doubles); a non-finite number is refused.
+pub fn value_json(v: &prost_types::Value) -> Result<serde_json::Value, String> {
+    use prost_types::value::Kind;
+    Ok(match &v.kind {
+        None | Some(Kind::NullValue(_)) => serde_json::Value::Null,
+        Some(Kind::BoolValue(b)) => serde_json::Value::Bool(*b),
+        Some(Kind::NumberValue(x)) if !x.is_finite() => return Err(format!("{x} is not a finite number")),
+        Some(Kind::NumberValue(x)) if x.fract() == 0.0 && x.abs() < 9.0e15 => {
+            serde_json::Value::Number(serde_json::Number::from(*x as i64))
+        }
+        Some(Kind::NumberValue(x)) => {
+            serde_json::Number::from_f64(*x).map_or(serde_json::Value::Null, serde_json::Value::Number)
+        }
+        Some(Kind::StringValue(s)) => serde_json::Value::String(s.clone()),
+        Some(Kind::ListValue(l)) => serde_json::Value::Array(l.values.iter().map(value_json).collect::<Result<_, _>>()?),
+        Some(Kind::StructValue(s)) => serde_json::Value::Object(struct_json(s)?),
+    })
+}
+
+/// A `google.protobuf.Struct` as a JSON object; see [`value_json`].
+pub fn struct_json(s: &prost_types::Struct) -> Result<serde_json::Map<String, serde_json::Value>, String> {
+    let mut out = serde_json::Map::new();
+    for (k, v) in &s.fields {
+        out.insert(k.clone(), value_json(v).map_err(|e| format!("{k}: {e}"))?);
+    }
+    Ok(out)
 }
 
 impl From<Failure> for pb::LoadFailure {

@@ -1,6 +1,7 @@
 //! A tower layer around every gRPC call: counts calls by method and status code (also those
 //! tonic answers itself, like oversize messages), times unary calls, tracks the calls in flight
-//! for draining, and refuses new application calls while the daemon shuts down.
+//! for draining, refuses new application calls while the daemon shuts down, and refuses calls
+//! without the token they need ([`crate::auth`]) with UNAUTHENTICATED.
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -12,7 +13,11 @@ use http_body::{Body, Frame, SizeHint};
 use tonic::codegen::Bytes;
 use tonic::{Code, Status};
 
+use crate::auth::Auth;
 use crate::metrics::{Metrics, STREAM_ACTIONS};
+
+/// The job-watching stream.
+const WATCH_JOB: &str = "prr.v1.Training/WatchJob";
 
 /// Every method the daemon serves, as metric labels.
 const METHODS: &[&str] = &[
@@ -24,6 +29,11 @@ const METHODS: &[&str] = &[
     "prr.v1.Models/LoadModel",
     "prr.v1.Models/UnloadModel",
     "prr.v1.Models/ReloadModel",
+    "prr.v1.Training/SubmitJob",
+    "prr.v1.Training/GetJob",
+    "prr.v1.Training/ListJobs",
+    "prr.v1.Training/CancelJob",
+    WATCH_JOB,
     "grpc.health.v1.Health/Check",
     "grpc.health.v1.Health/Watch",
     "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
@@ -33,6 +43,7 @@ const METHODS: &[&str] = &[
 /// Streaming methods: their calls last as long as the stream, so the layer does not time them.
 const STREAMING: &[&str] = &[
     STREAM_ACTIONS,
+    WATCH_JOB,
     "grpc.health.v1.Health/Watch",
     "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
     "grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
@@ -142,19 +153,25 @@ impl Drop for Recorder {
 pub struct RpcLayer {
     metrics: Arc<Metrics>,
     calls: Arc<Calls>,
+    auth: Option<Arc<Auth>>,
 }
 
 impl RpcLayer {
-    /// A layer recording into `metrics` and tracking `calls`.
+    /// A layer recording into `metrics` and tracking `calls`; every call is open.
     pub fn new(metrics: Arc<Metrics>, calls: Arc<Calls>) -> Self {
-        RpcLayer { metrics, calls }
+        RpcLayer { metrics, calls, auth: None }
+    }
+
+    /// Checks every call's token with `auth`.
+    pub fn with_auth(self, auth: Arc<Auth>) -> Self {
+        RpcLayer { auth: Some(auth), ..self }
     }
 }
 
 impl<S> tower::Layer<S> for RpcLayer {
     type Service = Rpc<S>;
     fn layer(&self, inner: S) -> Rpc<S> {
-        Rpc { inner, metrics: self.metrics.clone(), calls: self.calls.clone() }
+        Rpc { inner, metrics: self.metrics.clone(), calls: self.calls.clone(), auth: self.auth.clone() }
     }
 }
 
@@ -164,6 +181,7 @@ pub struct Rpc<S> {
     inner: S,
     metrics: Arc<Metrics>,
     calls: Arc<Calls>,
+    auth: Option<Arc<Auth>>,
 }
 
 type BoxFuture<T> = Pin<Box<dyn Future<Output = T> + Send>>;
@@ -195,9 +213,17 @@ where
             code: None,
             _in_flight: None,
         };
-        if application && self.calls.draining.load(Ordering::SeqCst) {
-            recorder.code = Some("UNAVAILABLE");
-            let response = Status::new(Code::Unavailable, "prrd is shutting down").into_http::<tonic::body::Body>();
+        let refusal = match &self.auth {
+            Some(auth) => auth.check_http(path, req.headers()).err(),
+            None => None,
+        };
+        let refusal = refusal.or_else(|| {
+            (application && self.calls.draining.load(Ordering::SeqCst))
+                .then(|| Status::new(Code::Unavailable, "prrd is shutting down"))
+        });
+        if let Some(status) = refusal {
+            recorder.code = CODE_NAMES.get(status.code() as usize).copied();
+            let response = status.into_http::<tonic::body::Body>();
             let (parts, body) = response.into_parts();
             let body = ObservedBody { inner: body, recorder: Some(recorder) };
             return Box::pin(std::future::ready(Ok(http::Response::from_parts(parts, body))));

@@ -4,3 +4,4 @@ pub mod deadline;
 pub mod layer;
 pub mod models;
 pub mod policy;
+pub mod training;

@@ -1,0 +1,218 @@
+//! How prrctl reaches prrd: the address, TLS and the bearer token. Every command connects
+//! through [`Remote::connect`], which returns a channel that adds `authorization: Bearer <token>`
+//! to every call when a token is known.
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::Context as _;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+
+/// Adds `authorization: Bearer <token>` to every request, when it holds a token.
+#[derive(Clone, Default)]
+pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+impl std::fmt::Debug for BearerToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() { "BearerToken(<set>)" } else { "BearerToken(None)" })
+    }
+}
+
+impl BearerToken {
+    /// No token: requests go out as they are.
+    pub fn none() -> Self {
+        BearerToken(None)
+    }
+
+    /// `token`, which must be printable ASCII without spaces.
+    pub fn new(token: &str) -> anyhow::Result<Self> {
+        let token = token.trim();
+        anyhow::ensure!(!token.is_empty(), "the token is empty");
+        anyhow::ensure!(
+            token.bytes().all(|b| b.is_ascii_graphic()),
+            "the token has characters other than printable ASCII"
+        );
+        let value =
+            MetadataValue::try_from(format!("Bearer {token}")).context("the token cannot be sent as metadata")?;
+        Ok(BearerToken(Some(value)))
+    }
+
+    /// The token of a token file (its content without surrounding white space).
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading the token file {}", path.display()))?;
+        BearerToken::new(&text).with_context(|| format!("the token file {}", path.display()))
+    }
+
+    /// Whether a token is sent.
+    pub fn is_set(&self) -> bool {
+        self.0.is_some()
+    }
+}
+
+impl Interceptor for BearerToken {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            request.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// A channel to prrd that sends the token: what every client of prrctl is built on, e.g.
+/// `TrainingClient::new(remote.connect().await?)`.
+pub type AuthedChannel = InterceptedService<Channel, BearerToken>;
+
+/// Where prrd is and how to talk to it.
+#[derive(Debug, Clone)]
+pub struct Remote {
+    /// The address as given.
+    pub addr: String,
+    url: String,
+    tls: Option<ClientTlsConfig>,
+    token: BearerToken,
+}
+
+/// TLS options of a [`Remote`].
+#[derive(Debug, Clone, Default)]
+pub struct TlsOptions {
+    /// PEM certificates to trust instead of the system's roots (a CA, or the daemon's own
+    /// self-signed certificate).
+    pub ca_pem: Option<Vec<u8>>,
+    /// The name to check the daemon's certificate against, instead of the address's host.
+    pub domain: Option<String>,
+}
+
+impl Remote {
+    /// `addr` (`host:port`, `http://host:port` or `https://host:port`) without a token;
+    /// `https://` trusts the system's roots.
+    pub fn new(addr: &str) -> anyhow::Result<Remote> {
+        Remote::with(addr, None, BearerToken::none())
+    }
+
+    /// `addr` with TLS options (a bare `host:port` then means `https://`) and a token.
+    pub fn with(addr: &str, tls: Option<TlsOptions>, token: BearerToken) -> anyhow::Result<Remote> {
+        let url = match (addr.split_once("://").map(|(s, _)| s), &tls) {
+            (None, None) => format!("http://{addr}"),
+            (None, Some(_)) => format!("https://{addr}"),
+            (Some("http"), Some(_)) => {
+                anyhow::bail!("--tls-ca and --tls-domain are for https:// addresses, and `{addr}` is http://")
+            }
+            (Some("http" | "https"), _) => addr.to_string(),
+            (Some(scheme), _) => anyhow::bail!("bad address `{addr}`: the scheme `{scheme}` is neither http nor https"),
+        };
+        let tls = if url.starts_with("https://") {
+            let o = tls.unwrap_or_default();
+            let mut c = ClientTlsConfig::new();
+            c = match o.ca_pem {
+                Some(pem) => c.ca_certificate(Certificate::from_pem(pem)),
+                None => c.with_native_roots(),
+            };
+            if let Some(d) = o.domain {
+                c = c.domain_name(d);
+            }
+            Some(c)
+        } else {
+            None
+        };
+        Ok(Remote { addr: addr.to_string(), url, tls, token })
+    }
+
+    /// From prrctl's global flags: `--addr`, `--tls-ca`, `--tls-domain`, and the token from
+    /// `--token`, else `--token-file`, else the daemon's default token file if the daemon is on
+    /// this machine (a loopback address) and the file is readable.
+    pub fn from_cli(cli: &crate::Cli) -> anyhow::Result<Remote> {
+        let token = match (&cli.token, &cli.token_file) {
+            (Some(t), _) => BearerToken::new(t).context("--token")?,
+            (None, Some(path)) => BearerToken::from_file(path)?,
+            (None, None) => match default_token_file() {
+                Some(path) if is_loopback(&cli.addr) && path.is_file() => {
+                    BearerToken::from_file(&path).unwrap_or_default()
+                }
+                _ => BearerToken::none(),
+            },
+        };
+        let tls = if cli.tls_ca.is_some() || cli.tls_domain.is_some() {
+            let ca_pem = match &cli.tls_ca {
+                Some(p) => Some(std::fs::read(p).with_context(|| format!("reading --tls-ca {}", p.display()))?),
+                None => None,
+            };
+            Some(TlsOptions { ca_pem, domain: cli.tls_domain.clone() })
+        } else {
+            None
+        };
+        Remote::with(&cli.addr, tls, token)
+    }
+
+    /// The token sent with every call.
+    pub fn token(&self) -> &BearerToken {
+        &self.token
+    }
+
+    /// Opens a plain channel (no token).
+    pub async fn channel(&self) -> anyhow::Result<Channel> {
+        let mut endpoint = Endpoint::from_shared(self.url.clone())
+            .with_context(|| format!("bad address `{}`", self.addr))?
+            .connect_timeout(Duration::from_secs(5))
+            .tcp_nodelay(true);
+        if let Some(tls) = &self.tls {
+            endpoint = endpoint.tls_config(tls.clone()).context("TLS configuration")?;
+        }
+        endpoint.connect().await.with_context(|| format!("cannot connect to prrd at {}", self.url))
+    }
+
+    /// Opens a channel that sends the token with every call.
+    pub async fn connect(&self) -> anyhow::Result<AuthedChannel> {
+        Ok(self.intercept(self.channel().await?))
+    }
+
+    /// Wraps `channel` so that it sends the token.
+    pub fn intercept(&self, channel: Channel) -> AuthedChannel {
+        InterceptedService::new(channel, self.token.clone())
+    }
+}
+
+/// The daemon's default admin token file: `$XDG_STATE_HOME/prrd/admin.token`, else
+/// `~/.local/state/prrd/admin.token`.
+pub fn default_token_file() -> Option<PathBuf> {
+    let dir = match std::env::var_os("XDG_STATE_HOME").filter(|s| !s.is_empty()) {
+        Some(state) => PathBuf::from(state).join("prrd"),
+        None => PathBuf::from(std::env::var_os("HOME").filter(|s| !s.is_empty())?).join(".local/state/prrd"),
+    };
+    Some(dir.join("admin.token"))
+}
+
+/// Whether `addr`'s host is `localhost` or a loopback IP address.
+fn is_loopback(addr: &str) -> bool {
+    let rest = addr.split_once("://").map_or(addr, |(_, r)| r);
+    let authority = rest.split('/').next().unwrap_or_default();
+    let host = match authority.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or_default(),
+        None => authority.rsplit_once(':').map_or(authority, |(h, _)| h),
+    };
+    host.eq_ignore_ascii_case("localhost") || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn addresses_and_tokens() {
+        assert!(is_loopback("127.0.0.1:50051") && is_loopback("http://localhost:1") && is_loopback("https://[::1]:5"));
+        assert!(!is_loopback("10.0.0.1:50051") && !is_loopback("https://prrd.example:443"));
+        assert_eq!(Remote::new("127.0.0.1:1").unwrap().url, "http://127.0.0.1:1");
+        assert!(Remote::new("https://h:1").unwrap().tls.is_some());
+        let tls = TlsOptions { ca_pem: None, domain: Some("localhost".into()) };
+        assert_eq!(Remote::with("h:1", Some(tls.clone()), BearerToken::none()).unwrap().url, "https://h:1");
+        assert!(Remote::with("http://h:1", Some(tls), BearerToken::none()).is_err());
+        assert!(Remote::new("ftp://h:1").is_err());
+        assert!(BearerToken::new(" abc\n").unwrap().is_set());
+        assert!(BearerToken::new("").is_err() && BearerToken::new("a b").is_err());
+        let mut req = tonic::Request::new(());
+        req = BearerToken::new("abc").unwrap().call(req).unwrap();
+        assert_eq!(req.metadata().get("authorization").unwrap(), "Bearer abc");
+    }
+}

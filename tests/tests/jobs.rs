@@ -1,0 +1,356 @@
+//! prr.v1.Training end to end: jobs submitted, watched to completion and served; cancellation;
+//! restart and resumption (exact: a resumed job writes the same model as an uninterrupted one);
+//! `kill -9` during a job; every validation case.
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use prr_client::AuthedChannel;
+use prr_engine::artifact;
+use prr_proto::v1 as pb;
+use prr_proto::v1::training_client::TrainingClient;
+use prr_server::config::ServeConfig;
+use prr_server::jobs::store::State;
+use prr_tests::{OBS, SHIPPED, TestDaemon, observations, root_with_test_model};
+use tokio_stream::StreamExt as _;
+use tonic::Code;
+
+/// A small, fast PPO configuration.
+fn tiny() -> prost_types::Struct {
+    let v = |x: f64| prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(x)) };
+    let list = prost_types::Value {
+        kind: Some(prost_types::value::Kind::ListValue(prost_types::ListValue { values: vec![v(16.0)] })),
+    };
+    let fields = [("num_envs", v(4.0)), ("num_steps", v(32.0)), ("epochs", v(2.0)), ("minibatches", v(2.0))];
+    let mut s = prost_types::Struct { fields: fields.into_iter().map(|(k, v)| (k.to_string(), v)).collect() };
+    s.fields.insert("hidden".into(), list);
+    s
+}
+
+fn key_env(keys: u32) -> pb::Environment {
+    pb::Environment { id: "fetch-the-key".into(), params: [("keys".to_string(), keys.to_string())].into() }
+}
+
+/// A residual transfer of the test model to key=3.
+fn transfer(episodes: u64, seed: u64) -> pb::SubmitJobRequest {
+    pb::SubmitJobRequest {
+        kind: pb::JobKind::TransferResidual as i32,
+        base_model: SHIPPED.into(),
+        base_version: 1,
+        environment: Some(key_env(3)),
+        task: "key3".into(),
+        episodes,
+        seed,
+        hyperparameters: Some(tiny()),
+        ..Default::default()
+    }
+}
+
+fn training(d: &TestDaemon) -> TrainingClient<AuthedChannel> {
+    TrainingClient::new(d.admin_channel())
+}
+
+fn config(data: &Path) -> impl FnOnce(&mut ServeConfig) {
+    let data = data.to_path_buf();
+    move |c: &mut ServeConfig| {
+        c.admin_token_file = data.join(prr_server::auth::ADMIN_TOKEN_FILE);
+        c.data_dir = data;
+    }
+}
+
+async fn submit(d: &TestDaemon, r: pb::SubmitJobRequest) -> Result<String, tonic::Status> {
+    Ok(training(d).submit_job(r).await?.into_inner().id)
+}
+
+/// Waits (at most a minute) until the job satisfies `done`.
+async fn wait_until(d: &TestDaemon, id: &str, done: impl Fn(&pb::Job) -> bool) -> pb::Job {
+    let until = Instant::now() + Duration::from_secs(120);
+    loop {
+        let j = training(d).get_job(pb::GetJobRequest { id: id.into() }).await.expect("GetJob").into_inner();
+        if done(&j) {
+            return j;
+        }
+        assert!(Instant::now() < until, "job {id} never got there: {j:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn state(j: &pb::Job) -> pb::JobState {
+    pb::JobState::try_from(j.state).unwrap_or(pb::JobState::Unspecified)
+}
+
+fn ended(j: &pb::Job) -> bool {
+    matches!(state(j), pb::JobState::Succeeded | pb::JobState::Failed | pb::JobState::Cancelled)
+}
+
+async fn greedy_action(d: &TestDaemon, task: &str, version: u32) -> Result<pb::GetActionResponse, tonic::Status> {
+    let obs = observations(3, 1, OBS);
+    let r = pb::GetActionRequest {
+        model: SHIPPED.into(),
+        version,
+        task: task.into(),
+        observation: obs,
+        greedy: true,
+        ..Default::default()
+    };
+    Ok(d.policy().get_action(r).await?.into_inner())
+}
+
+fn module_bits(root: &Path, version: u32) -> Vec<Vec<u32>> {
+    let m = artifact::load(&artifact::version_dir(root, SHIPPED, version)).expect("the version loads");
+    m.stack
+        .modules
+        .iter()
+        .map(|m| m.mlp.layers.iter().flat_map(|l| l.weight.iter().chain(&l.bias)).map(|x| x.to_bits()).collect())
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
+    let root = root_with_test_model();
+    let before = std::fs::read(artifact::version_dir(root.path(), SHIPPED, 1).join("prr.json")).unwrap();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    // The new task is not served before the job.
+    assert_eq!(greedy_action(&d, "key3", 0).await.unwrap_err().code(), Code::NotFound);
+    let r = training(&d).submit_job(transfer(60, 1)).await.unwrap().into_inner();
+    let job = r.job.unwrap();
+    assert_eq!(state(&job), pb::JobState::Queued);
+    assert_eq!(job.spec.as_ref().unwrap().base_version, 1);
+    let mut stream = training(&d).watch_job(pb::WatchJobRequest { id: r.id.clone() }).await.unwrap().into_inner();
+    let mut seen = Vec::new();
+    while let Some(j) = stream.next().await {
+        seen.push(j.unwrap());
+    }
+    let last = seen.last().unwrap().clone();
+    assert_eq!(state(&last), pb::JobState::Succeeded, "{last:?}");
+    assert!(seen.iter().any(|j| state(j) == pb::JobState::Running), "the watch saw it running");
+    let episodes: Vec<u64> = seen.iter().filter_map(|j| j.progress.as_ref().map(|p| p.episodes)).collect();
+    assert!(episodes.windows(2).all(|w| w[0] <= w[1]), "progress only moves forward: {episodes:?}");
+    let p = last.progress.as_ref().unwrap();
+    assert_eq!((p.episodes, p.total_episodes, p.phases), (60, 60, 1));
+    assert_eq!(p.weights.len(), 4, "three base modules and the residual");
+    assert!((p.weights.iter().sum::<f32>() - 1.0).abs() < 1e-4, "normalised: {:?}", p.weights);
+    assert!(p.steps_per_second > 0.0 && p.steps > 0);
+    assert_eq!((last.result_model.as_str(), last.result_version), (SHIPPED, 2));
+    // The new version is served at once, with the new task; the base is unchanged.
+    let a = greedy_action(&d, "key3", 0).await.unwrap();
+    assert_eq!(a.version, 2);
+    assert_eq!(greedy_action(&d, "key3", 1).await.unwrap_err().code(), Code::NotFound);
+    assert_eq!(greedy_action(&d, "key1", 2).await.unwrap().version, 2);
+    let after = std::fs::read(artifact::version_dir(root.path(), SHIPPED, 1).join("prr.json")).unwrap();
+    assert_eq!(before, after, "the base version stays as it was");
+    let v2 = artifact::load(&artifact::version_dir(root.path(), SHIPPED, 2)).unwrap();
+    assert_eq!(v2.stack.modules.len(), 4);
+    assert_eq!(v2.stack.modules[3].mask, ["key3"]);
+    assert!(v2.provenance.notes.contains(&format!("prrd job {}", r.id)), "{}", v2.provenance.notes);
+    assert_eq!(v2.provenance.episodes.get("key3"), Some(&60));
+    // The module bits of the base modules did not move.
+    assert_eq!(module_bits(root.path(), 1)[..], module_bits(root.path(), 2)[..3]);
+    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Succeeded as i32] }).await;
+    assert_eq!(list.unwrap().into_inner().jobs.len(), 1);
+    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32] }).await;
+    assert!(list.unwrap().into_inner().jobs.is_empty());
+    // The store has the history.
+    let id: u64 = r.id.parse().unwrap();
+    let events: Vec<String> = d.state.jobs.events(id).unwrap().into_iter().map(|e| e.1).collect();
+    assert_eq!(events.first().map(String::as_str), Some("queued"));
+    assert!(events.iter().any(|s| s == "running") && events.last().map(String::as_str) == Some("succeeded"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queued_and_running_jobs_cancel() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    let long = submit(&d, transfer(200_000, 1)).await.unwrap();
+    let queued = submit(&d, transfer(200_000, 2)).await.unwrap();
+    wait_until(&d, &long, |j| j.progress.as_ref().is_some_and(|p| p.episodes > 0)).await;
+    let j = training(&d).get_job(pb::GetJobRequest { id: queued.clone() }).await.unwrap().into_inner();
+    assert_eq!(state(&j), pb::JobState::Queued, "one job at a time by default");
+    let j = training(&d).cancel_job(pb::CancelJobRequest { id: queued.clone() }).await.unwrap().into_inner();
+    assert_eq!(state(&j), pb::JobState::Cancelled);
+    let j = training(&d).cancel_job(pb::CancelJobRequest { id: long.clone() }).await.unwrap().into_inner();
+    let j = if ended(&j) { j } else { wait_until(&d, &long, ended).await };
+    assert_eq!(state(&j), pb::JobState::Cancelled);
+    assert_eq!(j.result_version, 0);
+    // Cancelling again changes nothing; nothing was written.
+    let again = training(&d).cancel_job(pb::CancelJobRequest { id: long }).await.unwrap().into_inner();
+    assert_eq!(state(&again), pb::JobState::Cancelled);
+    assert_eq!(artifact::versions(root.path(), SHIPPED).unwrap(), vec![1]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_resumes_the_job_from_its_checkpoint_exactly() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let id = submit(&d, transfer(400, 5)).await.unwrap();
+    let n: u64 = id.parse().unwrap();
+    // Past a few checkpoints (every 200 ms in tests), then a clean shutdown mid-job.
+    wait_until(&d, &id, |j| j.progress.as_ref().is_some_and(|p| p.episodes >= 60)).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mid = d.state.jobs.get(n).unwrap();
+    assert_eq!(mid.state, State::Running, "still running when the daemon stops: make the budget larger");
+    d.stop().await.unwrap();
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let j = wait_until(&d, &id, ended).await;
+    assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
+    assert_eq!(j.resumes, 1);
+    assert_eq!(j.result_version, 2);
+    let events: Vec<String> = d.state.jobs.events(n).unwrap().into_iter().map(|e| e.2).collect();
+    assert!(events.iter().any(|e| e.contains("interrupted by shutdown")), "{events:?}");
+    assert!(events.iter().any(|e| e.contains("resumes from its checkpoint")), "{events:?}");
+    // The same job without interruption writes the very same model.
+    let again = submit(&d, transfer(400, 5)).await.unwrap();
+    let j = wait_until(&d, &again, ended).await;
+    assert_eq!((state(&j), j.result_version), (pb::JobState::Succeeded, 3));
+    assert_eq!(module_bits(root.path(), 2), module_bits(root.path(), 3), "resumption is exact");
+    let w = |v: u32| {
+        let m = artifact::load(&artifact::version_dir(root.path(), SHIPPED, v)).unwrap();
+        m.stack.task("key3").unwrap().weights.clone()
+    };
+    assert_eq!(w(2), w(3));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_that_wrote_its_version_before_a_crash_is_not_trained_again() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let id = submit(&d, transfer(20, 1)).await.unwrap();
+    assert_eq!(wait_until(&d, &id, ended).await.result_version, 2);
+    d.stop().await.unwrap();
+    // As if the daemon died between writing the version and recording the end.
+    let db = rusqlite::Connection::open(data.path().join(prr_server::jobs::STORE_FILE)).unwrap();
+    db.execute("UPDATE jobs SET state = 'running', finished_ms = NULL WHERE id = ?1", [id.parse::<i64>().unwrap()])
+        .unwrap();
+    drop(db);
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let j = wait_until(&d, &id, ended).await;
+    assert_eq!((state(&j), j.result_version, j.resumes), (pb::JobState::Succeeded, 2, 0));
+    assert_eq!(artifact::versions(root.path(), SHIPPED).unwrap(), vec![1, 2], "no second version");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn acquisition_and_baselines_write_their_models() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    let task = |name: &str, keys| pb::TaskSpec { name: name.into(), environment: Some(key_env(keys)) };
+    let mask = |level, tasks: &[&str], episodes| pb::MaskSpec {
+        level,
+        tasks: tasks.iter().map(|s| s.to_string()).collect(),
+        episodes,
+    };
+    let acquire = pb::SubmitJobRequest {
+        kind: pb::JobKind::Acquire as i32,
+        model: "acquired".into(),
+        tasks: vec![task("key1", 1), task("key2", 2)],
+        masks: vec![mask(0, &["key1", "key2"], 16), mask(1, &["key1"], 8), mask(1, &["key2"], 8)],
+        seed: 3,
+        hyperparameters: Some(tiny()),
+        ..Default::default()
+    };
+    let id = submit(&d, acquire).await.unwrap();
+    let j = wait_until(&d, &id, ended).await;
+    assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
+    assert_eq!((j.result_model.as_str(), j.result_version), ("acquired", 1));
+    assert_eq!(j.progress.as_ref().unwrap().phases, 3);
+    let m = artifact::load(&artifact::version_dir(root.path(), "acquired", 1)).unwrap();
+    let ids: Vec<&str> = m.stack.modules.iter().map(|m| m.id.as_str()).collect();
+    assert_eq!(ids, ["L0", "L1.1", "L1.2"]);
+    let scratch = pb::SubmitJobRequest { kind: pb::JobKind::PpoScratch as i32, ..transfer(10, 1) };
+    let j = wait_until(&d, &submit(&d, scratch).await.unwrap(), ended).await;
+    assert_eq!((j.result_model.as_str(), j.result_version), ("fetch-the-key-scratch", 1), "{j:?}");
+    let l0 = pb::SubmitJobRequest { kind: pb::JobKind::FinetuneL0 as i32, ..transfer(10, 1) };
+    let j = wait_until(&d, &submit(&d, l0).await.unwrap(), ended).await;
+    assert_eq!((j.result_model.as_str(), j.result_version), ("fetch-the-key-l0-only", 1), "{j:?}");
+    let weights = pb::SubmitJobRequest { kind: pb::JobKind::TransferWeights as i32, ..transfer(10, 1) };
+    let j = wait_until(&d, &submit(&d, weights).await.unwrap(), ended).await;
+    assert_eq!((j.result_model.as_str(), j.result_version), (SHIPPED, 2), "{j:?}");
+    assert_eq!(artifact::load(&artifact::version_dir(root.path(), SHIPPED, 2)).unwrap().stack.modules.len(), 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_jobs_are_refused_with_the_field_and_reason() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |c| {
+        c.jobs.max_episodes = 1000;
+        c.jobs.max_queued = 1;
+    })
+    .await;
+    let cases: Vec<(pb::SubmitJobRequest, Code, &str)> = vec![
+        (pb::SubmitJobRequest { kind: 0, ..transfer(10, 1) }, Code::InvalidArgument, "kind"),
+        (pb::SubmitJobRequest { base_model: "nope".into(), ..transfer(10, 1) }, Code::NotFound, "nope"),
+        (pb::SubmitJobRequest { base_version: 9, ..transfer(10, 1) }, Code::NotFound, "version 9"),
+        (
+            pb::SubmitJobRequest { environment: Some(pb::Environment { id: "chess".into(), ..Default::default() }), ..transfer(10, 1) },
+            Code::NotFound,
+            "chess",
+        ),
+        (
+            pb::SubmitJobRequest {
+                environment: Some(pb::Environment { id: "fetch-the-key".into(), params: [("keys".into(), "many".into())].into() }),
+                ..transfer(10, 1)
+            },
+            Code::InvalidArgument,
+            "environment.params.keys",
+        ),
+        (
+            pb::SubmitJobRequest {
+                environment: Some(pb::Environment { id: "fetch-the-key".into(), params: [("doors".into(), "1".into())].into() }),
+                ..transfer(10, 1)
+            },
+            Code::InvalidArgument,
+            "doors",
+        ),
+        (transfer(0, 1), Code::InvalidArgument, "episodes"),
+        (transfer(5000, 1), Code::InvalidArgument, "maximum of 1000"),
+        (pb::SubmitJobRequest { task: "key2".into(), ..transfer(10, 1) }, Code::FailedPrecondition, "already has a task"),
+        (pb::SubmitJobRequest { task: String::new(), ..transfer(10, 1) }, Code::InvalidArgument, "task"),
+        (
+            pb::SubmitJobRequest { environment: Some(pb::Environment { id: "cartpole".into(), ..Default::default() }), ..transfer(10, 1) },
+            Code::FailedPrecondition,
+            "observation size",
+        ),
+        (
+            pb::SubmitJobRequest {
+                hyperparameters: Some(prost_types::Struct {
+                    fields: [("learning_rat".to_string(), prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(0.1)) })].into(),
+                }),
+                ..transfer(10, 1)
+            },
+            Code::InvalidArgument,
+            "hyperparameters.learning_rat",
+        ),
+        (pb::SubmitJobRequest { model: "other".into(), ..transfer(10, 1) }, Code::InvalidArgument, "model"),
+        (
+            pb::SubmitJobRequest { kind: pb::JobKind::Acquire as i32, base_model: String::new(), task: String::new(), model: "m".into(), ..transfer(10, 1) },
+            Code::InvalidArgument,
+            "tasks",
+        ),
+    ];
+    for (req, code, needle) in cases {
+        let err = submit(&d, req.clone()).await.expect_err(needle);
+        assert_eq!(err.code(), code, "{needle}: {err:?}");
+        assert!(err.message().contains(needle), "`{needle}` not in `{}`", err.message());
+    }
+    // Without the admin token, or with a wrong one: UNAUTHENTICATED.
+    let mut open = TrainingClient::new(d.channel_with(None));
+    assert_eq!(open.submit_job(transfer(10, 1)).await.unwrap_err().code(), Code::Unauthenticated);
+    let mut wrong = TrainingClient::new(d.channel_with(Some("not-the-token")));
+    assert_eq!(wrong.list_jobs(pb::ListJobsRequest::default()).await.unwrap_err().code(), Code::Unauthenticated);
+    // Ids.
+    let err = training(&d).get_job(pb::GetJobRequest { id: "abc".into() }).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    let err = training(&d).get_job(pb::GetJobRequest { id: "999".into() }).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    let err = training(&d).watch_job(pb::WatchJobRequest { id: "999".into() }).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    // A full queue: one running, one queued, the next refused.
+    let running = submit(&d, transfer(1000, 1)).await.unwrap();
+    wait_until(&d, &running, |j| state(j) == pb::JobState::Running).await;
+    let queued = submit(&d, transfer(1000, 2)).await.unwrap();
+    let err = submit(&d, transfer(1000, 3)).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    for id in [queued, running] {
+        training(&d).cancel_job(pb::CancelJobRequest { id }).await.unwrap();
+    }
+}

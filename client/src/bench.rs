@@ -13,6 +13,7 @@ use clap::Args;
 use prr_proto::v1 as pb;
 use prr_proto::v1::models_client::ModelsClient;
 use prr_proto::v1::policy_client::PolicyClient;
+use prr_proto::v1::training_client::TrainingClient;
 use rand::{Rng as _, SeedableRng};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -54,6 +55,20 @@ pub struct BenchArgs {
     /// Greedy actions instead of samples.
     #[arg(long)]
     pub greedy: bool,
+    /// After the idle measurement, submits a TRANSFER_RESIDUAL job of this new task on the bench
+    /// model, measures again while it trains, then cancels it: serving latency with and without
+    /// a job, in one run. Needs the admin token.
+    #[arg(long, value_name = "TASK")]
+    pub job_task: Option<String>,
+    /// The job's environment.
+    #[arg(long, default_value = "fetch-the-key", requires = "job_task")]
+    pub job_env: String,
+    /// The job's environment parameters, `name=value`; repeatable.
+    #[arg(long = "job-param", value_name = "NAME=VALUE", requires = "job_task")]
+    pub job_params: Vec<String>,
+    /// The job's episode budget (large: it is cancelled when the measurement ends).
+    #[arg(long, default_value_t = 1_000_000, requires = "job_task")]
+    pub job_episodes: u64,
 }
 
 /// What the action phase calls.
@@ -176,12 +191,22 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
     let target = Target { channels, model, task, observations: std::sync::Arc::new(observations), greedy: args.greedy };
     let (floor, main) = measure(&target, load, &args).await?;
     let ratio = main.latency_us[0] / floor.latency_us[0].max(1e-9);
+    let with_job = match &args.job_task {
+        Some(task) => Some(measure_with_job(&target, load, &args, task).await?),
+        None => None,
+    };
     if as_json {
-        let v = serde_json::json!({
+        let mut v = serde_json::json!({
             "addr": addr, "model": target.model, "version": manifest.version, "task": target.task,
             "concurrency": args.concurrency, "connections": n_conn,
             "floor": floor.json(), "load": main.json(), "p50_ratio": ratio,
         });
+        if let Some((f, m, job)) = &with_job {
+            v["with_job"] = serde_json::json!({
+                "job": job, "floor": f.json(), "load": m.json(),
+                "p99_ratio": m.latency_us[2] / main.latency_us[2].max(1e-9),
+            });
+        }
         writeln!(out, "{}", serde_json::to_string_pretty(&v)?)?;
     } else {
         writeln!(
@@ -211,8 +236,74 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
             )?;
         }
         writeln!(out, "p50 {} / p50 health floor = {ratio:.2}", main.name)?;
+        if let Some((f, m, job)) = &with_job {
+            writeln!(out, "with transfer job {job} training:")?;
+            for p in [f, m] {
+                writeln!(
+                    out,
+                    "{:<18} {:>9} {:>11.0} {:>12} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+                    p.name,
+                    p.calls,
+                    p.calls_per_sec(),
+                    if p.actions == 0 { "-".to_string() } else { format!("{:.0}", p.actions_per_sec()) },
+                    p.latency_us[0],
+                    p.latency_us[1],
+                    p.latency_us[2],
+                    p.latency_us[3]
+                )?;
+            }
+            writeln!(
+                out,
+                "p99 {} with a job / idle = {:.1} / {:.1} us = {:.2}",
+                main.name,
+                m.latency_us[2],
+                main.latency_us[2],
+                m.latency_us[2] / main.latency_us[2].max(1e-9)
+            )?;
+        }
     }
     Ok(0)
+}
+
+/// Submits a residual transfer job on the bench model, waits until it trains, measures again,
+/// and cancels it. Returns (floor, load, job id).
+async fn measure_with_job(target: &Target, load: Load, args: &BenchArgs, task: &str) -> anyhow::Result<(Phase, Phase, String)> {
+    let mut training = TrainingClient::new(target.channels[0].clone());
+    let mut params = std::collections::HashMap::new();
+    for kv in &args.job_params {
+        let (k, v) = kv.split_once('=').with_context(|| format!("--job-param `{kv}` is not `name=value`"))?;
+        params.insert(k.to_string(), v.to_string());
+    }
+    let request = pb::SubmitJobRequest {
+        kind: pb::JobKind::TransferResidual as i32,
+        base_model: target.model.clone(),
+        environment: Some(pb::Environment { id: args.job_env.clone(), params }),
+        task: task.to_string(),
+        episodes: args.job_episodes,
+        ..Default::default()
+    };
+    let id = training.submit_job(request).await.map_err(|s| status_error("SubmitJob", s))?.into_inner().id;
+    let until = Instant::now() + Duration::from_secs(60);
+    loop {
+        let j = training.get_job(pb::GetJobRequest { id: id.clone() }).await.map_err(|s| status_error("GetJob", s))?;
+        let j = j.into_inner();
+        if j.progress.is_some_and(|p| p.episodes > 0) {
+            break;
+        }
+        anyhow::ensure!(j.state <= pb::JobState::Running as i32, "job {id} ended before the measurement: {}", j.error);
+        anyhow::ensure!(Instant::now() < until, "job {id} did not start training within a minute");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let measured = measure(target, load, args).await;
+    let cancelled = training.cancel_job(pb::CancelJobRequest { id: id.clone() }).await;
+    let (f, m) = measured?;
+    let j = cancelled.map_err(|s| status_error("CancelJob", s))?.into_inner();
+    anyhow::ensure!(
+        j.state == pb::JobState::Running as i32 || j.state == pb::JobState::Cancelled as i32,
+        "job {id} ended during the measurement (state {}): make --job-episodes larger",
+        j.state
+    );
+    Ok((f, m, id))
 }
 
 /// The schedule every worker follows: a warm-up, then slices alternating action, health, ...

@@ -368,10 +368,12 @@ async fn watch(
 
 /// Runs a `jobs` command.
 pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn Write) -> anyhow::Result<i32> {
-    let mut client = TrainingClient::new(remote.connect().await?);
+    // Arguments are checked before connecting: a bad one needs no daemon to be reported.
+    let client = async || anyhow::Ok(TrainingClient::new(remote.connect().await?));
     match cmd {
         JobsCommand::Submit(s) => {
             let (req, follow) = request(s)?;
+            let mut client = client().await?;
             let r = client.submit_job(req).await.map_err(|s| status_error("SubmitJob", s))?.into_inner();
             if as_json && !follow {
                 writeln!(out, "{}", r.job.as_ref().map(job_json).unwrap_or(serde_json::json!({ "id": r.id })))?;
@@ -385,6 +387,7 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
         }
         JobsCommand::Ls { states } => {
             let states = states.iter().map(|s| parse_state(s)).collect::<anyhow::Result<Vec<_>>>()?;
+            let mut client = client().await?;
             let jobs = client.list_jobs(pb::ListJobsRequest { states }).await.map_err(|s| status_error("ListJobs", s))?;
             let jobs = jobs.into_inner().jobs;
             if as_json {
@@ -418,7 +421,7 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
             Ok(0)
         }
         JobsCommand::Show { id } => {
-            let j = client.get_job(pb::GetJobRequest { id }).await.map_err(|s| status_error("GetJob", s))?.into_inner();
+            let j = client().await?.get_job(pb::GetJobRequest { id }).await.map_err(|s| status_error("GetJob", s))?.into_inner();
             if as_json {
                 writeln!(out, "{}", serde_json::to_string_pretty(&job_json(&j))?)?;
             } else {
@@ -426,9 +429,9 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
             }
             Ok(0)
         }
-        JobsCommand::Watch { id } => watch(&mut client, id, as_json, out).await,
+        JobsCommand::Watch { id } => watch(&mut client().await?, id, as_json, out).await,
         JobsCommand::Cancel { id } => {
-            let j = client.cancel_job(pb::CancelJobRequest { id }).await.map_err(|s| status_error("CancelJob", s))?;
+            let j = client().await?.cancel_job(pb::CancelJobRequest { id }).await.map_err(|s| status_error("CancelJob", s))?;
             let j = j.into_inner();
             if as_json {
                 writeln!(out, "{}", job_json(&j))?;

@@ -6,6 +6,9 @@
 //! (optionally), a per-task log-std for continuous actions, and a separate critic. Every other
 //! module is frozen: it lives only as a plain [`Mlp`], never enters the `tch` variable store, and
 //! its outputs are computed once per sample during the rollout and cached in the buffer.
+//!
+//! A run can hand out a [`Checkpoint`] after any update (see [`Hooks`]); a run resumed from it
+//! gives bit for bit the [`Outcome`] of the uninterrupted run, so training survives restarts.
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -622,11 +625,15 @@ impl Adam {
                 if !g.defined() {
                     continue;
                 }
+                // The same kernels, with the same roundings, as PyTorch's single-tensor Adam on
+                // the CPU: `addcmul_(t1, t2, value=c)` is `self + c t1 t2` and
+                // `addcdiv_(t1, t2, value=c)` is `self + c t1 / t2`, evaluated left to right.
                 let _ = var.m.lerp_(&g, 1.0 - b1);
                 let _ = var.v.g_mul_scalar_(b2).addcmul_(&(&g * (1.0 - b2)), &g);
-                let denom = var.v.sqrt() / bias_correction2_sqrt + ADAM_EPS;
+                let mut denom = var.v.sqrt();
+                let _ = denom.g_div_scalar_(bias_correction2_sqrt).g_add_scalar_(ADAM_EPS);
                 let step_size = lr * var.lr_scale / bias_correction1;
-                var.param += (&var.m / denom) * -step_size;
+                let _ = var.param.addcdiv_(&(&var.m * -step_size), &denom);
             }
         });
     }
@@ -661,7 +668,7 @@ mod packed {
     /// Decodes [`encode`]; refuses any other text.
     pub fn decode(s: &str) -> Result<Vec<u8>, String> {
         let b = s.as_bytes();
-        if b.len() % 4 != 0 {
+        if !b.len().is_multiple_of(4) {
             return Err("base64 length is not a multiple of 4".into());
         }
         let mut out = Vec::with_capacity(b.len() / 4 * 3);
@@ -685,7 +692,7 @@ mod packed {
 
     fn bytes_of<'de, D: Deserializer<'de>>(d: D, record: usize) -> Result<Vec<u8>, D::Error> {
         let b = decode(&String::deserialize(d)?).map_err(D::Error::custom)?;
-        if b.len() % record != 0 {
+        if !b.len().is_multiple_of(record) {
             return Err(D::Error::custom(format!("{} bytes are not whole {record}-byte records", b.len())));
         }
         Ok(b)

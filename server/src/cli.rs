@@ -24,7 +24,8 @@ pub struct Cli {
 pub enum Command {
     /// Serves PRR models over gRPC (prr.v1.Policy, prr.v1.Models, health, reflection) and
     /// Prometheus metrics. Options come from flags, then PRRD_* variables, then --config.
-    Serve(ServeArgs),
+    // Boxed: the options are far larger than the other variants (clippy::large_enum_variant).
+    Serve(Box<ServeArgs>),
     /// Engine work run locally, without a daemon.
     #[command(flatten)]
     Engine(EngineCommand),
@@ -45,7 +46,7 @@ pub fn main() -> ExitCode {
         }
     };
     match cli.command {
-        Command::Serve(args) => serve(args),
+        Command::Serve(args) => serve(*args),
         Command::Engine(cmd) => match engine_cmds::run(cmd) {
             Ok(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
             Err(e) => {

@@ -205,3 +205,19 @@ async fn prrctl_sends_the_token_it_is_given() {
     assert_eq!(code, 0);
     assert!(ls.contains(SHIPPED), "{ls}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn training_calls_need_the_admin_token() {
+    use prr_proto::v1::training_client::TrainingClient;
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    let mut none = TrainingClient::new(d.channel_with(None));
+    unauthenticated(none.list_jobs(pb::ListJobsRequest::default()).await, &["missing", "admin token"]);
+    unauthenticated(none.get_job(pb::GetJobRequest::default()).await, &["missing"]);
+    unauthenticated(none.watch_job(pb::WatchJobRequest::default()).await, &["missing"]);
+    let mut wrong = TrainingClient::new(d.channel_with(Some("nope")));
+    unauthenticated(wrong.list_jobs(pb::ListJobsRequest::default()).await, &["invalid token"]);
+    let mut admin = TrainingClient::new(d.admin_channel());
+    admin.list_jobs(pb::ListJobsRequest::default()).await.unwrap();
+    wait_for_metric(&d, "prrd_requests_total{method=\"prr.v1.Training/ListJobs\",code=\"UNAUTHENTICATED\"} 2").await;
+}

@@ -354,3 +354,114 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
         training(&d).cancel_job(pb::CancelJobRequest { id }).await.unwrap();
     }
 }
+
+/// A client of a `prrd` process with its admin token.
+async fn process_training(addr: &str, data: &Path) -> TrainingClient<AuthedChannel> {
+    let token = prr_client::BearerToken::from_file(&data.join(prr_server::auth::ADMIN_TOKEN_FILE)).expect("a token");
+    let channel = prr_client::connect(addr).await.expect("prrd answers");
+    TrainingClient::new(tonic::service::interceptor::InterceptedService::new(channel, token))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn kill_9_during_a_job_leaves_models_and_store_consistent() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let env = [("PRRD_JOB_CHECKPOINT_SECS", "0.2")];
+    let mut p = crate::process::Prrd::start_with(root.path(), data.path(), &env);
+    let addr = p.wait_for("prrd serving", "listen");
+    let mut t = process_training(&addr, data.path()).await;
+    let id = t.submit_job(transfer(400, 7)).await.unwrap().into_inner().id;
+    let until = Instant::now() + Duration::from_secs(60);
+    loop {
+        let j = t.get_job(pb::GetJobRequest { id: id.clone() }).await.unwrap().into_inner();
+        if j.progress.as_ref().is_some_and(|p| p.episodes >= 100) {
+            break;
+        }
+        assert!(!ended(&j) && Instant::now() < until, "{j:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    p.signal("KILL");
+    p.wait_exit(Duration::from_secs(10));
+    // No new version, complete or not, and the job is in the store as it was: running.
+    assert_eq!(artifact::versions(root.path(), SHIPPED).unwrap(), vec![1]);
+    {
+        let db = rusqlite::Connection::open(data.path().join(prr_server::jobs::STORE_FILE)).unwrap();
+        let (state, checkpoints): (String, i64) = db
+            .query_row(
+                "SELECT state, (SELECT COUNT(*) FROM checkpoints WHERE job_id = jobs.id) FROM jobs WHERE id = ?1",
+                [id.parse::<i64>().unwrap()],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .unwrap();
+        assert_eq!((state.as_str(), checkpoints), ("running", 1));
+    }
+    // Restarted, the job resumes from its checkpoint and finishes; its version loads.
+    let mut p = crate::process::Prrd::start_with(root.path(), data.path(), &env);
+    let addr = p.wait_for("prrd serving", "listen");
+    let mut t = process_training(&addr, data.path()).await;
+    let until = Instant::now() + Duration::from_secs(120);
+    let j = loop {
+        let j = t.get_job(pb::GetJobRequest { id: id.clone() }).await.unwrap().into_inner();
+        if ended(&j) {
+            break j;
+        }
+        assert!(Instant::now() < until, "{j:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!((state(&j), j.resumes, j.result_version), (pb::JobState::Succeeded, 1, 2), "{j:?}");
+    assert_eq!(j.progress.unwrap().episodes, 400);
+    assert_eq!(artifact::versions(root.path(), SHIPPED).unwrap(), vec![1, 2]);
+    artifact::load(&artifact::version_dir(root.path(), SHIPPED, 2)).unwrap();
+    p.signal("TERM");
+    assert_eq!(p.wait_exit(Duration::from_secs(30)), 0);
+}
+
+async fn prrctl(d: &TestDaemon, args: &[&str]) -> (i32, String) {
+    let addr = d.addr.to_string();
+    let mut argv = vec!["prrctl", "--addr", addr.as_str(), "--token", d.admin_token.as_str()];
+    argv.extend_from_slice(args);
+    let cli = <prr_client::Cli as clap::Parser>::try_parse_from(argv).expect("valid prrctl arguments");
+    let mut out = Vec::new();
+    let code = prr_client::run(cli, &mut out).await.expect("prrctl succeeds");
+    (code, String::from_utf8(out).expect("utf-8 output"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn prrctl_jobs_submit_watch_ls_show_and_cancel() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    let tiny = ["--hp", "num_envs=4", "--hp", "num_steps=32", "--hp", "hidden=[16]", "--hp", "epochs=2"];
+    let mut args = vec!["jobs", "submit", "transfer", "--base", SHIPPED, "--env", "fetch-the-key", "--param"];
+    args.extend(["keys=3", "--task", "key3", "--episodes", "30", "--seed", "4", "--watch"]);
+    args.extend(tiny);
+    let (code, out) = prrctl(&d, &args).await;
+    assert_eq!(code, 0, "{out}");
+    assert_eq!(out.lines().next(), Some("1"), "the id comes first: {out}");
+    for want in ["job 1: running", "job 1: succeeded", "30/30 episodes", "wrote fetch-the-key version 2"] {
+        assert!(out.contains(want), "`{want}` not in:\n{out}");
+    }
+    let (_, ls) = prrctl(&d, &["jobs", "ls"]).await;
+    assert!(ls.starts_with("ID") && ls.contains("transfer") && ls.contains("fetch-the-key v2"), "{ls}");
+    let (_, json) = prrctl(&d, &["--json", "jobs", "show", "1"]).await;
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!((v["state"].as_str(), v["result_version"].as_u64()), (Some("succeeded"), Some(2)));
+    assert_eq!(v["progress"]["weights"].as_array().map(Vec::len), Some(4));
+    // A long job, cancelled from prrctl; `watch` then exits 1.
+    let mut args = vec!["jobs", "submit", "weights", "--base", SHIPPED, "--env", "fetch-the-key", "--param"];
+    args.extend(["keys=4", "--task", "key4", "--episodes", "500000"]);
+    let (code, id) = prrctl(&d, &args).await;
+    assert_eq!(code, 0);
+    let id = id.trim().to_string();
+    wait_until(&d, &id, |j| state(j) == pb::JobState::Running).await;
+    let (_, out) = prrctl(&d, &["jobs", "cancel", &id]).await;
+    assert_eq!(out.trim(), format!("job {id}: cancelled"));
+    let (code, out) = prrctl(&d, &["jobs", "watch", &id]).await;
+    assert_eq!(code, 1, "{out}");
+    let (_, ls) = prrctl(&d, &["jobs", "ls", "--state", "cancelled"]).await;
+    assert_eq!(ls.lines().count(), 2, "{ls}");
+    let argv = ["prrctl", "jobs", "ls", "--state", "sleeping"];
+    let cli = <prr_client::Cli as clap::Parser>::try_parse_from(argv).unwrap();
+    let err = prr_client::run(cli, &mut Vec::new()).await.unwrap_err();
+    assert!(err.to_string().contains("sleeping"), "{err}");
+}

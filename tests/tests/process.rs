@@ -17,15 +17,21 @@ fn prrd() -> Command {
 }
 
 /// A running `prrd serve` and its log lines.
-struct Prrd {
+pub(crate) struct Prrd {
     child: Child,
     lines: mpsc::Receiver<String>,
     log: Vec<String>,
 }
 
 impl Prrd {
-    fn start(models: &Path, data: &Path) -> Prrd {
+    pub(crate) fn start(models: &Path, data: &Path) -> Prrd {
+        Prrd::start_with(models, data, &[])
+    }
+
+    /// [`Prrd::start`] with more environment variables.
+    pub(crate) fn start_with(models: &Path, data: &Path, env: &[(&str, &str)]) -> Prrd {
         let mut child = prrd()
+            .envs(env.iter().copied())
             .args(["serve", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0", "--models"])
             .arg(models)
             .arg("--data-dir")
@@ -47,7 +53,7 @@ impl Prrd {
     }
 
     /// Waits for a log line containing `what` and returns the value of `key=` on it.
-    fn wait_for(&mut self, what: &str, key: &str) -> String {
+    pub(crate) fn wait_for(&mut self, what: &str, key: &str) -> String {
         let value = |line: &str| {
             let at = line.find(&format!("{key}=")).unwrap_or_else(|| panic!("no {key}= in {line}"));
             line[at + key.len() + 1..].split_whitespace().next().unwrap_or_default().to_string()
@@ -66,12 +72,12 @@ impl Prrd {
         panic!("no `{what}` in the log:\n{}", self.log.join("\n"));
     }
 
-    fn signal(&self, name: &str) {
+    pub(crate) fn signal(&self, name: &str) {
         let ok = Command::new("kill").args(["-s", name, &self.child.id().to_string()]).status().expect("kill runs");
         assert!(ok.success());
     }
 
-    fn wait_exit(&mut self, limit: Duration) -> i32 {
+    pub(crate) fn wait_exit(&mut self, limit: Duration) -> i32 {
         let until = Instant::now() + limit;
         loop {
             if let Some(s) = self.child.try_wait().expect("waitpid") {

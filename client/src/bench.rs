@@ -267,7 +267,12 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
 
 /// Submits a residual transfer job on the bench model, waits until it trains, measures again,
 /// and cancels it. Returns (floor, load, job id).
-async fn measure_with_job(target: &Target, load: Load, args: &BenchArgs, task: &str) -> anyhow::Result<(Phase, Phase, String)> {
+async fn measure_with_job(
+    target: &Target,
+    load: Load,
+    args: &BenchArgs,
+    task: &str,
+) -> anyhow::Result<(Phase, Phase, String)> {
     let mut training = TrainingClient::new(target.channels[0].clone());
     let mut params = std::collections::HashMap::new();
     for kv in &args.job_params {

@@ -146,7 +146,9 @@ fn to_value(v: &serde_json::Value) -> prost_types::Value {
         serde_json::Value::Bool(b) => Kind::BoolValue(*b),
         serde_json::Value::Number(n) => Kind::NumberValue(n.as_f64().unwrap_or(f64::NAN)),
         serde_json::Value::String(s) => Kind::StringValue(s.clone()),
-        serde_json::Value::Array(a) => Kind::ListValue(prost_types::ListValue { values: a.iter().map(to_value).collect() }),
+        serde_json::Value::Array(a) => {
+            Kind::ListValue(prost_types::ListValue { values: a.iter().map(to_value).collect() })
+        }
         serde_json::Value::Object(o) => {
             Kind::StructValue(prost_types::Struct { fields: o.iter().map(|(k, v)| (k.clone(), to_value(v))).collect() })
         }
@@ -189,7 +191,8 @@ fn request(cmd: SubmitCommand) -> anyhow::Result<(pb::SubmitJobRequest, bool)> {
                     (Some(n), Some(e)) if !n.is_empty() && !e.is_empty() => (n, e),
                     _ => anyhow::bail!("--task `{t}` is not `name:env[:param=value,...]`"),
                 };
-                let params: Vec<String> = parts.next().map(|p| p.split(',').map(str::to_string).collect()).unwrap_or_default();
+                let params: Vec<String> =
+                    parts.next().map(|p| p.split(',').map(str::to_string).collect()).unwrap_or_default();
                 tasks.push(pb::TaskSpec {
                     name: name.to_string(),
                     environment: Some(environment(env, &key_values("--task parameter", &params)?)),
@@ -204,7 +207,9 @@ fn request(cmd: SubmitCommand) -> anyhow::Result<(pb::SubmitJobRequest, bool)> {
                 masks.push(pb::MaskSpec {
                     level: level.parse().with_context(|| format!("--mask `{m}`: `{level}` is not a level"))?,
                     tasks: names.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect(),
-                    episodes: episodes.parse().with_context(|| format!("--mask `{m}`: `{episodes}` is not a number"))?,
+                    episodes: episodes
+                        .parse()
+                        .with_context(|| format!("--mask `{m}`: `{episodes}` is not a number"))?,
                 });
             }
             Ok((
@@ -292,7 +297,14 @@ fn what(j: &pb::Job) -> String {
 }
 
 fn show(out: &mut dyn Write, j: &pb::Job) -> anyhow::Result<()> {
-    writeln!(out, "job {}: {} {} — {}", j.id, kind_name(j.spec.as_ref().map_or(0, |s| s.kind)), what(j), state_name(j.state))?;
+    writeln!(
+        out,
+        "job {}: {} {} — {}",
+        j.id,
+        kind_name(j.spec.as_ref().map_or(0, |s| s.kind)),
+        what(j),
+        state_name(j.state)
+    )?;
     if let Some(p) = &j.progress {
         writeln!(
             out,
@@ -313,7 +325,11 @@ fn show(out: &mut dyn Write, j: &pb::Job) -> anyhow::Result<()> {
         writeln!(out, "  error: {}", j.error)?;
     }
     if j.state == pb::JobState::Succeeded as i32 {
-        writeln!(out, "  wrote {} version {} (final mean return {:.2})", j.result_model, j.result_version, j.final_return)?;
+        writeln!(
+            out,
+            "  wrote {} version {} (final mean return {:.2})",
+            j.result_model, j.result_version, j.final_return
+        )?;
     }
     Ok(())
 }
@@ -388,7 +404,8 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
         JobsCommand::Ls { states } => {
             let states = states.iter().map(|s| parse_state(s)).collect::<anyhow::Result<Vec<_>>>()?;
             let mut client = client().await?;
-            let jobs = client.list_jobs(pb::ListJobsRequest { states }).await.map_err(|s| status_error("ListJobs", s))?;
+            let jobs =
+                client.list_jobs(pb::ListJobsRequest { states }).await.map_err(|s| status_error("ListJobs", s))?;
             let jobs = jobs.into_inner().jobs;
             if as_json {
                 writeln!(out, "{}", serde_json::to_string_pretty(&jobs.iter().map(job_json).collect::<Vec<_>>())?)?;
@@ -421,7 +438,12 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
             Ok(0)
         }
         JobsCommand::Show { id } => {
-            let j = client().await?.get_job(pb::GetJobRequest { id }).await.map_err(|s| status_error("GetJob", s))?.into_inner();
+            let j = client()
+                .await?
+                .get_job(pb::GetJobRequest { id })
+                .await
+                .map_err(|s| status_error("GetJob", s))?
+                .into_inner();
             if as_json {
                 writeln!(out, "{}", serde_json::to_string_pretty(&job_json(&j))?)?;
             } else {
@@ -431,7 +453,11 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
         }
         JobsCommand::Watch { id } => watch(&mut client().await?, id, as_json, out).await,
         JobsCommand::Cancel { id } => {
-            let j = client().await?.cancel_job(pb::CancelJobRequest { id }).await.map_err(|s| status_error("CancelJob", s))?;
+            let j = client()
+                .await?
+                .cancel_job(pb::CancelJobRequest { id })
+                .await
+                .map_err(|s| status_error("CancelJob", s))?;
             let j = j.into_inner();
             if as_json {
                 writeln!(out, "{}", job_json(&j))?;

@@ -112,7 +112,13 @@ async fn a_full_queue_is_resource_exhausted() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deadline_that_passes_in_the_queue_is_deadline_exceeded() {
     let root = root_with_test_model();
-    let d = TestDaemon::start(root.path(), |c| c.max_message_bytes = 64 << 20).await;
+    // The queue holds the big batch and the short call even while the big one still waits in it
+    // (else the short call could find the queue full: RESOURCE_EXHAUSTED).
+    let d = TestDaemon::start(root.path(), |c| {
+        c.max_message_bytes = 64 << 20;
+        c.batch.queue_capacity_rows = 1 << 20;
+    })
+    .await;
     // Occupy the inference thread with a large batch, then queue a call with a short deadline.
     let big = observations(5, 300_000, OBS);
     let mut p = d.policy().max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20);

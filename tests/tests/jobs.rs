@@ -281,13 +281,19 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
         (pb::SubmitJobRequest { base_model: "nope".into(), ..transfer(10, 1) }, Code::NotFound, "nope"),
         (pb::SubmitJobRequest { base_version: 9, ..transfer(10, 1) }, Code::NotFound, "version 9"),
         (
-            pb::SubmitJobRequest { environment: Some(pb::Environment { id: "chess".into(), ..Default::default() }), ..transfer(10, 1) },
+            pb::SubmitJobRequest {
+                environment: Some(pb::Environment { id: "chess".into(), ..Default::default() }),
+                ..transfer(10, 1)
+            },
             Code::NotFound,
             "chess",
         ),
         (
             pb::SubmitJobRequest {
-                environment: Some(pb::Environment { id: "fetch-the-key".into(), params: [("keys".into(), "many".into())].into() }),
+                environment: Some(pb::Environment {
+                    id: "fetch-the-key".into(),
+                    params: [("keys".into(), "many".into())].into(),
+                }),
                 ..transfer(10, 1)
             },
             Code::InvalidArgument,
@@ -295,7 +301,10 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
         ),
         (
             pb::SubmitJobRequest {
-                environment: Some(pb::Environment { id: "fetch-the-key".into(), params: [("doors".into(), "1".into())].into() }),
+                environment: Some(pb::Environment {
+                    id: "fetch-the-key".into(),
+                    params: [("doors".into(), "1".into())].into(),
+                }),
                 ..transfer(10, 1)
             },
             Code::InvalidArgument,
@@ -303,17 +312,28 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
         ),
         (transfer(0, 1), Code::InvalidArgument, "episodes"),
         (transfer(5000, 1), Code::InvalidArgument, "maximum of 1000"),
-        (pb::SubmitJobRequest { task: "key2".into(), ..transfer(10, 1) }, Code::FailedPrecondition, "already has a task"),
+        (
+            pb::SubmitJobRequest { task: "key2".into(), ..transfer(10, 1) },
+            Code::FailedPrecondition,
+            "already has a task",
+        ),
         (pb::SubmitJobRequest { task: String::new(), ..transfer(10, 1) }, Code::InvalidArgument, "task"),
         (
-            pb::SubmitJobRequest { environment: Some(pb::Environment { id: "cartpole".into(), ..Default::default() }), ..transfer(10, 1) },
+            pb::SubmitJobRequest {
+                environment: Some(pb::Environment { id: "cartpole".into(), ..Default::default() }),
+                ..transfer(10, 1)
+            },
             Code::FailedPrecondition,
             "observation size",
         ),
         (
             pb::SubmitJobRequest {
                 hyperparameters: Some(prost_types::Struct {
-                    fields: [("learning_rat".to_string(), prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(0.1)) })].into(),
+                    fields: [(
+                        "learning_rat".to_string(),
+                        prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(0.1)) },
+                    )]
+                    .into(),
                 }),
                 ..transfer(10, 1)
             },
@@ -322,7 +342,13 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
         ),
         (pb::SubmitJobRequest { model: "other".into(), ..transfer(10, 1) }, Code::InvalidArgument, "model"),
         (
-            pb::SubmitJobRequest { kind: pb::JobKind::Acquire as i32, base_model: String::new(), task: String::new(), model: "m".into(), ..transfer(10, 1) },
+            pb::SubmitJobRequest {
+                kind: pb::JobKind::Acquire as i32,
+                base_model: String::new(),
+                task: String::new(),
+                model: "m".into(),
+                ..transfer(10, 1)
+            },
             Code::InvalidArgument,
             "tasks",
         ),

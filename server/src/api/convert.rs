@@ -255,7 +255,9 @@ pub fn value_json(v: &prost_types::Value) -> Result<serde_json::Value, String> {
             serde_json::Number::from_f64(*x).map_or(serde_json::Value::Null, serde_json::Value::Number)
         }
         Some(Kind::StringValue(s)) => serde_json::Value::String(s.clone()),
-        Some(Kind::ListValue(l)) => serde_json::Value::Array(l.values.iter().map(value_json).collect::<Result<_, _>>()?),
+        Some(Kind::ListValue(l)) => {
+            serde_json::Value::Array(l.values.iter().map(value_json).collect::<Result<_, _>>()?)
+        }
         Some(Kind::StructValue(s)) => serde_json::Value::Object(struct_json(s)?),
     })
 }

@@ -25,7 +25,10 @@ impl TrainingApi {
 }
 
 fn timestamp(ms: Option<i64>) -> Option<prost_types::Timestamp> {
-    ms.map(|ms| prost_types::Timestamp { seconds: ms.div_euclid(1000), nanos: (ms.rem_euclid(1000) * 1_000_000) as i32 })
+    ms.map(|ms| prost_types::Timestamp {
+        seconds: ms.div_euclid(1000),
+        nanos: (ms.rem_euclid(1000) * 1_000_000) as i32,
+    })
 }
 
 fn state_to_proto(s: State) -> pb::JobState {
@@ -85,17 +88,19 @@ pub fn job(r: &JobRecord) -> pb::Job {
     }
 }
 
-fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, Status> + Send + 'static) -> impl Future<Output = Result<T, Status>> {
-    async move {
-        tokio::task::spawn_blocking(f).await.map_err(|e| Status::internal(format!("a job store task failed: {e}")))?
-    }
+/// Runs `f` (which writes the job store) off the async threads.
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, Status> + Send + 'static) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| Status::internal(format!("a job store task failed: {e}")))?
 }
 
 type JobStream = Pin<Box<dyn Stream<Item = Result<pb::Job, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl Training for TrainingApi {
-    async fn submit_job(&self, request: Request<pb::SubmitJobRequest>) -> Result<Response<pb::SubmitJobResponse>, Status> {
+    async fn submit_job(
+        &self,
+        request: Request<pb::SubmitJobRequest>,
+    ) -> Result<Response<pb::SubmitJobResponse>, Status> {
         let r = request.into_inner();
         let jobs = self.state.jobs.clone();
         let limits = Limits { max_episodes: jobs.config().max_episodes };
@@ -127,7 +132,10 @@ impl Training for TrainingApi {
         // A running job stops at its next rollout, within a fraction of a second: wait for it,
         // a little, so that the answer usually says CANCELLED.
         let wait = rx.wait_for(|r| r.state.is_final());
-        let ended = tokio::time::timeout(std::time::Duration::from_secs(5), wait).await.ok().and_then(|r| r.ok().map(|g| g.clone()));
+        let ended = tokio::time::timeout(std::time::Duration::from_secs(5), wait)
+            .await
+            .ok()
+            .and_then(|r| r.ok().map(|g| g.clone()));
         let latest = match ended {
             Some(r) => r,
             None => rx.borrow().clone(),

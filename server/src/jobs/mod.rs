@@ -151,9 +151,7 @@ impl Jobs {
                 inner.queue.push_back(record.id);
             }
             let (watch, _) = watch::channel(record.clone());
-            inner
-                .jobs
-                .insert(record.id, Entry { record, watch, stop: Arc::default(), cancel_requested: false });
+            inner.jobs.insert(record.id, Entry { record, watch, stop: Arc::default(), cancel_requested: false });
         }
         let queued = inner.queue.len();
         let jobs = Arc::new(Jobs {
@@ -381,7 +379,9 @@ impl Jobs {
             }
         };
         match result {
-            Ok(r) => tracing::info!(job = id, state = r.state.as_str(), model = %r.result_model, version = r.result_version, "job ended"),
+            Ok(r) => {
+                tracing::info!(job = id, state = r.state.as_str(), model = %r.result_model, version = r.result_version, "job ended")
+            }
             Err(e) => tracing::error!(job = id, error = %e, "cannot record the job's end"),
         }
     }
@@ -404,7 +404,15 @@ impl Jobs {
                 for (i, ph) in phases.iter().enumerate().skip(start) {
                     let resume = checkpoint.as_ref().filter(|c| c.phase as usize == i).and_then(|c| c.ppo.clone());
                     let (s, o) = self.with_hooks(id, i, &budgets, Some(&stack), resume, stop, |hooks| {
-                        algo::train_module(&stack, ph.level, &ph.tasks, ph.budget, phase_seed(spec.seed, i as u64), &cfg, hooks)
+                        algo::train_module(
+                            &stack,
+                            ph.level,
+                            &ph.tasks,
+                            ph.budget,
+                            phase_seed(spec.seed, i as u64),
+                            &cfg,
+                            hooks,
+                        )
                     })?;
                     self.phase_done(id, &o);
                     stack = s;
@@ -623,7 +631,8 @@ fn job_note(id: u64, spec: &JobSpec) -> String {
 fn recover(store: &mut Store, models_root: &Path, record: &mut JobRecord) -> anyhow::Result<()> {
     if record.result_version > 0 {
         let dir = artifact::version_dir(models_root, &record.result_model, record.result_version);
-        let written = artifact::read_manifest(&dir).is_ok_and(|m| m.provenance.notes == job_note(record.id, &record.spec));
+        let written =
+            artifact::read_manifest(&dir).is_ok_and(|m| m.provenance.notes == job_note(record.id, &record.spec));
         if written {
             record.state = State::Succeeded;
             record.finished_ms = Some(now_ms());

@@ -131,13 +131,11 @@ impl JobSpec {
             task: self.task.as_ref().map(|t| t.name.clone()).unwrap_or_default(),
             episodes: self.episodes,
             seed: self.seed,
-            hyperparameters: (!self.hyperparameters.is_empty()).then(|| match crate::api::convert::json_value(
-                &serde_json::Value::Object(self.hyperparameters.clone()),
-            )
-            .kind
-            {
-                Some(prost_types::value::Kind::StructValue(s)) => s,
-                _ => prost_types::Struct::default(),
+            hyperparameters: (!self.hyperparameters.is_empty()).then(|| {
+                match crate::api::convert::json_value(&serde_json::Value::Object(self.hyperparameters.clone())).kind {
+                    Some(prost_types::value::Kind::StructValue(s)) => s,
+                    _ => prost_types::Struct::default(),
+                }
             }),
             model: self.model.clone(),
             tasks: self

@@ -192,7 +192,12 @@ impl Store {
         let tx = self.db.transaction()?;
         tx.execute(
             "INSERT INTO jobs (kind, spec, state, created_ms) VALUES (?1, ?2, ?3, ?4)",
-            params![serde_json::to_string(&spec.kind)?, serde_json::to_string(spec)?, State::Queued.as_str(), created_ms],
+            params![
+                serde_json::to_string(&spec.kind)?,
+                serde_json::to_string(spec)?,
+                State::Queued.as_str(),
+                created_ms
+            ],
         )?;
         let id = tx.last_insert_rowid();
         tx.execute(
@@ -266,11 +271,9 @@ impl Store {
     pub fn checkpoint(&self, id: u64) -> anyhow::Result<Option<Checkpoint>> {
         let row = self
             .db
-            .query_row(
-                "SELECT phase, stack, ppo FROM checkpoints WHERE job_id = ?1",
-                params![id as i64],
-                |r| Ok((r.get::<_, u32>(0)?, r.get::<_, Option<String>>(1)?, r.get::<_, Option<Vec<u8>>>(2)?)),
-            )
+            .query_row("SELECT phase, stack, ppo FROM checkpoints WHERE job_id = ?1", params![id as i64], |r| {
+                Ok((r.get::<_, u32>(0)?, r.get::<_, Option<String>>(1)?, r.get::<_, Option<Vec<u8>>>(2)?))
+            })
             .optional()?;
         row.map(|(phase, stack, ppo)| {
             let stack = stack.map(|s| serde_json::from_str(&s)).transpose().context("a checkpoint's stack")?;
@@ -303,13 +306,28 @@ impl Store {
         })?;
         let mut out = Vec::new();
         for row in rows {
-            let (id, spec, state, progress, error, result_model, result_version, created_ms, started_ms, finished_ms, resumes, fr) =
-                row?;
+            let (
+                id,
+                spec,
+                state,
+                progress,
+                error,
+                result_model,
+                result_version,
+                created_ms,
+                started_ms,
+                finished_ms,
+                resumes,
+                fr,
+            ) = row?;
             out.push(JobRecord {
                 id: id as u64,
                 spec: serde_json::from_str(&spec).with_context(|| format!("job {id}'s spec"))?,
                 state: State::parse(&state)?,
-                progress: progress.map(|p| serde_json::from_str(&p)).transpose().with_context(|| format!("job {id}'s progress"))?,
+                progress: progress
+                    .map(|p| serde_json::from_str(&p))
+                    .transpose()
+                    .with_context(|| format!("job {id}'s progress"))?,
                 error,
                 result_model,
                 result_version,

@@ -6,6 +6,8 @@
 #     from submission to the new version being served;
 #  3. the served key3 task, greedy, over 100 evaluation episodes (`prrd eval`).
 # Usage: scripts/bench-jobs.sh [TARGET_DIR]   (default: target)
+# PRR_BENCH_SEED (0) seeds the transfer; PRR_BENCH_HP adds hyperparameter overrides to it, e.g.
+# PRR_BENCH_HP="entropy_coef=0 learning_rate=0.001"; PRR_BENCH_SECS (10) is each bench phase.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin="${1:-${CARGO_TARGET_DIR:-target}}/release"
@@ -23,15 +25,17 @@ for _ in $(seq 100); do
   sleep 0.1
 done
 ctl=("$bin/prrctl" --addr "$addr" --token-file "$work/data/admin.token")
+hp=()
+for kv in ${PRR_BENCH_HP:-}; do hp+=(--hp "$kv"); done
 
 echo "== 1. GetAction p99 at concurrency 16, idle and with a transfer job training"
 "${ctl[@]}" bench --concurrency 16 --duration "${PRR_BENCH_SECS:-10}" --model fetch-the-key --task key1 \
   --job-task key3 --job-param keys=3
 
-echo "== 2. TRANSFER_RESIDUAL to fetch-the-key keys=3, 7000 episodes (seed $seed)"
+echo "== 2. TRANSFER_RESIDUAL to fetch-the-key keys=3, 7000 episodes (seed $seed; overrides: ${PRR_BENCH_HP:-none})"
 start=$(date +%s%N)
 "${ctl[@]}" jobs submit transfer --base fetch-the-key --env fetch-the-key --param keys=3 --task key3 \
-  --episodes 7000 --seed "$seed" --watch
+  --episodes 7000 --seed "$seed" "${hp[@]}" --watch
 end=$(date +%s%N)
 ms=$(( (end - start) / 1000000 ))
 echo "job wall time: $((ms / 1000)).$(printf %03d $((ms % 1000))) s (submission to the new version served)"

@@ -491,3 +491,38 @@ async fn prrctl_jobs_submit_watch_ls_show_and_cancel() {
     let err = prr_client::run(cli, &mut Vec::new()).await.unwrap_err();
     assert!(err.to_string().contains("sleeping"), "{err}");
 }
+
+fn acquisition(model: &str, episodes: u64) -> pb::SubmitJobRequest {
+    let task = |name: &str, keys| pb::TaskSpec { name: name.into(), environment: Some(key_env(keys)) };
+    let mask =
+        |level, tasks: &[&str]| pb::MaskSpec { level, tasks: tasks.iter().map(|s| s.to_string()).collect(), episodes };
+    pb::SubmitJobRequest {
+        kind: pb::JobKind::Acquire as i32,
+        model: model.into(),
+        tasks: vec![task("key1", 1), task("key2", 2)],
+        masks: vec![mask(0, &["key1", "key2"]), mask(1, &["key1"]), mask(1, &["key2"])],
+        seed: 11,
+        hyperparameters: Some(tiny()),
+        ..Default::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_acquisition_resumes_in_its_phase_after_a_restart() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let id = submit(&d, acquisition("resumed", 150)).await.unwrap();
+    // Stop in the second phase (L1.1), after its first checkpoints.
+    wait_until(&d, &id, |j| j.progress.as_ref().is_some_and(|p| p.phase == 1 && p.episodes >= 40)).await;
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    assert_eq!(d.state.jobs.get(id.parse().unwrap()).unwrap().state, State::Running);
+    d.stop().await.unwrap();
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let j = wait_until(&d, &id, ended).await;
+    assert_eq!((state(&j), j.resumes), (pb::JobState::Succeeded, 1), "{j:?}");
+    let again = submit(&d, acquisition("uninterrupted", 150)).await.unwrap();
+    assert_eq!(state(&wait_until(&d, &again, ended).await), pb::JobState::Succeeded);
+    let load = |name: &str| artifact::load(&artifact::version_dir(root.path(), name, 1)).unwrap().stack;
+    assert_eq!(load("resumed"), load("uninterrupted"), "the resumed acquisition is the uninterrupted one");
+}

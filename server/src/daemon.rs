@@ -99,7 +99,7 @@ impl Daemon {
             None => None,
         };
         // Last: the pool's threads start here, and nothing after this may fail.
-        let jobs = crate::jobs::Jobs::open(&config.data_dir, registry.clone(), config.jobs)
+        let jobs = crate::jobs::Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs)
             .map_err(|e| anyhow::anyhow!("the job store in {}: {e:#}", config.data_dir.display()))?;
         let state = Arc::new(AppState {
             config,

@@ -28,6 +28,13 @@ pub struct MethodLabels {
     pub method: &'static str,
 }
 
+/// Labels of the jobs gauge.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct JobStateLabels {
+    /// `queued`, `running`, `succeeded`, `failed` or `cancelled`.
+    pub state: &'static str,
+}
+
 /// The method label of `StreamActions`.
 pub const STREAM_ACTIONS: &str = "prr.v1.Policy/StreamActions";
 
@@ -48,6 +55,10 @@ pub struct Metrics {
     pub queue_wait: Histogram,
     /// Model versions being served.
     pub models_loaded: Gauge,
+    /// Training jobs in the store, by state.
+    pub jobs: Family<JobStateLabels, Gauge>,
+    /// Checkpoints written by training jobs.
+    pub job_checkpoints: Counter,
 }
 
 fn latency_histogram() -> Histogram {
@@ -75,7 +86,21 @@ impl Metrics {
         registry.register("batch_requests", "Requests per inference batch", batch_requests.clone());
         registry.register("queue_wait_seconds", "Time a request waited for its inference batch", queue_wait.clone());
         registry.register("models_loaded", "Model versions being served", models_loaded.clone());
-        Arc::new(Metrics { registry, requests, latency, batch_rows, batch_requests, queue_wait, models_loaded })
+        let jobs = Family::<JobStateLabels, Gauge>::default();
+        let job_checkpoints = Counter::default();
+        registry.register("jobs", "Training jobs in the job store, by state", jobs.clone());
+        registry.register("job_checkpoints", "Checkpoints written by training jobs", job_checkpoints.clone());
+        Arc::new(Metrics {
+            registry,
+            requests,
+            latency,
+            batch_rows,
+            batch_requests,
+            queue_wait,
+            models_loaded,
+            jobs,
+            job_checkpoints,
+        })
     }
 
     /// Counts a finished call and, when given, its latency.

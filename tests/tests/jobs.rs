@@ -149,6 +149,10 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     assert_eq!(list.unwrap().into_inner().jobs.len(), 1);
     let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32] }).await;
     assert!(list.unwrap().into_inner().jobs.is_empty());
+    let metrics = d.state.metrics.encode();
+    for want in ["prrd_jobs{state=\"succeeded\"} 1", "prrd_jobs{state=\"running\"} 0", "prrd_job_checkpoints_total"] {
+        assert!(metrics.contains(want), "`{want}` not in the metrics");
+    }
     // The store has the history.
     let id: u64 = r.id.parse().unwrap();
     let events: Vec<String> = d.state.jobs.events(id).unwrap().into_iter().map(|e| e.1).collect();

@@ -103,6 +103,7 @@ pub struct Jobs {
     workers: Mutex<Vec<std::thread::JoinHandle<()>>>,
     /// Serialises the choice and the writing of new model versions.
     writing: Mutex<()>,
+    metrics: Arc<crate::metrics::Metrics>,
 }
 
 /// Why a job's training stopped early.
@@ -138,6 +139,7 @@ impl Jobs {
     pub fn open(
         data_dir: &Path,
         registry: Arc<crate::registry::Registry>,
+        metrics: Arc<crate::metrics::Metrics>,
         config: JobsConfig,
     ) -> anyhow::Result<Arc<Jobs>> {
         let mut store = Store::open(&data_dir.join(STORE_FILE))?;
@@ -165,7 +167,9 @@ impl Jobs {
             shutting_down: AtomicBool::new(false),
             workers: Mutex::new(Vec::new()),
             writing: Mutex::new(()),
+            metrics,
         });
+        jobs.count_states(&lock(&jobs.inner));
         for i in 0..config.max_concurrent.max(1) {
             let me = jobs.clone();
             let handle = std::thread::Builder::new().name(format!("prrd-job-{i}")).spawn(move || me.worker())?;
@@ -173,6 +177,14 @@ impl Jobs {
         }
         tracing::info!(queued, pool = config.max_concurrent, "job pool started");
         Ok(jobs)
+    }
+
+    /// Sets the jobs-by-state gauge from `inner`.
+    fn count_states(&self, inner: &Inner) {
+        for s in [State::Queued, State::Running, State::Succeeded, State::Failed, State::Cancelled] {
+            let n = inner.jobs.values().filter(|e| e.record.state == s).count();
+            self.metrics.jobs.get_or_create(&crate::metrics::JobStateLabels { state: s.as_str() }).set(n as i64);
+        }
     }
 
     /// The configuration.
@@ -212,6 +224,7 @@ impl Jobs {
         let (watch, _) = watch::channel(record.clone());
         inner.jobs.insert(id, Entry { record: record.clone(), watch, stop: Arc::default(), cancel_requested: false });
         inner.queue.push_back(id);
+        self.count_states(&inner);
         drop(inner);
         self.wake.notify_one();
         tracing::info!(job = id, kind = ?record.spec.kind, model = %record.spec.model, "job queued");
@@ -256,6 +269,7 @@ impl Jobs {
                 if let Some(i) = queued_at {
                     inner.queue.remove(i);
                 }
+                self.count_states(&inner);
                 tracing::info!(job = id, "job cancelled while queued");
                 Ok(record)
             }
@@ -330,6 +344,7 @@ impl Jobs {
         lock(&self.store).update(&record, event)?;
         entry.record = record.clone();
         entry.watch.send_replace(record.clone());
+        self.count_states(&inner);
         Ok(record)
     }
 
@@ -532,7 +547,10 @@ impl Jobs {
                 &Checkpoint { phase: phase as u32, stack: stack.cloned(), ppo: Some(c.to_bytes()) },
             );
             match saved {
-                Ok(()) => tracing::debug!(job = id, phase, episodes = c.episodes(), "checkpoint"),
+                Ok(()) => {
+                    self.metrics.job_checkpoints.inc();
+                    tracing::debug!(job = id, phase, episodes = c.episodes(), "checkpoint");
+                }
                 Err(e) => tracing::warn!(job = id, error = %e, "cannot store the job's checkpoint"),
             }
             if shutting_down {

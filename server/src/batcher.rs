@@ -427,6 +427,7 @@ fn run_batch<I: Inference>(
     }
     shared.metrics.batch_rows.observe(rows as f64);
     shared.metrics.batch_requests.observe(batch.len() as f64);
+    shared.metrics.inference_batches.inc();
     let width = head.action_space.output_size();
     let outputs = engine.run(obs, rows).and_then(|outputs| {
         if outputs.len() != head.modules || outputs.iter().any(|o| o.len() != rows * width) {

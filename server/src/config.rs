@@ -115,6 +115,11 @@ pub struct ServeArgs {
     /// Nice value (0-19) of job threads, so that serving threads come first [default: 10].
     #[arg(long, env = "PRRD_JOB_NICE", value_name = "NICE")]
     pub job_nice: Option<i32>,
+    /// Largest fraction of the time a job trains while serving is busy, in (0, 1]: after an
+    /// update during which inference ran, the job pauses so long that it trained at most this
+    /// fraction of the time; 1 never pauses [default: 0.25].
+    #[arg(long, env = "PRRD_JOB_DUTY_WHILE_SERVING", value_name = "FRACTION")]
+    pub job_duty_while_serving: Option<f64>,
 }
 
 /// How log lines are written.
@@ -154,6 +159,7 @@ struct FileConfig {
     max_job_episodes: Option<u64>,
     job_checkpoint_secs: Option<f64>,
     job_nice: Option<i32>,
+    job_duty_while_serving: Option<f64>,
 }
 
 /// How requests are batched for inference.
@@ -313,6 +319,7 @@ impl ServeArgs {
             self.max_job_episodes.or(file.max_job_episodes),
             self.job_checkpoint_secs.or(file.job_checkpoint_secs),
             self.job_nice.or(file.job_nice),
+            self.job_duty_while_serving.or(file.job_duty_while_serving),
         )?;
         Ok(ServeConfig {
             listen,
@@ -356,6 +363,7 @@ fn jobs_config(
     episodes: Option<u64>,
     checkpoint_secs: Option<f64>,
     nice: Option<i32>,
+    duty: Option<f64>,
 ) -> Result<crate::jobs::JobsConfig, ConfigError> {
     use crate::jobs::*;
     let secs = checkpoint_secs.unwrap_or(DEFAULT_JOB_CHECKPOINT_SECS);
@@ -371,12 +379,17 @@ fn jobs_config(
     if max_episodes == 0 {
         return Err(ConfigError("max_job_episodes must be at least 1".into()));
     }
+    let duty_while_serving = duty.unwrap_or(DEFAULT_JOB_DUTY_WHILE_SERVING);
+    if !(duty_while_serving > 0.0 && duty_while_serving <= 1.0) {
+        return Err(ConfigError(format!("job_duty_while_serving is {duty_while_serving}, must be in (0, 1]")));
+    }
     Ok(JobsConfig {
         max_concurrent: positive("max_concurrent_jobs", concurrent, DEFAULT_MAX_CONCURRENT_JOBS)?,
         max_queued: positive("max_queued_jobs", queued, DEFAULT_MAX_QUEUED_JOBS)?,
         max_episodes,
         checkpoint_every,
         nice,
+        duty_while_serving,
     })
 }
 

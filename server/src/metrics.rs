@@ -59,6 +59,8 @@ pub struct Metrics {
     pub jobs: Family<JobStateLabels, Gauge>,
     /// Checkpoints written by training jobs.
     pub job_checkpoints: Counter,
+    /// Inference batches run (jobs read it to see whether serving is busy).
+    pub inference_batches: Counter,
 }
 
 fn latency_histogram() -> Histogram {
@@ -90,6 +92,8 @@ impl Metrics {
         let job_checkpoints = Counter::default();
         registry.register("jobs", "Training jobs in the job store, by state", jobs.clone());
         registry.register("job_checkpoints", "Checkpoints written by training jobs", job_checkpoints.clone());
+        let inference_batches = Counter::default();
+        registry.register("inference_batches", "Inference batches run", inference_batches.clone());
         Arc::new(Metrics {
             registry,
             requests,
@@ -100,6 +104,7 @@ impl Metrics {
             models_loaded,
             jobs,
             job_checkpoints,
+            inference_batches,
         })
     }
 

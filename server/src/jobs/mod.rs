@@ -45,6 +45,10 @@ pub struct JobsConfig {
     pub checkpoint_every: Duration,
     /// Nice value of job threads (0-19): the kernel favours serving threads over them.
     pub nice: i32,
+    /// The largest fraction of the time a job trains while serving is busy (some inference
+    /// batch ran since its last update): after such an update it pauses so long that it trained
+    /// at most this fraction of the time. 1 never pauses.
+    pub duty_while_serving: f64,
 }
 
 /// Default number of concurrent jobs.
@@ -57,6 +61,8 @@ pub const DEFAULT_MAX_JOB_EPISODES: u64 = 1_000_000;
 pub const DEFAULT_JOB_CHECKPOINT_SECS: f64 = 10.0;
 /// Default nice value of job threads.
 pub const DEFAULT_JOB_NICE: i32 = 10;
+/// Default largest fraction of the time a job trains while serving is busy.
+pub const DEFAULT_JOB_DUTY_WHILE_SERVING: f64 = 0.25;
 
 impl Default for JobsConfig {
     fn default() -> Self {
@@ -66,6 +72,7 @@ impl Default for JobsConfig {
             max_episodes: DEFAULT_MAX_JOB_EPISODES,
             checkpoint_every: Duration::from_secs_f64(DEFAULT_JOB_CHECKPOINT_SECS),
             nice: DEFAULT_JOB_NICE,
+            duty_while_serving: DEFAULT_JOB_DUTY_WHILE_SERVING,
         }
     }
 }
@@ -498,7 +505,16 @@ impl Jobs {
         let later: u64 = budgets.iter().skip(phase + 1).sum();
         let total = budgets.get(phase).copied().unwrap_or(0);
         let (mut last_watch, mut last_history) = (Instant::now() - WATCH_INTERVAL, Instant::now());
+        let (mut last_update, mut last_batches) = (Instant::now(), self.metrics.inference_batches.get());
         let mut on_progress = |p: &ppo::Progress| {
+            // Serving first: after an update during which inference ran, pause for a while.
+            let batches = self.metrics.inference_batches.get();
+            let duty = self.config.duty_while_serving;
+            if batches != last_batches && duty < 1.0 {
+                let worked = last_update.elapsed();
+                std::thread::sleep(worked.mul_f64((1.0 - duty) / duty).min(Duration::from_secs(1)));
+            }
+            (last_update, last_batches) = (Instant::now(), self.metrics.inference_batches.get());
             let steps_per_episode = if p.episodes > 0 { p.steps as f64 / p.episodes as f64 } else { 0.0 };
             let remaining = total.saturating_sub(p.episodes) + later;
             let eta = if p.steps_per_sec > 0.0 && p.episodes > 0 {

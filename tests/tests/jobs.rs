@@ -426,6 +426,14 @@ async fn kill_9_during_a_job_leaves_models_and_store_consistent() {
             .unwrap();
         assert_eq!((state.as_str(), checkpoints), ("running", 1));
     }
+    // A save interrupted by a crash (its writer is gone) is cleared away at the next start; one
+    // whose writer lives is left alone.
+    let stale = root.path().join(SHIPPED).join(format!("{}2-4194303-1", artifact::TMP_PREFIX));
+    let live = root.path().join(SHIPPED).join(format!("{}7-{}-1", artifact::TMP_PREFIX, std::process::id()));
+    for d in [&stale, &live] {
+        std::fs::create_dir(d).unwrap();
+        std::fs::write(d.join("prr.json"), "{").unwrap();
+    }
     // Restarted, the job resumes from its checkpoint and finishes; its version loads.
     let mut p = crate::process::Prrd::start_with(root.path(), data.path(), &env);
     let addr = p.wait_for("prrd serving", "listen");
@@ -443,6 +451,7 @@ async fn kill_9_during_a_job_leaves_models_and_store_consistent() {
     assert_eq!(j.progress.unwrap().episodes, 400);
     assert_eq!(artifact::versions(root.path(), SHIPPED).unwrap(), vec![1, 2]);
     artifact::load(&artifact::version_dir(root.path(), SHIPPED, 2)).unwrap();
+    assert!(!stale.exists() && live.exists());
     p.signal("TERM");
     assert_eq!(p.wait_exit(Duration::from_secs(30)), 0);
 }

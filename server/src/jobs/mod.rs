@@ -151,6 +151,7 @@ impl Jobs {
     ) -> anyhow::Result<Arc<Jobs>> {
         let mut store = Store::open(&data_dir.join(STORE_FILE))?;
         let models_root = registry.root().to_path_buf();
+        remove_stale_tmp(&models_root);
         let mut inner = Inner::default();
         for mut record in store.jobs()? {
             if record.state == State::Running {
@@ -658,6 +659,29 @@ fn job_note(id: u64, spec: &JobSpec) -> String {
         }
     };
     format!("prrd job {id}: {what}")
+}
+
+/// Removes the `.tmp-<version>-<pid>-<nanos>` folders that a save interrupted by a crash left
+/// under `<models>/<name>/`: those whose writing process is gone. Never a version folder.
+fn remove_stale_tmp(models_root: &Path) {
+    let Ok(names) = artifact::names(models_root) else { return };
+    for name in names {
+        let Ok(entries) = std::fs::read_dir(models_root.join(&name)) else { continue };
+        for entry in entries.flatten() {
+            let file_name = entry.file_name().to_string_lossy().into_owned();
+            let Some(rest) = file_name.strip_prefix(artifact::TMP_PREFIX) else { continue };
+            let pid = rest.split('-').nth(1).and_then(|p| p.parse::<u32>().ok());
+            let alive = pid.is_none_or(|p| Path::new(&format!("/proc/{p}")).exists());
+            if !alive {
+                match std::fs::remove_dir_all(entry.path()) {
+                    Ok(()) => tracing::info!(path = %entry.path().display(), "removed an interrupted save"),
+                    Err(e) => {
+                        tracing::warn!(path = %entry.path().display(), error = %e, "cannot remove an interrupted save")
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// A job found RUNNING at start: the daemon stopped while it ran. If its model version was

@@ -124,6 +124,21 @@ impl Phase {
     pub fn actions_per_sec(&self) -> f64 {
         self.actions as f64 / self.seconds.max(1e-9)
     }
+    /// One line of the text report (the header is written by [`run`]).
+    fn write_row(&self, out: &mut dyn Write) -> std::io::Result<()> {
+        let errors = if self.errors.is_empty() { "0".to_string() } else { format!("{:?}", self.errors) };
+        let actions = if self.actions == 0 { "-".to_string() } else { format!("{:.0}", self.actions_per_sec()) };
+        let [p50, p90, p99, max] = self.latency_us;
+        writeln!(
+            out,
+            "{:<18} {:>9} {:>11.0} {:>12} {p50:>9.1} {p90:>9.1} {p99:>9.1} {max:>9.1}  {errors}",
+            self.name,
+            self.calls,
+            self.calls_per_sec(),
+            actions
+        )
+    }
+
     fn json(&self) -> serde_json::Value {
         serde_json::json!({
             "name": self.name, "calls": self.calls, "actions": self.actions, "errors": self.errors,
@@ -204,7 +219,7 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
         if let Some((f, m, job)) = &with_job {
             v["with_job"] = serde_json::json!({
                 "job": job, "floor": f.json(), "load": m.json(),
-                "p99_ratio": m.latency_us[2] / main.latency_us[2].max(1e-9),
+                "p99_ratio": p99_ratio(&main, m),
             });
         }
         writeln!(out, "{}", serde_json::to_string_pretty(&v)?)?;
@@ -220,37 +235,13 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
             "call", "calls", "calls/s", "actions/s", "p50 us", "p90 us", "p99 us", "max us"
         )?;
         for p in [&floor, &main] {
-            let errors = if p.errors.is_empty() { "0".to_string() } else { format!("{:?}", p.errors) };
-            let actions = if p.actions == 0 { "-".to_string() } else { format!("{:.0}", p.actions_per_sec()) };
-            writeln!(
-                out,
-                "{:<18} {:>9} {:>11.0} {:>12} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {errors}",
-                p.name,
-                p.calls,
-                p.calls_per_sec(),
-                actions,
-                p.latency_us[0],
-                p.latency_us[1],
-                p.latency_us[2],
-                p.latency_us[3]
-            )?;
+            p.write_row(out)?;
         }
         writeln!(out, "p50 {} / p50 health floor = {ratio:.2}", main.name)?;
         if let Some((f, m, job)) = &with_job {
             writeln!(out, "with transfer job {job} training:")?;
             for p in [f, m] {
-                writeln!(
-                    out,
-                    "{:<18} {:>9} {:>11.0} {:>12} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
-                    p.name,
-                    p.calls,
-                    p.calls_per_sec(),
-                    if p.actions == 0 { "-".to_string() } else { format!("{:.0}", p.actions_per_sec()) },
-                    p.latency_us[0],
-                    p.latency_us[1],
-                    p.latency_us[2],
-                    p.latency_us[3]
-                )?;
+                p.write_row(out)?;
             }
             writeln!(
                 out,
@@ -258,11 +249,16 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
                 main.name,
                 m.latency_us[2],
                 main.latency_us[2],
-                m.latency_us[2] / main.latency_us[2].max(1e-9)
+                p99_ratio(&main, m)
             )?;
         }
     }
     Ok(0)
+}
+
+/// p99 with a job training over p99 idle.
+fn p99_ratio(idle: &Phase, with_job: &Phase) -> f64 {
+    with_job.latency_us[2] / idle.latency_us[2].max(1e-9)
 }
 
 /// Submits a residual transfer job on the bench model, waits until it trains, measures again,

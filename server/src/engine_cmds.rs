@@ -140,16 +140,11 @@ pub struct BenchTrainArgs {
 pub fn run(cmd: EngineCommand) -> anyhow::Result<i32> {
     match cmd {
         EngineCommand::Experiment(a) => experiment(a),
-        EngineCommand::Env(EnvCommand::Render { id, keys, params, seed }) => {
-            let mut spec = EnvSpec::new(&id);
+        EngineCommand::Env(EnvCommand::Render { id, keys, mut params, seed }) => {
             if let Some(k) = keys {
-                spec = spec.with("keys", k);
+                params.insert(0, format!("keys={k}"));
             }
-            for p in params {
-                let (k, v) = p.split_once('=').with_context(|| format!("--param {p}: expected NAME=VALUE"))?;
-                spec = spec.with(k, v);
-            }
-            let mut env = spec.make()?;
+            let mut env = env_spec(&id, &params)?.make()?;
             let mut obs = vec![0.0; env.observation_size()];
             env.reset(&mut Rng::seed_from_u64(seed), &mut obs);
             println!("{}", env.render());

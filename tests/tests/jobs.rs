@@ -237,21 +237,7 @@ async fn a_job_that_wrote_its_version_before_a_crash_is_not_trained_again() {
 async fn acquisition_and_baselines_write_their_models() {
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), |_| {}).await;
-    let task = |name: &str, keys| pb::TaskSpec { name: name.into(), environment: Some(key_env(keys)) };
-    let mask = |level, tasks: &[&str], episodes| pb::MaskSpec {
-        level,
-        tasks: tasks.iter().map(|s| s.to_string()).collect(),
-        episodes,
-    };
-    let acquire = pb::SubmitJobRequest {
-        kind: pb::JobKind::Acquire as i32,
-        model: "acquired".into(),
-        tasks: vec![task("key1", 1), task("key2", 2)],
-        masks: vec![mask(0, &["key1", "key2"], 16), mask(1, &["key1"], 8), mask(1, &["key2"], 8)],
-        seed: 3,
-        hyperparameters: Some(tiny()),
-        ..Default::default()
-    };
+    let acquire = acquisition("acquired", [16, 8, 8], 3);
     let id = submit(&d, acquire).await.unwrap();
     let j = wait_until(&d, &id, ended).await;
     assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
@@ -505,16 +491,24 @@ async fn prrctl_jobs_submit_watch_ls_show_and_cancel() {
     assert!(err.to_string().contains("sleeping"), "{err}");
 }
 
-fn acquisition(model: &str, episodes: u64) -> pb::SubmitJobRequest {
+/// The paper's masks (L0 on key1 and key2, L1.1 on key1, L1.2 on key2) with these budgets.
+fn acquisition(model: &str, episodes: [u64; 3], seed: u64) -> pb::SubmitJobRequest {
     let task = |name: &str, keys| pb::TaskSpec { name: name.into(), environment: Some(key_env(keys)) };
-    let mask =
-        |level, tasks: &[&str]| pb::MaskSpec { level, tasks: tasks.iter().map(|s| s.to_string()).collect(), episodes };
+    let mask = |level, tasks: &[&str], episodes| pb::MaskSpec {
+        level,
+        tasks: tasks.iter().map(|s| s.to_string()).collect(),
+        episodes,
+    };
     pb::SubmitJobRequest {
         kind: pb::JobKind::Acquire as i32,
         model: model.into(),
         tasks: vec![task("key1", 1), task("key2", 2)],
-        masks: vec![mask(0, &["key1", "key2"]), mask(1, &["key1"]), mask(1, &["key2"])],
-        seed: 11,
+        masks: vec![
+            mask(0, &["key1", "key2"], episodes[0]),
+            mask(1, &["key1"], episodes[1]),
+            mask(1, &["key2"], episodes[2]),
+        ],
+        seed,
         hyperparameters: Some(tiny()),
         ..Default::default()
     }
@@ -525,7 +519,7 @@ async fn an_acquisition_resumes_in_its_phase_after_a_restart() {
     let root = root_with_test_model();
     let data = tempfile::tempdir().unwrap();
     let d = TestDaemon::start(root.path(), config(data.path())).await;
-    let id = submit(&d, acquisition("resumed", 150)).await.unwrap();
+    let id = submit(&d, acquisition("resumed", [150; 3], 11)).await.unwrap();
     // Stop in the second phase (L1.1), after its first checkpoints.
     wait_until(&d, &id, |j| j.progress.as_ref().is_some_and(|p| p.phase == 1 && p.episodes >= 40)).await;
     tokio::time::sleep(Duration::from_millis(400)).await;
@@ -534,7 +528,7 @@ async fn an_acquisition_resumes_in_its_phase_after_a_restart() {
     let d = TestDaemon::start(root.path(), config(data.path())).await;
     let j = wait_until(&d, &id, ended).await;
     assert_eq!((state(&j), j.resumes), (pb::JobState::Succeeded, 1), "{j:?}");
-    let again = submit(&d, acquisition("uninterrupted", 150)).await.unwrap();
+    let again = submit(&d, acquisition("uninterrupted", [150; 3], 11)).await.unwrap();
     assert_eq!(state(&wait_until(&d, &again, ended).await), pb::JobState::Succeeded);
     let load = |name: &str| artifact::load(&artifact::version_dir(root.path(), name, 1)).unwrap().stack;
     assert_eq!(load("resumed"), load("uninterrupted"), "the resumed acquisition is the uninterrupted one");

@@ -233,11 +233,14 @@ pub fn json_value(v: &serde_json::Value) -> prost_types::Value {
         serde_json::Value::Array(a) => {
             Kind::ListValue(prost_types::ListValue { values: a.iter().map(json_value).collect() })
         }
-        serde_json::Value::Object(o) => Kind::StructValue(prost_types::Struct {
-            fields: o.iter().map(|(k, v)| (k.clone(), json_value(v))).collect(),
-        }),
+        serde_json::Value::Object(o) => Kind::StructValue(json_struct(o)),
     };
     prost_types::Value { kind: Some(kind) }
+}
+
+/// A JSON object as a `google.protobuf.Struct`; the inverse of [`struct_json`].
+pub fn json_struct(o: &serde_json::Map<String, serde_json::Value>) -> prost_types::Struct {
+    prost_types::Struct { fields: o.iter().map(|(k, v)| (k.clone(), json_value(v))).collect() }
 }
 
 /// A `google.protobuf.Value` as JSON. Whole numbers become JSON integers, so that they fill

@@ -11,7 +11,7 @@ use prr_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 use tonic::{Code, Status};
 
-use crate::api::convert::struct_json;
+use crate::api::convert::{json_struct, struct_json};
 
 /// The kinds of job, as the engine names them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -131,12 +131,7 @@ impl JobSpec {
             task: self.task.as_ref().map(|t| t.name.clone()).unwrap_or_default(),
             episodes: self.episodes,
             seed: self.seed,
-            hyperparameters: (!self.hyperparameters.is_empty()).then(|| {
-                match crate::api::convert::json_value(&serde_json::Value::Object(self.hyperparameters.clone())).kind {
-                    Some(prost_types::value::Kind::StructValue(s)) => s,
-                    _ => prost_types::Struct::default(),
-                }
-            }),
+            hyperparameters: (!self.hyperparameters.is_empty()).then(|| json_struct(&self.hyperparameters)),
             model: self.model.clone(),
             tasks: self
                 .tasks

@@ -8,9 +8,9 @@ use prr_proto::v1::policy_client::PolicyClient;
 
 use crate::{Remote, json, parse_numbers, read_observations, status_error};
 
-/// Options of `prrctl act`.
-#[derive(Debug, Args)]
-pub struct ActArgs {
+/// The served policy a call asks: `--model`, `--version`, `--task` (also `prrd eval`'s).
+#[derive(Debug, Clone, Args)]
+pub struct PolicyTarget {
     /// The model's name.
     #[arg(long)]
     pub model: String,
@@ -20,6 +20,14 @@ pub struct ActArgs {
     /// The task to act for.
     #[arg(long)]
     pub task: String,
+}
+
+/// Options of `prrctl act`.
+#[derive(Debug, Args)]
+pub struct ActArgs {
+    /// The policy to ask.
+    #[command(flatten)]
+    pub target: PolicyTarget,
     /// The observation: numbers separated by commas (e.g. `0.1,0.2,...`).
     #[arg(long, allow_hyphen_values = true, conflicts_with = "obs_file", required_unless_present = "obs_file")]
     pub obs: Option<String>,
@@ -48,9 +56,9 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
     let mut client = PolicyClient::new(remote.connect().await?);
     if rows.len() == 1 {
         let request = pb::GetActionRequest {
-            model: a.model,
-            version: a.version,
-            task: a.task,
+            model: a.target.model,
+            version: a.target.version,
+            task: a.target.task,
             observation: rows.into_iter().next().unwrap_or_default(),
             greedy: a.greedy,
             seed: a.seed,
@@ -81,9 +89,9 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
         return Ok(0);
     }
     let request = pb::GetActionsRequest {
-        model: a.model,
-        version: a.version,
-        task: a.task,
+        model: a.target.model,
+        version: a.target.version,
+        task: a.target.task,
         observations: rows.concat(),
         greedy: a.greedy,
         seed: a.seed,

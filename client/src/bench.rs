@@ -167,7 +167,6 @@ struct Target {
 
 /// Runs the benchmark and prints its report.
 pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
-    let addr = &remote.addr;
     anyhow::ensure!(args.concurrency >= 1, "--concurrency must be at least 1");
     anyhow::ensure!(args.duration > 0.0 && args.warmup >= 0.0, "--duration must be positive, --warmup >= 0");
     let load = match (args.batch, args.stream) {
@@ -176,6 +175,24 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
         (None, true) => Load::Stream,
         (None, false) => Load::Unary,
     };
+    let (target, version) = target(remote, &args).await?;
+    let (floor, main) = measure(&target, load, &args).await?;
+    let with_job = match &args.job_task {
+        Some(task) => Some(measure_with_job(&target, load, &args, task).await?),
+        None => None,
+    };
+    let report = Report { addr: &remote.addr, target: &target, version, args: &args, floor, main, with_job };
+    if as_json {
+        report.write_json(out)?
+    } else {
+        report.write_text(out)?
+    }
+    Ok(0)
+}
+
+/// Connects and picks the model (the first served, unless `--model`), its task (the first,
+/// unless `--task`) and random observations of its size; returns them and the model's version.
+async fn target(remote: &Remote, args: &BenchArgs) -> anyhow::Result<(Target, u32)> {
     let n_conn = args.connections.unwrap_or(args.concurrency.min(4)).max(1);
     let mut channels = Vec::with_capacity(n_conn);
     for _ in 0..n_conn {
@@ -204,41 +221,68 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
         .map(|_| (0..rows * manifest.observation_size as usize).map(|_| rng.random_range(-1.0f32..1.0)).collect())
         .collect();
     let target = Target { channels, model, task, observations: std::sync::Arc::new(observations), greedy: args.greedy };
-    let (floor, main) = measure(&target, load, &args).await?;
-    let ratio = main.latency_us[0] / floor.latency_us[0].max(1e-9);
-    let with_job = match &args.job_task {
-        Some(task) => Some(measure_with_job(&target, load, &args, task).await?),
-        None => None,
-    };
-    if as_json {
+    Ok((target, manifest.version))
+}
+
+/// What a bench run measured, for its report.
+struct Report<'a> {
+    addr: &'a str,
+    target: &'a Target,
+    version: u32,
+    args: &'a BenchArgs,
+    /// The health-check floor and the load, idle.
+    floor: Phase,
+    main: Phase,
+    /// The same with a job training, and the job's id.
+    with_job: Option<(Phase, Phase, String)>,
+}
+
+impl Report<'_> {
+    fn ratio(&self) -> f64 {
+        self.main.latency_us[0] / self.floor.latency_us[0].max(1e-9)
+    }
+
+    fn write_json(&self, out: &mut dyn Write) -> anyhow::Result<()> {
+        let (target, args) = (self.target, self.args);
         let mut v = serde_json::json!({
-            "addr": addr, "model": target.model, "version": manifest.version, "task": target.task,
-            "concurrency": args.concurrency, "connections": n_conn,
-            "floor": floor.json(), "load": main.json(), "p50_ratio": ratio,
+            "addr": self.addr, "model": target.model, "version": self.version, "task": target.task,
+            "concurrency": args.concurrency, "connections": target.channels.len(),
+            "floor": self.floor.json(), "load": self.main.json(), "p50_ratio": self.ratio(),
         });
-        if let Some((f, m, job)) = &with_job {
+        if let Some((f, m, job)) = &self.with_job {
             v["with_job"] = serde_json::json!({
                 "job": job, "floor": f.json(), "load": m.json(),
-                "p99_ratio": p99_ratio(&main, m),
+                "p99_ratio": p99_ratio(&self.main, m),
             });
         }
         writeln!(out, "{}", serde_json::to_string_pretty(&v)?)?;
-    } else {
+        Ok(())
+    }
+
+    fn write_text(&self, out: &mut dyn Write) -> anyhow::Result<()> {
+        let (target, args, main) = (self.target, self.args, &self.main);
         writeln!(
             out,
-            "prrd at {addr}: model {} v{} task {}, concurrency {}, {} connection(s), {:.1}s of each call in {:.2}s slices",
-            target.model, manifest.version, target.task, args.concurrency, n_conn, args.duration, args.slice
+            "prrd at {}: model {} v{} task {}, concurrency {}, {} connection(s), {:.1}s of each call in {:.2}s slices",
+            self.addr,
+            target.model,
+            self.version,
+            target.task,
+            args.concurrency,
+            target.channels.len(),
+            args.duration,
+            args.slice
         )?;
         writeln!(
             out,
             "{:<18} {:>9} {:>11} {:>12} {:>9} {:>9} {:>9} {:>9}  errors",
             "call", "calls", "calls/s", "actions/s", "p50 us", "p90 us", "p99 us", "max us"
         )?;
-        for p in [&floor, &main] {
+        for p in [&self.floor, main] {
             p.write_row(out)?;
         }
-        writeln!(out, "p50 {} / p50 health floor = {ratio:.2}", main.name)?;
-        if let Some((f, m, job)) = &with_job {
+        writeln!(out, "p50 {} / p50 health floor = {:.2}", main.name, self.ratio())?;
+        if let Some((f, m, job)) = &self.with_job {
             writeln!(out, "with transfer job {job} training:")?;
             for p in [f, m] {
                 p.write_row(out)?;
@@ -249,11 +293,11 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
                 main.name,
                 m.latency_us[2],
                 main.latency_us[2],
-                p99_ratio(&main, m)
+                p99_ratio(main, m)
             )?;
         }
+        Ok(())
     }
-    Ok(0)
 }
 
 /// p99 with a job training over p99 idle.

@@ -4,6 +4,7 @@ use std::io::Write;
 
 use anyhow::Context as _;
 use clap::{Args, Subcommand};
+use prr_proto::job_state;
 use prr_proto::v1 as pb;
 use prr_proto::v1::training_client::TrainingClient;
 use tokio_stream::StreamExt as _;
@@ -134,26 +135,9 @@ fn hyperparameters(items: &[String]) -> anyhow::Result<Option<prost_types::Struc
     let mut fields = std::collections::BTreeMap::new();
     for (k, v) in key_values("--hp", items)? {
         let json: serde_json::Value = serde_json::from_str(&v).unwrap_or(serde_json::Value::String(v));
-        fields.insert(k, to_value(&json));
+        fields.insert(k, prr_proto::json::to_value(&json));
     }
     Ok(Some(prost_types::Struct { fields }))
-}
-
-fn to_value(v: &serde_json::Value) -> prost_types::Value {
-    use prost_types::value::Kind;
-    let kind = match v {
-        serde_json::Value::Null => Kind::NullValue(0),
-        serde_json::Value::Bool(b) => Kind::BoolValue(*b),
-        serde_json::Value::Number(n) => Kind::NumberValue(n.as_f64().unwrap_or(f64::NAN)),
-        serde_json::Value::String(s) => Kind::StringValue(s.clone()),
-        serde_json::Value::Array(a) => {
-            Kind::ListValue(prost_types::ListValue { values: a.iter().map(to_value).collect() })
-        }
-        serde_json::Value::Object(o) => {
-            Kind::StructValue(prost_types::Struct { fields: o.iter().map(|(k, v)| (k.clone(), to_value(v))).collect() })
-        }
-    };
-    prost_types::Value { kind: Some(kind) }
 }
 
 fn environment(id: &str, params: &[(String, String)]) -> pb::Environment {
@@ -229,25 +213,14 @@ fn request(cmd: SubmitCommand) -> anyhow::Result<(pb::SubmitJobRequest, bool)> {
 }
 
 fn state_name(s: i32) -> &'static str {
-    match pb::JobState::try_from(s) {
-        Ok(pb::JobState::Queued) => "queued",
-        Ok(pb::JobState::Running) => "running",
-        Ok(pb::JobState::Succeeded) => "succeeded",
-        Ok(pb::JobState::Failed) => "failed",
-        Ok(pb::JobState::Cancelled) => "cancelled",
-        _ => "unknown",
-    }
+    job_state::name_of(s)
 }
 
 fn parse_state(s: &str) -> anyhow::Result<i32> {
-    Ok(match s.to_ascii_lowercase().as_str() {
-        "queued" => pb::JobState::Queued,
-        "running" => pb::JobState::Running,
-        "succeeded" => pb::JobState::Succeeded,
-        "failed" => pb::JobState::Failed,
-        "cancelled" | "canceled" => pb::JobState::Cancelled,
-        other => anyhow::bail!("--state `{other}`: one of queued, running, succeeded, failed, cancelled"),
-    } as i32)
+    match job_state::parse(s) {
+        Some(state) => Ok(state as i32),
+        None => anyhow::bail!("--state `{}`: one of {}", s.to_ascii_lowercase(), job_state::names_list()),
+    }
 }
 
 fn kind_name(k: i32) -> &'static str {
@@ -382,6 +355,46 @@ async fn watch(
     Ok(if j.state == pb::JobState::Succeeded as i32 { 0 } else { 1 })
 }
 
+/// `prrctl jobs ls`: a table, or a JSON array.
+async fn ls(
+    client: &mut TrainingClient<crate::AuthedChannel>,
+    states: Vec<i32>,
+    as_json: bool,
+    out: &mut dyn Write,
+) -> anyhow::Result<i32> {
+    let jobs = client.list_jobs(pb::ListJobsRequest { states }).await.map_err(|s| status_error("ListJobs", s))?;
+    let jobs = jobs.into_inner().jobs;
+    if as_json {
+        writeln!(out, "{}", serde_json::to_string_pretty(&jobs.iter().map(job_json).collect::<Vec<_>>())?)?;
+        return Ok(0);
+    }
+    if jobs.is_empty() {
+        writeln!(out, "no jobs")?;
+        return Ok(0);
+    }
+    let rows: Vec<[String; 6]> = jobs
+        .iter()
+        .map(|j| {
+            let p = j.progress.clone().unwrap_or_default();
+            let result = if j.result_version > 0 {
+                format!("{} v{}", j.result_model, j.result_version)
+            } else {
+                j.error.chars().take(40).collect()
+            };
+            [
+                j.id.clone(),
+                kind_name(j.spec.as_ref().map_or(0, |s| s.kind)).to_string(),
+                state_name(j.state).to_string(),
+                format!("{}/{}", p.episodes, p.total_episodes),
+                format!("{:.2}", p.recent_return),
+                result,
+            ]
+        })
+        .collect();
+    table(out, &["ID", "KIND", "STATE", "EPISODES", "RETURN", "RESULT"], &rows)?;
+    Ok(0)
+}
+
 /// Runs a `jobs` command.
 pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn Write) -> anyhow::Result<i32> {
     // Arguments are checked before connecting: a bad one needs no daemon to be reported.
@@ -403,39 +416,7 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
         }
         JobsCommand::Ls { states } => {
             let states = states.iter().map(|s| parse_state(s)).collect::<anyhow::Result<Vec<_>>>()?;
-            let mut client = client().await?;
-            let jobs =
-                client.list_jobs(pb::ListJobsRequest { states }).await.map_err(|s| status_error("ListJobs", s))?;
-            let jobs = jobs.into_inner().jobs;
-            if as_json {
-                writeln!(out, "{}", serde_json::to_string_pretty(&jobs.iter().map(job_json).collect::<Vec<_>>())?)?;
-                return Ok(0);
-            }
-            if jobs.is_empty() {
-                writeln!(out, "no jobs")?;
-                return Ok(0);
-            }
-            let rows: Vec<[String; 6]> = jobs
-                .iter()
-                .map(|j| {
-                    let p = j.progress.clone().unwrap_or_default();
-                    let result = if j.result_version > 0 {
-                        format!("{} v{}", j.result_model, j.result_version)
-                    } else {
-                        j.error.chars().take(40).collect()
-                    };
-                    [
-                        j.id.clone(),
-                        kind_name(j.spec.as_ref().map_or(0, |s| s.kind)).to_string(),
-                        state_name(j.state).to_string(),
-                        format!("{}/{}", p.episodes, p.total_episodes),
-                        format!("{:.2}", p.recent_return),
-                        result,
-                    ]
-                })
-                .collect();
-            table(out, &["ID", "KIND", "STATE", "EPISODES", "RETURN", "RESULT"], &rows)?;
-            Ok(0)
+            ls(&mut client().await?, states, as_json, out).await
         }
         JobsCommand::Show { id } => {
             let j = client()

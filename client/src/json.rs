@@ -47,21 +47,9 @@ pub fn action_space_text(s: &Option<pb::ActionSpace>) -> String {
     }
 }
 
-/// A `google.protobuf.Value` as JSON.
+/// A `google.protobuf.Value` as JSON (`null` for none, or for one that holds a non-finite number).
 pub fn value(v: &Option<prost_types::Value>) -> Value {
-    use prost_types::value::Kind;
-    match v.as_ref().and_then(|v| v.kind.as_ref()) {
-        None | Some(Kind::NullValue(_)) => Value::Null,
-        Some(Kind::BoolValue(b)) => json!(b),
-        // JSON numbers that are integers came from integers: print them so.
-        Some(Kind::NumberValue(n)) if n.fract() == 0.0 && n.abs() < 9e15 => json!(*n as i64),
-        Some(Kind::NumberValue(n)) => json!(n),
-        Some(Kind::StringValue(s)) => json!(s),
-        Some(Kind::ListValue(l)) => Value::Array(l.values.iter().map(|v| value(&Some(v.clone()))).collect()),
-        Some(Kind::StructValue(s)) => {
-            Value::Object(s.fields.iter().map(|(k, v)| (k.clone(), value(&Some(v.clone())))).collect())
-        }
-    }
+    v.as_ref().and_then(|v| prr_proto::json::from_value(v).ok()).unwrap_or(Value::Null)
 }
 
 /// A model status after a registry change.

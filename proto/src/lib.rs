@@ -1,6 +1,7 @@
 //! prr's gRPC API, package `prr.v1`: the generated messages and services, and the encoded file
-//! descriptor set that server reflection serves. Generated code only; conversions to and from
-//! engine types live in the server.
+//! descriptor set that server reflection serves; and what server and client both need beside
+//! the generated code: [`json`] (`google.protobuf.Value` and JSON) and [`job_state`] (the names
+//! of the job states). Conversions to and from engine types live in the server.
 
 /// Package `prr.v1`: `Policy` (actions), `Models` (registry administration) and `Training` (jobs).
 pub mod v1 {
@@ -10,3 +11,6 @@ pub mod v1 {
 
 /// The encoded `FileDescriptorSet` of `prr.v1` and its imports, for `tonic-reflection`.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("prr_v1_descriptor");
+
+pub mod job_state;
+pub mod json;

@@ -1,11 +1,11 @@
-//! The `prrd` command line: `serve` plus the engine subcommands of [`crate::engine_cmds`].
+//! The `prrd` command line: `serve` plus the engine subcommands (`commands`).
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+use crate::commands::{self, EngineCommand};
 use crate::config::ServeArgs;
 use crate::daemon::{Daemon, StartError};
-use crate::engine_cmds::{self, EngineCommand};
 
 /// `EX_USAGE`: the exit code of configuration errors.
 pub const EXIT_CONFIG: u8 = 64;
@@ -47,7 +47,7 @@ pub fn main() -> ExitCode {
     };
     match cli.command {
         Command::Serve(args) => serve(*args),
-        Command::Engine(cmd) => match engine_cmds::run(cmd) {
+        Command::Engine(cmd) => match commands::run(cmd) {
             Ok(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
             Err(e) => {
                 eprintln!("prrd: {e:#}");
@@ -66,7 +66,7 @@ pub fn serve(args: ServeArgs) -> ExitCode {
             return ExitCode::from(EXIT_CONFIG);
         }
     };
-    if let Err(e) = crate::logging::init(&config.log, config.log_format) {
+    if let Err(e) = crate::telemetry::logging::init(&config.log, config.log_format) {
         eprintln!("prrd: {e}");
         return ExitCode::from(EXIT_CONFIG);
     }

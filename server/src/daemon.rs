@@ -1,8 +1,8 @@
 //! `prrd serve`: binds the listeners, loads the registry, serves Policy, Models, health and
 //! reflection (and the metrics endpoint), rescans on SIGHUP and drains on shutdown.
 //!
-//! [`AppState`] is what every service shares; a later service (e.g. `Training`) takes it too and
-//! keeps its own state under `config.data_dir`.
+//! [`AppState`] holds every part of the running daemon; each service gets only the parts it
+//! uses.
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -17,15 +17,17 @@ use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
+use crate::api::auth::Auth;
 use crate::api::layer::{Calls, RpcLayer};
 use crate::api::models::ModelsApi;
 use crate::api::policy::PolicyApi;
 use crate::api::training::TrainingApi;
 use crate::config::{ConfigError, ServeConfig};
-use crate::metrics::{self, Metrics};
-use crate::registry::Registry;
+use crate::jobs::Jobs;
+use crate::serving::registry::Registry;
+use crate::telemetry::metrics::{self, Metrics};
 
-/// What every service of the daemon shares.
+/// The parts of the running daemon.
 pub struct AppState {
     /// The resolved configuration.
     pub config: ServeConfig,
@@ -38,9 +40,9 @@ pub struct AppState {
     /// Application calls in flight, and the draining flag.
     pub calls: Arc<Calls>,
     /// The training jobs.
-    pub jobs: Arc<crate::jobs::Jobs>,
+    pub jobs: Arc<Jobs>,
     /// The tokens; the call layer checks them before any service sees a call.
-    pub auth: Arc<crate::auth::Auth>,
+    pub auth: Arc<Auth>,
 }
 
 /// Why the daemon could not start.
@@ -74,8 +76,8 @@ impl Daemon {
         }
         std::fs::create_dir_all(&config.data_dir)
             .map_err(|e| ConfigError(format!("cannot create the data folder {}: {e}", config.data_dir.display())))?;
-        let auth = Arc::new(crate::auth::Auth::load(&config)?);
-        let tls = config.tls.as_ref().map(crate::tls::TlsFiles::load).transpose()?;
+        let auth = Arc::new(Auth::load(&config.auth)?);
+        let tls = config.tls.as_ref().map(|t| t.load()).transpose()?;
         prr_engine::runtime::init().map_err(|e| anyhow::anyhow!("{e}"))?;
         let metrics = Metrics::new();
         let registry = Arc::new(Registry::new(&config.models, config.batch, metrics.clone()));
@@ -99,7 +101,7 @@ impl Daemon {
             None => None,
         };
         // Last: the pool's threads start here, and nothing after this may fail.
-        let jobs = crate::jobs::Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs)
+        let jobs = Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs)
             .map_err(|e| anyhow::anyhow!("the job store in {}: {e:#}", config.data_dir.display()))?;
         let state = Arc::new(AppState {
             config,
@@ -136,20 +138,8 @@ impl Daemon {
         let config = &state.config;
         let (health, health_service) = tonic_health::server::health_reporter();
         set_health(&health, ServingStatus::Serving).await;
-        let reflection = || {
-            tonic_reflection::server::Builder::configure()
-                .register_encoded_file_descriptor_set(prr_proto::FILE_DESCRIPTOR_SET)
-                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        };
-        // v1, and v1alpha for older clients (grpcurl 1.8 asks only v1alpha).
-        let (reflection, reflection_alpha) = (reflection().build_v1()?, reflection().build_v1alpha()?);
-        let limit = config.max_message_bytes;
-        let policy = PolicyServer::new(PolicyApi::new(state.clone()))
-            .max_decoding_message_size(limit)
-            .max_encoding_message_size(limit);
-        let models = ModelsServer::new(ModelsApi::new(state.clone()))
-            .max_decoding_message_size(limit)
-            .max_encoding_message_size(limit);
+        let (reflection, reflection_alpha) = reflection()?;
+        let (policy, models, training) = services(&state);
         let calls = state.calls.clone();
         let stop = CancellationToken::new();
         let mut builder = tonic::transport::Server::builder();
@@ -163,11 +153,7 @@ impl Daemon {
             .add_service(reflection_alpha)
             .add_service(policy)
             .add_service(models)
-            .add_service(
-                TrainingServer::new(TrainingApi::new(state.clone()))
-                    .max_decoding_message_size(limit)
-                    .max_encoding_message_size(limit),
-            )
+            .add_service(training)
             .serve_with_incoming_shutdown(
                 // TCP_NODELAY: without it Nagle's algorithm and delayed ACKs stall replies by 40 ms.
                 TcpIncoming::from(listener).with_nodelay(Some(true)),
@@ -216,6 +202,41 @@ impl Daemon {
         tracing::info!("stopped");
         Ok(())
     }
+}
+
+type Reflection<T> = tonic_reflection::server::v1::ServerReflectionServer<T>;
+type ReflectionAlpha<T> = tonic_reflection::server::v1alpha::ServerReflectionServer<T>;
+
+/// Server reflection of `prr.v1` and health: v1, and v1alpha for older clients (grpcurl 1.8 asks
+/// only v1alpha).
+#[allow(clippy::type_complexity)]
+fn reflection() -> anyhow::Result<(
+    Reflection<impl tonic_reflection::server::v1::ServerReflection>,
+    ReflectionAlpha<impl tonic_reflection::server::v1alpha::ServerReflection>,
+)> {
+    let builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(prr_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    Ok((builder().build_v1()?, builder().build_v1alpha()?))
+}
+
+/// The application services, each with the parts of the state it uses and the message limit.
+fn services(state: &AppState) -> (PolicyServer<PolicyApi>, ModelsServer<ModelsApi>, TrainingServer<TrainingApi>) {
+    let limit = state.config.max_message_bytes;
+    let policy = PolicyApi {
+        registry: state.registry.clone(),
+        metrics: state.metrics.clone(),
+        shutdown: state.shutdown.clone(),
+    };
+    let models = ModelsApi { registry: state.registry.clone() };
+    let training = TrainingApi { jobs: state.jobs.clone(), shutdown: state.shutdown.clone() };
+    (
+        PolicyServer::new(policy).max_decoding_message_size(limit).max_encoding_message_size(limit),
+        ModelsServer::new(models).max_decoding_message_size(limit).max_encoding_message_size(limit),
+        TrainingServer::new(training).max_decoding_message_size(limit).max_encoding_message_size(limit),
+    )
 }
 
 async fn set_health(health: &HealthReporter, status: ServingStatus) {

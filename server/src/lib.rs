@@ -1,21 +1,19 @@
-//! prr-server: `prrd`, the daemon that serves PRR policies over gRPC.
+//! prr-server: `prrd`, the daemon that serves PRR policies over gRPC and trains new ones.
 //!
-//! - [`config`]: options of `prrd serve` (flags, `PRRD_*` variables, TOML file, defaults).
-//! - [`registry`]: the served model versions; [`batcher`]: micro-batched inference threads.
-//! - [`actions`]: the Policy domain; [`api`]: the gRPC handlers, conversions and call layer.
-//! - [`jobs`]: training jobs (pool, SQLite job store, checkpoints, new versions).
-//! - [`daemon`]: serving, health, reflection, metrics, SIGHUP rescans and draining shutdown.
-pub mod actions;
+//! - [`config`]: options of `prrd serve` (flags, `PRRD_*` variables, TOML file, defaults),
+//!   assembled from each component's own configuration.
+//! - [`serving`]: the served model versions, micro-batched inference and the action query.
+//! - [`jobs`]: training jobs (pool, SQLite job store, checkpoints, recovery, new versions).
+//! - [`api`]: the gRPC handlers, their conversions, the one mapping of errors to statuses, the
+//!   call layer, tokens, deadlines and TLS.
+//! - [`telemetry`]: metrics and logging.
+//! - [`commands`]: `prrd experiment`, `env`, `bench` and `eval`.
+//! - [`daemon`]: the wiring of `prrd serve`; [`cli`]: the command line.
 pub mod api;
-pub mod auth;
-pub mod batcher;
 pub mod cli;
+pub mod commands;
 pub mod config;
 pub mod daemon;
-pub mod engine_cmds;
-pub mod error;
 pub mod jobs;
-pub mod logging;
-pub mod metrics;
-pub mod registry;
-pub mod tls;
+pub mod serving;
+pub mod telemetry;

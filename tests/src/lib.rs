@@ -93,7 +93,7 @@ impl TestDaemon {
         let data = tempfile::tempdir().expect("a temporary folder");
         let mut config = ServeConfig::for_tests(models, data.path());
         tweak(&mut config);
-        let admin_token_file = config.admin_token_file.clone();
+        let admin_token_file = config.auth.admin_token_file.clone();
         let tls = config.tls.as_ref().map(|t| TlsOptions {
             ca_pem: Some(std::fs::read(&t.cert).expect("the TLS certificate reads")),
             domain: Some("localhost".into()),

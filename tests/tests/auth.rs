@@ -89,7 +89,7 @@ async fn a_policy_token_closes_policy_to_calls_without_it() {
     let dir = tempfile::tempdir().unwrap();
     let policy_file = dir.path().join("policy.token");
     std::fs::write(&policy_file, "policy-secret\n").unwrap();
-    let d = TestDaemon::start(root.path(), |c| c.policy_token_file = Some(policy_file.clone())).await;
+    let d = TestDaemon::start(root.path(), |c| c.auth.policy_token_file = Some(policy_file.clone())).await;
     let obs = observations(2, 1, OBS);
     let batch = || pb::GetActionsRequest {
         model: SHIPPED.into(),
@@ -119,7 +119,7 @@ async fn the_admin_token_file_is_written_once_with_mode_0600() {
     let root = root_with_test_model();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("admin.token");
-    let d = TestDaemon::start(root.path(), |c| c.admin_token_file = file.clone()).await;
+    let d = TestDaemon::start(root.path(), |c| c.auth.admin_token_file = file.clone()).await;
     let meta = std::fs::metadata(&file).expect("the token file is written");
     assert_eq!(meta.permissions().mode() & 0o777, 0o600);
     let first = std::fs::read_to_string(&file).unwrap();
@@ -130,14 +130,14 @@ async fn the_admin_token_file_is_written_once_with_mode_0600() {
     let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert_eq!(leftovers.len(), 1, "no temporary file is left: {leftovers:?}");
 
-    let d = TestDaemon::start(root.path(), |c| c.admin_token_file = file.clone()).await;
+    let d = TestDaemon::start(root.path(), |c| c.auth.admin_token_file = file.clone()).await;
     assert_eq!(std::fs::read_to_string(&file).unwrap(), first, "the second start reuses the token");
     d.models().reload_model(pb::ReloadModelRequest { name: String::new() }).await.unwrap();
     d.stop().await.unwrap();
 
     // A token written by hand, with white space around it, works as it is.
     std::fs::write(&file, "  hand-made-token \n").unwrap();
-    let d = TestDaemon::start(root.path(), |c| c.admin_token_file = file.clone()).await;
+    let d = TestDaemon::start(root.path(), |c| c.auth.admin_token_file = file.clone()).await;
     assert_eq!(d.admin_token, "hand-made-token");
     let mut m = ModelsClient::new(d.channel_with(Some("hand-made-token")));
     m.reload_model(pb::ReloadModelRequest { name: String::new() }).await.unwrap();
@@ -150,21 +150,21 @@ async fn an_empty_or_missing_token_file_is_a_configuration_error() {
     let empty = dir.path().join("empty.token");
     std::fs::write(&empty, " \n").unwrap();
     let mut config = ServeConfig::for_tests(root.path(), dir.path());
-    config.admin_token_file = empty.clone();
+    config.auth.admin_token_file = empty.clone();
     match Daemon::bind(config).await {
         Err(StartError::Config(e)) => assert!(e.0.contains("empty") && e.0.contains("empty.token"), "{e}"),
         Err(e) => panic!("not a configuration error: {e}"),
         Ok(_) => panic!("an empty admin token file is accepted"),
     }
     let mut config = ServeConfig::for_tests(root.path(), dir.path());
-    config.policy_token_file = Some(dir.path().join("absent.token"));
+    config.auth.policy_token_file = Some(dir.path().join("absent.token"));
     match Daemon::bind(config).await {
         Err(StartError::Config(e)) => assert!(e.0.contains("absent.token"), "{e}"),
         Err(e) => panic!("not a configuration error: {e}"),
         Ok(_) => panic!("a missing policy token file is accepted"),
     }
     let mut config = ServeConfig::for_tests(root.path(), dir.path());
-    config.policy_token_file = Some(empty);
+    config.auth.policy_token_file = Some(empty);
     assert!(matches!(Daemon::bind(config).await, Err(StartError::Config(_))));
 }
 

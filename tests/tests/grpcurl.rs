@@ -53,9 +53,9 @@ async fn grpcurl_lists_describes_and_calls_get_action() {
     });
     let answer = run(d.addr, &["-d", &body.to_string()], &["prr.v1.Policy/GetAction"]).await;
     let v: serde_json::Value = serde_json::from_str(&answer).unwrap_or_else(|e| panic!("{e}: {answer}"));
-    let action = &v["action"]["discrete"];
-    assert!(action.is_u64() && action.as_u64().is_some_and(|a| a < 4) || action.is_null(), "{v}");
-    assert!(v["action"].is_object(), "{v}");
+    // The answer carries a discrete action of the test model's four.
+    let action = v["action"]["discrete"].as_u64().unwrap_or_else(|| panic!("no discrete action in {v}"));
+    assert!(action < 4, "action {action} of 4: {v}");
     assert_eq!(v["version"], 1, "{v}");
     assert_eq!(v["weights"].as_array().map(Vec::len), Some(3), "{v}");
     let health = run(d.addr, &[], &["grpc.health.v1.Health/Check"]).await;

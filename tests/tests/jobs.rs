@@ -52,7 +52,7 @@ fn training(d: &TestDaemon) -> TrainingClient<AuthedChannel> {
 fn config(data: &Path) -> impl FnOnce(&mut ServeConfig) {
     let data = data.to_path_buf();
     move |c: &mut ServeConfig| {
-        c.admin_token_file = data.join(prr_server::auth::ADMIN_TOKEN_FILE);
+        c.auth.admin_token_file = data.join(prr_server::api::auth::ADMIN_TOKEN_FILE);
         c.data_dir = data;
     }
 }
@@ -373,7 +373,8 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
 
 /// A client of a `prrd` process with its admin token.
 async fn process_training(addr: &str, data: &Path) -> TrainingClient<AuthedChannel> {
-    let token = prr_client::BearerToken::from_file(&data.join(prr_server::auth::ADMIN_TOKEN_FILE)).expect("a token");
+    let token =
+        prr_client::BearerToken::from_file(&data.join(prr_server::api::auth::ADMIN_TOKEN_FILE)).expect("a token");
     let channel = prr_client::connect(addr).await.expect("prrd answers");
     TrainingClient::new(tonic::service::interceptor::InterceptedService::new(channel, token))
 }

@@ -7,9 +7,9 @@ use std::time::Duration;
 
 use clap::Parser as _;
 use prr_proto::v1::policy_client::PolicyClient;
+use prr_server::api::tls::TlsFiles;
 use prr_server::config::ServeConfig;
 use prr_server::daemon::{Daemon, StartError};
-use prr_server::tls::TlsFiles;
 use prr_tests::{OBS, TestDaemon, observations, root_with_test_model};
 use tonic::transport::{ClientTlsConfig, Endpoint};
 

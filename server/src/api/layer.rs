@@ -1,7 +1,8 @@
 //! A tower layer around every gRPC call: counts calls by method and status code (also those
 //! tonic answers itself, like oversize messages), times unary calls, tracks the calls in flight
 //! for draining, refuses new application calls while the daemon shuts down, and refuses calls
-//! without the token they need ([`crate::auth`]) with UNAUTHENTICATED.
+//! without the token they need (`api::auth`) with UNAUTHENTICATED. Refusals are answered
+//! through `api::status`, like every other error.
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -10,11 +11,12 @@ use std::task::{Context, Poll};
 use std::time::Instant;
 
 use http_body::{Body, Frame, SizeHint};
+use tonic::Status;
 use tonic::codegen::Bytes;
-use tonic::{Code, Status};
 
-use crate::auth::Auth;
-use crate::metrics::{Metrics, STREAM_ACTIONS};
+use crate::api::auth::Auth;
+use crate::api::status::ApiError;
+use crate::telemetry::metrics::{Metrics, STREAM_ACTIONS};
 
 /// The job-watching stream.
 const WATCH_JOB: &str = "prr.v1.Training/WatchJob";
@@ -214,14 +216,14 @@ where
             _in_flight: None,
         };
         let refusal = match &self.auth {
-            Some(auth) => auth.check_http(path, req.headers()).err(),
+            Some(auth) => auth.check_http(path, req.headers()).err().map(ApiError::from),
             None => None,
         };
         let refusal = refusal.or_else(|| {
-            (application && self.calls.draining.load(Ordering::SeqCst))
-                .then(|| Status::new(Code::Unavailable, "prrd is shutting down"))
+            (application && self.calls.draining.load(Ordering::SeqCst)).then_some(ApiError::ShuttingDown { hint: "" })
         });
-        if let Some(status) = refusal {
+        if let Some(refusal) = refusal {
+            let status = Status::from(refusal);
             recorder.code = CODE_NAMES.get(status.code() as usize).copied();
             let response = status.into_http::<tonic::body::Body>();
             let (parts, body) = response.into_parts();

@@ -1,7 +1,12 @@
-//! The gRPC surface: thin service handlers, message conversions, deadlines and the call layer.
+//! The gRPC surface: thin service handlers ([`policy`], [`models`], [`training`]), the message
+//! conversions ([`convert`]), the one mapping of errors to statuses ([`status`]), the call
+//! [`layer`] with the token check ([`auth`]), deadlines and TLS.
+pub mod auth;
 pub mod convert;
 pub mod deadline;
 pub mod layer;
 pub mod models;
 pub mod policy;
+pub mod status;
+pub mod tls;
 pub mod training;

@@ -1,28 +1,22 @@
-//! `prr.v1.Models`: thin handlers over the [`crate::registry`].
+//! `prr.v1.Models`: thin handlers over the model registry (`serving::registry`).
 use std::sync::Arc;
 
 use prr_proto::v1 as pb;
 use prr_proto::v1::models_server::Models;
 use tonic::{Request, Response, Status};
 
-use crate::api::convert::Manifest;
-use crate::daemon::AppState;
-use crate::error::ServeError;
+use crate::api::convert::models::Manifest;
+use crate::api::convert::required;
+use crate::serving::registry::Registry;
 
 /// The Models service.
 pub struct ModelsApi {
-    state: Arc<AppState>,
+    /// The served models.
+    pub registry: Arc<Registry>,
 }
 
-impl ModelsApi {
-    /// The service over the daemon's state.
-    pub fn new(state: Arc<AppState>) -> Self {
-        ModelsApi { state }
-    }
-}
-
-fn name_of(name: String) -> Result<String, ServeError> {
-    if name.is_empty() { Err(ServeError::invalid("name", "is required")) } else { Ok(name) }
+fn name_of(name: String) -> Result<String, Status> {
+    Ok(required("name", name)?)
 }
 
 #[tonic::async_trait]
@@ -31,13 +25,13 @@ impl Models for ModelsApi {
         &self,
         _request: Request<pb::ListModelsRequest>,
     ) -> Result<Response<pb::ListModelsResponse>, Status> {
-        Ok(Response::new((&*self.state.registry.snapshot()).into()))
+        Ok(Response::new((&*self.registry.snapshot()).into()))
     }
 
     async fn get_model(&self, request: Request<pb::GetModelRequest>) -> Result<Response<pb::GetModelResponse>, Status> {
         let r = request.into_inner();
         let name = name_of(r.name)?;
-        let registry = &self.state.registry;
+        let registry = &self.registry;
         let model = registry.resolve(&name, r.version)?;
         let latest = registry.resolve(&name, 0).is_ok_and(|l| l.version() == model.version());
         Ok(Response::new(Manifest { model: &model, latest }.into()))
@@ -45,7 +39,7 @@ impl Models for ModelsApi {
 
     async fn load_model(&self, request: Request<pb::LoadModelRequest>) -> Result<Response<pb::ModelStatus>, Status> {
         let r = request.into_inner();
-        let status = self.state.registry.load(&name_of(r.name)?, r.version).await?;
+        let status = self.registry.load(&name_of(r.name)?, r.version).await?;
         Ok(Response::new(status.into()))
     }
 
@@ -54,7 +48,7 @@ impl Models for ModelsApi {
         request: Request<pb::UnloadModelRequest>,
     ) -> Result<Response<pb::ModelStatus>, Status> {
         let r = request.into_inner();
-        let status = self.state.registry.unload(&name_of(r.name)?, r.version).await?;
+        let status = self.registry.unload(&name_of(r.name)?, r.version).await?;
         Ok(Response::new(status.into()))
     }
 
@@ -64,7 +58,7 @@ impl Models for ModelsApi {
     ) -> Result<Response<pb::ReloadModelResponse>, Status> {
         let r = request.into_inner();
         let name = (!r.name.is_empty()).then_some(r.name);
-        let statuses = self.state.registry.rescan(name.as_deref()).await?;
+        let statuses = self.registry.rescan(name.as_deref()).await?;
         Ok(Response::new(pb::ReloadModelResponse { models: statuses.into_iter().map(Into::into).collect() }))
     }
 }

@@ -1,4 +1,4 @@
-//! `prr.v1.Policy`: thin handlers over [`crate::actions`].
+//! `prr.v1.Policy`: thin handlers over the action query (`serving::actions`).
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -6,27 +6,28 @@ use prr_proto::v1::policy_server::Policy;
 use prr_proto::v1::{GetActionRequest, GetActionResponse, GetActionsRequest, GetActionsResponse};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::actions::{self, ActionQuery, Pending};
 use crate::api::deadline;
-use crate::daemon::AppState;
-use crate::error::ServeError;
+use crate::serving::actions::{self, ActionQuery, Pending};
+use crate::serving::error::Error as ServeError;
+use crate::serving::registry::Registry;
+use crate::telemetry::metrics::Metrics;
 
 /// Requests of one stream that may be queued at once: a game loop that pipelines its requests
 /// gets them batched together, in order.
 const STREAM_WINDOW: usize = 32;
 
 /// The Policy service.
+#[derive(Clone)]
 pub struct PolicyApi {
-    state: Arc<AppState>,
-}
-
-impl PolicyApi {
-    /// The service over the daemon's state.
-    pub fn new(state: Arc<AppState>) -> Self {
-        PolicyApi { state }
-    }
+    /// The served models.
+    pub registry: Arc<Registry>,
+    /// Where stream messages are timed.
+    pub metrics: Arc<Metrics>,
+    /// Cancelled when shutdown starts: streams end on it.
+    pub shutdown: CancellationToken,
 }
 
 #[tonic::async_trait]
@@ -34,14 +35,14 @@ impl Policy for PolicyApi {
     async fn get_action(&self, request: Request<GetActionRequest>) -> Result<Response<GetActionResponse>, Status> {
         let deadline = deadline::of(request.metadata());
         let query = ActionQuery::try_from(request.into_inner())?;
-        let acted = actions::act(&self.state.registry, query, deadline).await?;
+        let acted = actions::act(&self.registry, query, deadline).await?;
         Ok(Response::new(acted.into()))
     }
 
     async fn get_actions(&self, request: Request<GetActionsRequest>) -> Result<Response<GetActionsResponse>, Status> {
         let deadline = deadline::of(request.metadata());
         let query = ActionQuery::try_from(request.into_inner())?;
-        let acted = actions::act(&self.state.registry, query, deadline).await?;
+        let acted = actions::act(&self.registry, query, deadline).await?;
         Ok(Response::new(acted.into()))
     }
 
@@ -55,8 +56,8 @@ impl Policy for PolicyApi {
         let inbound = request.into_inner();
         let (queued_tx, queued_rx) = mpsc::channel(STREAM_WINDOW);
         let (out_tx, out_rx) = mpsc::channel(STREAM_WINDOW);
-        tokio::spawn(read_stream(self.state.clone(), inbound, queued_tx, deadline));
-        tokio::spawn(answer_stream(self.state.clone(), queued_rx, out_tx));
+        tokio::spawn(read_stream(self.clone(), inbound, queued_tx, deadline));
+        tokio::spawn(answer_stream(self.metrics.clone(), queued_rx, out_tx));
         Ok(Response::new(ReceiverStream::new(out_rx)))
     }
 }
@@ -70,7 +71,7 @@ enum Entry {
 /// Reads requests and queues them, up to [`STREAM_WINDOW`] ahead of the answers. Stops at the
 /// end of the input, the first refused request, the stream's deadline or shutdown.
 async fn read_stream(
-    state: Arc<AppState>,
+    api: PolicyApi,
     mut inbound: Streaming<GetActionRequest>,
     queued: mpsc::Sender<Entry>,
     deadline: Option<Instant>,
@@ -85,7 +86,7 @@ async fn read_stream(
     loop {
         let message = tokio::select! {
             biased;
-            _ = state.shutdown.cancelled() => {
+            _ = api.shutdown.cancelled() => {
                 let _ = queued.send(Entry::Failed(ServeError::ShuttingDown)).await;
                 return;
             }
@@ -100,7 +101,7 @@ async fn read_stream(
             // The client finished, or the stream broke (the client will see why).
             Ok(None) | Err(_) => return,
         };
-        let entry = match ActionQuery::try_from(request).and_then(|q| actions::submit(&state.registry, q, deadline)) {
+        let entry = match ActionQuery::try_from(request).and_then(|q| actions::submit(&api.registry, q, deadline)) {
             Ok(p) => Entry::Queued(p),
             Err(e) => Entry::Failed(e),
         };
@@ -113,7 +114,7 @@ async fn read_stream(
 
 /// Answers queued requests in order; the first failure ends the stream with its status.
 async fn answer_stream(
-    state: Arc<AppState>,
+    metrics: Arc<Metrics>,
     mut queued: mpsc::Receiver<Entry>,
     out: mpsc::Sender<Result<GetActionResponse, Status>>,
 ) {
@@ -123,7 +124,7 @@ async fn answer_stream(
                 let started = p.queued;
                 let answer = p.wait().await;
                 if answer.is_ok() {
-                    state.metrics.record_stream_message(started.elapsed());
+                    metrics.record_stream_message(started.elapsed());
                 }
                 answer
             }

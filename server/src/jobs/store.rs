@@ -7,12 +7,14 @@ use std::path::Path;
 
 use anyhow::Context as _;
 use prr_engine::stack::Stack;
+use prr_proto::job_state;
 use rusqlite::{Connection, OptionalExtension, params};
 use serde::{Deserialize, Serialize};
 
+use super::progress::JobProgress;
 use super::spec::JobSpec;
 
-/// Where a job is.
+/// Where a job is; declared in the order of `prr.v1.JobState` (whose name table this uses).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum State {
@@ -29,61 +31,25 @@ pub enum State {
 }
 
 impl State {
-    /// The name stored in the database.
+    /// Every state, in order.
+    pub const ALL: [State; 5] = [State::Queued, State::Running, State::Succeeded, State::Failed, State::Cancelled];
+
+    /// The state's name: stored in the database, the label of the jobs metric.
     pub fn as_str(self) -> &'static str {
-        match self {
-            State::Queued => "queued",
-            State::Running => "running",
-            State::Succeeded => "succeeded",
-            State::Failed => "failed",
-            State::Cancelled => "cancelled",
-        }
+        job_state::NAMES[self as usize].1
     }
 
     fn parse(s: &str) -> anyhow::Result<State> {
-        Ok(match s {
-            "queued" => State::Queued,
-            "running" => State::Running,
-            "succeeded" => State::Succeeded,
-            "failed" => State::Failed,
-            "cancelled" => State::Cancelled,
-            other => anyhow::bail!("unknown job state `{other}` in the job store"),
-        })
+        match job_state::NAMES.iter().position(|(_, name)| *name == s) {
+            Some(i) => Ok(State::ALL[i]),
+            None => anyhow::bail!("unknown job state `{s}` in the job store"),
+        }
     }
 
     /// Whether the job has ended (and will not change again).
     pub fn is_final(self) -> bool {
         matches!(self, State::Succeeded | State::Failed | State::Cancelled)
     }
-}
-
-/// A progress report of a job.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Progress {
-    /// The phase running (the mask of an acquisition), 0-based.
-    pub phase: u32,
-    /// Phases of the job.
-    pub phases: u32,
-    /// Episodes finished in this phase.
-    pub episodes: u64,
-    /// This phase's budget.
-    pub total_episodes: u64,
-    /// Environment steps in this phase.
-    pub steps: u64,
-    /// Mean return of the last 100 episodes.
-    pub recent_return: f32,
-    /// The normalised weight vector.
-    pub weights: Vec<f32>,
-    /// Surrogate loss of the last minibatch.
-    pub policy_loss: f32,
-    /// Value loss of the last minibatch.
-    pub value_loss: f32,
-    /// Entropy of the last minibatch.
-    pub entropy: f32,
-    /// Environment steps per second.
-    pub steps_per_second: f64,
-    /// Estimated seconds to the end of the job.
-    pub eta_seconds: f64,
 }
 
 /// One job as stored.
@@ -96,7 +62,7 @@ pub struct JobRecord {
     /// Where it is.
     pub state: State,
     /// Its latest progress.
-    pub progress: Option<Progress>,
+    pub progress: Option<JobProgress>,
     /// Why it failed.
     pub error: String,
     /// The model it writes (set just before the version is written).
@@ -244,7 +210,7 @@ impl Store {
     }
 
     /// Appends a progress report to the job's history and makes it the latest.
-    pub fn add_progress(&mut self, id: u64, p: &Progress) -> anyhow::Result<()> {
+    pub fn add_progress(&mut self, id: u64, p: &JobProgress) -> anyhow::Result<()> {
         let json = serde_json::to_string(p)?;
         let tx = self.db.transaction()?;
         tx.execute(

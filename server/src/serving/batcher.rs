@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use prr_engine::env::Rng;
 use prr_engine::space::{Action, ActionSpace};
@@ -22,9 +22,76 @@ use prr_engine::stack::{Distribution, Stack, combine, normalise};
 use rand::SeedableRng;
 use tokio::sync::oneshot;
 
-use crate::config::BatchConfig;
-use crate::error::{Result, ServeError};
-use crate::metrics::Metrics;
+use crate::config::check::{ConfigError, positive};
+use crate::serving::error::{Error, Result};
+use crate::telemetry::metrics::Metrics;
+
+/// Default largest number of observation rows in one inference batch.
+pub const DEFAULT_MAX_BATCH_ROWS: usize = 1024;
+/// Default longest time, in microseconds, that a queued request waits for a batch to fill.
+pub const DEFAULT_MAX_QUEUE_DELAY_US: u64 = 200;
+/// Default number of observation rows an inference queue holds before refusing work.
+pub const DEFAULT_QUEUE_CAPACITY_ROWS: usize = 65_536;
+/// Default time, in microseconds, an idle inference thread spins before it sleeps.
+pub const DEFAULT_INFERENCE_SPIN_US: u64 = 1000;
+/// Default number of inference threads per model version.
+pub const DEFAULT_INFERENCE_THREADS: usize = 1;
+/// Most inference threads per model version.
+const MAX_INFERENCE_THREADS: usize = 64;
+
+/// How requests are batched for inference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchConfig {
+    /// Largest number of rows in a batch.
+    pub max_batch_rows: usize,
+    /// Longest wait for a batch to fill under load.
+    pub max_queue_delay: Duration,
+    /// Rows the queue holds before refusing work.
+    pub queue_capacity_rows: usize,
+    /// Inference threads per model version.
+    pub inference_threads: usize,
+    /// How long an idle inference thread spins before it sleeps.
+    pub spin: Duration,
+}
+
+impl Default for BatchConfig {
+    fn default() -> Self {
+        BatchConfig {
+            max_batch_rows: DEFAULT_MAX_BATCH_ROWS,
+            max_queue_delay: Duration::from_micros(DEFAULT_MAX_QUEUE_DELAY_US),
+            queue_capacity_rows: DEFAULT_QUEUE_CAPACITY_ROWS,
+            inference_threads: DEFAULT_INFERENCE_THREADS,
+            spin: Duration::from_micros(DEFAULT_INFERENCE_SPIN_US),
+        }
+    }
+}
+
+impl BatchConfig {
+    /// The options as given (`None`: the default), checked: counts at least 1, at most 64
+    /// inference threads.
+    pub fn new(
+        max_batch_rows: Option<usize>,
+        max_queue_delay_us: Option<u64>,
+        queue_capacity_rows: Option<usize>,
+        inference_threads: Option<usize>,
+        spin_us: Option<u64>,
+    ) -> Result<Self, ConfigError> {
+        let config = BatchConfig {
+            max_batch_rows: positive("max_batch_rows", max_batch_rows, DEFAULT_MAX_BATCH_ROWS)?,
+            max_queue_delay: Duration::from_micros(max_queue_delay_us.unwrap_or(DEFAULT_MAX_QUEUE_DELAY_US)),
+            queue_capacity_rows: positive("queue_capacity_rows", queue_capacity_rows, DEFAULT_QUEUE_CAPACITY_ROWS)?,
+            inference_threads: positive("inference_threads", inference_threads, DEFAULT_INFERENCE_THREADS)?,
+            spin: Duration::from_micros(spin_us.unwrap_or(DEFAULT_INFERENCE_SPIN_US)),
+        };
+        if config.inference_threads > MAX_INFERENCE_THREADS {
+            return Err(ConfigError(format!(
+                "inference_threads is {}, at most {MAX_INFERENCE_THREADS}",
+                config.inference_threads
+            )));
+        }
+        Ok(config)
+    }
+}
 
 /// One run of every module of a stack on a batch: per-module outputs `[batch][width]`, in module
 /// order. Implemented by the ONNX Runtime session; tests may use a plain-Rust stand-in.
@@ -87,15 +154,15 @@ impl Head {
     }
 
     /// Actions for `rows` rows starting at `first` of a batch's module outputs.
-    fn act(&self, outputs: &[Vec<f32>], first: usize, job: &Job, rng: &mut Rng) -> Rows {
+    fn act(&self, outputs: &[Vec<f32>], first: usize, request: &InferenceRequest, rng: &mut Rng) -> Rows {
         let width = self.action_space.output_size();
-        let task = &self.tasks[job.task];
-        let span = first * width..(first + job.rows) * width;
+        let task = &self.tasks[request.task];
+        let span = first * width..(first + request.rows) * width;
         let parts: Vec<&[f32]> = outputs.iter().map(|o| &o[span.clone()]).collect();
-        let mut combined = vec![0.0; job.rows * width];
+        let mut combined = vec![0.0; request.rows * width];
         combine(&task.w_hat, &parts, &mut combined);
         let mut seeded;
-        let rng = match job.sampling {
+        let rng = match request.sampling {
             Sampling::Seeded(seed) => {
                 seeded = Rng::seed_from_u64(seed);
                 &mut seeded
@@ -104,25 +171,25 @@ impl Head {
         };
         let no_std = Vec::new();
         let log_std = task.log_std.as_ref().unwrap_or(&no_std);
-        let mut actions = Vec::with_capacity(job.rows);
-        let mut log_probs = Vec::with_capacity(job.rows);
+        let mut actions = Vec::with_capacity(request.rows);
+        let mut log_probs = Vec::with_capacity(request.rows);
         for row in combined.chunks_exact(width) {
             let dist = match self.action_space {
                 ActionSpace::Discrete { .. } => Distribution::Categorical { logits: row },
                 ActionSpace::Continuous { .. } => Distribution::Gaussian { mean: row, log_std },
             };
-            let action = match job.sampling {
+            let action = match request.sampling {
                 Sampling::Greedy => dist.mode(),
                 Sampling::Seeded(_) | Sampling::Entropy => dist.sample(rng),
             };
             log_probs.push(dist.log_prob(&action));
             actions.push(action);
         }
-        Rows { actions, log_probs, combined: job.include_distribution.then_some(combined) }
+        Rows { actions, log_probs, combined: request.include_distribution.then_some(combined) }
     }
 }
 
-/// The answer to one job.
+/// The answer to one request.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rows {
     /// One action per row.
@@ -134,7 +201,7 @@ pub struct Rows {
 }
 
 /// One request's rows, waiting for a batch.
-pub struct Job {
+pub struct InferenceRequest {
     /// `rows * observation_size` numbers, validated.
     pub obs: Vec<f32>,
     /// Number of rows.
@@ -151,8 +218,8 @@ pub struct Job {
     reply: oneshot::Sender<Result<Rows>>,
 }
 
-impl Job {
-    /// A job and the receiver of its answer.
+impl InferenceRequest {
+    /// A request and the receiver of its answer.
     pub fn new(
         obs: Vec<f32>,
         rows: usize,
@@ -160,21 +227,33 @@ impl Job {
         sampling: Sampling,
         include_distribution: bool,
         deadline: Option<Instant>,
-    ) -> (Job, oneshot::Receiver<Result<Rows>>) {
+    ) -> (InferenceRequest, oneshot::Receiver<Result<Rows>>) {
         let (reply, rx) = oneshot::channel();
-        (Job { obs, rows, task, sampling, include_distribution, deadline, enqueued: Instant::now(), reply }, rx)
+        (
+            InferenceRequest {
+                obs,
+                rows,
+                task,
+                sampling,
+                include_distribution,
+                deadline,
+                enqueued: Instant::now(),
+                reply,
+            },
+            rx,
+        )
     }
 }
 
 struct State {
-    jobs: VecDeque<Job>,
+    requests: VecDeque<InferenceRequest>,
     rows: usize,
     closed: bool,
-    /// Workers spinning for a first job (light load).
+    /// Workers spinning for a first request (light load).
     spinning: usize,
-    /// Workers asleep on the condition variable, waiting for a first job.
+    /// Workers asleep on the condition variable, waiting for a first request.
     idle: usize,
-    /// Workers lingering for more jobs, and the job count they wait for.
+    /// Workers lingering for more requests, and the request count they wait for.
     lingering: usize,
     want: usize,
 }
@@ -183,7 +262,7 @@ struct Shared {
     label: String,
     config: BatchConfig,
     state: Mutex<State>,
-    /// `state.jobs.len()`, readable without the lock by spinning workers.
+    /// `state.requests.len()`, readable without the lock by spinning workers.
     queued: AtomicUsize,
     wake: Condvar,
     metrics: Arc<Metrics>,
@@ -221,7 +300,7 @@ impl Batcher {
             label: label.clone(),
             config,
             state: Mutex::new(State {
-                jobs: VecDeque::new(),
+                requests: VecDeque::new(),
                 rows: 0,
                 closed: false,
                 spinning: 0,
@@ -257,7 +336,7 @@ impl Batcher {
                 Err(e) => {
                     let batcher = Batcher { shared, threads };
                     drop(batcher);
-                    return Err(ServeError::Internal(format!("cannot start an inference thread: {e}")));
+                    return Err(Error::Internal(format!("cannot start an inference thread: {e}")));
                 }
             }
         }
@@ -266,35 +345,35 @@ impl Batcher {
         for _ in 0..batcher.threads.len() {
             match ready_rx.recv() {
                 Ok(Ok(())) => {}
-                Ok(Err(e)) => return Err(ServeError::Engine(e)),
-                Err(_) => return Err(ServeError::Internal(format!("{label}: an inference thread died at start"))),
+                Ok(Err(e)) => return Err(Error::Engine(e)),
+                Err(_) => return Err(Error::Internal(format!("{label}: an inference thread died at start"))),
             }
         }
         Ok(batcher)
     }
 
-    /// Queues a job; RESOURCE_EXHAUSTED when the queue already holds its capacity of rows (a
-    /// job always fits into an empty queue, whatever its size). Returns whether the job found
+    /// Queues a request; RESOURCE_EXHAUSTED when the queue already holds its capacity of rows (a
+    /// request always fits into an empty queue, whatever its size). Returns whether the request found
     /// the model lightly loaded (an empty queue and a spinning worker): it then runs at once,
     /// alone, and its answer comes within microseconds.
-    pub fn submit(&self, job: Job) -> Result<bool> {
+    pub fn submit(&self, request: InferenceRequest) -> Result<bool> {
         let s = &self.shared;
         let mut st = s.lock();
         if st.closed {
-            return Err(ServeError::ShuttingDown);
+            return Err(Error::ShuttingDown);
         }
-        if st.rows > 0 && st.rows + job.rows > s.config.queue_capacity_rows {
-            return Err(ServeError::QueueFull { model: s.label.clone(), capacity: s.config.queue_capacity_rows });
+        if st.rows > 0 && st.rows + request.rows > s.config.queue_capacity_rows {
+            return Err(Error::QueueFull { model: s.label.clone(), capacity: s.config.queue_capacity_rows });
         }
-        st.rows += job.rows;
-        st.jobs.push_back(job);
-        s.queued.store(st.jobs.len(), Ordering::Release);
-        let idle = st.spinning > 0 && st.jobs.len() == 1;
+        st.rows += request.rows;
+        st.requests.push_back(request);
+        s.queued.store(st.requests.len(), Ordering::Release);
+        let idle = st.spinning > 0 && st.requests.len() == 1;
         // Wake a worker only when it can act: one waiting for work, or one lingering whose
         // batch is now full enough. Spurious wake-ups cost a context switch each.
         if st.idle > 0 {
             s.wake.notify_one();
-        } else if st.lingering > 0 && (st.jobs.len() >= st.want || st.rows >= s.config.max_batch_rows) {
+        } else if st.lingering > 0 && (st.requests.len() >= st.want || st.rows >= s.config.max_batch_rows) {
             s.wake.notify_all();
         }
         Ok(idle)
@@ -318,16 +397,16 @@ impl Drop for Batcher {
 
 /// A worker spins for new work only after a batch of at most this many requests: light load,
 /// where the CPU is there to spare and wake-ups dominate latency.
-const SPIN_MAX_JOBS: usize = 2;
+const SPIN_MAX_REQUESTS: usize = 2;
 /// A worker lingers for its batch to fill only after a batch of at least this many requests:
 /// below it, waiting costs more latency than the larger batch saves (measured on 2 cores).
-const LINGER_MIN_JOBS: usize = 8;
+const LINGER_MIN_REQUESTS: usize = 8;
 
 fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
     let mut rng = Rng::from_os_rng();
-    let mut batch: Vec<Job> = Vec::new();
+    let mut batch: Vec<InferenceRequest> = Vec::new();
     let mut obs: Vec<f32> = Vec::new();
-    let mut last_jobs = 0usize;
+    let mut last_requests = 0usize;
     let max_rows = shared.config.max_batch_rows;
     let delay = shared.config.max_queue_delay;
     let spin = shared.config.spin;
@@ -335,8 +414,8 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
     loop {
         {
             let mut st = shared.lock();
-            if st.jobs.is_empty() {
-                if !spin.is_zero() && last_jobs <= SPIN_MAX_JOBS && !st.closed {
+            if st.requests.is_empty() {
+                if !spin.is_zero() && last_requests <= SPIN_MAX_REQUESTS && !st.closed {
                     // Spin (yielding the core to anyone runnable) for a while before sleeping:
                     // waking a sleeping thread costs tens of microseconds on a VM, more than
                     // a small batch takes, so a lone client in a request loop never lets it
@@ -351,7 +430,7 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
                     st = shared.lock();
                     st.spinning -= 1;
                 }
-                while st.jobs.is_empty() {
+                while st.requests.is_empty() {
                     if st.closed {
                         return;
                     }
@@ -360,15 +439,15 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
                     st.idle -= 1;
                 }
             }
-            if last_jobs >= LINGER_MIN_JOBS && !delay.is_zero() {
-                let until = st.jobs.front().map_or_else(Instant::now, |j| j.enqueued) + delay;
-                while st.jobs.len() < last_jobs && st.rows < max_rows && !st.closed {
+            if last_requests >= LINGER_MIN_REQUESTS && !delay.is_zero() {
+                let until = st.requests.front().map_or_else(Instant::now, |j| j.enqueued) + delay;
+                while st.requests.len() < last_requests && st.rows < max_rows && !st.closed {
                     let now = Instant::now();
                     if now >= until {
                         break;
                     }
                     st.lingering += 1;
-                    st.want = st.want.min(last_jobs);
+                    st.want = st.want.min(last_requests);
                     st = shared.wake.wait_timeout(st, until - now).unwrap_or_else(|p| p.into_inner()).0;
                     st.lingering -= 1;
                     if st.lingering == 0 {
@@ -377,19 +456,19 @@ fn worker<I: Inference>(shared: &Shared, head: &Head, mut engine: I) {
                 }
             }
             let mut rows = 0;
-            while let Some(front) = st.jobs.front() {
+            while let Some(front) = st.requests.front() {
                 if !batch.is_empty() && rows + front.rows > max_rows {
                     break;
                 }
                 rows += front.rows;
-                batch.extend(st.jobs.pop_front());
+                batch.extend(st.requests.pop_front());
             }
             st.rows -= rows;
             if !st.closed {
-                shared.queued.store(st.jobs.len(), Ordering::Release);
+                shared.queued.store(st.requests.len(), Ordering::Release);
             }
         }
-        last_jobs = batch.len();
+        last_requests = batch.len();
         run_batch(shared, head, &mut engine, &mut batch, &mut obs, &mut rng);
         last_end = Instant::now();
     }
@@ -399,31 +478,31 @@ fn run_batch<I: Inference>(
     shared: &Shared,
     head: &Head,
     engine: &mut I,
-    batch: &mut Vec<Job>,
+    batch: &mut Vec<InferenceRequest>,
     obs: &mut Vec<f32>,
     rng: &mut Rng,
 ) {
     let now = Instant::now();
     // Work nobody waits for any more is skipped: the caller went away or its deadline passed.
-    for job in std::mem::take(batch) {
-        if job.reply.is_closed() {
+    for request in std::mem::take(batch) {
+        if request.reply.is_closed() {
             continue;
         }
-        if job.deadline.is_some_and(|d| d <= now) {
-            let _ = job.reply.send(Err(ServeError::DeadlineExceeded("while queued for inference")));
+        if request.deadline.is_some_and(|d| d <= now) {
+            let _ = request.reply.send(Err(Error::DeadlineExceeded("while queued for inference")));
             continue;
         }
-        batch.push(job);
+        batch.push(request);
     }
     if batch.is_empty() {
         return;
     }
     obs.clear();
     let mut rows = 0;
-    for job in batch.iter() {
-        obs.extend_from_slice(&job.obs);
-        rows += job.rows;
-        shared.metrics.queue_wait.observe(now.duration_since(job.enqueued).as_secs_f64());
+    for request in batch.iter() {
+        obs.extend_from_slice(&request.obs);
+        rows += request.rows;
+        shared.metrics.queue_wait.observe(now.duration_since(request.enqueued).as_secs_f64());
     }
     shared.metrics.batch_rows.observe(rows as f64);
     shared.metrics.batch_requests.observe(batch.len() as f64);
@@ -444,16 +523,16 @@ fn run_batch<I: Inference>(
     match outputs {
         Ok(outputs) => {
             let mut first = 0;
-            for job in batch.drain(..) {
-                let answer = head.act(&outputs, first, &job, rng);
-                first += job.rows;
-                let _ = job.reply.send(Ok(answer));
+            for request in batch.drain(..) {
+                let answer = head.act(&outputs, first, &request, rng);
+                first += request.rows;
+                let _ = request.reply.send(Ok(answer));
             }
         }
         Err(e) => {
             tracing::error!(model = %shared.label, rows, error = %e, "inference failed");
-            for job in batch.drain(..) {
-                let _ = job.reply.send(Err(ServeError::Internal(format!("{}: inference failed: {e}", shared.label))));
+            for request in batch.drain(..) {
+                let _ = request.reply.send(Err(Error::Internal(format!("{}: inference failed: {e}", shared.label))));
             }
         }
     }
@@ -464,7 +543,6 @@ mod tests {
     use super::*;
     use prr_engine::mlp::{Activation, Mlp};
     use prr_engine::stack::{Module, Task};
-    use std::time::Duration;
 
     /// The plain-Rust forward pass of the stack, standing in for ONNX Runtime.
     struct Plain(Arc<Stack>);
@@ -508,8 +586,8 @@ mod tests {
         let obs = [0.1f32, -0.4, 0.9, 0.3, 0.2, -0.7];
         let mut rxs = Vec::new();
         for task in [0, 1, 0, 1] {
-            let (job, rx) = Job::new(obs.to_vec(), 2, task, Sampling::Greedy, true, None);
-            b.submit(job).unwrap();
+            let (request, rx) = InferenceRequest::new(obs.to_vec(), 2, task, Sampling::Greedy, true, None);
+            b.submit(request).unwrap();
             rxs.push((task, rx));
         }
         for (task, rx) in rxs {
@@ -525,8 +603,8 @@ mod tests {
         let (b, _) = batcher(BatchConfig::default());
         let obs: Vec<f32> = (0..60).map(|i| (i as f32 * 0.37).sin()).collect();
         let run = |seed| {
-            let (job, rx) = Job::new(obs.clone(), 20, 1, Sampling::Seeded(seed), false, None);
-            b.submit(job).unwrap();
+            let (request, rx) = InferenceRequest::new(obs.clone(), 20, 1, Sampling::Seeded(seed), false, None);
+            b.submit(request).unwrap();
             rx.blocking_recv().unwrap().unwrap()
         };
         let (x, y, z) = (run(9), run(9), run(10));
@@ -558,17 +636,17 @@ mod tests {
             Ok(Gate { entered: entered_tx.clone(), release: release_rx.clone() })
         })
         .unwrap();
-        let job = || Job::new(vec![0.0; 3], 1, 0, Sampling::Entropy, false, None);
-        let (first, first_rx) = job();
+        let request = || InferenceRequest::new(vec![0.0; 3], 1, 0, Sampling::Entropy, false, None);
+        let (first, first_rx) = request();
         b.submit(first).unwrap();
         entered.recv().unwrap();
         let mut queued = Vec::new();
         for _ in 0..4 {
-            let (j, rx) = job();
+            let (j, rx) = request();
             b.submit(j).unwrap();
             queued.push(rx);
         }
-        assert!(matches!(b.submit(job().0), Err(ServeError::QueueFull { capacity: 4, .. })));
+        assert!(matches!(b.submit(request().0), Err(Error::QueueFull { capacity: 4, .. })));
         for _ in 0..2 {
             release.send(()).unwrap();
         }
@@ -578,12 +656,36 @@ mod tests {
         }
     }
 
+    /// The plain forward pass, counting its runs.
+    struct Counting(Plain, Arc<AtomicUsize>);
+
+    impl Inference for Counting {
+        fn run(&mut self, obs: &[f32], batch: usize) -> prr_engine::Result<Vec<Vec<f32>>> {
+            self.1.fetch_add(1, Ordering::SeqCst);
+            self.0.run(obs, batch)
+        }
+    }
+
     #[test]
     fn expired_deadline_is_answered_without_inference() {
-        let (b, _) = batcher(BatchConfig::default());
+        let s = Arc::new(stack());
+        let runs = Arc::new(AtomicUsize::new(0));
+        let metrics = Metrics::new();
+        let (s2, runs2) = (s.clone(), runs.clone());
+        let b = Batcher::start("test".into(), Head::new(&s), BatchConfig::default(), metrics.clone(), move || {
+            Ok(Counting(Plain(s2.clone()), runs2.clone()))
+        })
+        .unwrap();
         let past = Instant::now() - Duration::from_millis(1);
-        let (job, rx) = Job::new(vec![0.0; 3], 1, 0, Sampling::Greedy, false, Some(past));
-        b.submit(job).unwrap();
-        assert!(matches!(rx.blocking_recv().unwrap(), Err(ServeError::DeadlineExceeded(_))));
+        let (request, rx) = InferenceRequest::new(vec![0.0; 3], 1, 0, Sampling::Greedy, false, Some(past));
+        b.submit(request).unwrap();
+        assert!(matches!(rx.blocking_recv().unwrap(), Err(Error::DeadlineExceeded(_))));
+        assert_eq!(runs.load(Ordering::SeqCst), 0, "no inference ran for the expired request");
+        assert_eq!(metrics.inference_batches.get(), 0, "no inference batch was counted");
+        // The counters do count: a live request runs once.
+        let (request, rx) = InferenceRequest::new(vec![0.0; 3], 1, 0, Sampling::Greedy, false, None);
+        b.submit(request).unwrap();
+        assert_eq!(rx.blocking_recv().unwrap().unwrap().actions.len(), 1);
+        assert_eq!((runs.load(Ordering::SeqCst), metrics.inference_batches.get()), (1, 1));
     }
 }

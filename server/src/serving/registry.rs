@@ -11,10 +11,9 @@ use std::sync::{Arc, RwLock};
 use prr_engine::artifact::{self, Model};
 use prr_engine::runtime::StackSession;
 
-use crate::batcher::{Batcher, Head};
-use crate::config::BatchConfig;
-use crate::error::{Result, ServeError};
-use crate::metrics::Metrics;
+use crate::serving::batcher::{BatchConfig, Batcher, Head};
+use crate::serving::error::{Error, Result};
+use crate::telemetry::metrics::Metrics;
 
 /// One loaded model version, with its inference queue and threads.
 #[derive(Debug)]
@@ -44,7 +43,7 @@ impl ServedModel {
     pub fn task_index(&self, task: &str) -> Result<usize> {
         self.head.tasks.iter().position(|t| t.name == task).ok_or_else(|| {
             let known: Vec<&str> = self.head.tasks.iter().map(|t| t.name.as_str()).collect();
-            ServeError::UnknownTask {
+            Error::UnknownTask {
                 model: self.name().to_string(),
                 version: self.version(),
                 task: task.to_string(),
@@ -138,9 +137,9 @@ impl Registry {
     /// The served version `version` of `name` (0: latest).
     pub fn resolve(&self, name: &str, version: u32) -> Result<Arc<ServedModel>> {
         let snapshot = self.served.read().unwrap_or_else(|p| p.into_inner());
-        let versions = snapshot.models.get(name).ok_or_else(|| ServeError::UnknownModel(name.to_string()))?;
+        let versions = snapshot.models.get(name).ok_or_else(|| Error::UnknownModel(name.to_string()))?;
         let found = if version == 0 { versions.values().next_back() } else { versions.get(&version) };
-        found.cloned().ok_or_else(|| ServeError::UnknownVersion {
+        found.cloned().ok_or_else(|| Error::UnknownVersion {
             model: name.to_string(),
             version,
             loaded: versions.keys().map(u32::to_string).collect::<Vec<_>>().join(", "),
@@ -176,7 +175,7 @@ impl Registry {
             let model = Arc::unwrap_or_clone(model);
             Ok(ServedModel { dir, model, head, batcher })
         });
-        let served = task.await.map_err(|e| ServeError::Internal(format!("loading {name}/{version}: {e}")))??;
+        let served = task.await.map_err(|e| Error::Internal(format!("loading {name}/{version}: {e}")))??;
         Ok(Arc::new(served))
     }
 
@@ -225,9 +224,9 @@ impl Registry {
         let mut unloaded = self.changes.lock().await;
         let names = match name {
             Some(n) => {
-                artifact::validate_name(n).map_err(|r| ServeError::invalid("name", r))?;
+                artifact::validate_name(n).map_err(|r| Error::invalid("name", r))?;
                 if !self.snapshot().models.contains_key(n) && artifact::versions(&self.root, n)?.is_empty() {
-                    return Err(ServeError::UnknownModel(n.to_string()));
+                    return Err(Error::UnknownModel(n.to_string()));
                 }
                 unloaded.names.remove(n);
                 vec![n.to_string()]
@@ -252,21 +251,21 @@ impl Registry {
     /// Loads `name` (every new version, or just `version`), also after an unload. Fails when
     /// nothing of it is served afterwards, or when the one version asked for fails.
     pub async fn load(&self, name: &str, version: u32) -> Result<ModelStatus> {
-        artifact::validate_name(name).map_err(|r| ServeError::invalid("name", r))?;
+        artifact::validate_name(name).map_err(|r| Error::invalid("name", r))?;
         let mut unloaded = self.changes.lock().await;
         unloaded.names.remove(name);
         if version == 0 {
             unloaded.versions.retain(|(n, _)| n != name);
             let on_disk = artifact::versions(&self.root, name)?;
             if on_disk.is_empty() && !self.snapshot().models.contains_key(name) {
-                return Err(ServeError::UnknownModel(name.to_string()));
+                return Err(Error::UnknownModel(name.to_string()));
             }
             let new = self.new_versions(name, &unloaded)?;
             let (loaded, failures) = self.load_versions(name, new).await;
             let status = self.status(name, loaded, failures);
             if status.versions.is_empty() {
                 let reasons: Vec<String> = status.failures.iter().map(|f| f.reason.clone()).collect();
-                return Err(ServeError::NothingLoaded { model: name.to_string(), reason: reasons.join("; ") });
+                return Err(Error::NothingLoaded { model: name.to_string(), reason: reasons.join("; ") });
             }
             return Ok(status);
         }
@@ -275,7 +274,7 @@ impl Registry {
             return Ok(self.status(name, Vec::new(), Vec::new()));
         }
         if !artifact::versions(&self.root, name)?.contains(&version) {
-            return Err(ServeError::UnknownVersion {
+            return Err(Error::UnknownVersion {
                 model: name.to_string(),
                 version,
                 loaded: "none on disk with that number".into(),
@@ -283,7 +282,7 @@ impl Registry {
         }
         let (loaded, mut failures) = self.load_versions(name, vec![version]).await;
         match failures.pop() {
-            Some(f) => Err(ServeError::LoadFailed { model: name.to_string(), version, reason: f.reason }),
+            Some(f) => Err(Error::LoadFailed { model: name.to_string(), version, reason: f.reason }),
             None => Ok(self.status(name, loaded, failures)),
         }
     }

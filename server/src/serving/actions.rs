@@ -5,9 +5,9 @@ use std::time::Instant;
 
 use prr_engine::space::ActionSpace;
 
-use crate::batcher::{Job, Rows, Sampling};
-use crate::error::{Result, ServeError};
-use crate::registry::{Registry, ServedModel};
+use crate::serving::batcher::{InferenceRequest, Rows, Sampling};
+use crate::serving::error::{Error, Result};
+use crate::serving::registry::{Registry, ServedModel};
 
 /// How many observations a query carries, and the request field that holds them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -51,7 +51,7 @@ pub struct ActionQuery {
 pub fn check_finite(field: &str, values: &[f32]) -> Result<()> {
     match values.iter().position(|x| !x.is_finite()) {
         None => Ok(()),
-        Some(i) => Err(ServeError::invalid(
+        Some(i) => Err(Error::invalid(
             format!("{field}[{i}]"),
             format!("is {}; every value must be a finite number", values[i]),
         )),
@@ -85,9 +85,9 @@ pub struct Pending {
     pub queued: Instant,
 }
 
-/// Rows of a job whose answer is awaited by polling when it found the model lightly loaded.
+/// Rows of a request whose answer is awaited by polling when it found the model lightly loaded.
 const QUICK_ROWS: usize = 16;
-/// How long such a job is polled for before its task sleeps until woken.
+/// How long such a request is polled for before its task sleeps until woken.
 const QUICK_POLL: std::time::Duration = std::time::Duration::from_micros(150);
 
 /// Resolves the model version, checks the observations against it and queues the query.
@@ -99,18 +99,18 @@ pub fn submit(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) ->
     let rows = match q.shape {
         Shape::One if n == size => 1,
         Shape::One => {
-            return Err(ServeError::invalid("observation", format!("has {n} values, expected {size}")));
+            return Err(Error::invalid("observation", format!("has {n} values, expected {size}")));
         }
         Shape::Many if n > 0 && n.is_multiple_of(size) => n / size,
         Shape::Many => {
-            return Err(ServeError::invalid(
+            return Err(Error::invalid(
                 "observations",
                 format!("has {n} values, expected a positive multiple of the observation size {size}"),
             ));
         }
     };
-    let (job, rx) = Job::new(q.observations, rows, task, q.sampling, q.include_distribution, deadline);
-    let idle = model.batcher.submit(job)?;
+    let (request, rx) = InferenceRequest::new(q.observations, rows, task, q.sampling, q.include_distribution, deadline);
+    let idle = model.batcher.submit(request)?;
     Ok(Pending { model, task, deadline, rx, quick: idle && rows <= QUICK_ROWS, queued: Instant::now() })
 }
 
@@ -118,7 +118,7 @@ impl Pending {
     /// Waits for the answer, up to the deadline.
     pub async fn wait(mut self) -> Result<Acted> {
         if self.quick {
-            // A lone small job under light load is answered in microseconds. Polling for it
+            // A lone small request under light load is answered in microseconds. Polling for it
             // (yielding to every other task in between) keeps this async worker awake, which
             // saves the wake-up of a parked worker: a large share of a single client's latency.
             // Never under heavy load, where every yield would cost the worker an I/O poll.
@@ -134,10 +134,10 @@ impl Pending {
         let answer = match self.deadline {
             Some(d) => tokio::time::timeout_at(d.into(), &mut self.rx)
                 .await
-                .map_err(|_| ServeError::DeadlineExceeded("waiting for inference"))?,
+                .map_err(|_| Error::DeadlineExceeded("waiting for inference"))?,
             None => (&mut self.rx).await,
         };
-        self.acted(answer.map_err(|_| ServeError::Internal("an inference thread dropped a request".into()))?)
+        self.acted(answer.map_err(|_| Error::Internal("an inference thread dropped a request".into()))?)
     }
 
     fn acted(&self, answer: Result<Rows>) -> Result<Acted> {

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 
-use crate::config::ConfigError;
+use crate::config::check::ConfigError;
 
 /// The certificate chain and private key files, both PEM.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -25,6 +25,16 @@ fn read(path: &Path, what: &str, marker: &str) -> Result<Vec<u8>, ConfigError> {
 }
 
 impl TlsFiles {
+    /// From `--tls-cert` and `--tls-key`: both or neither.
+    pub fn from_options(cert: Option<PathBuf>, key: Option<PathBuf>) -> Result<Option<TlsFiles>, ConfigError> {
+        match (cert, key) {
+            (Some(cert), Some(key)) => Ok(Some(TlsFiles { cert, key })),
+            (None, None) => Ok(None),
+            (Some(_), None) => Err(ConfigError("tls_cert is given without tls_key (--tls-key)".into())),
+            (None, Some(_)) => Err(ConfigError("tls_key is given without tls_cert (--tls-cert)".into())),
+        }
+    }
+
     /// Reads both files and checks that rustls accepts them as a server identity.
     pub fn load(&self) -> Result<ServerTlsConfig, ConfigError> {
         let cert = read(&self.cert, "certificate", "-----BEGIN CERTIFICATE-----")?;

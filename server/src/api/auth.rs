@@ -4,20 +4,52 @@
 //! token (or the admin token) when `--policy-token-file` is given, and are open otherwise;
 //! `ListModels`, `GetModel`, health and reflection are always open.
 //!
-//! The check runs in [`crate::api::layer`], before any service sees the call, so that refusals
-//! are counted like any other answer. Tokens are compared as SHA-256 digests in constant time.
+//! The check runs in the call layer (`api::layer`), before any service sees the call, so that
+//! refusals are counted like any other answer; a refusal is an [`AuthError`], which
+//! `api::status` answers with UNAUTHENTICATED. Tokens are compared as SHA-256 digests in
+//! constant time.
 use std::io::Write as _;
 use std::os::unix::fs::{OpenOptionsExt as _, PermissionsExt as _};
 use std::path::{Path, PathBuf};
 
 use rand::RngCore as _;
 use sha2::{Digest as _, Sha256};
-use tonic::Status;
 
-use crate::config::{ConfigError, ServeConfig};
+use crate::config::check::ConfigError;
 
 /// The default admin token file's name in the data folder.
 pub const ADMIN_TOKEN_FILE: &str = "admin.token";
+
+/// Where the tokens are.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AuthConfig {
+    /// The admin token file (created on start if missing).
+    pub admin_token_file: PathBuf,
+    /// The policy token file, if Policy calls need a token.
+    pub policy_token_file: Option<PathBuf>,
+}
+
+/// Why a call was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum AuthError {
+    /// No `authorization` metadata.
+    #[error(
+        "missing `authorization: Bearer <token>` metadata; this call needs {needs} to {})",
+        admin_token_file.display()
+    )]
+    Missing {
+        /// Which token the call needs, and who writes it.
+        needs: &'static str,
+        /// Where the admin token is.
+        admin_token_file: PathBuf,
+    },
+    /// Metadata that is not `Bearer <token>`.
+    #[error("invalid token: the `authorization` metadata must be `Bearer <token>`")]
+    Malformed,
+    /// A token that is not the one the call needs.
+    #[error("invalid token")]
+    Invalid,
+}
 
 /// What a call needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -89,7 +121,7 @@ impl Auth {
 
     /// Reads the admin token file (writing a new token first if there is none) and the policy
     /// token file, if configured.
-    pub fn load(config: &ServeConfig) -> Result<Auth, ConfigError> {
+    pub fn load(config: &AuthConfig) -> Result<Auth, ConfigError> {
         let path = &config.admin_token_file;
         let admin = if path.exists() {
             read_token(path, "admin")?
@@ -116,17 +148,17 @@ impl Auth {
     }
 
     /// Checks the `authorization` header of the call at `path`.
-    pub fn check_http(&self, path: &str, headers: &http::HeaderMap) -> Result<(), Status> {
+    pub fn check_http(&self, path: &str, headers: &http::HeaderMap) -> Result<(), AuthError> {
         self.check(access(path), headers.get(http::header::AUTHORIZATION).map(|v| v.as_bytes()))
     }
 
     /// Checks gRPC metadata for `access` (for a service that checks a call itself).
-    pub fn check_metadata(&self, access: Access, metadata: &tonic::metadata::MetadataMap) -> Result<(), Status> {
+    pub fn check_metadata(&self, access: Access, metadata: &tonic::metadata::MetadataMap) -> Result<(), AuthError> {
         self.check(access, metadata.get("authorization").map(|v| v.as_bytes()))
     }
 
     /// Checks the value of an `authorization` header against what `access` needs.
-    pub fn check(&self, access: Access, authorization: Option<&[u8]>) -> Result<(), Status> {
+    pub fn check(&self, access: Access, authorization: Option<&[u8]>) -> Result<(), AuthError> {
         let policy = match access {
             Access::Open => return Ok(()),
             Access::Policy => match &self.policy {
@@ -140,19 +172,14 @@ impl Auth {
                 Access::Policy => "the policy token or the admin token (prrd writes the admin token",
                 _ => "the admin token (prrd writes it",
             };
-            return Err(Status::unauthenticated(format!(
-                "missing `authorization: Bearer <token>` metadata; this call needs {needs} to {})",
-                self.admin_token_file.display()
-            )));
+            return Err(AuthError::Missing { needs, admin_token_file: self.admin_token_file.clone() });
         };
-        let token = bearer(value).ok_or_else(|| {
-            Status::unauthenticated("invalid token: the `authorization` metadata must be `Bearer <token>`")
-        })?;
+        let token = bearer(value).ok_or(AuthError::Malformed)?;
         let presented = digest(token);
         // Both comparisons run, whichever matches.
         let admin_ok = same(&presented, &self.admin);
         let policy_ok = policy.is_some_and(|p| same(&presented, p));
-        if admin_ok | policy_ok { Ok(()) } else { Err(Status::unauthenticated("invalid token")) }
+        if admin_ok | policy_ok { Ok(()) } else { Err(AuthError::Invalid) }
     }
 }
 
@@ -265,10 +292,11 @@ mod tests {
     fn tokens_are_checked() {
         let open = Auth::new("admin-secret", None, PathBuf::from("/data/admin.token"));
         let closed = Auth::new("admin-secret", Some("policy-secret"), PathBuf::from("/data/admin.token"));
-        let code = |r: Result<(), Status>| r.map_err(|s| s.code());
+        let status = |e: AuthError| tonic::Status::from(crate::api::status::ApiError::from(e));
+        let code = |r: Result<(), AuthError>| r.map_err(|e| status(e).code());
         let unauth = Err(tonic::Code::Unauthenticated);
         // A Training call without a token.
-        let e = open.check(access("/prr.v1.Training/SubmitJob"), None).unwrap_err();
+        let e = status(open.check(access("/prr.v1.Training/SubmitJob"), None).unwrap_err());
         assert_eq!(e.code(), tonic::Code::Unauthenticated);
         assert!(e.message().contains("admin token") && e.message().contains("/data/admin.token"), "{}", e.message());
         assert_eq!(code(open.check(Access::Admin, Some(b"Bearer admin-secret"))), Ok(()));

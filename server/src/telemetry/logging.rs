@@ -1,8 +1,23 @@
 //! Logging through `tracing`: one filter (EnvFilter syntax) and a plain or JSON format. h2,
 //! hyper, tower and tonic's transport stay at `warn` unless the filter names them.
+use serde::Deserialize;
 use tracing_subscriber::EnvFilter;
 
-use crate::config::{ConfigError, LogFormat};
+use crate::config::check::ConfigError;
+
+/// Default log filter (h2, hyper and tower stay quiet unless asked for).
+pub const DEFAULT_LOG: &str = "info";
+
+/// How log lines are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum LogFormat {
+    /// Human-readable lines.
+    #[default]
+    Plain,
+    /// One JSON object per line.
+    Json,
+}
 
 /// Targets that are noisy at `info` and below.
 const QUIET: [&str; 5] = ["h2", "hyper", "hyper_util", "tower", "tonic"];

@@ -1,0 +1,167 @@
+//! The one place where errors become `tonic::Status`: every domain error ([`serving::Error`],
+//! [`jobs::Error`], [`AuthError`]) and the API's own ([`ApiError`]) goes through the exhaustive
+//! matches here. The codes are chosen on purpose; INTERNAL logs the detail and sends a short
+//! message (it may hold paths or runtime state).
+use prr_engine::Error as EngineError;
+use tonic::{Code, Status};
+
+use crate::api::auth::AuthError;
+use crate::jobs;
+use crate::serving;
+
+/// Everything a call can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// Serving: an action query or a registry change.
+    #[error(transparent)]
+    Serving(#[from] serving::Error),
+    /// Training jobs.
+    #[error(transparent)]
+    Jobs(#[from] jobs::Error),
+    /// A refused token (the call layer).
+    #[error(transparent)]
+    Auth(#[from] AuthError),
+    /// A request field that the conversions refuse.
+    #[error("invalid `{field}`: {reason}")]
+    InvalidArgument {
+        /// The field.
+        field: String,
+        /// Why.
+        reason: String,
+    },
+    /// The daemon is draining: new calls and open streams end with this.
+    #[error("prrd is shutting down{hint}")]
+    ShuttingDown {
+        /// What the caller may do about it (empty, or starting with `; `).
+        hint: &'static str,
+    },
+    /// A server bug or an unexpected runtime state; the detail is logged, not sent.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ApiError {
+    /// Shorthand for [`ApiError::InvalidArgument`].
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        ApiError::InvalidArgument { field: field.into(), reason: reason.into() }
+    }
+}
+
+impl From<ApiError> for Status {
+    fn from(e: ApiError) -> Status {
+        match e {
+            ApiError::Serving(e) => serving_status(e),
+            ApiError::Jobs(e) => jobs_status(e),
+            ApiError::Auth(e) => Status::unauthenticated(e.to_string()),
+            e @ ApiError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
+            e @ ApiError::ShuttingDown { .. } => Status::unavailable(e.to_string()),
+            ApiError::Internal(detail) => internal(&detail, "internal error; see the prrd log"),
+        }
+    }
+}
+
+/// `Status` from each domain error, so that handlers can use `?`.
+macro_rules! status_from {
+    ($($t:ty),*) => {$(
+        impl From<$t> for Status {
+            fn from(e: $t) -> Status {
+                ApiError::from(e).into()
+            }
+        }
+    )*};
+}
+status_from!(serving::Error, jobs::Error, AuthError);
+
+/// Logs an internal error's detail and answers with `message`.
+fn internal(detail: &str, message: &str) -> Status {
+    tracing::error!(error = %detail, "internal error");
+    Status::internal(message)
+}
+
+fn serving_status(e: serving::Error) -> Status {
+    use serving::Error as E;
+    let code = match &e {
+        E::Engine(engine) => engine_code(engine),
+        E::InvalidArgument { .. } => Code::InvalidArgument,
+        E::UnknownModel(_) | E::UnknownVersion { .. } | E::UnknownTask { .. } => Code::NotFound,
+        E::NothingLoaded { .. } | E::LoadFailed { .. } => Code::FailedPrecondition,
+        E::QueueFull { .. } => Code::ResourceExhausted,
+        E::DeadlineExceeded(_) => Code::DeadlineExceeded,
+        E::ShuttingDown => Code::Unavailable,
+        E::Internal(_) => Code::Internal,
+    };
+    if code == Code::Internal {
+        return internal(&e.to_string(), "internal error; see the prrd log");
+    }
+    Status::new(code, e.to_string())
+}
+
+fn jobs_status(e: jobs::Error) -> Status {
+    use jobs::Error as E;
+    let code = match &e {
+        E::InvalidArgument { .. } => Code::InvalidArgument,
+        E::NotFound(_) | E::NoSuchJob(_) => Code::NotFound,
+        E::FailedPrecondition(_) => Code::FailedPrecondition,
+        E::QueueFull { .. } => Code::ResourceExhausted,
+        E::ShuttingDown => Code::Unavailable,
+        E::BaseModel(_) | E::Store(_) => Code::Internal,
+    };
+    match e {
+        // The base model's own status, with the field named.
+        E::BaseModel(serving) => {
+            let s = serving_status(serving);
+            Status::new(s.code(), format!("`base_model`: {}", s.message()))
+        }
+        E::Store(detail) => internal(&format!("{detail:#}"), "the job store failed; see the prrd log"),
+        e => Status::new(code, e.to_string()),
+    }
+}
+
+/// The status code of an engine error: chosen per variant, on purpose.
+fn engine_code(e: &EngineError) -> Code {
+    match e {
+        EngineError::UnknownEnvironment(_) | EngineError::UnknownTask(_) => Code::NotFound,
+        EngineError::InvalidParameter { .. } | EngineError::InvalidInput { .. } => Code::InvalidArgument,
+        EngineError::FailedPrecondition(_) | EngineError::Artifact { .. } => Code::FailedPrecondition,
+        EngineError::Cancelled => Code::Cancelled,
+        EngineError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => Code::NotFound,
+        EngineError::Io { .. } | EngineError::Torch(_) | EngineError::Runtime(_) => Code::Internal,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serving::Error as ServeError;
+
+    #[test]
+    fn codes_are_chosen_per_variant() {
+        let s = Status::from(ServeError::Engine(EngineError::UnknownTask("key9".into())));
+        assert_eq!(s.code(), Code::NotFound);
+        assert!(s.message().contains("key9"));
+        let s = Status::from(ServeError::invalid("observation", "26 values, expected 27"));
+        assert_eq!(s.code(), Code::InvalidArgument);
+        assert!(s.message().contains("observation") && s.message().contains("27"));
+        let s = Status::from(ServeError::Internal("/secret/path broke".into()));
+        assert_eq!(s.code(), Code::Internal);
+        assert!(!s.message().contains("secret"));
+        assert_eq!(
+            Status::from(ServeError::QueueFull { model: "m".into(), capacity: 1 }).code(),
+            Code::ResourceExhausted
+        );
+        assert_eq!(Status::from(ServeError::DeadlineExceeded("in queue")).code(), Code::DeadlineExceeded);
+    }
+
+    #[test]
+    fn job_errors_keep_their_codes_and_messages() {
+        let s = Status::from(jobs::Error::BaseModel(ServeError::UnknownModel("nope".into())));
+        assert_eq!((s.code(), s.message()), (Code::NotFound, "`base_model`: model `nope` is not loaded"));
+        let s = Status::from(jobs::Error::Store(anyhow::anyhow!("/secret/jobs.sqlite3 is locked")));
+        assert_eq!(s.code(), Code::Internal);
+        assert!(!s.message().contains("secret"));
+        let s = Status::from(jobs::Error::NoSuchJob(7));
+        assert_eq!((s.code(), s.message()), (Code::NotFound, "no job with id `7`"));
+        let s = Status::from(ApiError::ShuttingDown { hint: "" });
+        assert_eq!((s.code(), s.message()), (Code::Unavailable, "prrd is shutting down"));
+    }
+}

@@ -1,0 +1,144 @@
+//! `prrd eval`: plays episodes with a served task's actions (GetAction through `prr_client`,
+//! the client prrctl is built on) or in-process with the engine's forward pass, and prints the
+//! mean return.
+use std::path::PathBuf;
+
+use anyhow::bail;
+use clap::Args;
+use rand::SeedableRng;
+
+use prr_client::act::PolicyTarget;
+use prr_client::{BearerToken, Remote, status_error};
+use prr_engine::artifact;
+use prr_engine::env::{EnvSpec, Rng};
+use prr_engine::runner;
+use prr_engine::space::Action;
+use prr_engine::stack::Distribution;
+use prr_proto::v1 as pb;
+use prr_proto::v1::policy_client::PolicyClient;
+
+use super::env_spec;
+
+/// Arguments of `prrd eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The daemon's address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub addr: String,
+    /// The served model, version (0: latest) and task.
+    #[command(flatten)]
+    pub target: PolicyTarget,
+    /// The environment.
+    #[arg(long, default_value = "fetch-the-key")]
+    pub env: String,
+    /// Environment parameters, `name=value`; repeatable.
+    #[arg(long = "param", value_name = "NAME=VALUE")]
+    pub params: Vec<String>,
+    /// Episodes to play.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: u64,
+    /// Seed of the environments' resets (and of sampled actions).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Samples actions instead of taking the most likely one.
+    #[arg(long)]
+    pub sample: bool,
+    /// Evaluates this model folder (`<models>/<name>/<version>`) in-process with the engine's
+    /// plain-Rust forward pass instead of asking a daemon.
+    #[arg(long, value_name = "DIR")]
+    pub dir: Option<PathBuf>,
+    /// Bearer token, if the daemon's Policy service needs one.
+    #[arg(long, env = "PRRD_EVAL_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+}
+
+/// `prrd eval`.
+pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
+    let spec = env_spec(&a.env, &a.params)?;
+    anyhow::ensure!(a.episodes >= 1, "--episodes must be at least 1");
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let (returns, source) = match &a.dir {
+        // In-process, with the engine's plain-Rust forward pass.
+        Some(dir) => {
+            let model = artifact::load(dir)?;
+            let task = model.stack.task(&a.target.task)?.clone();
+            let mut rng = Rng::seed_from_u64(a.seed ^ 0x5EED);
+            let returns = runtime.block_on(play(&spec, &a, async |obs: &[f32], _| {
+                let out = model.stack.forward(&a.target.task, obs, 1)?;
+                let dist = match &task.log_std {
+                    Some(ls) => Distribution::Gaussian { mean: &out, log_std: ls },
+                    None => Distribution::Categorical { logits: &out },
+                };
+                Ok(if a.sample { dist.sample(&mut rng) } else { dist.mode() })
+            }))?;
+            (returns, format!("{} (in-process)", dir.display()))
+        }
+        // Served: one GetAction per step, through prrctl's client.
+        None => {
+            let token = a.token.as_deref().map_or_else(|| Ok(BearerToken::none()), BearerToken::new)?;
+            let addr = if a.addr.contains("://") { a.addr.clone() } else { format!("http://{}", a.addr) };
+            let remote = Remote::with(&addr, None, token)?;
+            let mut policy = PolicyClient::new(runtime.block_on(remote.connect())?);
+            let mut version = 0;
+            let returns = runtime.block_on(play(&spec, &a, async |obs: &[f32], step_seed| {
+                let request = pb::GetActionRequest {
+                    model: a.target.model.clone(),
+                    version: a.target.version,
+                    task: a.target.task.clone(),
+                    observation: obs.to_vec(),
+                    greedy: !a.sample,
+                    seed: a.sample.then_some(step_seed),
+                    include_distribution: false,
+                };
+                let r = policy.get_action(request).await.map_err(|s| status_error("GetAction", s))?.into_inner();
+                version = r.version;
+                match r.action.and_then(|x| x.kind) {
+                    Some(pb::action::Kind::Discrete(i)) => Ok(Action::Discrete(i as usize)),
+                    Some(pb::action::Kind::Continuous(c)) => Ok(Action::Continuous(c.values)),
+                    None => bail!("GetAction returned no action"),
+                }
+            }))?;
+            (returns, format!("{} v{version} at {addr}", a.target.model))
+        }
+    };
+    let (mean, std) = runner::mean_std(&returns);
+    let min = returns.iter().copied().fold(f64::INFINITY, f64::min);
+    println!(
+        "{source} task {} on {} {:?}: {} {} episodes, mean return {mean:.3} ± {std:.3} (min {min:.3})",
+        a.target.task,
+        spec.id,
+        spec.params,
+        a.episodes,
+        if a.sample { "sampled" } else { "greedy" }
+    );
+    Ok(0)
+}
+
+/// Plays `a.episodes` episodes of `spec` (resets seeded with `a.seed`), asking `act` for each
+/// step's action given the observation and a seed for that step; returns the episodes' returns.
+async fn play(
+    spec: &EnvSpec,
+    a: &EvalArgs,
+    mut act: impl AsyncFnMut(&[f32], u64) -> anyhow::Result<Action>,
+) -> anyhow::Result<Vec<f64>> {
+    let mut env = spec.make()?;
+    let mut rng = Rng::seed_from_u64(a.seed);
+    let mut obs = vec![0.0f32; env.observation_size()];
+    let mut returns = Vec::new();
+    for episode in 0..a.episodes {
+        env.reset(&mut rng, &mut obs);
+        let mut ret = 0.0f32;
+        for step in 0u64.. {
+            // A distinct seed per step: one seed for every step would draw the same number.
+            let step_seed = prr_engine::algo::phase_seed(a.seed, episode.wrapping_mul(1 << 20).wrapping_add(step));
+            let action = act(&obs, step_seed).await?;
+            let s = env.step(&action, &mut rng, &mut obs);
+            ret += s.reward;
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        returns.push(f64::from(ret));
+    }
+    Ok(returns)
+}

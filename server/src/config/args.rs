@@ -1,0 +1,129 @@
+//! The options of `prrd serve` as given: flags and `PRRD_*` variables ([`ServeArgs`], merged by
+//! clap) and the TOML file ([`FileConfig`]), before [`super::ServeArgs::resolve`] checks them.
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::Args;
+use serde::Deserialize;
+
+use crate::telemetry::logging::LogFormat;
+
+/// Options of `prrd serve`. Each is a flag, a `PRRD_*` variable or a key of the TOML file given
+/// with `--config` (the key is the flag's name with `_` for `-`), in that order of precedence.
+#[derive(Debug, Clone, Default, Args)]
+pub struct ServeArgs {
+    /// TOML file with any of the options below (keys like `max_batch_rows`). Optional.
+    #[arg(long, env = "PRRD_CONFIG", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// gRPC listen address [default: 127.0.0.1:50051].
+    #[arg(long, env = "PRRD_LISTEN", value_name = "ADDR")]
+    pub listen: Option<SocketAddr>,
+    /// Models root, laid out as `<name>/<version>/` [default: models].
+    #[arg(long, env = "PRRD_MODELS", value_name = "DIR")]
+    pub models: Option<PathBuf>,
+    /// Folder for state the daemon writes (tokens, job store)
+    /// [default: $XDG_STATE_HOME/prrd, else ~/.local/state/prrd].
+    #[arg(long, env = "PRRD_DATA_DIR", value_name = "DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// Prometheus metrics address, served at /metrics; `off` disables it [default: 127.0.0.1:9090].
+    #[arg(long, env = "PRRD_METRICS_LISTEN", value_name = "ADDR|off")]
+    pub metrics_listen: Option<String>,
+    /// The admin token, needed by LoadModel, UnloadModel, ReloadModel and Training calls; written
+    /// with a fresh random token (mode 0600) when the file does not exist
+    /// [default: <data_dir>/admin.token].
+    #[arg(long, env = "PRRD_ADMIN_TOKEN_FILE", value_name = "FILE")]
+    pub admin_token_file: Option<PathBuf>,
+    /// A token that Policy calls then need (the admin token works too); without it Policy is open.
+    #[arg(long, env = "PRRD_POLICY_TOKEN_FILE", value_name = "FILE")]
+    pub policy_token_file: Option<PathBuf>,
+    /// PEM certificate chain: the gRPC listener serves TLS (needs --tls-key). Metrics stay plain.
+    #[arg(long, env = "PRRD_TLS_CERT", value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "PRRD_TLS_KEY", value_name = "FILE")]
+    pub tls_key: Option<PathBuf>,
+    /// Largest number of observation rows in one inference batch [default: 1024]. A single
+    /// request with more rows runs as a batch of its own.
+    #[arg(long, env = "PRRD_MAX_BATCH_ROWS", value_name = "ROWS")]
+    pub max_batch_rows: Option<usize>,
+    /// Longest time in microseconds a queued request waits for its batch to fill [default: 200].
+    /// Only under heavy concurrent load: a request that finds the model idle runs at once.
+    #[arg(long, env = "PRRD_MAX_QUEUE_DELAY_US", value_name = "US")]
+    pub max_queue_delay_us: Option<u64>,
+    /// Rows each model version's inference queue holds; past it calls get RESOURCE_EXHAUSTED
+    /// [default: 65536].
+    #[arg(long, env = "PRRD_QUEUE_CAPACITY_ROWS", value_name = "ROWS")]
+    pub queue_capacity_rows: Option<usize>,
+    /// Inference threads (each with its own ONNX Runtime session) per model version [default: 1].
+    #[arg(long, env = "PRRD_INFERENCE_THREADS", value_name = "N")]
+    pub inference_threads: Option<usize>,
+    /// Microseconds an inference thread spins (yielding the core) before it sleeps, when the
+    /// load is light (its last batch held one or two requests); 0 sleeps at once. Spinning spares a lone client in a request
+    /// loop the thread's wake-up, tens of microseconds, at the cost of CPU while it runs
+    /// [default: 1000].
+    #[arg(long, env = "PRRD_INFERENCE_SPIN_US", value_name = "US")]
+    pub inference_spin_us: Option<u64>,
+    /// Largest gRPC message in bytes, received or sent; larger ones are refused with
+    /// RESOURCE_EXHAUSTED [default: 16777216].
+    #[arg(long, env = "PRRD_MAX_MESSAGE_BYTES", value_name = "BYTES")]
+    pub max_message_bytes: Option<usize>,
+    /// Seconds that calls in flight get to finish after SIGTERM or SIGINT [default: 10].
+    #[arg(long, env = "PRRD_GRACE_PERIOD_SECS", value_name = "SECS")]
+    pub grace_period_secs: Option<f64>,
+    /// Log filter, in `tracing` EnvFilter syntax (e.g. `info,prr_server=debug`) [default: info].
+    #[arg(long, env = "PRRD_LOG", value_name = "FILTER")]
+    pub log: Option<String>,
+    /// Log format: `plain` or `json` [default: plain].
+    #[arg(long, env = "PRRD_LOG_FORMAT", value_name = "FORMAT")]
+    pub log_format: Option<LogFormat>,
+    /// Training jobs that run at the same time, each on its own thread [default: 1].
+    #[arg(long, env = "PRRD_MAX_CONCURRENT_JOBS", value_name = "N")]
+    pub max_concurrent_jobs: Option<usize>,
+    /// Queued jobs beyond which SubmitJob answers RESOURCE_EXHAUSTED [default: 16].
+    #[arg(long, env = "PRRD_MAX_QUEUED_JOBS", value_name = "N")]
+    pub max_queued_jobs: Option<usize>,
+    /// Largest episode budget of a job, or of one mask of an acquisition [default: 1000000].
+    #[arg(long, env = "PRRD_MAX_JOB_EPISODES", value_name = "EPISODES")]
+    pub max_job_episodes: Option<u64>,
+    /// Seconds between checkpoints of a running job; a restart loses at most this much training
+    /// [default: 10].
+    #[arg(long, env = "PRRD_JOB_CHECKPOINT_SECS", value_name = "SECS")]
+    pub job_checkpoint_secs: Option<f64>,
+    /// Nice value (0-19) of job threads, so that serving threads come first [default: 10].
+    #[arg(long, env = "PRRD_JOB_NICE", value_name = "NICE")]
+    pub job_nice: Option<i32>,
+    /// Largest fraction of the time a job trains while serving is busy, in (0, 1]: after an
+    /// update during which inference ran, the job pauses so long that it trained at most this
+    /// fraction of the time; 1 never pauses [default: 0.25].
+    #[arg(long, env = "PRRD_JOB_DUTY_WHILE_SERVING", value_name = "FRACTION")]
+    pub job_duty_while_serving: Option<f64>,
+}
+
+/// The optional TOML file: the same options as the flags.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct FileConfig {
+    pub(super) listen: Option<SocketAddr>,
+    pub(super) models: Option<PathBuf>,
+    pub(super) data_dir: Option<PathBuf>,
+    pub(super) metrics_listen: Option<String>,
+    pub(super) admin_token_file: Option<PathBuf>,
+    pub(super) policy_token_file: Option<PathBuf>,
+    pub(super) tls_cert: Option<PathBuf>,
+    pub(super) tls_key: Option<PathBuf>,
+    pub(super) max_batch_rows: Option<usize>,
+    pub(super) max_queue_delay_us: Option<u64>,
+    pub(super) queue_capacity_rows: Option<usize>,
+    pub(super) inference_threads: Option<usize>,
+    pub(super) inference_spin_us: Option<u64>,
+    pub(super) max_message_bytes: Option<usize>,
+    pub(super) grace_period_secs: Option<f64>,
+    pub(super) log: Option<String>,
+    pub(super) log_format: Option<LogFormat>,
+    pub(super) max_concurrent_jobs: Option<usize>,
+    pub(super) max_queued_jobs: Option<usize>,
+    pub(super) max_job_episodes: Option<u64>,
+    pub(super) job_checkpoint_secs: Option<f64>,
+    pub(super) job_nice: Option<i32>,
+    pub(super) job_duty_while_serving: Option<f64>,
+}

@@ -1,0 +1,87 @@
+//! How jobs run ([`JobsConfig`]), its defaults and its checks.
+use std::time::Duration;
+
+use crate::config::check::{ConfigError, positive};
+
+/// How jobs run.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct JobsConfig {
+    /// Jobs that train at the same time, each on its own thread.
+    pub max_concurrent: usize,
+    /// Queued jobs beyond which `SubmitJob` answers RESOURCE_EXHAUSTED.
+    pub max_queued: usize,
+    /// Largest episode budget of a job (or of one mask).
+    pub max_episodes: u64,
+    /// Time between checkpoints of a running job.
+    pub checkpoint_every: Duration,
+    /// Nice value of job threads (0-19): the kernel favours serving threads over them.
+    pub nice: i32,
+    /// The largest fraction of the time a job trains while serving is busy (some inference
+    /// batch ran since its last update): after such an update it pauses so long that it trained
+    /// at most this fraction of the time. 1 never pauses.
+    pub duty_while_serving: f64,
+}
+
+/// Default number of concurrent jobs.
+pub const DEFAULT_MAX_CONCURRENT_JOBS: usize = 1;
+/// Default number of queued jobs.
+pub const DEFAULT_MAX_QUEUED_JOBS: usize = 16;
+/// Default largest episode budget.
+pub const DEFAULT_MAX_JOB_EPISODES: u64 = 1_000_000;
+/// Default seconds between checkpoints.
+pub const DEFAULT_JOB_CHECKPOINT_SECS: f64 = 10.0;
+/// Default nice value of job threads.
+pub const DEFAULT_JOB_NICE: i32 = 10;
+/// Default largest fraction of the time a job trains while serving is busy.
+pub const DEFAULT_JOB_DUTY_WHILE_SERVING: f64 = 0.25;
+
+impl Default for JobsConfig {
+    fn default() -> Self {
+        JobsConfig {
+            max_concurrent: DEFAULT_MAX_CONCURRENT_JOBS,
+            max_queued: DEFAULT_MAX_QUEUED_JOBS,
+            max_episodes: DEFAULT_MAX_JOB_EPISODES,
+            checkpoint_every: Duration::from_secs_f64(DEFAULT_JOB_CHECKPOINT_SECS),
+            nice: DEFAULT_JOB_NICE,
+            duty_while_serving: DEFAULT_JOB_DUTY_WHILE_SERVING,
+        }
+    }
+}
+
+impl JobsConfig {
+    /// The options as given (`None`: the default), checked.
+    pub fn new(
+        concurrent: Option<usize>,
+        queued: Option<usize>,
+        episodes: Option<u64>,
+        checkpoint_secs: Option<f64>,
+        nice: Option<i32>,
+        duty: Option<f64>,
+    ) -> Result<JobsConfig, ConfigError> {
+        let secs = checkpoint_secs.unwrap_or(DEFAULT_JOB_CHECKPOINT_SECS);
+        let checkpoint_every = Duration::try_from_secs_f64(secs)
+            .ok()
+            .filter(|d| !d.is_zero())
+            .ok_or_else(|| ConfigError(format!("job_checkpoint_secs is {secs}, must be a number of seconds > 0")))?;
+        let nice = nice.unwrap_or(DEFAULT_JOB_NICE);
+        if !(0..=19).contains(&nice) {
+            return Err(ConfigError(format!("job_nice is {nice}, must be in 0..=19")));
+        }
+        let max_episodes = episodes.unwrap_or(DEFAULT_MAX_JOB_EPISODES);
+        if max_episodes == 0 {
+            return Err(ConfigError("max_job_episodes must be at least 1".into()));
+        }
+        let duty_while_serving = duty.unwrap_or(DEFAULT_JOB_DUTY_WHILE_SERVING);
+        if !(duty_while_serving > 0.0 && duty_while_serving <= 1.0) {
+            return Err(ConfigError(format!("job_duty_while_serving is {duty_while_serving}, must be in (0, 1]")));
+        }
+        Ok(JobsConfig {
+            max_concurrent: positive("max_concurrent_jobs", concurrent, DEFAULT_MAX_CONCURRENT_JOBS)?,
+            max_queued: positive("max_queued_jobs", queued, DEFAULT_MAX_QUEUED_JOBS)?,
+            max_episodes,
+            checkpoint_every,
+            nice,
+            duty_while_serving,
+        })
+    }
+}

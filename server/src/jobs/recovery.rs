@@ -1,0 +1,84 @@
+//! After a restart: what a job found RUNNING becomes ([`recover`]), the note by which a job's
+//! written version is recognised ([`job_note`]), and the removal of saves a crash cut short
+//! ([`remove_stale_tmp`]).
+use std::path::Path;
+
+use prr_engine::algo::TransferKind;
+use prr_engine::artifact;
+
+use super::spec::{JobSpec, Kind};
+use super::store::{JobRecord, State, Store, now_ms};
+
+/// The note a job leaves in its model's provenance; recovery looks for it.
+pub(super) fn job_note(id: u64, spec: &JobSpec) -> String {
+    let what = match spec.kind {
+        Kind::Acquire => "acquisition (Algorithm 2)".to_string(),
+        Kind::Transfer(k) => {
+            let method = match k {
+                TransferKind::Residual => "residual transfer (Algorithm 3)",
+                TransferKind::WeightsOnly => "weights-only transfer",
+                TransferKind::FinetuneL0 => "L0-only baseline",
+                TransferKind::Scratch => "PPO-from-scratch baseline",
+            };
+            let base = if spec.base_model.is_empty() {
+                String::new()
+            } else {
+                format!(" from {} version {}", spec.base_model, spec.base_version)
+            };
+            format!("{method}{base}")
+        }
+    };
+    format!("prrd job {id}: {what}")
+}
+
+/// Removes the `.tmp-<version>-<pid>-<nanos>` folders that a save interrupted by a crash left
+/// under `<models>/<name>/`: those whose writing process is gone. Never a version folder.
+pub(super) fn remove_stale_tmp(models_root: &Path) {
+    let Ok(names) = artifact::names(models_root) else { return };
+    for name in names {
+        let Ok(entries) = std::fs::read_dir(models_root.join(&name)) else { continue };
+        for entry in entries.flatten() {
+            let file_name = entry.file_name().to_string_lossy().into_owned();
+            let Some(rest) = file_name.strip_prefix(artifact::TMP_PREFIX) else { continue };
+            let pid = rest.split('-').nth(1).and_then(|p| p.parse::<u32>().ok());
+            let alive = pid.is_none_or(|p| Path::new(&format!("/proc/{p}")).exists());
+            if !alive {
+                match std::fs::remove_dir_all(entry.path()) {
+                    Ok(()) => tracing::info!(path = %entry.path().display(), "removed an interrupted save"),
+                    Err(e) => {
+                        tracing::warn!(path = %entry.path().display(), error = %e, "cannot remove an interrupted save")
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// A job found RUNNING at start: the daemon stopped while it ran. If its model version was
+/// already written, it is done; otherwise it is queued again to resume from its checkpoint.
+pub(super) fn recover(store: &mut Store, models_root: &Path, record: &mut JobRecord) -> anyhow::Result<()> {
+    if record.result_version > 0 {
+        let dir = artifact::version_dir(models_root, &record.result_model, record.result_version);
+        let written =
+            artifact::read_manifest(&dir).is_ok_and(|m| m.provenance.notes == job_note(record.id, &record.spec));
+        if written {
+            record.state = State::Succeeded;
+            record.finished_ms = Some(now_ms());
+            store.update(record, Some("succeeded (its model version was written before the restart)"))?;
+            tracing::info!(job = record.id, model = %record.result_model, version = record.result_version, "job had finished before the restart");
+            return Ok(());
+        }
+        record.result_model.clear();
+        record.result_version = 0;
+    }
+    let checkpoint = store.checkpoint(record.id)?;
+    record.state = State::Queued;
+    record.resumes += u32::from(checkpoint.is_some());
+    let event = match &checkpoint {
+        Some(c) => format!("queued after a restart; resumes from its checkpoint in phase {}", c.phase),
+        None => "queued after a restart; starts over (no checkpoint yet)".to_string(),
+    };
+    store.update(record, Some(&event))?;
+    tracing::info!(job = record.id, "{event}");
+    Ok(())
+}

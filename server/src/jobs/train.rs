@@ -1,0 +1,158 @@
+//! What a job thread does with a job: trains it with the engine's algorithms (from its
+//! checkpoint, if it has one) and writes and serves its model version.
+use std::sync::atomic::AtomicBool;
+
+use prr_engine::algo::{self, phase_seed};
+use prr_engine::artifact::{self, Model, Provenance};
+use prr_engine::ppo::{self, Budget, PpoConfig};
+use prr_engine::runner;
+use prr_engine::space::ActionSpace;
+use prr_engine::stack::Stack;
+
+use super::progress::{JobProgress, RunningJob};
+use super::recovery::job_note;
+use super::spec::{JobSpec, Kind};
+use super::store::{Checkpoint, now_ms};
+use super::{Jobs, Stop, lock};
+
+/// What a job's training returns: the stack to write and the final mean return.
+type Trained = (Stack, f32);
+
+/// The stack an acquisition starts from, and a base-less transfer's base.
+fn empty() -> Stack {
+    Stack::new(0, ActionSpace::Discrete { n: 1 })
+}
+
+impl Jobs {
+    /// Trains the job (from its checkpoint if it has one) and writes its model version; returns
+    /// the version and the final mean return.
+    pub(super) fn train(&self, id: u64, spec: &JobSpec, stop: &AtomicBool) -> Result<(u32, f32), Stop> {
+        let cfg = spec.ppo_config().map_err(Stop::Failed)?;
+        let checkpoint = lock(&self.store).checkpoint(id)?;
+        let job = RunningJob { jobs: self, id, budgets: spec.phase_budgets(), stop };
+        let (stack, final_return) = match spec.kind {
+            Kind::Acquire => self.acquire(&job, spec, &cfg, checkpoint)?,
+            Kind::Transfer(kind) => {
+                let base = self.base_stack(spec)?;
+                let task = spec.task.as_ref().ok_or_else(|| Stop::Failed("the job has no task".into()))?;
+                let resume = checkpoint.and_then(|c| c.ppo);
+                let budget = Budget::Episodes(spec.episodes);
+                let (s, o) = job
+                    .phase(0, None)
+                    .run(resume, |hooks| runner::run_transfer(kind, &base, task, budget, spec.seed, &cfg, hooks))?;
+                self.phase_done(id, &o);
+                (s, ppo::recent_mean(&o.episodes, 100))
+            }
+        };
+        // A cancellation that came with the last update wins; a shutdown does not stop a job
+        // whose training is done.
+        if lock(&self.inner).jobs.get(&id).is_some_and(|e| e.cancel_requested) {
+            return Err(Stop::Cancelled);
+        }
+        let version = self.write_model(id, spec, stack, &cfg)?;
+        Ok((version, final_return))
+    }
+
+    /// Algorithm 2, phase by phase from the checkpoint's; a checkpoint is stored at every phase
+    /// boundary.
+    fn acquire(
+        &self,
+        job: &RunningJob<'_>,
+        spec: &JobSpec,
+        cfg: &PpoConfig,
+        checkpoint: Option<Checkpoint>,
+    ) -> Result<Trained, Stop> {
+        let id = job.id;
+        let phases = spec.phases();
+        let (start, mut stack) = match &checkpoint {
+            Some(c) => (c.phase as usize, c.stack.clone().unwrap_or_else(empty)),
+            None => (0, empty()),
+        };
+        let mut final_return = 0.0;
+        for (i, ph) in phases.iter().enumerate().skip(start) {
+            let resume = checkpoint.as_ref().filter(|c| c.phase as usize == i).and_then(|c| c.ppo.clone());
+            let before = stack.clone();
+            let (s, o) = job.phase(i, Some(&before)).run(resume, |hooks| {
+                algo::train_module(&before, ph.level, &ph.tasks, ph.budget, phase_seed(spec.seed, i as u64), cfg, hooks)
+            })?;
+            self.phase_done(id, &o);
+            stack = s;
+            final_return = ppo::recent_mean(&o.episodes, 100);
+            let boundary = Checkpoint { phase: i as u32 + 1, stack: Some(stack.clone()), ppo: None };
+            lock(&self.store).save_checkpoint(id, &boundary)?;
+        }
+        Ok((stack, final_return))
+    }
+
+    /// The stack a transfer starts from: its base model's, or an empty one.
+    fn base_stack(&self, spec: &JobSpec) -> Result<Stack, Stop> {
+        if spec.base_model.is_empty() {
+            return Ok(empty());
+        }
+        let dir = artifact::version_dir(&self.models_root, &spec.base_model, spec.base_version);
+        Ok(artifact::load(&dir)?.stack)
+    }
+
+    /// The last progress report of a phase (see [`JobProgress::finish_phase`]).
+    fn phase_done(&self, id: u64, o: &ppo::Outcome) {
+        let mut inner = lock(&self.inner);
+        if let Some(entry) = inner.jobs.get_mut(&id) {
+            entry.record.progress.get_or_insert_with(JobProgress::default).finish_phase(o);
+            entry.watch.send_replace(entry.record.clone());
+        }
+    }
+
+    /// Writes the job's model as the next free version of its model name, atomically, and serves
+    /// it. The version is stored with the job first (see the module documentation).
+    fn write_model(&self, id: u64, spec: &JobSpec, stack: Stack, cfg: &PpoConfig) -> Result<u32, Stop> {
+        let _writing = lock(&self.writing);
+        let name = spec.model.clone();
+        let version = artifact::versions(&self.models_root, &name)?.last().copied().unwrap_or(0) + 1;
+        self.change(id, Some(&format!("writing {name} version {version}")), |r| {
+            r.result_model = name.clone();
+            r.result_version = version;
+        })?;
+        let provenance = self.provenance(id, spec, cfg)?;
+        let model = Model { name: name.clone(), version, stack, provenance };
+        artifact::save(&model, &self.models_root)?;
+        let status = self.runtime.block_on(self.registry.load(&name, version));
+        match status {
+            Ok(s) if s.versions.contains(&version) => Ok(version),
+            Ok(s) => Err(Stop::Failed(format!(
+                "{name} version {version} was written but not served: {}",
+                s.failures.iter().map(|f| f.reason.as_str()).collect::<Vec<_>>().join("; ")
+            ))),
+            Err(e) => Err(Stop::Failed(format!("{name} version {version} was written but not served: {e}"))),
+        }
+    }
+
+    fn provenance(&self, id: u64, spec: &JobSpec, cfg: &PpoConfig) -> anyhow::Result<Provenance> {
+        let mut p = Provenance::default();
+        if spec.kind.extends_base() {
+            let dir = artifact::version_dir(&self.models_root, &spec.base_model, spec.base_version);
+            p = artifact::read_manifest(&dir).map_err(|e| anyhow::anyhow!("{e}"))?.provenance;
+        }
+        match spec.kind {
+            Kind::Acquire => {
+                for t in &spec.tasks {
+                    p.environments.insert(t.name.clone(), t.env.clone());
+                }
+                for (i, m) in spec.masks.iter().enumerate() {
+                    p.episodes.insert(format!("mask{i}:L{}:{}", m.level, m.tasks.join("+")), m.episodes);
+                }
+            }
+            Kind::Transfer(_) => {
+                if let Some(t) = &spec.task {
+                    p.environments.insert(t.name.clone(), t.env.clone());
+                    p.episodes.insert(t.name.clone(), spec.episodes);
+                }
+            }
+        }
+        p.seeds.push(spec.seed);
+        p.hyperparameters = serde_json::to_value(cfg)?;
+        p.git_revision = artifact::git_revision();
+        p.created_unix = (now_ms() / 1000) as u64;
+        p.notes = job_note(id, spec);
+        Ok(p)
+    }
+}

@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 use crate::env::Rng;
 use crate::error::{Error, Result};
 use crate::mlp::Mlp;
-use crate::ppo::{self, Budget, Hooks, Outcome, PpoConfig, Setup, TaskEnv};
+use crate::ppo::{self, Budget, Checkpoint, Hooks, Outcome, PpoConfig, Setup, TaskEnv};
+use crate::rng::SubRun;
 use crate::stack::{Module, Stack, Task};
 
 /// How a new task reuses a stack, or which baseline runs instead.
@@ -37,6 +38,25 @@ impl TransferKind {
             TransferKind::WeightsOnly => "prr-weights-only",
             TransferKind::FinetuneL0 => "prr-l0-only",
             TransferKind::Scratch => "ppo-scratch",
+        }
+    }
+
+    /// Runs this method (or baseline) for the new `task` on `stack`: the one dispatch from a
+    /// kind to [`transfer_residual`], [`transfer_weights`], [`finetune_l0`] or [`ppo_scratch`].
+    pub fn run(
+        self,
+        stack: &Stack,
+        task: &TaskEnv,
+        budget: Budget,
+        seed: u64,
+        cfg: &PpoConfig,
+        hooks: Hooks<'_>,
+    ) -> Result<(Stack, Outcome)> {
+        match self {
+            TransferKind::Residual => transfer_residual(stack, task, budget, seed, cfg, hooks),
+            TransferKind::WeightsOnly => transfer_weights(stack, task, budget, seed, cfg, hooks),
+            TransferKind::FinetuneL0 => finetune_l0(stack, task, budget, seed, cfg, hooks),
+            TransferKind::Scratch => ppo_scratch(task, budget, seed, cfg, hooks),
         }
     }
 }
@@ -162,33 +182,108 @@ pub fn module_setup(
     Ok((stack, setup))
 }
 
-/// Algorithm 2: experience acquisition, one module per mask, coarse to fine. `on_phase` gets
-/// each phase's index before it starts, and the hooks for it.
-pub fn acquire(
+/// Where [`acquire`] starts: at phase `phase` (0 for a new acquisition) with the stack the
+/// phases before it acquired and, when that phase was interrupted, its PPO checkpoint.
+#[derive(Clone, Debug)]
+pub struct AcquireStart {
+    /// The first phase to train.
+    pub phase: usize,
+    /// The stack acquired by phases `0..phase` ([`Stack::empty`] at phase 0).
+    pub stack: Stack,
+    /// Resume phase `phase` from this checkpoint (unless its hooks bring one of their own).
+    pub checkpoint: Option<Checkpoint>,
+}
+
+impl Default for AcquireStart {
+    /// A new acquisition: phase 0, an empty stack, no checkpoint.
+    fn default() -> Self {
+        AcquireStart { phase: 0, stack: Stack::empty(), checkpoint: None }
+    }
+}
+
+/// The training of one phase, handed to [`AcquireObserver::run_phase`]: call it once, with the
+/// phase's hooks; it returns the stack with the phase's module and the PPO outcome.
+pub type PhaseTraining<'a> = &'a mut dyn FnMut(Hooks<'_>) -> Result<(Stack, Outcome)>;
+
+/// What [`acquire`] asks of its caller phase by phase: the hooks of each phase's PPO run, and
+/// what to do once a phase is done (store a checkpoint, count episodes, ...). Errors of either
+/// stop the acquisition and are returned by [`acquire`]. `()` observes nothing.
+pub trait AcquireObserver {
+    /// The caller's error type; the engine's errors convert into it.
+    type Error: From<Error>;
+
+    /// Runs phase `phase`, which starts from `stack` (the modules acquired so far): builds the
+    /// phase's [`Hooks`], which may borrow the caller's state, and calls `train` with them.
+    /// The default trains without hooks.
+    fn run_phase(
+        &mut self,
+        phase: usize,
+        stack: &Stack,
+        train: PhaseTraining<'_>,
+    ) -> std::result::Result<(Stack, Outcome), Self::Error> {
+        let _ = (phase, stack);
+        Ok(train(Hooks::default())?)
+    }
+
+    /// Called once phase `phase` is done, with the stack it acquired and its outcome.
+    fn phase_done(&mut self, phase: usize, stack: &Stack, outcome: &Outcome) -> std::result::Result<(), Self::Error> {
+        let _ = (phase, stack, outcome);
+        Ok(())
+    }
+}
+
+impl AcquireObserver for () {
+    type Error = Error;
+}
+
+/// Algorithm 2: experience acquisition, one module per mask, coarse to fine, each phase an
+/// Algorithm 1 run ([`train_module`]) seeded with [`SubRun::AcquisitionPhase`]. Starts where
+/// `start` says; `observer` gives each phase its hooks and hears when it is done. Returns the
+/// acquired stack and the outcomes of the phases it ran, in order.
+#[doc(alias = "Algorithm 2")]
+#[doc(alias = "experience acquisition")]
+pub fn acquire<O: AcquireObserver>(
     phases: &[MaskPhase],
     seed: u64,
     cfg: &PpoConfig,
-    mut hooks_for: impl FnMut(usize) -> Hooks<'static>,
-) -> Result<(Stack, Vec<Outcome>)> {
-    let first = phases.first().ok_or_else(|| Error::param("masks", "at least one mask is needed"))?;
-    let probe = first.tasks.first().ok_or_else(|| Error::param("masks", "a mask selects no task"))?.env.make()?;
-    let mut stack = Stack::new(probe.observation_size(), probe.action_space());
-    let mut outcomes = Vec::with_capacity(phases.len());
-    for (i, p) in phases.iter().enumerate() {
-        let (s, o) = train_module(&stack, p.level, &p.tasks, p.budget, phase_seed(seed, i as u64), cfg, hooks_for(i))?;
+    start: AcquireStart,
+    observer: &mut O,
+) -> std::result::Result<(Stack, Vec<Outcome>), O::Error> {
+    if phases.is_empty() {
+        return Err(Error::param("masks", "at least one mask is needed").into());
+    }
+    if phases.iter().any(|p| p.tasks.is_empty()) {
+        return Err(Error::param("masks", "a mask selects no task").into());
+    }
+    if start.phase > phases.len() {
+        let reason = format!("phase {} of an acquisition with {} phases", start.phase, phases.len());
+        return Err(Error::param("phase", reason).into());
+    }
+    let AcquireStart { phase: first, mut stack, checkpoint: mut resume } = start;
+    let mut outcomes = Vec::with_capacity(phases.len() - first);
+    for (i, p) in phases.iter().enumerate().skip(first) {
+        let phase_seed = SubRun::AcquisitionPhase(i as u64).seed(seed);
+        let (s, o) = {
+            let before = &stack;
+            let mut train = |mut hooks: Hooks<'_>| {
+                if hooks.resume.is_none() {
+                    hooks.resume = resume.take();
+                }
+                train_module(before, p.level, &p.tasks, p.budget, phase_seed, cfg, hooks)
+            };
+            observer.run_phase(i, before, &mut train)?
+        };
+        observer.phase_done(i, &s, &o)?;
         stack = s;
         outcomes.push(o);
     }
     Ok((stack, outcomes))
 }
 
-/// A distinct, reproducible seed for sub-run `k` of a run seeded with `seed`.
+/// Moved to [`rng::phase_seed`](crate::rng::phase_seed); prefer a named [`SubRun`].
+#[deprecated(note = "use prr_engine::rng::phase_seed, or a named prr_engine::rng::SubRun")]
 pub fn phase_seed(seed: u64, k: u64) -> u64 {
-    // SplitMix64 step: decorrelates neighbouring seeds.
-    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(k + 1));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::rng::phase_seed(seed, k)
 }
 
 /// Algorithm 3: a new task reuses the stack through a new residual module (mask `[0, ..., 1]`)
@@ -280,15 +375,7 @@ pub fn ppo_scratch(
     cfg: &PpoConfig,
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
-    train_module(
-        &Stack::new(0, crate::space::ActionSpace::Discrete { n: 1 }),
-        0,
-        std::slice::from_ref(task),
-        budget,
-        seed,
-        cfg,
-        hooks,
-    )
+    train_module(&Stack::empty(), 0, std::slice::from_ref(task), budget, seed, cfg, hooks)
 }
 
 #[cfg(test)]
@@ -310,7 +397,7 @@ mod tests {
             MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
             MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
         ];
-        acquire(&phases, seed, &tiny(), |_| Hooks::default()).unwrap().0
+        acquire(&phases, seed, &tiny(), AcquireStart::default(), &mut ()).unwrap().0
     }
 
     fn bits(m: &Mlp) -> Vec<u32> {

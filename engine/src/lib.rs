@@ -15,6 +15,7 @@ pub mod mlp;
 pub mod onnx;
 pub mod plot;
 pub mod ppo;
+pub mod rng;
 pub mod runner;
 pub mod runtime;
 pub mod space;

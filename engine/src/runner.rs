@@ -3,16 +3,17 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use serde::{Deserialize, Serialize};
 
-use crate::algo::{self, MaskPhase, TransferKind, phase_seed};
+use crate::algo::{self, AcquireObserver, AcquireStart, MaskPhase, PhaseTraining, TransferKind};
 use crate::env::EnvSpec;
 use crate::env::fetch_the_key;
 use crate::error::{Error, Result};
 use crate::plot::{Chart, Series, write_png};
 use crate::ppo::{Budget, Episode, Hooks, Outcome, PpoConfig, Progress, TaskEnv};
+use crate::rng::SubRun;
 use crate::stack::Stack;
 
 /// The experiment's protocol: episode budgets from the paper, times `scale`.
@@ -98,47 +99,70 @@ pub struct SeedResult {
 
 /// Runs one seed of the protocol; `tick` is called with the number of episodes just finished.
 pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<SeedResult> {
-    let phases = acquisition_phases(p);
-    let done = AtomicU64::new(0);
-    let mut counter = |pr: &Progress| {
-        let prev = done.swap(pr.episodes, Ordering::Relaxed);
-        tick(pr.episodes.saturating_sub(prev));
-    };
-    let mut stack = Stack::new(0, crate::space::ActionSpace::Discrete { n: 1 });
-    let mut acquisition = Vec::new();
+    let mut ticker = EpisodeTicker { tick, done: 0 };
+    let (stack, outcomes) = algo::acquire(&acquisition_phases(p), seed, &p.ppo, AcquireStart::default(), &mut ticker)?;
     let mut steps = 0;
     let names = ["L0", "L1.1", "L1.2"];
-    for (i, ph) in phases.iter().enumerate() {
-        done.store(0, Ordering::Relaxed);
-        let hooks = Hooks { progress: Some(&mut counter), ..Hooks::default() };
-        let (s, o) =
-            algo::train_module(&stack, ph.level, &ph.tasks, ph.budget, phase_seed(seed, i as u64), &p.ppo, hooks)?;
-        finish_tick(&done, &o, tick);
-        stack = s;
+    let mut acquisition = Vec::new();
+    for (name, o) in names.iter().zip(outcomes) {
         steps += o.steps;
-        acquisition.push((names[i].to_string(), o.episodes, o.weight_history));
+        acquisition.push((name.to_string(), o.episodes, o.weight_history));
     }
     let task = key_task(3);
     let budget = Budget::Episodes(p.transfer_episodes);
     let mut transfer = Vec::new();
     for (k, kind) in TransferKind::ALL.into_iter().enumerate() {
-        done.store(0, Ordering::Relaxed);
-        let s = phase_seed(seed, 100 + k as u64);
-        let hooks = Hooks { progress: Some(&mut counter), ..Hooks::default() };
-        let (_, o) = run_transfer(kind, &stack, &task, budget, s, &p.ppo, hooks)?;
-        finish_tick(&done, &o, tick);
+        let s = SubRun::Transfer(k as u64).seed(seed);
+        let (_, o) = ticker.train(|hooks| kind.run(&stack, &task, budget, s, &p.ppo, hooks))?;
+        ticker.finish(&o);
         steps += o.steps;
         transfer.push((kind, o.episodes, o.weight_history));
     }
     Ok(SeedResult { seed, stack, acquisition, transfer, steps })
 }
 
-fn finish_tick(done: &AtomicU64, o: &Outcome, tick: &(dyn Fn(u64) + Sync)) {
-    let prev = done.swap(o.episodes.len() as u64, Ordering::Relaxed);
-    tick((o.episodes.len() as u64).saturating_sub(prev));
+/// Tells `tick` how many episodes finished, after every update and at the end of each run.
+struct EpisodeTicker<'a> {
+    tick: &'a (dyn Fn(u64) + Sync),
+    /// Episodes of the current run already told.
+    done: u64,
+}
+
+impl EpisodeTicker<'_> {
+    /// Runs one training with a progress hook that ticks.
+    fn train<T>(&mut self, f: impl FnOnce(Hooks<'_>) -> Result<T>) -> Result<T> {
+        self.done = 0;
+        let (tick, done) = (self.tick, &mut self.done);
+        let mut counter = |pr: &Progress| {
+            tick(pr.episodes.saturating_sub(*done));
+            *done = pr.episodes;
+        };
+        f(Hooks { progress: Some(&mut counter), ..Hooks::default() })
+    }
+
+    /// The episodes of the run's last rollout, which no update (and no progress report) follows.
+    fn finish(&mut self, o: &Outcome) {
+        let total = o.episodes.len() as u64;
+        (self.tick)(total.saturating_sub(self.done));
+        self.done = total;
+    }
+}
+
+impl AcquireObserver for EpisodeTicker<'_> {
+    type Error = Error;
+
+    fn run_phase(&mut self, _phase: usize, _stack: &Stack, train: PhaseTraining<'_>) -> Result<(Stack, Outcome)> {
+        self.train(train)
+    }
+
+    fn phase_done(&mut self, _phase: usize, _stack: &Stack, outcome: &Outcome) -> Result<()> {
+        self.finish(outcome);
+        Ok(())
+    }
 }
 
 /// Runs one transfer method (or baseline) on a new task.
+#[deprecated(note = "use TransferKind::run")]
 pub fn run_transfer(
     kind: TransferKind,
     stack: &Stack,
@@ -148,12 +172,7 @@ pub fn run_transfer(
     cfg: &PpoConfig,
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
-    match kind {
-        TransferKind::Residual => algo::transfer_residual(stack, task, budget, seed, cfg, hooks),
-        TransferKind::WeightsOnly => algo::transfer_weights(stack, task, budget, seed, cfg, hooks),
-        TransferKind::FinetuneL0 => algo::finetune_l0(stack, task, budget, seed, cfg, hooks),
-        TransferKind::Scratch => algo::ppo_scratch(task, budget, seed, cfg, hooks),
-    }
+    kind.run(stack, task, budget, seed, cfg, hooks)
 }
 
 /// Runs every seed, `p.workers` at a time; `tick` gets finished-episode counts from all threads.
@@ -414,6 +433,7 @@ fn weights_chart(results: &[SeedResult]) -> Chart {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::atomic::AtomicU64;
 
     fn tiny(workers: usize) -> Protocol {
         let mut p = Protocol::paper(2, 0.002).unwrap();

@@ -79,6 +79,12 @@ impl Stack {
         Stack { observation_size, action_space, modules: Vec::new(), tasks: Vec::new() }
     }
 
+    /// A stack with no module, whose spaces are placeholders: the first module trained into it
+    /// (`algo::train_module`) gives it the spaces of that module's environment.
+    pub fn empty() -> Self {
+        Stack::new(0, ActionSpace::Discrete { n: 1 })
+    }
+
     /// The task with this name.
     pub fn task(&self, name: &str) -> Result<&Task> {
         self.tasks.iter().find(|t| t.name == name).ok_or_else(|| Error::UnknownTask(name.to_string()))

@@ -10,8 +10,7 @@ use crate::space::{Action, ActionSpace};
 pub mod cartpole;
 pub mod fetch_the_key;
 
-/// The seeded random number generator used everywhere in the engine.
-pub type Rng = rand_chacha::ChaCha8Rng;
+pub use crate::rng::Rng;
 
 /// What one step returned.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -22,8 +22,8 @@ use crate::env::{EnvSpec, Environment, Rng};
 use crate::error::{Error, Result};
 use crate::mlp::{Activation, Mlp, Scratch};
 use crate::space::{Action, ActionSpace};
-use crate::stack::{Distribution, combine, normalise};
-use crate::torch::{FlatBuilder, FlatMlp, gaussian_log_prob, to_vec};
+use crate::stack::{Distribution, combine, normalise, project};
+use crate::torch::{self, FlatBuilder, FlatMlp, gaussian_log_prob, to_vec};
 
 /// PPO hyperparameters. Defaults follow CleanRL's `ppo.py` where it has one.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -1047,21 +1047,11 @@ pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
             lr,
             &mut policy_rng,
         )?;
-        tch::no_grad(|| {
-            if let Some(wv) = &w_var {
-                let _ = wv.shallow_clone().clamp_(0.0, 1.0);
-                if module.is_some() && cfg.min_trained_weight > 0.0 {
-                    let _ = wv.narrow(0, kf as i64, 1).clamp_min_(cfg.min_trained_weight as f64);
-                }
-            }
-        });
         if let Some(wv) = &w_var {
             w = to_vec(wv);
-            if w.iter().all(|x| *x == 0.0) {
-                // Never let the weight vector collapse to zero: keep the pre-update vector.
-                tch::no_grad(|| wv.shallow_clone().copy_(&Tensor::from_slice(&w_hat)));
-                w = w_hat.clone();
-            }
+            let trained = module.is_some().then_some(kf);
+            project(&mut w, trained, cfg.min_trained_weight, &w_hat);
+            tch::no_grad(|| wv.shallow_clone().copy_(&Tensor::from_slice(&w)));
         }
         let n_theta = theta_host.len();
         theta.copy_data(&mut theta_host, n_theta);
@@ -1235,23 +1225,12 @@ fn update(
             let m = shuffled.narrow(0, (k * mb) as i64, mb as i64);
             let o = m.narrow(1, c_obs, d.obs_size as i64);
             let w_hat = match vars.w {
-                Some(w) => w / w.sum(Kind::Float).clamp_min(1e-8),
+                Some(w) => torch::normalise(w),
                 None => fixed_w_hat.shallow_clone(),
             };
-            let mut out: Option<Tensor> = None;
-            if kf > 0 {
-                let fm = m.narrow(1, c_frozen, kf * width).view([mb as i64, kf, width]);
-                out = Some((fm * w_hat.narrow(0, 0, kf).view([1, kf, 1])).sum_dim_intlist(1, false, Kind::Float));
-            }
-            if let Some(module) = vars.module {
-                let a = module.forward(vars.theta, &o);
-                let a = if kf > 0 { a * w_hat.narrow(0, kf, 1) } else { a };
-                out = Some(match out {
-                    Some(x) => x + a,
-                    None => a,
-                });
-            }
-            let out = out.ok_or_else(|| Error::FailedPrecondition("nothing to combine".into()))?;
+            let frozen = (kf > 0).then(|| m.narrow(1, c_frozen, kf * width).view([mb as i64, kf, width]));
+            let trained: Vec<Tensor> = vars.module.iter().map(|module| module.forward(vars.theta, &o)).collect();
+            let out = torch::combine(&w_hat, frozen.as_ref(), &trained)?;
             let act = m.narrow(1, c_act, act_cols);
             let (logp, entropy) = match &ls_t {
                 Some(ls) => {

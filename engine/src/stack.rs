@@ -48,18 +48,33 @@ pub struct Stack {
     pub tasks: Vec<Task>,
 }
 
-/// `w / ||w||_1`. All-zero weights (never produced by training) give a uniform vector.
+/// The normalised weight vector `w_hat = w / sum(w)`, the paper's `normalize(w)`: for the
+/// weight vectors the model holds (entries in [0, 1]) that is `w / ||w||_1`. A vector whose sum
+/// is not positive (never left by training, see [`project`]) gives the uniform vector. The one
+/// definition: training, export and serving use it, and `torch::normalise` is it on tensors.
+#[doc(alias = "weight vector")]
+#[doc(alias = "normalize")]
 pub fn normalise(w: &[f32]) -> Vec<f32> {
-    let s: f32 = w.iter().map(|x| x.abs()).sum();
-    if s <= 0.0 {
-        return vec![1.0 / w.len().max(1) as f32; w.len()];
-    }
-    w.iter().map(|x| x / s).collect()
+    let s: f32 = w.iter().sum();
+    if s > 0.0 { w.iter().map(|x| x / s).collect() } else { vec![1.0 / w.len().max(1) as f32; w.len()] }
 }
 
-/// Projects a weight vector back into [0, 1] after an update.
-pub fn project(w: &mut [f32]) {
+/// Projects a weight vector back into the feasible set after an update: every entry into
+/// [0, 1]; the trained module's entry (index `trained`) up to at least `floor` (a weight held at
+/// 0 passes no gradient to its module, see `PpoConfig::min_trained_weight`); and a vector left
+/// all zero replaced by `fallback` (of the same length: training passes the vector before the
+/// update, normalised).
+#[doc(alias = "weight vector")]
+pub fn project(w: &mut [f32], trained: Option<usize>, floor: f32, fallback: &[f32]) {
     w.iter_mut().for_each(|x| *x = x.clamp(0.0, 1.0));
+    if let Some(x) = trained.and_then(|k| w.get_mut(k))
+        && *x < floor
+    {
+        *x = floor;
+    }
+    if w.iter().all(|x| *x == 0.0) {
+        w.copy_from_slice(fallback);
+    }
 }
 
 /// `out[b] = sum_k w_hat[k] * outputs[k][b]`, elementwise over rows of width `width`.
@@ -226,7 +241,17 @@ pub enum Distribution<'a> {
 
 const HALF_LN_2PI: f32 = 0.918_938_5;
 
-impl Distribution<'_> {
+impl<'a> Distribution<'a> {
+    /// The distribution of `space` with the combined output `head` of one row: categorical over
+    /// logits for a discrete space, Gaussian with mean `head` and `log_std` for a continuous one
+    /// (`log_std` is not read for a discrete space).
+    pub fn for_space(space: ActionSpace, head: &'a [f32], log_std: &'a [f32]) -> Self {
+        match space {
+            ActionSpace::Discrete { .. } => Distribution::Categorical { logits: head },
+            ActionSpace::Continuous { .. } => Distribution::Gaussian { mean: head, log_std },
+        }
+    }
+
     /// Draws an action.
     pub fn sample(&self, rng: &mut Rng) -> Action {
         match *self {
@@ -333,8 +358,22 @@ mod tests {
         let w = normalise(&[0.5, 0.5, 1.0]);
         assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6 && (w[2] - 0.5).abs() < 1e-6);
         let mut p = vec![-0.3, 0.4, 1.7];
-        project(&mut p);
+        project(&mut p, None, 0.5, &[0.2, 0.3, 0.5]);
         assert_eq!(p, vec![0.0, 0.4, 1.0]);
+        // The trained module's floor, and the fallback for a vector clamped to all zeros.
+        let mut p = vec![0.3, -0.2, 0.001];
+        project(&mut p, Some(2), 0.01, &[0.2, 0.3, 0.5]);
+        assert_eq!(p, vec![0.3, 0.0, 0.01]);
+        let mut p = vec![-0.3, 0.0, -1.0];
+        project(&mut p, None, 0.01, &[0.2, 0.3, 0.5]);
+        assert_eq!(p, vec![0.2, 0.3, 0.5]);
+        let mut p = vec![-0.3, 0.0, -1.0];
+        project(&mut p, Some(1), 0.01, &[0.2, 0.3, 0.5]);
+        assert_eq!(p, vec![0.0, 0.01, 0.0], "the floor keeps the vector from collapsing");
+        // Sums that are not positive normalise to the uniform vector.
+        assert_eq!(normalise(&[0.0, 0.0]), [0.5, 0.5]);
+        assert_eq!(normalise(&[1e-9, 3e-9]), [0.25, 0.75]);
+        assert!(normalise(&[]).is_empty());
     }
 
     #[test]

@@ -5,7 +5,7 @@ use tch::{Kind, Tensor, nn};
 use crate::error::{Error, Result};
 use crate::mlp::{Activation, Layer, Mlp};
 use crate::space::{Action, ActionSpace};
-use crate::stack::{Stack, normalise};
+use crate::stack::Stack;
 
 /// A module's MLP as `tch` variables (trainable when created in a trainable path).
 #[derive(Debug)]
@@ -97,16 +97,48 @@ pub fn stack_forward(stack: &Stack, task: &str, obs: &[f32], batch: usize) -> Re
     let t = stack.task(task)?;
     let vs = nn::VarStore::new(tch::Device::Cpu);
     let x = Tensor::from_slice(obs).view([batch as i64, stack.observation_size as i64]);
-    let w_hat = normalise(&t.weights);
+    let w_hat = Tensor::from_slice(&crate::stack::normalise(&t.weights));
     tch::no_grad(|| {
-        let mut out =
-            Tensor::zeros([batch as i64, stack.action_space.output_size() as i64], (Kind::Float, tch::Device::Cpu));
-        for (i, (m, w)) in stack.modules.iter().zip(&w_hat).enumerate() {
-            let tm = TorchMlp::from_mlp(&(vs.root() / format!("m{i}")), &m.mlp);
-            out += tm.forward(&x) * (*w as f64);
+        let outputs: Vec<Tensor> = stack
+            .modules
+            .iter()
+            .enumerate()
+            .map(|(i, m)| TorchMlp::from_mlp(&(vs.root() / format!("m{i}")), &m.mlp).forward(&x))
+            .collect();
+        if outputs.is_empty() {
+            let width = stack.action_space.output_size() as i64;
+            return Ok(Tensor::zeros([batch as i64, width], (Kind::Float, tch::Device::Cpu)));
         }
-        Ok(out)
+        combine(&w_hat, None, &outputs)
     })
+}
+
+/// [`normalise`](crate::stack::normalise) on a tensor, with gradients: `w / sum(w)`, the
+/// uniform vector (no gradient) when the sum is not positive.
+pub fn normalise(w: &Tensor) -> Tensor {
+    let s = w.sum(Kind::Float);
+    if s.double_value(&[]) > 0.0 { w / s } else { w.ones_like() / w.numel() as f64 }
+}
+
+/// [`combine`](crate::stack::combine) on tensors, with gradients: `sum_k w_hat[k] * a_k` over
+/// `[batch, width]` module outputs `a_k` in module order, the first ones possibly given
+/// `stacked` as `[batch, k, width]` (PPO's cached frozen outputs), the rest one by one.
+pub fn combine(w_hat: &Tensor, stacked: Option<&Tensor>, single: &[Tensor]) -> Result<Tensor> {
+    let mut out: Option<Tensor> = None;
+    let mut k = 0;
+    if let Some(s) = stacked {
+        k = s.size()[1];
+        out = Some((s * w_hat.narrow(0, 0, k).view([1, k, 1])).sum_dim_intlist(1, false, Kind::Float));
+    }
+    for a in single {
+        let term = a * w_hat.narrow(0, k, 1);
+        out = Some(match out {
+            Some(x) => x + term,
+            None => term,
+        });
+        k += 1;
+    }
+    out.ok_or_else(|| Error::FailedPrecondition("nothing to combine".into()))
 }
 
 /// log pi(a | s) for each row, as the engine's `tch` computation gives it.
@@ -310,5 +342,39 @@ mod tests {
         }
         assert!(matches!(stack_log_probs(&s, "nope", &obs, 3, &actions), Err(Error::UnknownTask(_))));
         assert!(matches!(stack_log_probs(&s, "t", &obs[1..], 3, &actions), Err(Error::InvalidInput { .. })));
+    }
+
+    #[test]
+    fn tensor_combination_is_the_plain_one() {
+        let mut rng = Rng::seed_from_u64(9);
+        let outputs: Vec<Vec<f32>> =
+            (0..3).map(|_| (0..5 * 4).map(|_| crate::mlp::standard_normal(&mut rng)).collect()).collect();
+        let tensors: Vec<Tensor> = outputs.iter().map(|o| Tensor::from_slice(o).view([5, 4])).collect();
+        let stacked = Tensor::stack(&tensors[..2], 1);
+        // Ordinary vectors, one that sums to less than 1e-8, one of zeros (both forms fall back
+        // to the uniform vector), one with a single module.
+        for w in [vec![0.3f32, 0.9, 0.0], vec![1.0, 0.0, 0.0], vec![2e-9, 1e-9, 4e-9], vec![0.0, 0.0, 0.0]] {
+            let plain_hat = crate::stack::normalise(&w);
+            let tensor_hat = normalise(&Tensor::from_slice(&w));
+            let got = to_vec(&tensor_hat);
+            for (a, b) in got.iter().zip(&plain_hat) {
+                assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "w {w:?}: tensor {got:?}, plain {plain_hat:?}");
+            }
+            assert!((got.iter().sum::<f32>() - 1.0).abs() < 1e-6, "{w:?} normalises to {got:?}");
+            let refs: Vec<&[f32]> = outputs.iter().map(Vec::as_slice).collect();
+            let mut plain = vec![0.0; 5 * 4];
+            crate::stack::combine(&plain_hat, &refs, &mut plain);
+            let one_by_one = to_vec(&combine(&tensor_hat, None, &tensors).unwrap());
+            let cached = to_vec(&combine(&tensor_hat, Some(&stacked), &tensors[2..]).unwrap());
+            for ((a, b), c) in plain.iter().zip(&one_by_one).zip(&cached) {
+                assert!((a - b).abs() < 1e-5 && (a - c).abs() < 1e-5, "w {w:?}: plain {a}, tensor {b} / {c}");
+            }
+        }
+        assert!(combine(&Tensor::from_slice(&[1.0f32]), None, &[]).is_err());
+        // A learned w keeps its gradient through the normalisation.
+        let w = Tensor::from_slice(&[0.5f32, 0.25, 0.25]).set_requires_grad(true);
+        let y = combine(&normalise(&w), Some(&stacked), &tensors[2..]).unwrap().sum(Kind::Float);
+        y.backward();
+        assert!(to_vec(&w.grad()).iter().all(|g| g.is_finite() && *g != 0.0));
     }
 }

@@ -1,0 +1,410 @@
+//! A PPO run's [`Checkpoint`]: its encoding, its consistency checks, the [`Fingerprint`] of the
+//! setup it belongs to, and the packed serde forms of its numbers.
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::{Budget, Episode, Setup};
+use crate::env::Rng;
+use crate::error::{Error, Result};
+
+/// The checkpoint format this build writes and reads.
+pub const CHECKPOINT_FORMAT: u32 = 1;
+
+/// The first bytes of an encoded [`Checkpoint`]; then the format (u32, little-endian), the
+/// SHA-256 of the rest, and the rest: the checkpoint as JSON.
+pub(super) const CHECKPOINT_MAGIC: &[u8; 8] = b"PRR-CKPT";
+
+/// Everything a PPO run needs to continue exactly where it was after an update: resumed from it,
+/// [`train`] gives bit for bit the [`Outcome`] of the uninterrupted run. It holds the trainable
+/// parameters (the trained module, the critic, the log-std: one flat vector) and the weight
+/// vector `w`, the Adam moments, every random number generator, each environment slot's task,
+/// episode so far and environment state, the current observations, the episodes, the weight
+/// history, the step count and the training time so far, and a fingerprint of the [`Setup`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Checkpoint {
+    /// [`CHECKPOINT_FORMAT`] when written.
+    pub(super) format: u32,
+    /// What the resuming setup must agree on.
+    pub(super) fingerprint: Fingerprint,
+    /// The flat trainable vector (critic, trained module, log-std; see `FlatBuilder`).
+    #[serde(with = "packed::f32s")]
+    pub(super) theta: Vec<f32>,
+    /// The (projected, not normalised) weight vector `w`.
+    #[serde(with = "packed::f32s")]
+    pub(super) weights: Vec<f32>,
+    /// The optimiser's state.
+    pub(super) adam: AdamState,
+    /// The generator of actions and minibatch shuffles.
+    pub(super) policy_rng: Rng,
+    /// The environment slots, in order.
+    pub(super) slots: Vec<SlotState>,
+    /// The current observation of every slot, `num_envs * observation size` numbers.
+    #[serde(with = "packed::f32s")]
+    pub(super) obs: Vec<f32>,
+    /// The finished episodes.
+    #[serde(with = "packed::episodes")]
+    pub(super) episodes: Vec<Episode>,
+    /// (episodes finished, normalised weights) after every update so far.
+    #[serde(with = "packed::history")]
+    pub(super) weight_history: Vec<(u64, Vec<f32>)>,
+    /// Environment steps so far.
+    pub(super) steps: u64,
+    /// Training time so far (over every resumed part).
+    pub(super) elapsed: Duration,
+}
+
+impl Checkpoint {
+    /// The encoded checkpoint: a magic number, the format version, a SHA-256 checksum and the
+    /// checkpoint as JSON with every float vector packed as base64 of its little-endian bytes
+    /// (about 0.4 MB for a FetchTheKey transfer with 64x64 modules after 7000 episodes).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        // Serialising plain numbers, strings and sequences into JSON cannot fail.
+        let json = serde_json::to_vec(self).expect("a checkpoint serialises to JSON");
+        let mut out = Vec::with_capacity(CHECKPOINT_MAGIC.len() + 4 + 32 + json.len());
+        out.extend_from_slice(CHECKPOINT_MAGIC);
+        out.extend_from_slice(&self.format.to_le_bytes());
+        out.extend_from_slice(&Sha256::digest(&json));
+        out.extend_from_slice(&json);
+        out
+    }
+
+    /// Decodes [`to_bytes`](Self::to_bytes); refuses anything else (other bytes, a truncated or
+    /// corrupted checkpoint, another format version, inconsistent contents) with
+    /// [`Error::InvalidInput`].
+    pub fn from_bytes(bytes: &[u8]) -> Result<Checkpoint> {
+        let head = CHECKPOINT_MAGIC.len();
+        if bytes.len() < head + 4 + 32 || &bytes[..head] != CHECKPOINT_MAGIC {
+            return Err(bad_checkpoint("not a PPO checkpoint"));
+        }
+        let format = u32::from_le_bytes([bytes[head], bytes[head + 1], bytes[head + 2], bytes[head + 3]]);
+        if format != CHECKPOINT_FORMAT {
+            return Err(bad_checkpoint(format!("format version {format}; this build reads {CHECKPOINT_FORMAT}")));
+        }
+        let (sum, json) = bytes[head + 4..].split_at(32);
+        if Sha256::digest(json).as_slice() != sum {
+            return Err(bad_checkpoint("checksum mismatch: the checkpoint is truncated or corrupted"));
+        }
+        let ck: Checkpoint = serde_json::from_slice(json).map_err(|e| bad_checkpoint(e.to_string()))?;
+        ck.check()?;
+        Ok(ck)
+    }
+
+    /// Episodes finished when it was taken.
+    pub fn episodes(&self) -> u64 {
+        self.episodes.len() as u64
+    }
+
+    /// Environment steps taken when it was taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Training time (rollouts and updates, over every resumed part) when it was taken.
+    pub fn elapsed(&self) -> Duration {
+        self.elapsed
+    }
+
+    /// The format version and that the parts agree with each other and with the fingerprint.
+    fn check(&self) -> Result<()> {
+        let f = &self.fingerprint;
+        if self.format != CHECKPOINT_FORMAT {
+            return Err(bad_checkpoint(format!(
+                "format version {}; this build reads {CHECKPOINT_FORMAT}",
+                self.format
+            )));
+        }
+        let mut lengths = vec![
+            ("theta", self.theta.len(), f.theta),
+            ("weights", self.weights.len(), f.modules),
+            ("slots", self.slots.len(), f.num_envs),
+            ("obs", self.obs.len(), f.num_envs * f.observation_size),
+            ("adam moments", self.adam.moments.len(), 1 + usize::from(f.learn_w)),
+        ];
+        for (k, m) in self.adam.moments.iter().enumerate() {
+            let want = if k == 0 { f.theta } else { f.modules };
+            lengths.push(("adam first moment", m.m.len(), want));
+            lengths.push(("adam second moment", m.v.len(), want));
+        }
+        for s in &self.slots {
+            lengths.push(("slot environments", s.envs.len(), f.tasks));
+        }
+        for (_, w) in &self.weight_history {
+            lengths.push(("weight history entry", w.len(), f.modules));
+        }
+        if let Some((what, got, want)) = lengths.into_iter().find(|(_, got, want)| got != want) {
+            return Err(bad_checkpoint(format!("{what}: {got} numbers where the fingerprint says {want}")));
+        }
+        if self.slots.iter().map(|s| s.task).chain(self.episodes.iter().map(|e| e.task)).any(|t| t >= f.tasks) {
+            return Err(bad_checkpoint(format!("a task index beyond the {} tasks", f.tasks)));
+        }
+        Ok(())
+    }
+
+    /// Refuses a checkpoint of another setup, naming what differs.
+    pub(super) fn check_fits(&self, setup: &Fingerprint) -> Result<()> {
+        self.check()?;
+        let diffs = self.fingerprint.differences(setup);
+        if !diffs.is_empty() {
+            return Err(bad_checkpoint(format!("it is from another setup: {}", diffs.join("; "))));
+        }
+        if setup.budget.reached(self.episodes(), self.steps) {
+            return Err(bad_checkpoint("its run had already used up its budget"));
+        }
+        Ok(())
+    }
+}
+
+pub(super) fn bad_checkpoint(reason: impl Into<String>) -> Error {
+    Error::InvalidInput { field: "checkpoint".into(), reason: reason.into() }
+}
+
+/// What a checkpoint and the setup that resumes it must agree on: the sizes, the budget, the
+/// seed, and digests of the hyperparameters and of the initial parameters and tasks.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct Fingerprint {
+    /// Modules in the stack (frozen ones and the trained one).
+    pub(super) modules: usize,
+    /// Frozen modules.
+    pub(super) frozen: usize,
+    /// Whether a module is trained.
+    pub(super) trainable: bool,
+    /// Length of the flat trainable vector.
+    pub(super) theta: usize,
+    /// Whether `w` is learned.
+    pub(super) learn_w: bool,
+    /// [`PpoConfig::num_envs`].
+    pub(super) num_envs: usize,
+    /// [`PpoConfig::num_steps`].
+    pub(super) num_steps: usize,
+    /// Tasks of the mask.
+    pub(super) tasks: usize,
+    /// Length of an observation.
+    pub(super) observation_size: usize,
+    /// Width of a module's output.
+    pub(super) action_size: usize,
+    /// [`Setup::budget`].
+    pub(super) budget: Budget,
+    /// [`Setup::seed`].
+    pub(super) seed: u64,
+    /// SHA-256 (hex) of the hyperparameters as JSON.
+    pub(super) config: String,
+    /// SHA-256 (hex) of the frozen modules, the initial trainable module, weights and log-std,
+    /// `train_weights` and the tasks, as JSON.
+    pub(super) initial: String,
+}
+
+impl Fingerprint {
+    pub(super) fn of(setup: &Setup, theta: usize, learn_w: bool, observation_size: usize, action_size: usize) -> Self {
+        let initial =
+            (&setup.frozen, &setup.trainable, &setup.weights, &setup.log_std, setup.train_weights, &setup.tasks);
+        Fingerprint {
+            modules: setup.frozen.len() + usize::from(setup.trainable.is_some()),
+            frozen: setup.frozen.len(),
+            trainable: setup.trainable.is_some(),
+            theta,
+            learn_w,
+            num_envs: setup.config.num_envs,
+            num_steps: setup.config.num_steps,
+            tasks: setup.tasks.len(),
+            observation_size,
+            action_size,
+            budget: setup.budget,
+            seed: setup.seed,
+            config: digest(&setup.config),
+            initial: digest(&initial),
+        }
+    }
+
+    /// One line per field that differs (`name: checkpoint value vs setup value`).
+    fn differences(&self, setup: &Fingerprint) -> Vec<String> {
+        let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
+            (serde_json::to_value(self), serde_json::to_value(setup))
+        else {
+            return vec!["the fingerprints cannot be compared".into()];
+        };
+        a.iter()
+            .filter(|(k, v)| b.get(*k) != Some(*v))
+            .map(|(k, v)| match k.as_str() {
+                "config" => "the hyperparameters differ".to_string(),
+                "initial" => "the initial modules, weights, log-std or tasks differ".to_string(),
+                _ => {
+                    format!("{k}: {v} in the checkpoint, {} in the setup", b.get(k).unwrap_or(&serde_json::Value::Null))
+                }
+            })
+            .collect()
+    }
+}
+
+/// SHA-256 (hex) of `v` as JSON.
+fn digest<T: Serialize + ?Sized>(v: &T) -> String {
+    hex::encode(Sha256::digest(serde_json::to_vec(v).unwrap_or_default()))
+}
+
+/// One environment slot in a [`Checkpoint`] (see [`EnvBatch::snapshot`](super::EnvBatch::snapshot)).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlotState {
+    /// The current episode's task.
+    pub task: usize,
+    /// Its return so far.
+    #[serde(with = "packed::f32_bits")]
+    pub ret: f32,
+    /// Its length so far.
+    pub len: u32,
+    /// The slot's generator (resets and task draws).
+    pub rng: Rng,
+    /// [`Environment::snapshot`] of each task's environment.
+    pub envs: Vec<EnvState>,
+}
+
+/// One [`Environment::snapshot`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EnvState(#[serde(with = "packed::f64s")] pub Vec<f64>);
+
+/// The Adam state in a [`Checkpoint`]: the step count and the moments of `theta`, then of `w`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct AdamState {
+    pub(super) step: u64,
+    pub(super) moments: Vec<AdamMoments>,
+}
+
+/// The first (`m`) and second (`v`) moment estimates of one variable.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct AdamMoments {
+    #[serde(with = "packed::f32s")]
+    pub(super) m: Vec<f32>,
+    #[serde(with = "packed::f32s")]
+    pub(super) v: Vec<f32>,
+}
+
+/// Serde helpers that store numbers exactly and compactly in JSON: float vectors as base64 of
+/// their little-endian bytes, episodes and the weight history as packed records.
+pub(super) mod packed {
+    use serde::de::Error as _;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    use base64::Engine as _;
+    use base64::engine::general_purpose::STANDARD;
+
+    /// Standard base64 with padding.
+    pub fn encode(bytes: &[u8]) -> String {
+        STANDARD.encode(bytes)
+    }
+
+    /// Decodes [`encode`]; refuses any other text (wrong length, misplaced padding, other
+    /// characters, nonzero trailing bits).
+    pub fn decode(s: &str) -> Result<Vec<u8>, String> {
+        STANDARD.decode(s).map_err(|e| format!("not base64: {e}"))
+    }
+
+    fn bytes_of<'de, D: Deserializer<'de>>(d: D, record: usize) -> Result<Vec<u8>, D::Error> {
+        let b = decode(&String::deserialize(d)?).map_err(D::Error::custom)?;
+        if !b.len().is_multiple_of(record) {
+            return Err(D::Error::custom(format!("{} bytes are not whole {record}-byte records", b.len())));
+        }
+        Ok(b)
+    }
+
+    /// `Vec<f32>` as base64 of little-endian bytes.
+    pub mod f32s {
+        use super::*;
+        pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
+            s.serialize_str(&encode(&v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()))
+        }
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+            let b = bytes_of(d, 4)?;
+            Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        }
+    }
+
+    /// `Vec<f64>` as base64 of little-endian bytes.
+    pub mod f64s {
+        use super::*;
+        pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
+            s.serialize_str(&encode(&v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()))
+        }
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+            let b = bytes_of(d, 8)?;
+            Ok(b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect())
+        }
+    }
+
+    /// One `f32` as its bit pattern (a `u32`), so that it round-trips exactly.
+    pub mod f32_bits {
+        use super::*;
+        pub fn serialize<S: Serializer>(v: &f32, s: S) -> Result<S::Ok, S::Error> {
+            s.serialize_u32(v.to_bits())
+        }
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
+            Ok(f32::from_bits(u32::deserialize(d)?))
+        }
+    }
+
+    /// Episodes as base64 of 12-byte records: task (u32), return (f32), length (u32).
+    pub mod episodes {
+        use super::*;
+        use crate::ppo::Episode;
+        use serde::ser::Error as _;
+        pub fn serialize<S: Serializer>(v: &[Episode], s: S) -> Result<S::Ok, S::Error> {
+            let mut b = Vec::with_capacity(v.len() * 12);
+            for e in v {
+                b.extend_from_slice(&u32::try_from(e.task).map_err(S::Error::custom)?.to_le_bytes());
+                b.extend_from_slice(&e.ret.to_le_bytes());
+                b.extend_from_slice(&e.length.to_le_bytes());
+            }
+            s.serialize_str(&encode(&b))
+        }
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Episode>, D::Error> {
+            let b = bytes_of(d, 12)?;
+            let u = |c: &[u8]| [c[0], c[1], c[2], c[3]];
+            Ok(b.chunks_exact(12)
+                .map(|c| Episode {
+                    task: u32::from_le_bytes(u(&c[0..4])) as usize,
+                    ret: f32::from_le_bytes(u(&c[4..8])),
+                    length: u32::from_le_bytes(u(&c[8..12])),
+                })
+                .collect())
+        }
+    }
+
+    /// The weight history as base64 of records: episodes (u64), length k (u32), k f32s.
+    pub mod history {
+        use super::*;
+        use serde::ser::Error as _;
+        pub fn serialize<S: Serializer>(v: &[(u64, Vec<f32>)], s: S) -> Result<S::Ok, S::Error> {
+            let mut b = Vec::new();
+            for (e, w) in v {
+                b.extend_from_slice(&e.to_le_bytes());
+                b.extend_from_slice(&u32::try_from(w.len()).map_err(S::Error::custom)?.to_le_bytes());
+                w.iter().for_each(|x| b.extend_from_slice(&x.to_le_bytes()));
+            }
+            s.serialize_str(&encode(&b))
+        }
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<(u64, Vec<f32>)>, D::Error> {
+            let b = bytes_of(d, 1)?;
+            let mut out = Vec::new();
+            let mut rest = &b[..];
+            while !rest.is_empty() {
+                if rest.len() < 12 {
+                    return Err(D::Error::custom("a truncated weight history record"));
+                }
+                let e = u64::from_le_bytes(rest[..8].try_into().unwrap_or([0; 8]));
+                let k = u32::from_le_bytes(rest[8..12].try_into().unwrap_or([0; 4])) as usize;
+                rest = &rest[12..];
+                if rest.len() / 4 < k {
+                    return Err(D::Error::custom("a truncated weight history record"));
+                }
+                let w = rest[..4 * k].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+                rest = &rest[4 * k..];
+                out.push((e, w));
+            }
+            Ok(out)
+        }
+    }
+}

@@ -1,0 +1,474 @@
+//! PPO (Schulman et al. 2017) for a PRR stack: clipped surrogate, GAE, value loss, entropy
+//! bonus, advantage normalisation, Adam with gradient-norm clipping, minibatches and epochs, and
+//! N environments stepped in lock-step with one batched forward pass.
+//!
+//! What is trained: at most one module (always the last in module order), the weight vector `w`
+//! (optionally), a per-task log-std for continuous actions, and a separate critic. Every other
+//! module is frozen: it lives only as a plain [`Mlp`], never enters the `tch` variable store, and
+//! its outputs are computed once per sample during the rollout and cached in the buffer.
+//!
+//! One run is a [`Trainer`]; its main loop ([`Trainer::run`]) reads like CleanRL's `ppo.py`:
+//! collect a rollout ([`rollout`], through the [`EnvBatch`] interface), compute advantages
+//! ([`gae`]), update ([`update`], with [`adam`]), project the weights, report progress,
+//! checkpoint ([`checkpoint`]). A run can hand out a [`Checkpoint`] after any update (see
+//! [`Hooks`]); a run resumed from it gives bit for bit the [`Outcome`] of the uninterrupted run,
+//! so training survives restarts.
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::env::EnvSpec;
+use crate::error::{Error, Result};
+use crate::mlp::{Mlp, Scratch};
+use crate::rng::Rng;
+use crate::space::ActionSpace;
+use crate::stack::{normalise, project};
+use crate::torch::{FlatBuilder, FlatMlp, to_vec};
+
+mod adam;
+pub mod checkpoint;
+mod config;
+mod gae;
+pub mod rollout;
+mod update;
+
+#[cfg(test)]
+mod tests;
+
+use adam::Adam;
+use checkpoint::Fingerprint;
+pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, EnvState, SlotState};
+pub use config::{Budget, PpoConfig};
+use rollout::{Buffer, Work};
+pub use rollout::{EnvBatch, LocalEnvs, StepBatch};
+use update::Losses;
+
+/// A task that training samples from: its name and environment.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TaskEnv {
+    /// The task's name.
+    pub name: String,
+    /// Its environment.
+    pub env: EnvSpec,
+}
+
+/// Everything one PPO run needs.
+#[derive(Clone, Debug)]
+pub struct Setup {
+    /// Frozen modules, in module order (they come first).
+    pub frozen: Vec<Mlp>,
+    /// The trainable module's initial parameters (last in module order), or none (weights only).
+    pub trainable: Option<Mlp>,
+    /// Initial weight vector over frozen modules then the trainable one.
+    pub weights: Vec<f32>,
+    /// Whether `w` is learned.
+    pub train_weights: bool,
+    /// Initial log-std (continuous action spaces).
+    pub log_std: Option<Vec<f32>>,
+    /// The tasks of the mask; each episode samples one uniformly.
+    pub tasks: Vec<TaskEnv>,
+    /// When to stop.
+    pub budget: Budget,
+    /// Seed of every random choice (initialisation is the caller's).
+    pub seed: u64,
+    /// Hyperparameters.
+    pub config: PpoConfig,
+}
+
+/// One finished episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    /// Index into [`Setup::tasks`].
+    pub task: usize,
+    /// Undiscounted return (task-scaled rewards).
+    pub ret: f32,
+    /// Steps taken.
+    pub length: u32,
+}
+
+/// A progress report, sent after every update.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Progress {
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Environment steps so far.
+    pub steps: u64,
+    /// Fraction of the budget done, in [0, 1].
+    pub fraction: f64,
+    /// Mean return of the last 100 episodes.
+    pub recent_return: f32,
+    /// The current normalised weight vector.
+    pub weights: Vec<f32>,
+    /// Last minibatch's surrogate loss.
+    pub policy_loss: f32,
+    /// Last minibatch's value loss.
+    pub value_loss: f32,
+    /// Last minibatch's entropy.
+    pub entropy: f32,
+    /// Environment steps per second so far (rollouts and updates together).
+    pub steps_per_sec: f64,
+}
+
+/// What a run returns.
+#[derive(Clone, Debug)]
+pub struct Outcome {
+    /// The trained module, if one was trained.
+    pub trainable: Option<Mlp>,
+    /// The final (projected, not normalised) weight vector.
+    pub weights: Vec<f32>,
+    /// The final log-std (continuous action spaces).
+    pub log_std: Option<Vec<f32>>,
+    /// Every finished episode, in order of completion (exactly the budget for episode budgets).
+    pub episodes: Vec<Episode>,
+    /// (episodes finished, normalised weights) after every update.
+    pub weight_history: Vec<(u64, Vec<f32>)>,
+    /// Environment steps taken.
+    pub steps: u64,
+    /// The trained critic.
+    pub critic: Mlp,
+}
+
+/// Callbacks into a running training, and where it starts from.
+#[derive(Default)]
+pub struct Hooks<'a> {
+    /// Called after every update.
+    pub progress: Option<&'a mut dyn FnMut(&Progress)>,
+    /// Checked before every rollout: set it to stop with [`Error::Cancelled`].
+    pub cancel: Option<&'a AtomicBool>,
+    /// Called after an update once `checkpoint_every` has passed since the run started or since
+    /// the last call (never after the last update: the run is then finished).
+    pub checkpoint: Option<&'a mut dyn FnMut(&Checkpoint)>,
+    /// How often `checkpoint` is called (`Duration::ZERO` = after every update).
+    pub checkpoint_every: Duration,
+    /// Continue from this checkpoint instead of starting fresh (it must come from a run with the
+    /// same [`Setup`]; another is refused with [`Error::InvalidInput`]).
+    pub resume: Option<Checkpoint>,
+}
+
+/// The trainable numbers as `tch` variables, and where each part sits in the flat vector.
+struct Params {
+    /// Every trainable number but `w` in one flat variable: critic, module, log-std.
+    theta: Tensor,
+    /// A plain copy of `theta` as of the last update.
+    theta_host: Vec<f32>,
+    critic: FlatMlp,
+    module: Option<FlatMlp>,
+    /// (offset, length) of the log-std (continuous action spaces).
+    log_std_at: Option<(usize, usize)>,
+    /// The weight vector as a variable, when it is learned.
+    w_var: Option<Tensor>,
+    /// The (projected, not normalised) weight vector.
+    w: Vec<f32>,
+}
+
+/// Plain-Rust copies of the trained parameters, which rollouts use; refreshed after every update.
+struct Policy {
+    module: Option<Mlp>,
+    critic: Mlp,
+    log_std: Vec<f32>,
+}
+
+/// One PPO run: its parameters, optimiser, environments, generators and what it has collected.
+/// Build it with [`new`](Self::new) or [`restore`](Self::restore), run it with
+/// [`run`](Self::run); [`checkpoint`](Self::checkpoint) is what `restore` takes back.
+pub struct Trainer {
+    setup: Setup,
+    /// What a checkpoint must agree on to be resumed by this run.
+    fingerprint: Fingerprint,
+    space: ActionSpace,
+    params: Params,
+    policy: Policy,
+    opt: Adam,
+    envs: Box<dyn EnvBatch>,
+    /// The generator of actions and minibatch shuffles.
+    policy_rng: Rng,
+    buf: Buffer,
+    work: Work,
+    episodes: Vec<Episode>,
+    weight_history: Vec<(u64, Vec<f32>)>,
+    steps: u64,
+    /// Training time of the parts before the last resume.
+    elapsed_before: Duration,
+    started: Instant,
+}
+
+impl Trainer {
+    /// A fresh run of `setup` on local environments ([`LocalEnvs`]).
+    pub fn new(setup: Setup) -> Result<Self> {
+        check_setup(&setup)?;
+        let envs = LocalEnvs::new(&setup.tasks, setup.config.num_envs, setup.seed)?;
+        Self::with_envs(setup, Box::new(envs))
+    }
+
+    /// The run of `setup` continued from `checkpoint`, which must come from a run of the same
+    /// setup (another is refused with [`Error::InvalidInput`]).
+    pub fn restore(setup: Setup, checkpoint: Checkpoint) -> Result<Self> {
+        Self::new(setup)?.resumed(checkpoint)
+    }
+
+    /// A fresh run of `setup` stepping `envs`, which must have `setup.config.num_envs`
+    /// environments.
+    pub fn with_envs(setup: Setup, envs: Box<dyn EnvBatch>) -> Result<Self> {
+        check_setup(&setup)?;
+        check_spaces(&setup, envs.as_ref())?;
+        tch::set_num_threads(1);
+        let cfg = &setup.config;
+        let (obs_size, space) = (envs.observation_size(), envs.action_space());
+        let width = space.output_size();
+        let mut master = Rng::seed_from_u64(setup.seed);
+        let critic_init =
+            Mlp::orthogonal(&[&[obs_size][..], &cfg.hidden, &[1]].concat(), 1.0, cfg.activation, &mut master);
+        let mut flat = FlatBuilder::default();
+        let critic = flat.push_mlp(&critic_init);
+        let module = setup.trainable.as_ref().map(|m| flat.push_mlp(m));
+        let log_std_init = setup.log_std.clone().unwrap_or_else(|| vec![cfg.init_log_std; width]);
+        let log_std_at = matches!(space, ActionSpace::Continuous { .. }).then(|| flat.push_vec(&log_std_init));
+        // A single module needs no weight vector: w_hat = [1] whatever w is.
+        let learn_w = setup.train_weights && setup.frozen.len() + usize::from(module.is_some()) > 1;
+        let fingerprint = Fingerprint::of(&setup, flat.values.len(), learn_w, obs_size, width);
+        let theta = Tensor::from_slice(&flat.values).set_requires_grad(true);
+        let w_var = learn_w.then(|| Tensor::from_slice(&setup.weights).set_requires_grad(true));
+        let mut opt_vars = vec![(&theta, 1.0)];
+        opt_vars.extend(w_var.as_ref().map(|wv| (wv, cfg.weight_lr_scale)));
+        let opt = Adam::new(&opt_vars);
+        let log_std = log_std_at.map(|_| log_std_init).unwrap_or_default();
+        let policy = Policy { module: setup.trainable.clone(), critic: critic_init, log_std };
+        let w = setup.weights.clone();
+        let params = Params { theta, theta_host: flat.values, critic, module, log_std_at, w_var, w };
+        let rows = cfg.num_envs * cfg.num_steps;
+        let buf = Buffer::new(rows, obs_size, setup.frozen.len(), width, log_std_at.is_some());
+        let mut policy_rng = Rng::seed_from_u64(setup.seed);
+        policy_rng.set_stream(1 << 40);
+        Ok(Trainer {
+            setup,
+            fingerprint,
+            space,
+            params,
+            policy,
+            opt,
+            envs,
+            policy_rng,
+            buf,
+            work: Work::default(),
+            episodes: Vec::new(),
+            weight_history: Vec::new(),
+            steps: 0,
+            elapsed_before: Duration::ZERO,
+            started: Instant::now(),
+        })
+    }
+
+    /// This run continued from `ck` instead of from its start.
+    pub fn resumed(mut self, ck: Checkpoint) -> Result<Self> {
+        ck.check_fits(&self.fingerprint)?;
+        self.envs.restore(&ck.slots, &ck.obs)?;
+        let p = &mut self.params;
+        tch::no_grad(|| {
+            p.theta.shallow_clone().copy_(&Tensor::from_slice(&ck.theta));
+            if let Some(wv) = &p.w_var {
+                wv.shallow_clone().copy_(&Tensor::from_slice(&ck.weights));
+            }
+        });
+        (p.theta_host, p.w) = (ck.theta, ck.weights);
+        self.opt.restore(&ck.adam);
+        self.refresh_policy();
+        self.policy_rng = ck.policy_rng;
+        (self.episodes, self.weight_history) = (ck.episodes, ck.weight_history);
+        (self.steps, self.elapsed_before) = (ck.steps, ck.elapsed);
+        Ok(self)
+    }
+
+    /// Everything needed to continue exactly from here (see [`restore`](Self::restore)).
+    pub fn checkpoint(&self) -> Checkpoint {
+        Checkpoint {
+            format: CHECKPOINT_FORMAT,
+            fingerprint: self.fingerprint.clone(),
+            theta: self.params.theta_host.clone(),
+            weights: self.params.w.clone(),
+            adam: self.opt.state(),
+            policy_rng: self.policy_rng.clone(),
+            slots: self.envs.snapshot(),
+            obs: self.envs.observations().to_vec(),
+            episodes: self.episodes.clone(),
+            weight_history: self.weight_history.clone(),
+            steps: self.steps,
+            elapsed: self.elapsed_before + self.started.elapsed(),
+        }
+    }
+
+    /// Trains until the budget is used up (or `hooks.cancel` is set); `hooks.resume` is
+    /// [`train`]'s business and ignored here.
+    pub fn run(mut self, mut hooks: Hooks<'_>) -> Result<Outcome> {
+        self.started = Instant::now();
+        let mut last_checkpoint = self.started;
+        loop {
+            if hooks.cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
+                return Err(Error::Cancelled);
+            }
+            let lr = self.learning_rate();
+            let w_hat = normalise(&self.params.w);
+            let rollout = self.collect_rollout(&w_hat);
+            if let Budget::Episodes(b) = self.setup.budget {
+                self.episodes.truncate(b as usize);
+            }
+            if rollout.filled < self.setup.config.num_steps {
+                // The budget ran out mid-rollout: the partial rollout is not used for an update.
+                break;
+            }
+            let (adv, ret) = self.advantages();
+            let losses = self.update(&adv, &ret, lr)?;
+            self.project_weights(&w_hat);
+            self.pull_parameters();
+            let progress = self.progress(losses);
+            if let Some(cb) = hooks.progress.as_mut() {
+                cb(&progress);
+            }
+            if rollout.budget_reached {
+                break;
+            }
+            // The next rollout is the resume point; a finished run has none.
+            if let Some(cb) = hooks.checkpoint.as_mut()
+                && last_checkpoint.elapsed() >= hooks.checkpoint_every
+            {
+                cb(&self.checkpoint());
+                last_checkpoint = Instant::now();
+            }
+        }
+        Ok(self.outcome())
+    }
+
+    /// Width of a module's output.
+    fn width(&self) -> usize {
+        self.space.output_size()
+    }
+
+    /// The learning rate of the next update, annealed over the budget when asked.
+    fn learning_rate(&self) -> f64 {
+        let cfg = &self.setup.config;
+        let fraction = self.setup.budget.fraction(self.episodes.len() as u64, self.steps);
+        if cfg.anneal_lr { cfg.learning_rate * (1.0 - fraction).max(0.0) } else { cfg.learning_rate }
+    }
+
+    /// Advantages and returns of the rollout in the buffer.
+    fn advantages(&mut self) -> (Vec<f32>, Vec<f32>) {
+        let (n, cfg) = (self.envs.num_envs(), &self.setup.config);
+        let mut last_values = Vec::new();
+        self.policy.critic.forward(self.envs.observations(), n, &mut last_values, &mut Scratch::default());
+        gae::gae(&self.buf, &last_values, n, cfg.num_steps, cfg.gamma as f32, cfg.gae_lambda as f32)
+    }
+
+    /// Projects the learned weight vector back into the feasible set (see [`project`]); the
+    /// vector before the update, `w_hat_before`, replaces one that collapsed to zero.
+    fn project_weights(&mut self, w_hat_before: &[f32]) {
+        let Some(wv) = &self.params.w_var else { return };
+        let mut w = to_vec(wv);
+        let trained = self.params.module.is_some().then_some(self.setup.frozen.len());
+        project(&mut w, trained, self.setup.config.min_trained_weight, w_hat_before);
+        tch::no_grad(|| wv.shallow_clone().copy_(&Tensor::from_slice(&w)));
+        self.params.w = w;
+    }
+
+    /// Copies the updated variables into the plain-Rust policy.
+    fn pull_parameters(&mut self) {
+        let n = self.params.theta_host.len();
+        self.params.theta.copy_data(&mut self.params.theta_host, n);
+        self.refresh_policy();
+    }
+
+    /// The plain-Rust policy from `theta_host`.
+    fn refresh_policy(&mut self) {
+        let (p, policy) = (&self.params, &mut self.policy);
+        if let (Some(m), Some(cur)) = (&p.module, policy.module.as_mut()) {
+            m.copy_into(&p.theta_host, cur);
+        }
+        p.critic.copy_into(&p.theta_host, &mut policy.critic);
+        if let Some((o, l)) = p.log_std_at {
+            policy.log_std.copy_from_slice(&p.theta_host[o..o + l]);
+        }
+    }
+
+    /// Records the weights after an update and reports on it.
+    fn progress(&mut self, losses: Losses) -> Progress {
+        let w_hat = normalise(&self.params.w);
+        let episodes = self.episodes.len() as u64;
+        self.weight_history.push((episodes, w_hat.clone()));
+        let elapsed = (self.elapsed_before + self.started.elapsed()).as_secs_f64();
+        Progress {
+            episodes,
+            steps: self.steps,
+            fraction: self.setup.budget.fraction(episodes, self.steps),
+            recent_return: recent_mean(&self.episodes, 100),
+            weights: w_hat,
+            policy_loss: losses.policy,
+            value_loss: losses.value,
+            entropy: losses.entropy,
+            steps_per_sec: self.steps as f64 / elapsed.max(1e-9),
+        }
+    }
+
+    fn outcome(self) -> Outcome {
+        Outcome {
+            trainable: self.policy.module,
+            weights: self.params.w,
+            log_std: self.params.log_std_at.map(|_| self.policy.log_std),
+            episodes: self.episodes,
+            weight_history: self.weight_history,
+            steps: self.steps,
+            critic: self.policy.critic,
+        }
+    }
+}
+
+/// What a setup must hold whatever the environments.
+fn check_setup(setup: &Setup) -> Result<()> {
+    setup.config.validate()?;
+    if setup.tasks.is_empty() {
+        return Err(Error::param("tasks", "at least one task is needed"));
+    }
+    if matches!(setup.budget, Budget::Episodes(0) | Budget::Steps(0)) {
+        return Err(Error::param("budget", "must be at least 1"));
+    }
+    let n_modules = setup.frozen.len() + usize::from(setup.trainable.is_some());
+    if n_modules == 0 || setup.weights.len() != n_modules {
+        return Err(Error::param("weights", format!("{} weights for {n_modules} modules", setup.weights.len())));
+    }
+    Ok(())
+}
+
+/// The modules and the environments must agree on the spaces.
+fn check_spaces(setup: &Setup, envs: &dyn EnvBatch) -> Result<()> {
+    if envs.num_envs() != setup.config.num_envs {
+        let reason =
+            format!("{} environments where the hyperparameters say {}", envs.num_envs(), setup.config.num_envs);
+        return Err(Error::param("num_envs", reason));
+    }
+    let (obs_size, width) = (envs.observation_size(), envs.action_space().output_size());
+    for m in setup.frozen.iter().chain(&setup.trainable) {
+        if m.input_size() != obs_size || m.output_size() != width {
+            return Err(Error::FailedPrecondition(format!(
+                "a module maps {} -> {}, the environment needs {obs_size} -> {width}",
+                m.input_size(),
+                m.output_size(),
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Runs PPO as `setup` says, from `hooks.resume` if it is given.
+pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
+    let trainer = match hooks.resume.take() {
+        Some(ck) => Trainer::restore(setup, ck)?,
+        None => Trainer::new(setup)?,
+    };
+    trainer.run(hooks)
+}
+
+/// Mean return of the last `k` episodes (0 when there are none).
+pub fn recent_mean(episodes: &[Episode], k: usize) -> f32 {
+    let tail = &episodes[episodes.len().saturating_sub(k)..];
+    if tail.is_empty() { 0.0 } else { tail.iter().map(|e| e.ret).sum::<f32>() / tail.len() as f32 }
+}

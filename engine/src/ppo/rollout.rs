@@ -1,0 +1,310 @@
+//! Collecting rollouts: the environments behind one narrow interface ([`EnvBatch`]), the local
+//! implementation ([`LocalEnvs`]) and the rollout buffer.
+use rand::{Rng as _, SeedableRng};
+
+use super::checkpoint::{EnvState, SlotState, bad_checkpoint};
+use super::{Episode, TaskEnv, Trainer};
+use crate::env::Environment;
+use crate::error::{Error, Result};
+use crate::mlp::Scratch;
+use crate::rng::Rng;
+use crate::space::{Action, ActionSpace};
+use crate::stack::{Distribution, combine};
+
+/// What one step of every environment of an [`EnvBatch`] returned, in environment order.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StepBatch {
+    /// Each environment's (task-scaled) reward.
+    pub rewards: Vec<f32>,
+    /// Whether each environment's episode ended in a terminal state (no bootstrapping).
+    pub terminated: Vec<bool>,
+    /// Whether each environment's episode was cut off by a step limit.
+    pub truncated: Vec<bool>,
+    /// Row `i` (of `observation_size` numbers) is the observation environment `i` was cut off
+    /// at when it was truncated, so that PPO can bootstrap from its value; other rows are
+    /// unspecified.
+    pub final_observations: Vec<f32>,
+    /// The episodes that ended with this step.
+    pub finished: Vec<Episode>,
+}
+
+impl StepBatch {
+    /// Room for `n` environments with observations of `observation_size`.
+    pub fn new(n: usize, observation_size: usize) -> Self {
+        StepBatch {
+            rewards: vec![0.0; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            final_observations: vec![0.0; n * observation_size],
+            finished: Vec::new(),
+        }
+    }
+}
+
+/// A batch of environments stepped in lock-step: everything PPO needs to collect a rollout.
+/// An environment whose episode ends starts the next one within the same [`step`](Self::step)
+/// (its observation is then the new episode's first), choosing the episode's task itself.
+pub trait EnvBatch: Send {
+    /// How many environments step together.
+    fn num_envs(&self) -> usize;
+    /// Length of one observation.
+    fn observation_size(&self) -> usize;
+    /// The action space every environment shares.
+    fn action_space(&self) -> ActionSpace;
+    /// The current observation of every environment, `num_envs * observation_size` numbers.
+    fn observations(&self) -> &[f32];
+    /// Applies one action per environment.
+    fn step(&mut self, actions: &[Action]) -> &StepBatch;
+    /// The batch's state for a [`Checkpoint`](super::Checkpoint), one record per environment
+    /// (the observations are [`observations`](Self::observations)).
+    fn snapshot(&self) -> Vec<SlotState>;
+    /// Puts the batch into the state `snapshot` returned, with these observations; refuses one it
+    /// cannot be in with [`Error::InvalidInput`].
+    fn restore(&mut self, slots: &[SlotState], observations: &[f32]) -> Result<()>;
+}
+
+/// One local environment slot: one environment per task, the current task, the episode so far.
+struct Slot {
+    envs: Vec<Box<dyn Environment>>,
+    task: usize,
+    ret: f32,
+    len: u32,
+    rng: Rng,
+}
+
+/// The local [`EnvBatch`]: `num_envs` slots, each holding one environment per task, drawing the
+/// task of every episode uniformly; slot `i` draws from [`Stream::EnvSlot`]`(i)` of the seed.
+pub struct LocalEnvs {
+    slots: Vec<Slot>,
+    observation_size: usize,
+    action_space: ActionSpace,
+    obs: Vec<f32>,
+    out: StepBatch,
+}
+
+impl LocalEnvs {
+    /// `num_envs` slots over `tasks` (which must share their spaces), each starting an episode.
+    pub fn new(tasks: &[TaskEnv], num_envs: usize, seed: u64) -> Result<Self> {
+        let first = tasks.first().ok_or_else(|| Error::param("tasks", "at least one task is needed"))?;
+        let probe = first.env.make()?;
+        let (observation_size, action_space) = (probe.observation_size(), probe.action_space());
+        for t in tasks {
+            let e = t.env.make()?;
+            if e.observation_size() != observation_size || e.action_space() != action_space {
+                return Err(Error::FailedPrecondition(format!(
+                    "task {} has other spaces than task {}",
+                    t.name, first.name
+                )));
+            }
+        }
+        let mut obs = vec![0.0f32; num_envs * observation_size];
+        let mut slots = Vec::with_capacity(num_envs);
+        for (i, o) in obs.chunks_exact_mut(observation_size.max(1)).take(num_envs).enumerate() {
+            let envs = tasks.iter().map(|t| t.env.make()).collect::<Result<Vec<_>>>()?;
+            let mut rng = Rng::seed_from_u64(seed);
+            rng.set_stream(1 + i as u64);
+            let mut slot = Slot { envs, task: 0, ret: 0.0, len: 0, rng };
+            slot.task = slot.rng.random_range(0..tasks.len());
+            slot.envs[slot.task].reset(&mut slot.rng, o);
+            slots.push(slot);
+        }
+        let out = StepBatch::new(num_envs, observation_size);
+        Ok(LocalEnvs { slots, observation_size, action_space, obs, out })
+    }
+}
+
+impl EnvBatch for LocalEnvs {
+    fn num_envs(&self) -> usize {
+        self.slots.len()
+    }
+
+    fn observation_size(&self) -> usize {
+        self.observation_size
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        self.action_space
+    }
+
+    fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+
+    fn step(&mut self, actions: &[Action]) -> &StepBatch {
+        let size = self.observation_size;
+        let out = &mut self.out;
+        out.finished.clear();
+        for (e, (slot, action)) in self.slots.iter_mut().zip(actions).enumerate() {
+            let o = &mut self.obs[e * size..(e + 1) * size];
+            let step = slot.envs[slot.task].step(action, &mut slot.rng, o);
+            slot.ret += step.reward;
+            slot.len += 1;
+            out.rewards[e] = step.reward;
+            out.terminated[e] = step.terminated;
+            out.truncated[e] = step.truncated;
+            if step.truncated {
+                out.final_observations[e * size..(e + 1) * size].copy_from_slice(o);
+            }
+            if step.terminated || step.truncated {
+                out.finished.push(Episode { task: slot.task, ret: slot.ret, length: slot.len });
+                slot.ret = 0.0;
+                slot.len = 0;
+                slot.task = slot.rng.random_range(0..slot.envs.len());
+                slot.envs[slot.task].reset(&mut slot.rng, o);
+            }
+        }
+        &self.out
+    }
+
+    fn snapshot(&self) -> Vec<SlotState> {
+        self.slots
+            .iter()
+            .map(|s| SlotState {
+                task: s.task,
+                ret: s.ret,
+                len: s.len,
+                rng: s.rng.clone(),
+                envs: s.envs.iter().map(|e| EnvState(e.snapshot())).collect(),
+            })
+            .collect()
+    }
+
+    fn restore(&mut self, slots: &[SlotState], observations: &[f32]) -> Result<()> {
+        if slots.len() != self.slots.len() || observations.len() != self.obs.len() {
+            return Err(bad_checkpoint(format!("{} slots for {} environments", slots.len(), self.slots.len())));
+        }
+        for (i, (slot, st)) in self.slots.iter_mut().zip(slots).enumerate() {
+            if st.envs.len() != slot.envs.len() || st.task >= slot.envs.len() {
+                return Err(bad_checkpoint(format!("slot {i} is of another number of tasks")));
+            }
+            for (j, (env, snap)) in slot.envs.iter_mut().zip(&st.envs).enumerate() {
+                env.restore(&snap.0).map_err(|e| bad_checkpoint(format!("slot {i}, task {j}: {e}")))?;
+            }
+            (slot.task, slot.ret, slot.len, slot.rng) = (st.task, st.ret, st.len, st.rng.clone());
+        }
+        self.obs.copy_from_slice(observations);
+        Ok(())
+    }
+}
+
+/// The rollout buffer (all row-major, `T * N` rows, step-major).
+pub(super) struct Buffer {
+    pub(super) obs: Vec<f32>,
+    /// The frozen modules' outputs, `kf * width` numbers per row (cached: they never change).
+    pub(super) frozen: Vec<f32>,
+    pub(super) actions_i: Vec<i64>,
+    pub(super) actions_f: Vec<f32>,
+    pub(super) logp: Vec<f32>,
+    pub(super) values: Vec<f32>,
+    pub(super) rewards: Vec<f32>,
+    pub(super) dones: Vec<f32>,
+}
+
+impl Buffer {
+    /// Room for `rows` samples.
+    pub(super) fn new(rows: usize, obs_size: usize, frozen: usize, width: usize, continuous: bool) -> Self {
+        Buffer {
+            obs: vec![0.0; rows * obs_size],
+            frozen: vec![0.0; rows * frozen * width],
+            actions_i: vec![0; rows],
+            actions_f: vec![0.0; if continuous { rows * width } else { 0 }],
+            logp: vec![0.0; rows],
+            values: vec![0.0; rows],
+            rewards: vec![0.0; rows],
+            dones: vec![0.0; rows],
+        }
+    }
+}
+
+/// Reused room for the rollout's forward passes.
+#[derive(Default)]
+pub(super) struct Work {
+    outs: Vec<Vec<f32>>,
+    values: Vec<f32>,
+    combined: Vec<f32>,
+    actions: Vec<Action>,
+    scratch: Scratch,
+}
+
+/// How a rollout ended.
+pub(super) struct Collected {
+    /// Steps (per environment) in the buffer.
+    pub(super) filled: usize,
+    /// The budget ran out.
+    pub(super) budget_reached: bool,
+}
+
+impl Trainer {
+    /// Collects up to `num_steps` steps of every environment with the current policy and
+    /// weights `w_hat` into the buffer, stopping early once the budget is reached.
+    pub(super) fn collect_rollout(&mut self, w_hat: &[f32]) -> Collected {
+        let t_len = self.setup.config.num_steps;
+        for t in 0..t_len {
+            self.act(t, w_hat);
+            let step = self.envs.step(&self.work.actions);
+            record_step(&mut self.buf, t, step, &self.policy.critic, self.setup.config.gamma as f32);
+            self.episodes.extend_from_slice(&step.finished);
+            self.steps += self.envs.num_envs() as u64;
+            if self.setup.budget.reached(self.episodes.len() as u64, self.steps) {
+                return Collected { filled: t + 1, budget_reached: true };
+            }
+        }
+        Collected { filled: t_len, budget_reached: false }
+    }
+
+    /// Step `t`'s observations, frozen outputs, values and sampled actions (into `work.actions`).
+    fn act(&mut self, t: usize, w_hat: &[f32]) {
+        let (n, obs_size, width) = (self.envs.num_envs(), self.envs.observation_size(), self.width());
+        let (kf, base) = (self.setup.frozen.len(), t * n);
+        let obs = self.envs.observations();
+        let (buf, work, policy) = (&mut self.buf, &mut self.work, &self.policy);
+        buf.obs[base * obs_size..(base + n) * obs_size].copy_from_slice(obs);
+        let modules = self.setup.frozen.iter().chain(policy.module.as_ref());
+        work.outs.resize(kf + usize::from(policy.module.is_some()), Vec::new());
+        for (k, m) in modules.enumerate() {
+            m.forward(obs, n, &mut work.outs[k], &mut work.scratch);
+        }
+        for (k, out_k) in work.outs.iter().enumerate().take(kf) {
+            for e in 0..n {
+                let dst = ((base + e) * kf + k) * width;
+                buf.frozen[dst..dst + width].copy_from_slice(&out_k[e * width..(e + 1) * width]);
+            }
+        }
+        let refs: Vec<&[f32]> = work.outs.iter().map(Vec::as_slice).collect();
+        work.combined.resize(n * width, 0.0);
+        combine(w_hat, &refs, &mut work.combined);
+        policy.critic.forward(obs, n, &mut work.values, &mut work.scratch);
+        work.actions.clear();
+        for e in 0..n {
+            let row = base + e;
+            let dist = Distribution::for_space(self.space, &work.combined[e * width..(e + 1) * width], &policy.log_std);
+            let action = dist.sample(&mut self.policy_rng);
+            buf.logp[row] = dist.log_prob(&action);
+            buf.values[row] = work.values[e];
+            match &action {
+                Action::Discrete(a) => buf.actions_i[row] = *a as i64,
+                Action::Continuous(x) => buf.actions_f[row * width..(row + 1) * width].copy_from_slice(x),
+            }
+            work.actions.push(action);
+        }
+    }
+}
+
+/// Step `t`'s rewards and episode ends, bootstrapping through time limits.
+fn record_step(buf: &mut Buffer, t: usize, step: &StepBatch, critic: &crate::mlp::Mlp, gamma: f32) {
+    let n = step.rewards.len();
+    let obs_size = step.final_observations.len() / n.max(1);
+    let mut v = Vec::new();
+    let mut scratch = Scratch::default();
+    for e in 0..n {
+        let row = t * n + e;
+        let mut reward = step.rewards[e];
+        if step.truncated[e] && !step.terminated[e] {
+            // Bootstrap through a time limit: the episode did not really end.
+            critic.forward(&step.final_observations[e * obs_size..(e + 1) * obs_size], 1, &mut v, &mut scratch);
+            reward += gamma * v[0];
+        }
+        buf.rewards[row] = reward;
+        buf.dones[row] = if step.terminated[e] || step.truncated[e] { 1.0 } else { 0.0 };
+    }
+}

@@ -1,0 +1,315 @@
+//! The PPO tests: learning, budgets, checkpoints and their encoding.
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rand::SeedableRng;
+use sha2::{Digest, Sha256};
+
+use super::checkpoint::{CHECKPOINT_MAGIC, packed};
+use super::*;
+use crate::bench::{cartpole_task, cleanrl_cartpole};
+use crate::mlp::Activation;
+use crate::stack::Stack;
+
+#[test]
+fn ppo_learns_cartpole_within_a_small_budget() {
+    let (_, o) =
+        crate::algo::ppo_scratch(&cartpole_task(), Budget::Steps(80_000), 1, &cleanrl_cartpole(), Hooks::default())
+            .unwrap();
+    let last = recent_mean(&o.episodes, 50);
+    assert!(last >= 195.0, "mean return of the last 50 episodes: {last}");
+    // Returns climbed from the random policy's ~20.
+    assert!(recent_mean(&o.episodes[..20], 20) < 60.0);
+}
+
+#[test]
+fn progress_is_reported_and_budget_is_exact() {
+    let mut seen = Vec::new();
+    let mut cb = |p: &Progress| seen.push(p.clone());
+    let cfg = PpoConfig { num_envs: 2, num_steps: 64, hidden: vec![8], ..PpoConfig::default() };
+    let hooks = Hooks { progress: Some(&mut cb), ..Hooks::default() };
+    let (_, o) = crate::algo::ppo_scratch(&cartpole_task(), Budget::Episodes(30), 3, &cfg, hooks).unwrap();
+    assert_eq!(o.episodes.len(), 30);
+    assert!(!seen.is_empty());
+    assert!(seen.windows(2).all(|w| w[0].episodes <= w[1].episodes && w[0].steps < w[1].steps));
+    assert!(seen.iter().all(|p| p.weights == vec![1.0] && p.fraction <= 1.0));
+}
+
+impl Checkpoint {
+    /// Equal but for the training time.
+    fn same_state(&self, other: &Checkpoint) -> bool {
+        *self == Checkpoint { elapsed: self.elapsed, ..other.clone() }
+    }
+}
+
+fn key_task(k: usize) -> TaskEnv {
+    TaskEnv { name: format!("key{k}"), env: crate::env::EnvSpec::new("fetch-the-key").with("keys", k) }
+}
+
+fn tiny() -> PpoConfig {
+    PpoConfig { num_envs: 4, num_steps: 32, epochs: 2, minibatches: 2, hidden: vec![16], ..PpoConfig::default() }
+}
+
+/// Algorithm 3's shape: a frozen module, a new trainable residual (weight 0), `w` learned;
+/// two tasks, so that slots switch tasks and environments.
+fn residual_setup(cfg: &PpoConfig, budget: Budget) -> Setup {
+    let mut rng = Rng::seed_from_u64(5);
+    let frozen = Mlp::orthogonal(&[27, 16, 4], 1.0, Activation::Tanh, &mut rng);
+    let trainable = Mlp::orthogonal(&[27, 16, 4], 0.01, Activation::Tanh, &mut rng);
+    Setup {
+        frozen: vec![frozen],
+        trainable: Some(trainable),
+        weights: vec![1.0, 0.0],
+        train_weights: true,
+        log_std: None,
+        tasks: vec![key_task(1), key_task(2)],
+        budget,
+        seed: 11,
+        config: cfg.clone(),
+    }
+}
+
+/// PPO from scratch on CartPole with a step budget that ends mid-rollout.
+fn cartpole_setup() -> Setup {
+    crate::algo::module_setup(&Stack::empty(), &[cartpole_task()], Budget::Steps(3000), 3, &tiny()).unwrap().1
+}
+
+fn mlp_bits(m: &Mlp) -> Vec<u32> {
+    m.layers.iter().flat_map(|l| l.weight.iter().chain(&l.bias)).map(|x| x.to_bits()).collect()
+}
+
+/// Every number of an outcome, floats as bits.
+type OutcomeBits =
+    (Option<Vec<u32>>, Vec<u32>, Option<Vec<u32>>, Vec<(usize, u32, u32)>, Vec<(u64, Vec<u32>)>, u64, Vec<u32>);
+
+fn outcome_bits(o: &Outcome) -> OutcomeBits {
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    (
+        o.trainable.as_ref().map(mlp_bits),
+        bits(&o.weights),
+        o.log_std.as_deref().map(bits),
+        o.episodes.iter().map(|e| (e.task, e.ret.to_bits(), e.length)).collect(),
+        o.weight_history.iter().map(|(e, w)| (*e, bits(w))).collect(),
+        o.steps,
+        mlp_bits(&o.critic),
+    )
+}
+
+/// Runs `setup` (resuming `resume` if given) until its `k`-th checkpoint (1-based), cancels
+/// it there and returns that checkpoint's bytes.
+fn interrupt_at(setup: &Setup, resume: Option<Checkpoint>, k: usize) -> Vec<u8> {
+    let flag = AtomicBool::new(false);
+    let mut taken = Vec::new();
+    let mut cb = |c: &Checkpoint| {
+        taken.push(c.to_bytes());
+        if taken.len() == k {
+            flag.store(true, Ordering::Relaxed);
+        }
+    };
+    let hooks = Hooks { cancel: Some(&flag), checkpoint: Some(&mut cb), resume, ..Hooks::default() };
+    assert!(matches!(train(setup.clone(), hooks), Err(Error::Cancelled)));
+    assert_eq!(taken.len(), k);
+    taken.pop().unwrap()
+}
+
+#[test]
+fn resume_from_a_checkpoint_is_exact() {
+    for setup in [residual_setup(&tiny(), Budget::Episodes(60)), cartpole_setup()] {
+        let a = outcome_bits(&train(setup.clone(), Hooks::default()).unwrap());
+        // Taking checkpoints does not disturb the run; they come after every update but the last.
+        let mut all = Vec::new();
+        let mut cb = |c: &Checkpoint| all.push(c.clone());
+        let hooks = Hooks { checkpoint: Some(&mut cb), ..Hooks::default() };
+        let o = train(setup.clone(), hooks).unwrap();
+        assert_eq!(outcome_bits(&o), a);
+        assert!(all.len() >= 10, "{} checkpoints", all.len());
+        // (The last update has none unless the budget then ran out mid-rollout.)
+        assert!(all.len() + 1 >= o.weight_history.len() && all.len() <= o.weight_history.len());
+        assert!(all.windows(2).all(|w| w[0].steps() < w[1].steps() && w[0].episodes() <= w[1].episodes()));
+        assert!(all.last().unwrap().steps() < o.steps);
+        assert!(all.windows(2).all(|w| w[0].elapsed() <= w[1].elapsed()));
+        // Interrupted at the 3rd checkpoint, resumed, interrupted again 5 updates later,
+        // resumed again: the same outcome, bit for bit.
+        let first = Checkpoint::from_bytes(&interrupt_at(&setup, None, 3)).unwrap();
+        assert!(first.same_state(&all[2]));
+        let second = Checkpoint::from_bytes(&interrupt_at(&setup, Some(first), 5)).unwrap();
+        assert!(second.same_state(&all[7]), "checkpoints of a resumed run are those of the uninterrupted one");
+        let mut reported = Vec::new();
+        let mut progress = |p: &Progress| reported.push(p.clone());
+        let hooks = Hooks { progress: Some(&mut progress), resume: Some(second), ..Hooks::default() };
+        let c = train(setup.clone(), hooks).unwrap();
+        assert_eq!(outcome_bits(&c), a);
+        assert_eq!(reported.len() + 8, c.weight_history.len(), "progress continues from the checkpoint");
+        assert!(reported[0].steps > all[7].steps() && reported.iter().all(|p| p.steps_per_sec > 0.0));
+        // Every other checkpoint, through bytes, resumes to the same outcome too.
+        for k in [0, all.len() / 2, all.len() - 1] {
+            let back = Checkpoint::from_bytes(&all[k].to_bytes()).unwrap();
+            assert_eq!(back, all[k]);
+            let hooks = Hooks { resume: Some(back), ..Hooks::default() };
+            assert_eq!(outcome_bits(&train(setup.clone(), hooks).unwrap()), a, "resumed at checkpoint {k}");
+        }
+    }
+}
+
+#[test]
+fn checkpoint_of_another_setup_is_refused() {
+    let cfg = tiny();
+    let setup = residual_setup(&cfg, Budget::Episodes(60));
+    let ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 2)).unwrap();
+    let refused = |other: Setup, needle: &str| {
+        let hooks = Hooks { resume: Some(ck.clone()), ..Hooks::default() };
+        match train(other, hooks) {
+            Err(Error::InvalidInput { field, reason }) => {
+                assert_eq!(field, "checkpoint");
+                assert!(reason.contains(needle), "`{reason}` does not name {needle}");
+            }
+            Err(e) => panic!("{needle}: {e}"),
+            Ok(_) => panic!("{needle}: accepted"),
+        }
+    };
+    refused(
+        residual_setup(&PpoConfig { num_envs: 8, ..cfg.clone() }, Budget::Episodes(60)),
+        "num_envs: 4 in the checkpoint, 8 in the setup",
+    );
+    refused(residual_setup(&PpoConfig { num_steps: 16, ..cfg.clone() }, Budget::Episodes(60)), "num_steps");
+    refused(residual_setup(&cfg, Budget::Episodes(61)), "budget");
+    refused(residual_setup(&PpoConfig { learning_rate: 1e-3, ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
+    refused(residual_setup(&PpoConfig { hidden: vec![8], ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
+    refused(Setup { seed: 12, ..setup.clone() }, "seed");
+    refused(Setup { tasks: vec![key_task(1)], ..setup.clone() }, "tasks: 2 in the checkpoint, 1 in the setup");
+    refused(Setup { tasks: vec![key_task(1), key_task(3)], ..setup.clone() }, "initial modules");
+    refused(Setup { weights: vec![0.5, 0.0], ..setup.clone() }, "initial modules");
+    refused(Setup { train_weights: false, ..setup.clone() }, "learn_w");
+    let mut other_frozen = setup.clone();
+    other_frozen.frozen[0].layers[0].bias[0] = 0.5;
+    refused(other_frozen, "initial modules");
+    refused(cartpole_setup(), "observation_size");
+    // The same setup is accepted.
+    train(setup, Hooks { resume: Some(ck), ..Hooks::default() }).unwrap();
+}
+
+#[test]
+fn garbage_is_not_a_checkpoint() {
+    let setup = residual_setup(&tiny(), Budget::Episodes(60));
+    let good = interrupt_at(&setup, None, 1);
+    let rejected = |bytes: &[u8], needle: &str| match Checkpoint::from_bytes(bytes) {
+        Err(Error::InvalidInput { field, reason }) => {
+            assert_eq!(field, "checkpoint");
+            assert!(reason.contains(needle), "`{reason}` does not say {needle}");
+        }
+        other => panic!("{needle}: {other:?}"),
+    };
+    rejected(b"", "not a PPO checkpoint");
+    rejected(b"{\"theta\": []}", "not a PPO checkpoint");
+    rejected(&good[..20], "not a PPO checkpoint");
+    let mut v2 = good.clone();
+    v2[8] = 2;
+    rejected(&v2, "format version 2");
+    rejected(&good[..good.len() - 1], "checksum");
+    let mut flipped = good.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 1;
+    rejected(&flipped, "checksum");
+    // Well-formed but inconsistent contents, or JSON that is not a checkpoint.
+    let mut ck = Checkpoint::from_bytes(&good).unwrap();
+    ck.theta.pop();
+    rejected(&ck.to_bytes(), "theta");
+    let mut ck = Checkpoint::from_bytes(&good).unwrap();
+    ck.slots[0].task = 2;
+    rejected(&ck.to_bytes(), "task index");
+    let mut ck = Checkpoint::from_bytes(&good).unwrap();
+    ck.format = 7;
+    rejected(&ck.to_bytes(), "format version 7");
+    let json = b"{}";
+    let forged = [&CHECKPOINT_MAGIC[..], &CHECKPOINT_FORMAT.to_le_bytes(), &Sha256::digest(json), json].concat();
+    rejected(&forged, "missing field");
+    // An impossible environment state is refused when resuming.
+    let mut ck = Checkpoint::from_bytes(&good).unwrap();
+    ck.slots[1].envs[0].0[0] = 0.0;
+    let err = train(setup, Hooks { resume: Some(ck), ..Hooks::default() }).unwrap_err();
+    assert!(
+        matches!(err, Error::InvalidInput { ref field, ref reason } if field == "checkpoint"
+            && reason.contains("slot 1, task 0") && reason.contains("not a free cell")),
+        "{err}"
+    );
+}
+
+#[test]
+fn packed_numbers_round_trip_exactly() {
+    for n in 0..7 {
+        let bytes: Vec<u8> = (0..n).map(|i| (i * 97 + 13) as u8).collect();
+        assert_eq!(packed::decode(&packed::encode(&bytes)).unwrap(), bytes);
+    }
+    assert_eq!(packed::encode(b"Man"), "TWFu");
+    assert_eq!(packed::encode(b"Ma"), "TWE=");
+    assert_eq!(packed::encode(b"M"), "TQ==");
+    for bad in ["TWF", "TW=u", "TQ==TWFu", "T===", "TW!u"] {
+        assert!(packed::decode(bad).is_err(), "{bad}");
+    }
+    let setup = cartpole_setup();
+    let ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 4)).unwrap();
+    let mut odd = ck.clone();
+    odd.slots[0].ret = f32::from_bits(0x3f80_0001);
+    odd.slots[0].envs[0].0[1] = f64::from_bits(0x3ff0_0000_0000_0001);
+    odd.episodes.push(Episode { task: 0, ret: -0.0, length: u32::MAX });
+    odd.weight_history.push((u64::MAX, vec![1e-45]));
+    let back = Checkpoint::from_bytes(&odd.to_bytes()).unwrap();
+    assert_eq!(back, odd);
+    assert_eq!(back.episodes.last().unwrap().ret.to_bits(), (-0.0f32).to_bits());
+    assert_eq!(back.slots[0].envs[0].0[1].to_bits(), 0x3ff0_0000_0000_0001);
+    // The serde form is plain JSON too (for callers that embed checkpoints in records).
+    let json = serde_json::to_string(&ck).unwrap();
+    assert_eq!(serde_json::from_str::<Checkpoint>(&json).unwrap(), ck);
+}
+
+#[test]
+fn checkpoint_of_a_long_transfer_stays_small() {
+    // The FetchTheKey key=3 transfer of section 4.1 with the default hyperparameters: three
+    // frozen 64x64 modules and a residual; taken after one update and grown to 7000 episodes
+    // and 1400 updates (every episode running to the 200-step limit gives 1367).
+    let cfg = PpoConfig::default();
+    let mut rng = Rng::seed_from_u64(1);
+    let mut mlp = || Mlp::orthogonal(&[27, 64, 64, 4], 1.0, Activation::Tanh, &mut rng);
+    let setup = Setup {
+        frozen: vec![mlp(), mlp(), mlp()],
+        trainable: Some(mlp()),
+        weights: vec![0.4, 0.3, 0.3, 0.0],
+        train_weights: true,
+        log_std: None,
+        tasks: vec![key_task(3)],
+        budget: Budget::Episodes(7000),
+        seed: 1,
+        config: cfg,
+    };
+    let mut ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 1)).unwrap();
+    let ep = Episode { task: 0, ret: 3.3333333, length: 200 };
+    ck.episodes.resize(7000, ep);
+    let h = ck.weight_history[0].clone();
+    ck.weight_history.resize(1400, h);
+    let size = ck.to_bytes().len();
+    println!("checkpoint of a 7000-episode key=3 transfer: {size} bytes");
+    assert!(size < 600_000, "{size} bytes");
+    assert_eq!(Checkpoint::from_bytes(&ck.to_bytes()).unwrap(), ck);
+}
+
+#[test]
+fn bad_config_is_rejected_with_the_field() {
+    let cfg = PpoConfig { minibatches: 0, ..PpoConfig::default() };
+    assert!(matches!(cfg.validate(), Err(Error::InvalidParameter { ref name, .. }) if name == "minibatches"));
+    let cfg = PpoConfig { gamma: 1.5, ..PpoConfig::default() };
+    assert!(matches!(cfg.validate(), Err(Error::InvalidParameter { ref name, .. }) if name == "gamma"));
+    let cfg: std::result::Result<PpoConfig, _> = serde_json::from_str(r#"{"learning_rat": 1}"#);
+    assert!(cfg.is_err(), "unknown hyperparameter names are refused");
+}
+
+#[test]
+fn checkpoints_written_before_the_base64_crate_still_decode() {
+    // The second checkpoint of `residual_setup` with the tiny hyperparameters, as the engine's
+    // own base64 encoder wrote it before the `base64` crate replaced it.
+    let old: &[u8] = include_bytes!("testdata/checkpoint-v1.bin");
+    let ck = Checkpoint::from_bytes(old).unwrap();
+    assert_eq!(ck.to_bytes(), old, "it encodes back to the same bytes");
+    assert_eq!(ck.steps(), 2 * 4 * 32, "two rollouts of 4 environments and 32 steps");
+    let setup = residual_setup(&tiny(), Budget::Episodes(60));
+    let o = train(setup, Hooks { resume: Some(ck), ..Hooks::default() }).unwrap();
+    assert_eq!(o.episodes.len(), 60);
+}

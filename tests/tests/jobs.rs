@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use prr_client::AuthedChannel;
 use prr_engine::artifact;
+use prr_proto::job_state;
 use prr_proto::v1 as pb;
 use prr_proto::v1::training_client::TrainingClient;
 use prr_server::config::ServeConfig;
@@ -156,8 +157,10 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     // The store has the history.
     let id: u64 = r.id.parse().unwrap();
     let events: Vec<String> = d.state.jobs.events(id).unwrap().into_iter().map(|e| e.1).collect();
-    assert_eq!(events.first().map(String::as_str), Some("queued"));
-    assert!(events.iter().any(|s| s == "running") && events.last().map(String::as_str) == Some("succeeded"));
+    let name = job_state::name;
+    assert_eq!(events.first().map(String::as_str), Some(name(pb::JobState::Queued)));
+    assert!(events.iter().any(|s| s == name(pb::JobState::Running)), "{events:?}");
+    assert_eq!(events.last().map(String::as_str), Some(name(pb::JobState::Succeeded)));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -411,7 +414,7 @@ async fn kill_9_during_a_job_leaves_models_and_store_consistent() {
                 |r| Ok((r.get(0)?, r.get(1)?)),
             )
             .unwrap();
-        assert_eq!((state.as_str(), checkpoints), ("running", 1));
+        assert_eq!((state.as_str(), checkpoints), (job_state::name(pb::JobState::Running), 1));
     }
     // A save interrupted by a crash (its writer is gone) is cleared away at the next start; one
     // whose writer lives is left alone.

@@ -3,6 +3,7 @@
 mod auth;
 mod cli;
 mod correctness;
+mod determinism;
 mod errors;
 mod grpcurl;
 mod jobs;

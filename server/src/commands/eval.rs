@@ -11,6 +11,7 @@ use prr_client::act::PolicyTarget;
 use prr_client::{BearerToken, Remote, status_error};
 use prr_engine::artifact;
 use prr_engine::env::{EnvSpec, Rng};
+use prr_engine::rng::Stream;
 use prr_engine::runner;
 use prr_engine::space::Action;
 use prr_engine::stack::Distribution;
@@ -62,7 +63,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
         Some(dir) => {
             let model = artifact::load(dir)?;
             let task = model.stack.task(&a.target.task)?.clone();
-            let mut rng = Rng::seed_from_u64(a.seed ^ 0x5EED);
+            let mut rng = Stream::Evaluation.rng(a.seed);
             let returns = runtime.block_on(play(&spec, &a, async |obs: &[f32], _| {
                 let out = model.stack.forward(&a.target.task, obs, 1)?;
                 let dist = match &task.log_std {
@@ -130,7 +131,7 @@ async fn play(
         let mut ret = 0.0f32;
         for step in 0u64.. {
             // A distinct seed per step: one seed for every step would draw the same number.
-            let step_seed = prr_engine::algo::phase_seed(a.seed, episode.wrapping_mul(1 << 20).wrapping_add(step));
+            let step_seed = prr_engine::rng::phase_seed(a.seed, episode.wrapping_mul(1 << 20).wrapping_add(step));
             let action = act(&obs, step_seed).await?;
             let s = env.step(&action, &mut rng, &mut obs);
             ret += s.reward;

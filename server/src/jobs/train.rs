@@ -2,11 +2,9 @@
 //! checkpoint, if it has one) and writes and serves its model version.
 use std::sync::atomic::AtomicBool;
 
-use prr_engine::algo::{self, phase_seed};
+use prr_engine::algo::{self, AcquireObserver, AcquireStart, PhaseTraining};
 use prr_engine::artifact::{self, Model, Provenance};
 use prr_engine::ppo::{self, Budget, PpoConfig};
-use prr_engine::runner;
-use prr_engine::space::ActionSpace;
 use prr_engine::stack::Stack;
 
 use super::progress::{JobProgress, RunningJob};
@@ -17,11 +15,6 @@ use super::{Jobs, Stop, lock};
 
 /// What a job's training returns: the stack to write and the final mean return.
 type Trained = (Stack, f32);
-
-/// The stack an acquisition starts from, and a base-less transfer's base.
-fn empty() -> Stack {
-    Stack::new(0, ActionSpace::Discrete { n: 1 })
-}
 
 impl Jobs {
     /// Trains the job (from its checkpoint if it has one) and writes its model version; returns
@@ -37,9 +30,8 @@ impl Jobs {
                 let task = spec.task.as_ref().ok_or_else(|| Stop::Failed("the job has no task".into()))?;
                 let resume = checkpoint.and_then(|c| c.ppo);
                 let budget = Budget::Episodes(spec.episodes);
-                let (s, o) = job
-                    .phase(0, None)
-                    .run(resume, |hooks| runner::run_transfer(kind, &base, task, budget, spec.seed, &cfg, hooks))?;
+                let (s, o) =
+                    job.phase(0, None).run(resume, |hooks| kind.run(&base, task, budget, spec.seed, &cfg, hooks))?;
                 self.phase_done(id, &o);
                 (s, ppo::recent_mean(&o.episodes, 100))
             }
@@ -53,8 +45,8 @@ impl Jobs {
         Ok((version, final_return))
     }
 
-    /// Algorithm 2, phase by phase from the checkpoint's; a checkpoint is stored at every phase
-    /// boundary.
+    /// Algorithm 2 (the engine's [`algo::acquire`]) from the checkpoint's phase; a checkpoint is
+    /// stored at every phase boundary.
     fn acquire(
         &self,
         job: &RunningJob<'_>,
@@ -62,32 +54,22 @@ impl Jobs {
         cfg: &PpoConfig,
         checkpoint: Option<Checkpoint>,
     ) -> Result<Trained, Stop> {
-        let id = job.id;
-        let phases = spec.phases();
-        let (start, mut stack) = match &checkpoint {
-            Some(c) => (c.phase as usize, c.stack.clone().unwrap_or_else(empty)),
-            None => (0, empty()),
+        let (start, resume) = match checkpoint {
+            Some(c) => (
+                AcquireStart { phase: c.phase as usize, stack: c.stack.unwrap_or_else(Stack::empty), checkpoint: None },
+                c.ppo,
+            ),
+            None => (AcquireStart::default(), None),
         };
-        let mut final_return = 0.0;
-        for (i, ph) in phases.iter().enumerate().skip(start) {
-            let resume = checkpoint.as_ref().filter(|c| c.phase as usize == i).and_then(|c| c.ppo.clone());
-            let before = stack.clone();
-            let (s, o) = job.phase(i, Some(&before)).run(resume, |hooks| {
-                algo::train_module(&before, ph.level, &ph.tasks, ph.budget, phase_seed(spec.seed, i as u64), cfg, hooks)
-            })?;
-            self.phase_done(id, &o);
-            stack = s;
-            final_return = ppo::recent_mean(&o.episodes, 100);
-            let boundary = Checkpoint { phase: i as u32 + 1, stack: Some(stack.clone()), ppo: None };
-            lock(&self.store).save_checkpoint(id, &boundary)?;
-        }
-        Ok((stack, final_return))
+        let mut observer = JobAcquisition { job, resume, final_return: 0.0 };
+        let (stack, _) = algo::acquire(&spec.phases(), spec.seed, cfg, start, &mut observer)?;
+        Ok((stack, observer.final_return))
     }
 
     /// The stack a transfer starts from: its base model's, or an empty one.
     fn base_stack(&self, spec: &JobSpec) -> Result<Stack, Stop> {
         if spec.base_model.is_empty() {
-            return Ok(empty());
+            return Ok(Stack::empty());
         }
         let dir = artifact::version_dir(&self.models_root, &spec.base_model, spec.base_version);
         Ok(artifact::load(&dir)?.stack)
@@ -154,5 +136,39 @@ impl Jobs {
         p.created_unix = (now_ms() / 1000) as u64;
         p.notes = job_note(id, spec);
         Ok(p)
+    }
+}
+
+/// An acquisition job as Algorithm 2 sees it: each phase runs with the job's reporter, and each
+/// finished phase is reported and checkpointed.
+struct JobAcquisition<'a> {
+    job: &'a RunningJob<'a>,
+    /// The stored PPO checkpoint of the phase the acquisition resumes in, if it had started.
+    resume: Option<Vec<u8>>,
+    /// Mean return of the last 100 episodes of the last phase.
+    final_return: f32,
+}
+
+impl AcquireObserver for JobAcquisition<'_> {
+    type Error = Stop;
+
+    fn run_phase(
+        &mut self,
+        phase: usize,
+        stack: &Stack,
+        train: PhaseTraining<'_>,
+    ) -> Result<(Stack, ppo::Outcome), Stop> {
+        // Only the first phase run is the checkpoint's.
+        let resume = self.resume.take();
+        self.job.phase(phase, Some(stack)).run(resume, train)
+    }
+
+    fn phase_done(&mut self, phase: usize, stack: &Stack, outcome: &ppo::Outcome) -> Result<(), Stop> {
+        let (jobs, id) = (self.job.jobs, self.job.id);
+        jobs.phase_done(id, outcome);
+        self.final_return = ppo::recent_mean(&outcome.episodes, 100);
+        let boundary = Checkpoint { phase: phase as u32 + 1, stack: Some(stack.clone()), ppo: None };
+        lock(&jobs.store).save_checkpoint(id, &boundary)?;
+        Ok(())
     }
 }

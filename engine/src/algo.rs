@@ -2,14 +2,12 @@
 //! Algorithm 1 ([`train_module`]), Algorithm 2 ([`acquire`]), Algorithm 3 ([`transfer_residual`]),
 //! the weights-only reuse ([`transfer_weights`]) and the two baselines of section 4.1
 //! ([`finetune_l0`], "L0-only", and [`ppo_scratch`]).
-use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use crate::env::Rng;
 use crate::error::{Error, Result};
 use crate::mlp::Mlp;
 use crate::ppo::{self, Budget, Checkpoint, Hooks, Outcome, PpoConfig, Setup, TaskEnv};
-use crate::rng::SubRun;
+use crate::rng::{Stream, SubRun};
 use crate::stack::{Module, Stack, Task};
 
 /// How a new task reuses a stack, or which baseline runs instead.
@@ -116,8 +114,7 @@ pub fn check_new_task(stack: &Stack, task: &TaskEnv) -> Result<()> {
 }
 
 fn new_module_mlp(obs: usize, out: usize, cfg: &PpoConfig, seed: u64) -> Mlp {
-    let mut rng = Rng::seed_from_u64(seed);
-    rng.set_stream(7);
+    let mut rng = Stream::ModuleInit.rng(seed);
     // Small output gain (CleanRL's 0.01): a new residual starts near zero.
     Mlp::orthogonal(&[&[obs][..], &cfg.hidden, &[out]].concat(), 0.01, cfg.activation, &mut rng)
 }

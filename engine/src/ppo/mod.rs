@@ -16,14 +16,13 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
 use crate::env::EnvSpec;
 use crate::error::{Error, Result};
 use crate::mlp::{Mlp, Scratch};
-use crate::rng::Rng;
+use crate::rng::{Rng, Stream};
 use crate::space::ActionSpace;
 use crate::stack::{normalise, project};
 use crate::torch::{FlatBuilder, FlatMlp, to_vec};
@@ -218,9 +217,9 @@ impl Trainer {
         let cfg = &setup.config;
         let (obs_size, space) = (envs.observation_size(), envs.action_space());
         let width = space.output_size();
-        let mut master = Rng::seed_from_u64(setup.seed);
+        let mut critic_rng = Stream::CriticInit.rng(setup.seed);
         let critic_init =
-            Mlp::orthogonal(&[&[obs_size][..], &cfg.hidden, &[1]].concat(), 1.0, cfg.activation, &mut master);
+            Mlp::orthogonal(&[&[obs_size][..], &cfg.hidden, &[1]].concat(), 1.0, cfg.activation, &mut critic_rng);
         let mut flat = FlatBuilder::default();
         let critic = flat.push_mlp(&critic_init);
         let module = setup.trainable.as_ref().map(|m| flat.push_mlp(m));
@@ -240,8 +239,7 @@ impl Trainer {
         let params = Params { theta, theta_host: flat.values, critic, module, log_std_at, w_var, w };
         let rows = cfg.num_envs * cfg.num_steps;
         let buf = Buffer::new(rows, obs_size, setup.frozen.len(), width, log_std_at.is_some());
-        let mut policy_rng = Rng::seed_from_u64(setup.seed);
-        policy_rng.set_stream(1 << 40);
+        let policy_rng = Stream::Policy.rng(setup.seed);
         Ok(Trainer {
             setup,
             fingerprint,

@@ -1,13 +1,13 @@
 //! Collecting rollouts: the environments behind one narrow interface ([`EnvBatch`]), the local
 //! implementation ([`LocalEnvs`]) and the rollout buffer.
-use rand::{Rng as _, SeedableRng};
+use rand::Rng as _;
 
 use super::checkpoint::{EnvState, SlotState, bad_checkpoint};
 use super::{Episode, TaskEnv, Trainer};
 use crate::env::Environment;
 use crate::error::{Error, Result};
 use crate::mlp::Scratch;
-use crate::rng::Rng;
+use crate::rng::{Rng, Stream};
 use crate::space::{Action, ActionSpace};
 use crate::stack::{Distribution, combine};
 
@@ -101,9 +101,7 @@ impl LocalEnvs {
         let mut slots = Vec::with_capacity(num_envs);
         for (i, o) in obs.chunks_exact_mut(observation_size.max(1)).take(num_envs).enumerate() {
             let envs = tasks.iter().map(|t| t.env.make()).collect::<Result<Vec<_>>>()?;
-            let mut rng = Rng::seed_from_u64(seed);
-            rng.set_stream(1 + i as u64);
-            let mut slot = Slot { envs, task: 0, ret: 0.0, len: 0, rng };
+            let mut slot = Slot { envs, task: 0, ret: 0.0, len: 0, rng: Stream::EnvSlot(i as u64).rng(seed) };
             slot.task = slot.rng.random_range(0..tasks.len());
             slot.envs[slot.task].reset(&mut slot.rng, o);
             slots.push(slot);

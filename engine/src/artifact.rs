@@ -12,8 +12,7 @@
 //! and finally [`Stack::validate`]. Every refusal is an [`Error::Artifact`] naming the offending
 //! file.
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs::{self, File};
-use std::io::Write as _;
+use std::fs;
 use std::path::{Component, Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -22,6 +21,7 @@ use sha2::{Digest, Sha256};
 
 use crate::env::EnvSpec;
 use crate::error::{Error, Result};
+use crate::files::{sync_dir, write_synced};
 use crate::mlp::Activation;
 use crate::onnx::{module_from_onnx, module_to_onnx};
 use crate::space::ActionSpace;
@@ -221,16 +221,6 @@ fn encode(model: &Model) -> Result<(Manifest, ModuleFiles)> {
         provenance: model.provenance.clone(),
     };
     Ok((manifest, files))
-}
-
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = File::create_new(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(path, e))?;
-    f.sync_all().map_err(|e| Error::io(path, e))
-}
-
-fn sync_dir(path: &Path) -> Result<()> {
-    File::open(path).and_then(|d| d.sync_all()).map_err(|e| Error::io(path, e))
 }
 
 /// Writes `model` to `models_root/<name>/<version>/` atomically (see the module docs) and returns

@@ -11,6 +11,7 @@ pub mod artifact;
 pub mod bench;
 pub mod env;
 pub mod error;
+pub mod files;
 pub mod mlp;
 pub mod onnx;
 pub mod plot;

@@ -6,15 +6,14 @@
 //! downloaded; the picture is encoded with the `png` crate. (plotters must not be built with its
 //! `ttf` feature anywhere in the workspace: that feature replaces the embedded fonts by system
 //! font lookup.)
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::OnceLock;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::files::write_atomic;
 
 /// One line of a chart.
 #[derive(Clone, Debug, PartialEq)]
@@ -67,31 +66,24 @@ pub const PALETTE: [(u8, u8, u8); 10] = [
 const FONT: &str = "sans-serif";
 
 /// Checks `chart` and draws it into a PNG of `width` x `height` pixels at `path`, atomically (a
-/// temporary file in the same folder, then a rename).
+/// temporary file in the same folder, then a rename: see [`write_atomic`]).
 ///
 /// Rejects with [`Error::InvalidInput`] a chart without series, a series without points or whose
 /// `x`, `mean` and `spread` lengths differ, non-finite numbers, a negative spread, an empty or
 /// reversed `y_range` and a size outside [`MIN_SIZE`]..=[`MAX_SIDE`].
 pub fn write_png(chart: &Chart, path: &Path, width: u32, height: u32) -> Result<()> {
     validate(chart, width, height)?;
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| invalid("path", format!("{} has no file name", path.display())))?
-        .to_string_lossy()
-        .into_owned();
+    if path.file_name().is_none() {
+        return Err(invalid("path", format!("{} has no file name", path.display())));
+    }
     let mut pixels = vec![255u8; width as usize * height as usize * 3];
     {
         let area = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
         draw(chart, &area).map_err(|e| Error::io(path, std::io::Error::other(format!("drawing the chart: {e}"))))?;
         area.present().map_err(|e| Error::io(path, std::io::Error::other(format!("drawing the chart: {e}"))))?;
     }
-    let tmp = temp_path(path, &file_name);
-    let written = encode_png(&tmp, &pixels, width, height).and_then(|()| std::fs::rename(&tmp, path));
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    Ok(())
+    let bytes = encode_png(&pixels, width, height).map_err(|e| Error::io(path, std::io::Error::other(e)))?;
+    write_atomic(path, &bytes)
 }
 
 fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Error {
@@ -292,25 +284,15 @@ fn draw(chart: &Chart, area: &DrawingArea<BitMapBackend<'_>, Shift>) -> DrawResu
 }
 
 /// A fresh hidden name beside `path` for the temporary file.
-fn temp_path(path: &Path, file_name: &str) -> PathBuf {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    path.with_file_name(format!(".{file_name}.{}.{n}.tmp", std::process::id()))
-}
-
-fn encode_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> std::io::Result<()> {
-    let file = std::fs::File::create(path)?;
-    let mut out = BufWriter::new(file);
-    {
-        let mut encoder = png::Encoder::new(&mut out, width, height);
-        encoder.set_color(png::ColorType::Rgb);
-        encoder.set_depth(png::BitDepth::Eight);
-        let mut writer = encoder.write_header().map_err(std::io::Error::other)?;
-        writer.write_image_data(rgb).map_err(std::io::Error::other)?;
-        writer.finish().map_err(std::io::Error::other)?;
-    }
-    out.flush()?;
-    out.into_inner().map_err(|e| e.into_error())?.sync_all()
+fn encode_png(rgb: &[u8], width: u32, height: u32) -> std::result::Result<Vec<u8>, png::EncodingError> {
+    let mut out = Vec::new();
+    let mut encoder = png::Encoder::new(&mut out, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(rgb)?;
+    writer.finish()?;
+    Ok(out)
 }
 
 #[cfg(test)]

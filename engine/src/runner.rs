@@ -11,6 +11,7 @@ use crate::algo::{self, AcquireObserver, AcquireStart, MaskPhase, PhaseTraining,
 use crate::env::EnvSpec;
 use crate::env::fetch_the_key;
 use crate::error::{Error, Result};
+use crate::files::write_atomic;
 use crate::plot::{Chart, Series, write_png};
 use crate::ppo::{Budget, Episode, Hooks, Outcome, PpoConfig, Progress, TaskEnv};
 use crate::rng::SubRun;
@@ -307,12 +308,6 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
     let _ =
         writeln!(s, "\nMean ± standard deviation over seeds; returns are scaled so that the best episode returns 10.");
     s
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp.{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
 /// Writes `returns.csv`, `weights.csv`, `summary.md`, `key3.png` and `weights.png` into `out`.

@@ -151,7 +151,7 @@ pub fn stack_log_probs(stack: &Stack, task: &str, obs: &[f32], batch: usize, act
     }
     let out = stack_forward(stack, task, obs, batch)?;
     let t = stack.task(task)?;
-    tch::no_grad(|| match stack.action_space {
+    let (acts, log_std) = match stack.action_space {
         ActionSpace::Discrete { n } => {
             let idx = actions
                 .iter()
@@ -162,8 +162,7 @@ pub fn stack_log_probs(stack: &Stack, task: &str, obs: &[f32], batch: usize, act
                     }
                 })
                 .collect::<Result<Vec<i64>>>()?;
-            let lp = out.log_softmax(-1, Kind::Float).gather(1, &Tensor::from_slice(&idx).unsqueeze(1), false);
-            Ok(to_vec(&lp))
+            (Tensor::from_slice(&idx).unsqueeze(1), None)
         }
         ActionSpace::Continuous { dim } => {
             let mut xs = Vec::with_capacity(batch * dim);
@@ -178,11 +177,34 @@ pub fn stack_log_probs(stack: &Stack, task: &str, obs: &[f32], batch: usize, act
                     }
                 }
             }
-            let log_std = Tensor::from_slice(t.log_std.as_deref().unwrap_or(&[])).view([1, dim as i64]);
-            let x = Tensor::from_slice(&xs).view([batch as i64, dim as i64]);
-            Ok(to_vec(&gaussian_log_prob(&out, &log_std, &x)))
+            let log_std = Tensor::from_slice(t.log_std.as_deref().unwrap_or(&[]));
+            (Tensor::from_slice(&xs).view([batch as i64, dim as i64]), Some(log_std))
         }
-    })
+    };
+    let width = stack.action_space.output_size();
+    Ok(to_vec(&tch::no_grad(|| log_prob_entropy(&out, &acts, log_std.as_ref(), width).0)))
+}
+
+/// The action distribution of `[batch, width]` combined outputs `out` on tensors, with
+/// gradients (the tensor side of `stack::Distribution::for_space`): categorical over logits
+/// without a log-std, Gaussian with mean `out` and `log_std` (`[width]`) with one. Returns
+/// log pi(a | s) of the actions `act` per row (`[batch, 1]` indices, or `[batch, width]`
+/// vectors) and the mean entropy.
+pub fn log_prob_entropy(out: &Tensor, act: &Tensor, log_std: Option<&Tensor>, width: usize) -> (Tensor, Tensor) {
+    match log_std {
+        Some(ls) => {
+            let ls = ls.view([1, width as i64]);
+            let lp = gaussian_log_prob(out, &ls, act);
+            let ent = ls.sum(Kind::Float) + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln()) * width as f64;
+            (lp, ent)
+        }
+        None => {
+            let lsm = out.log_softmax(-1, Kind::Float);
+            let lp = lsm.gather(1, &act.to_kind(Kind::Int64), false).squeeze_dim(1);
+            let ent = -(lsm.exp() * &lsm).sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+            (lp, ent)
+        }
+    }
 }
 
 /// Sum over the last dimension of the diagonal Gaussian log-density.

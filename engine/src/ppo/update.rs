@@ -6,7 +6,7 @@ use tch::{Kind, Tensor};
 use super::{PpoConfig, Trainer};
 use crate::error::Result;
 use crate::stack::normalise;
-use crate::torch::{self, gaussian_log_prob};
+use crate::torch::{self, log_prob_entropy};
 
 /// The last minibatch's losses.
 #[derive(Clone, Copy, Debug, Default)]
@@ -125,24 +125,6 @@ impl Trainer {
         let frozen = (kf > 0).then(|| m.narrow(1, cols.frozen, kf * width).view([m.size()[0], kf, width]));
         let trained: Vec<Tensor> = p.module.iter().map(|module| module.forward(&p.theta, o)).collect();
         torch::combine(&w_hat, frozen.as_ref(), &trained)
-    }
-}
-
-/// log pi(a | s) per row and the mean entropy.
-fn log_prob_entropy(out: &Tensor, act: &Tensor, log_std: Option<&Tensor>, width: usize) -> (Tensor, Tensor) {
-    match log_std {
-        Some(ls) => {
-            let ls = ls.view([1, width as i64]);
-            let lp = gaussian_log_prob(out, &ls, act);
-            let ent = ls.sum(Kind::Float) + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln()) * width as f64;
-            (lp, ent)
-        }
-        None => {
-            let lsm = out.log_softmax(-1, Kind::Float);
-            let lp = lsm.gather(1, &act.to_kind(Kind::Int64), false).squeeze_dim(1);
-            let ent = -(lsm.exp() * &lsm).sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
-            (lp, ent)
-        }
     }
 }
 

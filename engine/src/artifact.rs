@@ -368,7 +368,6 @@ pub fn load(dir: &Path) -> Result<Model> {
         )));
     }
 
-    let width = manifest.action_space.output_size();
     let mut modules = Vec::with_capacity(manifest.modules.len());
     let (mut ids, mut files) = (BTreeSet::new(), BTreeSet::new());
     for entry in &manifest.modules {
@@ -378,38 +377,7 @@ pub fn load(dir: &Path) -> Result<Model> {
         if !files.insert(entry.file.as_str()) || entry.file == MANIFEST {
             return Err(bad(format!("module file `{}` is used twice", entry.file)));
         }
-        let path = module_path(dir, entry)?;
-        let bytes = read_module_file(&path, entry)?;
-        let mlp = module_from_onnx(&bytes)
-            .map_err(|r| Error::artifact(&path, format!("not a valid prr ONNX module: {r}")))?;
-        let shape_err = |what: String| Error::artifact(&path, format!("shape mismatch with the manifest: {what}"));
-        if mlp.input_size() != manifest.observation_size {
-            return Err(shape_err(format!(
-                "the module takes {} inputs, observation_size is {}",
-                mlp.input_size(),
-                manifest.observation_size
-            )));
-        }
-        if mlp.output_size() != width {
-            return Err(shape_err(format!(
-                "the module outputs {} numbers, the action size is {width}",
-                mlp.output_size()
-            )));
-        }
-        if mlp.hidden_sizes() != entry.hidden {
-            return Err(shape_err(format!(
-                "hidden sizes are {:?}, the manifest says {:?}",
-                mlp.hidden_sizes(),
-                entry.hidden
-            )));
-        }
-        if mlp.activation != entry.activation {
-            return Err(shape_err(format!(
-                "activation is {:?}, the manifest says {:?}",
-                mlp.activation, entry.activation
-            )));
-        }
-        modules.push(Module { level: entry.level, id: entry.id.clone(), mask: entry.mask.clone(), mlp });
+        modules.push(load_module(dir, &manifest, entry)?);
     }
 
     let mut task_names = BTreeSet::new();
@@ -430,6 +398,38 @@ pub fn load(dir: &Path) -> Result<Model> {
     };
     stack.validate().map_err(|r| bad(format!("invalid stack: {r}")))?;
     Ok(Model { name: manifest.name, version: manifest.version, stack, provenance: manifest.provenance })
+}
+
+/// Module `entry` of the folder `dir`: its file read, checked against its SHA-256 and parsed,
+/// and its shapes checked against the manifest.
+fn load_module(dir: &Path, manifest: &Manifest, entry: &ModuleEntry) -> Result<Module> {
+    let width = manifest.action_space.output_size();
+    let path = module_path(dir, entry)?;
+    let bytes = read_module_file(&path, entry)?;
+    let mlp =
+        module_from_onnx(&bytes).map_err(|r| Error::artifact(&path, format!("not a valid prr ONNX module: {r}")))?;
+    let shape_err = |what: String| Error::artifact(&path, format!("shape mismatch with the manifest: {what}"));
+    if mlp.input_size() != manifest.observation_size {
+        return Err(shape_err(format!(
+            "the module takes {} inputs, observation_size is {}",
+            mlp.input_size(),
+            manifest.observation_size
+        )));
+    }
+    if mlp.output_size() != width {
+        return Err(shape_err(format!("the module outputs {} numbers, the action size is {width}", mlp.output_size())));
+    }
+    if mlp.hidden_sizes() != entry.hidden {
+        return Err(shape_err(format!(
+            "hidden sizes are {:?}, the manifest says {:?}",
+            mlp.hidden_sizes(),
+            entry.hidden
+        )));
+    }
+    if mlp.activation != entry.activation {
+        return Err(shape_err(format!("activation is {:?}, the manifest says {:?}", mlp.activation, entry.activation)));
+    }
+    Ok(Module { level: entry.level, id: entry.id.clone(), mask: entry.mask.clone(), mlp })
 }
 
 /// The versions of model `name` under `models_root`, ascending: only folders whose name is a

@@ -156,23 +156,56 @@ pub fn module_to_onnx(mlp: &Mlp, name: &str) -> Vec<u8> {
 /// is refused; the error says why.
 pub fn module_from_onnx(bytes: &[u8]) -> Result<Mlp, String> {
     let model = ModelProto::decode(bytes).map_err(|e| format!("not an ONNX model (protobuf decoding failed: {e})"))?;
-    if model.ir_version != IR_VERSION {
-        return Err(format!("IR version {} (expected {IR_VERSION})", model.ir_version));
-    }
-    match model.opset_import.as_slice() {
-        [op] if is_default_domain(&op.domain) && op.version == OPSET_VERSION => {}
-        ops => {
-            let list: Vec<String> = ops.iter().map(|o| format!("`{}` {}", o.domain, o.version)).collect();
-            return Err(format!(
-                "opset imports [{}] (expected only the default domain at version {OPSET_VERSION})",
-                list.join(", ")
-            ));
-        }
-    }
+    check_versions(&model)?;
     let graph = model.graph.as_ref().ok_or("the model has no graph")?;
     if !graph.sparse_initializer.is_empty() {
         return Err("sparse initializers are not supported".into());
     }
+    let io = graph_io(graph)?;
+    let tensors = initializers(graph, &io)?;
+    let metadata_activation = metadata_activation(&model)?;
+    let (layers, node_activation) = read_layers(graph, &io, &tensors)?;
+    let activation = match (node_activation, metadata_activation) {
+        (Some(a), Some(m)) if a != m => {
+            return Err(format!(
+                "the graph uses {} but metadata `{ACTIVATION_KEY}` says {}",
+                activation_op(a),
+                activation_name(m)
+            ));
+        }
+        (Some(a), _) | (None, Some(a)) => a,
+        (None, None) => Activation::default(),
+    };
+    Ok(Mlp { layers, activation })
+}
+
+/// The IR version and the one default-domain opset import.
+fn check_versions(model: &ModelProto) -> Result<(), String> {
+    if model.ir_version != IR_VERSION {
+        return Err(format!("IR version {} (expected {IR_VERSION})", model.ir_version));
+    }
+    match model.opset_import.as_slice() {
+        [op] if is_default_domain(&op.domain) && op.version == OPSET_VERSION => Ok(()),
+        ops => {
+            let list: Vec<String> = ops.iter().map(|o| format!("`{}` {}", o.domain, o.version)).collect();
+            Err(format!(
+                "opset imports [{}] (expected only the default domain at version {OPSET_VERSION})",
+                list.join(", ")
+            ))
+        }
+    }
+}
+
+/// The graph's one input and one output.
+struct GraphIo<'a> {
+    input: &'a str,
+    input_width: usize,
+    output: &'a str,
+    output_width: usize,
+}
+
+/// The graph's input `obs` and output `out`, float `[batch, width]` matrices of the same batch.
+fn graph_io(graph: &GraphProto) -> Result<GraphIo<'_>, String> {
     let (input, input_width, batch) = match graph.input.as_slice() {
         [vi] => {
             let (width, batch) = batch_matrix(vi)?;
@@ -193,124 +226,155 @@ pub fn module_from_onnx(bytes: &[u8]) -> Result<Mlp, String> {
     if input != INPUT || output != OUTPUT {
         return Err(format!("graph input/output are `{input}`/`{output}` (expected `{INPUT}`/`{OUTPUT}`)"));
     }
+    Ok(GraphIo { input, input_width, output, output_width })
+}
 
+/// The initializers by name, each named once and unlike the graph's input and output.
+fn initializers<'a>(graph: &'a GraphProto, io: &GraphIo<'_>) -> Result<HashMap<&'a str, &'a TensorProto>, String> {
     let mut tensors: HashMap<&str, &TensorProto> = HashMap::new();
     for t in &graph.initializer {
         if t.name.is_empty() {
             return Err("an initializer has no name".into());
         }
-        if t.name == input || t.name == output || tensors.insert(t.name.as_str(), t).is_some() {
+        if t.name == io.input || t.name == io.output || tensors.insert(t.name.as_str(), t).is_some() {
             return Err(format!("initializer name `{}` is used twice", t.name));
         }
     }
+    Ok(tensors)
+}
 
-    let metadata_activation = match model.metadata_props.iter().find(|p| p.key == ACTIVATION_KEY) {
-        None => None,
-        Some(p) => Some(match p.value.as_str() {
-            "tanh" => Activation::Tanh,
-            "relu" => Activation::Relu,
-            other => return Err(format!("unknown activation `{other}` in metadata `{ACTIVATION_KEY}`")),
-        }),
-    };
+/// The activation recorded in the metadata, if any.
+fn metadata_activation(model: &ModelProto) -> Result<Option<Activation>, String> {
+    match model.metadata_props.iter().find(|p| p.key == ACTIVATION_KEY) {
+        None => Ok(None),
+        Some(p) => match p.value.as_str() {
+            "tanh" => Ok(Some(Activation::Tanh)),
+            "relu" => Ok(Some(Activation::Relu)),
+            other => Err(format!("unknown activation `{other}` in metadata `{ACTIVATION_KEY}`")),
+        },
+    }
+}
 
+/// Where the walk over the nodes is: the value the next node must read, its width, the names
+/// written so far.
+struct Walk<'a> {
+    prev: String,
+    width: usize,
+    seen: Vec<&'a str>,
+}
+
+impl<'a> Walk<'a> {
+    /// Moves on to the value `produced` by node `k` (`what` names it in errors).
+    fn advance(&mut self, k: usize, what: &str, produced: &'a str, taken: bool) -> Result<(), String> {
+        if taken || self.seen.contains(&produced) {
+            return Err(format!("node {k} ({what}) writes `{produced}`, a name already in use"));
+        }
+        self.seen.push(produced);
+        self.prev = produced.to_string();
+        Ok(())
+    }
+}
+
+/// The chain `Gemm (activation Gemm)*` from the input to the output: the layers and the one
+/// activation between them (none for a single layer).
+fn read_layers(
+    graph: &GraphProto,
+    io: &GraphIo<'_>,
+    tensors: &HashMap<&str, &TensorProto>,
+) -> Result<(Vec<Layer>, Option<Activation>), String> {
     let mut layers: Vec<Layer> = Vec::new();
     let mut node_activation: Option<Activation> = None;
-    let mut prev = input.to_string();
-    let mut width = input_width;
-    let mut used = 0usize;
-    let mut seen_values: Vec<&str> = vec![input];
-    let mut nodes = graph.node.iter().enumerate().peekable();
+    let mut walk = Walk { prev: io.input.to_string(), width: io.input_width, seen: vec![io.input] };
+    let mut nodes = graph.node.iter().enumerate();
     loop {
         let Some((k, gemm)) = nodes.next() else {
             return Err("the graph has no Gemm node".into());
         };
-        check_node(k, gemm, "Gemm", 3)?;
-        if gemm.input[0] != prev {
-            return Err(format!("node {k} (Gemm) reads `{}` (expected `{prev}`)", gemm.input[0]));
-        }
-        check_gemm_attributes(k, &gemm.attribute)?;
-        let w = tensors
-            .get(gemm.input[1].as_str())
-            .ok_or_else(|| format!("node {k} (Gemm) takes weight `{}`, which is not an initializer", gemm.input[1]))?;
-        let b = tensors
-            .get(gemm.input[2].as_str())
-            .ok_or_else(|| format!("node {k} (Gemm) takes bias `{}`, which is not an initializer", gemm.input[2]))?;
-        if gemm.input[1] == gemm.input[2] {
-            return Err(format!("node {k} (Gemm) uses `{}` as weight and bias", gemm.input[1]));
-        }
-        used += 2;
-        let (w_dims, weight) = float_data(w)?;
-        let (b_dims, bias) = float_data(b)?;
-        let out = match w_dims.as_slice() {
-            [o, i] if *i == width && *o > 0 => *o,
-            d => {
-                return Err(format!(
-                    "weight `{}` has shape {d:?} (expected [output, {width}] with output > 0)",
-                    w.name
-                ));
-            }
-        };
-        if b_dims != [out] {
-            return Err(format!("bias `{}` has shape {b_dims:?} (expected [{out}])", b.name));
-        }
-        layers.push(Layer { input: width, output: out, weight, bias });
-        width = out;
+        let layer = read_gemm(k, gemm, &walk, tensors)?;
+        walk.width = layer.output;
+        layers.push(layer);
         let produced = gemm.output[0].as_str();
-        if seen_values.contains(&produced) || tensors.contains_key(produced) {
-            return Err(format!("node {k} (Gemm) writes `{produced}`, a name already in use"));
-        }
-        seen_values.push(produced);
-        prev = produced.to_string();
-        if prev == output {
+        walk.advance(k, "Gemm", produced, tensors.contains_key(produced))?;
+        if walk.prev == io.output {
             break;
         }
         let Some((k, act)) = nodes.next() else {
-            return Err(format!("the last node writes `{prev}`, not the graph output `{output}`"));
+            return Err(format!("the last node writes `{}`, not the graph output `{}`", walk.prev, io.output));
         };
-        let kind = match act.op_type.as_str() {
-            "Tanh" => Activation::Tanh,
-            "Relu" => Activation::Relu,
-            other => return Err(format!("node {k} is `{other}` (expected Tanh or Relu after a Gemm)")),
-        };
-        check_node(k, act, &act.op_type, 1)?;
-        if !act.attribute.is_empty() {
-            return Err(format!("node {k} ({}) has attributes", act.op_type));
-        }
-        if act.input[0] != prev {
-            return Err(format!("node {k} ({}) reads `{}` (expected `{prev}`)", act.op_type, act.input[0]));
-        }
+        let kind = read_activation(k, act, &walk.prev)?;
         match node_activation {
             Some(a) if a != kind => return Err("the graph mixes Tanh and Relu activations".into()),
             _ => node_activation = Some(kind),
         }
         let produced = act.output[0].as_str();
-        if produced == output || seen_values.contains(&produced) || tensors.contains_key(produced) {
-            return Err(format!("node {k} ({}) writes `{produced}`, a name already in use", act.op_type));
-        }
-        seen_values.push(produced);
-        prev = produced.to_string();
+        walk.advance(k, &act.op_type, produced, produced == io.output || tensors.contains_key(produced))?;
     }
     if let Some((k, n)) = nodes.next() {
         return Err(format!("node {k} (`{}`) comes after the node that writes the graph output", n.op_type));
     }
-    if used != tensors.len() {
-        return Err(format!("the graph has {} initializers, its Gemm nodes use {used}", tensors.len()));
+    if 2 * layers.len() != tensors.len() {
+        return Err(format!("the graph has {} initializers, its Gemm nodes use {}", tensors.len(), 2 * layers.len()));
     }
-    if width != output_width {
-        return Err(format!("the last Gemm outputs {width} numbers, the graph output is declared with {output_width}"));
+    if walk.width != io.output_width {
+        return Err(format!(
+            "the last Gemm outputs {} numbers, the graph output is declared with {}",
+            walk.width, io.output_width
+        ));
     }
-    let activation = match (node_activation, metadata_activation) {
-        (Some(a), Some(m)) if a != m => {
-            return Err(format!(
-                "the graph uses {} but metadata `{ACTIVATION_KEY}` says {}",
-                activation_op(a),
-                activation_name(m)
-            ));
+    Ok((layers, node_activation))
+}
+
+/// Gemm node `k`, which must read `walk.prev`: its layer.
+fn read_gemm(
+    k: usize,
+    gemm: &NodeProto,
+    walk: &Walk<'_>,
+    tensors: &HashMap<&str, &TensorProto>,
+) -> Result<Layer, String> {
+    check_node(k, gemm, "Gemm", 3)?;
+    if gemm.input[0] != walk.prev {
+        return Err(format!("node {k} (Gemm) reads `{}` (expected `{}`)", gemm.input[0], walk.prev));
+    }
+    check_gemm_attributes(k, &gemm.attribute)?;
+    let w = tensors
+        .get(gemm.input[1].as_str())
+        .ok_or_else(|| format!("node {k} (Gemm) takes weight `{}`, which is not an initializer", gemm.input[1]))?;
+    let b = tensors
+        .get(gemm.input[2].as_str())
+        .ok_or_else(|| format!("node {k} (Gemm) takes bias `{}`, which is not an initializer", gemm.input[2]))?;
+    if gemm.input[1] == gemm.input[2] {
+        return Err(format!("node {k} (Gemm) uses `{}` as weight and bias", gemm.input[1]));
+    }
+    let (w_dims, weight) = float_data(w)?;
+    let (b_dims, bias) = float_data(b)?;
+    let width = walk.width;
+    let out = match w_dims.as_slice() {
+        [o, i] if *i == width && *o > 0 => *o,
+        d => {
+            return Err(format!("weight `{}` has shape {d:?} (expected [output, {width}] with output > 0)", w.name));
         }
-        (Some(a), _) | (None, Some(a)) => a,
-        (None, None) => Activation::default(),
     };
-    Ok(Mlp { layers, activation })
+    if b_dims != [out] {
+        return Err(format!("bias `{}` has shape {b_dims:?} (expected [{out}])", b.name));
+    }
+    Ok(Layer { input: width, output: out, weight, bias })
+}
+
+/// Activation node `k`, which must read `prev`: its kind.
+fn read_activation(k: usize, act: &NodeProto, prev: &str) -> Result<Activation, String> {
+    let kind = match act.op_type.as_str() {
+        "Tanh" => Activation::Tanh,
+        "Relu" => Activation::Relu,
+        other => return Err(format!("node {k} is `{other}` (expected Tanh or Relu after a Gemm)")),
+    };
+    check_node(k, act, &act.op_type, 1)?;
+    if !act.attribute.is_empty() {
+        return Err(format!("node {k} ({}) has attributes", act.op_type));
+    }
+    if act.input[0] != prev {
+        return Err(format!("node {k} ({}) reads `{}` (expected `{prev}`)", act.op_type, act.input[0]));
+    }
+    Ok(kind)
 }
 
 fn is_default_domain(domain: &str) -> bool {

@@ -784,6 +784,18 @@ pub(crate) mod tests {
     #[test]
     fn git_revision_is_hex_or_unknown() {
         let r = git_revision();
-        assert!(r == "unknown" || r.chars().all(|c| c.is_ascii_hexdigit()), "{r}");
+        let hex = matches!(r.len(), 40 | 64) && r.chars().all(|c| c.is_ascii_hexdigit());
+        assert!(r == "unknown" || hex, "`{r}` is neither a commit hash nor `unknown`");
+        // In a git checkout (as the tests run from) it is the checkout's HEAD.
+        let head = std::process::Command::new("git")
+            .args(["rev-parse", "HEAD"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+        if let Some(head) = head {
+            assert_eq!(r, head);
+        }
     }
 }

@@ -428,10 +428,27 @@ mod tests {
         assert_eq!(tick_label(-0.001, (-1.0, 1.0)), "0.0");
     }
 
-    /// Writes /tmp/plot-demo.png for a person to look at.
+    /// The demo chart of three curves, two with a spread band, and a legend: the PNG decodes at
+    /// the requested size, every series is drawn in its colour, most of the picture is
+    /// background, and bands and anti-aliased text give it more than a few colours. Set
+    /// `PRR_PLOT_DEMO` to a path to keep a copy to look at.
     #[test]
-    #[ignore = "writes /tmp/plot-demo.png for a visual check"]
     fn demo_png() {
-        write_png(&demo_chart(), Path::new("/tmp/plot-demo.png"), 900, 560).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("demo.png");
+        write_png(&demo_chart(), &path, 900, 560).unwrap();
+        let (w, h, rgb) = read_png(&path);
+        assert_eq!((w, h), (900, 560));
+        assert_eq!(rgb.len(), 900 * 560 * 3);
+        for (i, &c) in PALETTE.iter().enumerate().take(3) {
+            assert!(count_colour(&rgb, c) > 200, "series {i} colour missing");
+        }
+        let white = count_colour(&rgb, (255, 255, 255));
+        assert!(white > rgb.len() / 3 / 2, "only {white} background pixels");
+        let distinct: std::collections::HashSet<&[u8]> = rgb.chunks_exact(3).collect();
+        assert!(distinct.len() > 20, "{} colours: the bands and anti-aliased text are missing", distinct.len());
+        if let Some(keep) = std::env::var_os("PRR_PLOT_DEMO") {
+            std::fs::copy(&path, keep).unwrap();
+        }
     }
 }

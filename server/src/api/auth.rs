@@ -223,7 +223,8 @@ fn read_token(path: &Path, which: &str) -> Result<String, ConfigError> {
 
 /// Writes a fresh token to `path` atomically, mode 0600: a temporary file in the same folder,
 /// fsync, then a link to `path` that fails if another process wrote it first (whose token is then
-/// used), and an fsync of the folder.
+/// used), and an fsync of the folder. Not `prr_engine::files::write_atomic`, which renames over
+/// the target: here a racing writer's token must win.
 fn create_token_file(path: &Path) -> Result<String, ConfigError> {
     let fail = |what: &str, e: std::io::Error| ConfigError(format!("cannot {what} {}: {e}", path.display()));
     let dir = match path.parent() {

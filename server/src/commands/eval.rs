@@ -66,10 +66,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
             let mut rng = Stream::Evaluation.rng(a.seed);
             let returns = runtime.block_on(play(&spec, &a, async |obs: &[f32], _| {
                 let out = model.stack.forward(&a.target.task, obs, 1)?;
-                let dist = match &task.log_std {
-                    Some(ls) => Distribution::Gaussian { mean: &out, log_std: ls },
-                    None => Distribution::Categorical { logits: &out },
-                };
+                let log_std = task.log_std.as_deref().unwrap_or_default();
+                let dist = Distribution::for_space(model.stack.action_space, &out, log_std);
                 Ok(if a.sample { dist.sample(&mut rng) } else { dist.mode() })
             }))?;
             (returns, format!("{} (in-process)", dir.display()))

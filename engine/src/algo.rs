@@ -1,4 +1,4 @@
-//! The paper's algorithms on top of [`ppo::train`](crate::ppo::train):
+//! The paper's algorithms on top of [`ppo::train`]:
 //! Algorithm 1 ([`train_module`]), Algorithm 2 ([`acquire`]), Algorithm 3 ([`transfer_residual`]),
 //! the weights-only reuse ([`transfer_weights`]) and the two baselines of section 4.1
 //! ([`finetune_l0`], "L0-only", and [`ppo_scratch`]).
@@ -15,6 +15,7 @@ use crate::stack::{Module, Stack, Task};
 #[serde(rename_all = "snake_case")]
 pub enum TransferKind {
     /// Algorithm 3: append a residual module with mask `[0, ..., 0, 1]` and learn it with `w`.
+    #[doc(alias = "residual")]
     Residual,
     /// Learn only the weight vector, every module frozen.
     WeightsOnly,
@@ -60,11 +61,14 @@ impl TransferKind {
 }
 
 /// One phase of Algorithm 2: a new module at `level` trained on the tasks of its mask.
+#[doc(alias = "mask")]
+#[doc(alias = "level")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MaskPhase {
     /// The module's level (0 for `L0`).
     pub level: u32,
     /// The mask: the tasks (and their environments) the module is trained on.
+    #[doc(alias = "mask")]
     pub tasks: Vec<TaskEnv>,
     /// Training budget of this module.
     pub budget: Budget,
@@ -122,6 +126,7 @@ fn new_module_mlp(obs: usize, out: usize, cfg: &PpoConfig, seed: u64) -> Mlp {
 /// Algorithm 1: trains a new module at `level` with mask `tasks`, every existing module frozen,
 /// learning the module and `w` (the new module's weight starts at 0; the first module's at 1).
 /// Every task of the mask gets the learned weight vector.
+#[doc(alias = "Algorithm 1")]
 pub fn train_module(
     stack: &Stack,
     level: u32,
@@ -285,6 +290,8 @@ pub fn phase_seed(seed: u64, k: u64) -> u64 {
 
 /// Algorithm 3: a new task reuses the stack through a new residual module (mask `[0, ..., 1]`)
 /// at the finest level, learned with `w`; all existing modules stay frozen.
+#[doc(alias = "Algorithm 3")]
+#[doc(alias = "residual")]
 pub fn transfer_residual(
     stack: &Stack,
     task: &TaskEnv,

@@ -1,10 +1,11 @@
 //! prr-engine: the Policy Residual Representation library (Zhou et al., IJCAI 2019).
 //!
 //! - [`stack`]: the PRR model: modules in levels, masks, per-task weight vectors (section 3.1).
-//! - [`env`]: environments behind one trait (FetchTheKey, CartPole).
+//! - [`env`](mod@env): environments behind one trait (FetchTheKey, CartPole).
 //! - [`ppo`] and [`algo`]: PPO and the paper's Algorithms 1, 2 and 3 plus the baselines.
 //! - [`artifact`], [`onnx`], [`runtime`]: model folders, ONNX export, ONNX Runtime inference.
 //! - [`runner`]: the FetchTheKey experiment of section 4.1.
+//! - [`rng`]: every random stream and sub-run seed, named; [`files`]: durable writes.
 
 pub mod algo;
 pub mod artifact;

@@ -71,7 +71,7 @@ pub fn key_task(keys: usize) -> TaskEnv {
     TaskEnv { name: format!("key{keys}"), env: EnvSpec::new(fetch_the_key::ID).with("keys", keys) }
 }
 
-/// The acquisition phases of the paper (Algorithm 2 with masks m0=[1,1], m11=[1,0], m12=[0,1]).
+/// The acquisition phases of the paper (Algorithm 2 with masks `m0 = [1, 1]`, `m11 = [1, 0]`, `m12 = [0, 1]`).
 pub fn acquisition_phases(p: &Protocol) -> Vec<MaskPhase> {
     vec![
         MaskPhase { level: 0, tasks: vec![key_task(1), key_task(2)], budget: Budget::Episodes(p.l0_episodes) },

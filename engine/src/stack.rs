@@ -10,6 +10,9 @@ use crate::mlp::{Mlp, Scratch, standard_normal};
 use crate::space::{Action, ActionSpace};
 
 /// One module `L_ij`: an MLP from the state to one component of the action.
+#[doc(alias = "module")]
+#[doc(alias = "residual")]
+#[doc(alias = "level")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Module {
     /// Its level: 0 for `L0`, 1 for `L1.j`, ...
@@ -23,12 +26,14 @@ pub struct Module {
 }
 
 /// A task the stack can act for, with its own weight vector.
+#[doc(alias = "task")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Task {
     /// The task's name, e.g. `key1`.
     pub name: String,
     /// The weight vector `w`, one entry per module in module order, each in [0, 1]
     /// (not normalised; modules added after the task was trained have 0).
+    #[doc(alias = "weight vector")]
     pub weights: Vec<f32>,
     /// Per-dimension log standard deviation, for continuous action spaces only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -36,6 +41,8 @@ pub struct Task {
 }
 
 /// A PRR stack: modules in levels and the tasks they serve.
+#[doc(alias = "PRR")]
+#[doc(alias = "policy residual representation")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Stack {
     /// Length of the observation vector.

@@ -1,4 +1,4 @@
-//! A PPO run's [`Checkpoint`]: its encoding, its consistency checks, the [`Fingerprint`] of the
+//! A PPO run's [`Checkpoint`]: its encoding, its consistency checks, the `Fingerprint` of the
 //! setup it belongs to, and the packed serde forms of its numbers.
 use std::time::Duration;
 
@@ -17,7 +17,7 @@ pub const CHECKPOINT_FORMAT: u32 = 1;
 pub(super) const CHECKPOINT_MAGIC: &[u8; 8] = b"PRR-CKPT";
 
 /// Everything a PPO run needs to continue exactly where it was after an update: resumed from it,
-/// [`train`] gives bit for bit the [`Outcome`] of the uninterrupted run. It holds the trainable
+/// [`train`](super::train) gives bit for bit the [`Outcome`](super::Outcome) of the uninterrupted run. It holds the trainable
 /// parameters (the trained module, the critic, the log-std: one flat vector) and the weight
 /// vector `w`, the Adam moments, every random number generator, each environment slot's task,
 /// episode so far and environment state, the current observations, the episodes, the weight
@@ -257,11 +257,11 @@ pub struct SlotState {
     pub len: u32,
     /// The slot's generator (resets and task draws).
     pub rng: Rng,
-    /// [`Environment::snapshot`] of each task's environment.
+    /// [`Environment::snapshot`](crate::env::Environment::snapshot) of each task's environment.
     pub envs: Vec<EnvState>,
 }
 
-/// One [`Environment::snapshot`].
+/// One [`Environment::snapshot`](crate::env::Environment::snapshot).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EnvState(#[serde(with = "packed::f64s")] pub Vec<f64>);
 

@@ -9,8 +9,8 @@
 //!
 //! One run is a [`Trainer`]; its main loop ([`Trainer::run`]) reads like CleanRL's `ppo.py`:
 //! collect a rollout ([`rollout`], through the [`EnvBatch`] interface), compute advantages
-//! ([`gae`]), update ([`update`], with [`adam`]), project the weights, report progress,
-//! checkpoint ([`checkpoint`]). A run can hand out a [`Checkpoint`] after any update (see
+//! (`gae`), update (`update`, with `adam`), project the weights, report progress, checkpoint
+//! ([`checkpoint`]). A run can hand out a [`Checkpoint`] after any update (see
 //! [`Hooks`]); a run resumed from it gives bit for bit the [`Outcome`] of the uninterrupted run,
 //! so training survives restarts.
 use std::sync::atomic::{AtomicBool, Ordering};

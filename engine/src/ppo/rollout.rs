@@ -99,7 +99,8 @@ impl LocalEnvs {
         }
         let mut obs = vec![0.0f32; num_envs * observation_size];
         let mut slots = Vec::with_capacity(num_envs);
-        for (i, o) in obs.chunks_exact_mut(observation_size.max(1)).take(num_envs).enumerate() {
+        for i in 0..num_envs {
+            let o = &mut obs[i * observation_size..(i + 1) * observation_size];
             let envs = tasks.iter().map(|t| t.env.make()).collect::<Result<Vec<_>>>()?;
             let mut slot = Slot { envs, task: 0, ret: 0.0, len: 0, rng: Stream::EnvSlot(i as u64).rng(seed) };
             slot.task = slot.rng.random_range(0..tasks.len());
@@ -168,8 +169,13 @@ impl EnvBatch for LocalEnvs {
     }
 
     fn restore(&mut self, slots: &[SlotState], observations: &[f32]) -> Result<()> {
-        if slots.len() != self.slots.len() || observations.len() != self.obs.len() {
+        if slots.len() != self.slots.len() {
             return Err(bad_checkpoint(format!("{} slots for {} environments", slots.len(), self.slots.len())));
+        }
+        if observations.len() != self.obs.len() {
+            let reason =
+                format!("{} observation numbers where the environments have {}", observations.len(), self.obs.len());
+            return Err(bad_checkpoint(reason));
         }
         for (i, (slot, st)) in self.slots.iter_mut().zip(slots).enumerate() {
             if st.envs.len() != slot.envs.len() || st.task >= slot.envs.len() {

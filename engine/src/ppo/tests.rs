@@ -8,6 +8,7 @@ use super::checkpoint::{CHECKPOINT_MAGIC, packed};
 use super::*;
 use crate::bench::{cartpole_task, cleanrl_cartpole};
 use crate::mlp::Activation;
+use crate::space::Action;
 use crate::stack::Stack;
 
 #[test]
@@ -312,4 +313,44 @@ fn checkpoints_written_before_the_base64_crate_still_decode() {
     let setup = residual_setup(&tiny(), Budget::Episodes(60));
     let o = train(setup, Hooks { resume: Some(ck), ..Hooks::default() }).unwrap();
     assert_eq!(o.episodes.len(), 60);
+}
+
+#[test]
+fn a_trainer_runs_any_env_batch() {
+    let setup = residual_setup(&tiny(), Budget::Episodes(20));
+    let a = outcome_bits(&train(setup.clone(), Hooks::default()).unwrap());
+    let envs = LocalEnvs::new(&setup.tasks, 4, setup.seed).unwrap();
+    let b = Trainer::with_envs(setup.clone(), Box::new(envs)).unwrap().run(Hooks::default()).unwrap();
+    assert_eq!(outcome_bits(&b), a, "the same run through with_envs");
+    let wrong = LocalEnvs::new(&setup.tasks, 3, setup.seed).unwrap();
+    let err = Trainer::with_envs(setup, Box::new(wrong)).err().unwrap();
+    assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "num_envs"), "{err}");
+}
+
+#[test]
+fn local_envs_report_steps_and_episodes() {
+    let tasks = [cartpole_task()];
+    let mut envs = LocalEnvs::new(&tasks, 3, 1).unwrap();
+    assert_eq!((envs.num_envs(), envs.observation_size()), (3, 4));
+    assert_eq!(envs.observations().len(), 12);
+    let (mut finished, mut steps) = (Vec::new(), 0u32);
+    while finished.len() < 5 {
+        let before = envs.observations().to_vec();
+        let step = envs.step(&[Action::Discrete(0), Action::Discrete(1), Action::Discrete(0)]).clone();
+        steps += 1;
+        assert_eq!(step.rewards.len(), 3);
+        for e in 0..3 {
+            let done = step.terminated[e] || step.truncated[e];
+            // A running episode moved on; an ended one restarted (a new first observation).
+            assert_ne!(&envs.observations()[e * 4..e * 4 + 4], &before[e * 4..e * 4 + 4], "step {steps}, env {e}");
+            if !done {
+                assert!(step.rewards[e] > 0.0);
+            }
+        }
+        finished.extend(step.finished.iter().cloned());
+    }
+    // Every episode pushed the pole one way: it falls over after a few steps, each rewarded 1.
+    assert!(finished.iter().all(|e| e.task == 0 && e.length >= 1 && e.ret == e.length as f32), "{finished:?}");
+    let total: u32 = finished.iter().map(|e| e.length).sum();
+    assert!(total <= 3 * steps);
 }

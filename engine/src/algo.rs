@@ -142,11 +142,7 @@ pub fn train_module(
     let mlp = outcome.trainable.clone().ok_or_else(|| Error::FailedPrecondition("no module was trained".into()))?;
     stack.push_module(Module { level, id, mask: tasks.iter().map(|t| t.name.clone()).collect(), mlp });
     for t in tasks {
-        stack.set_task(Task {
-            name: t.name.clone(),
-            weights: outcome.weights.clone(),
-            log_std: outcome.log_std.clone(),
-        });
+        stack.set_task(learned_task(&t.name, &outcome));
     }
     Ok((stack, outcome))
 }
@@ -171,17 +167,33 @@ pub fn module_setup(
     let mut weights = latest_weights(&stack);
     weights.push(if stack.modules.is_empty() { 1.0 } else { 0.0 });
     let setup = Setup {
-        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
         trainable: Some(new_module_mlp(stack.observation_size, stack.action_space.output_size(), cfg, seed)),
         weights,
+        ..weights_setup(&stack, tasks, budget, seed, cfg)
+    };
+    Ok((stack, setup))
+}
+
+/// The PPO run that learns only the weight vector over `stack`'s modules (all frozen) on
+/// `tasks`, from the latest task's weights and log-std; the other algorithms start from it and
+/// change what is trained.
+fn weights_setup(stack: &Stack, tasks: &[TaskEnv], budget: Budget, seed: u64, cfg: &PpoConfig) -> Setup {
+    Setup {
+        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
+        trainable: None,
+        weights: latest_weights(stack),
         train_weights: true,
         log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
         tasks: tasks.to_vec(),
         budget,
         seed,
         config: cfg.clone(),
-    };
-    Ok((stack, setup))
+    }
+}
+
+/// Task `name` as a run left it: its learned weight vector and log-std.
+fn learned_task(name: &str, outcome: &Outcome) -> Task {
+    Task { name: name.to_string(), weights: outcome.weights.clone(), log_std: outcome.log_std.clone() }
 }
 
 /// Where [`acquire`] starts: at phase `phase` (0 for a new acquisition) with the stack the
@@ -315,24 +327,9 @@ pub fn transfer_weights(
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
     check_new_task(stack, task)?;
-    let setup = Setup {
-        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
-        trainable: None,
-        weights: latest_weights(stack),
-        train_weights: true,
-        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
-        tasks: vec![task.clone()],
-        budget,
-        seed,
-        config: cfg.clone(),
-    };
-    let outcome = ppo::train(setup, hooks)?;
+    let outcome = ppo::train(weights_setup(stack, std::slice::from_ref(task), budget, seed, cfg), hooks)?;
     let mut stack = stack.clone();
-    stack.set_task(Task {
-        name: task.name.clone(),
-        weights: outcome.weights.clone(),
-        log_std: outcome.log_std.clone(),
-    });
+    stack.set_task(learned_task(&task.name, &outcome));
     Ok((stack, outcome))
 }
 
@@ -356,11 +353,7 @@ pub fn finetune_l0(
         trainable: Some(l0.mlp.clone()),
         weights: vec![1.0],
         train_weights: false,
-        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
-        tasks: vec![task.clone()],
-        budget,
-        seed,
-        config: cfg.clone(),
+        ..weights_setup(stack, std::slice::from_ref(task), budget, seed, cfg)
     };
     let outcome = ppo::train(setup, hooks)?;
     let mut out = Stack::new(stack.observation_size, stack.action_space);

@@ -66,6 +66,14 @@ pub enum SubRun {
     AcquisitionPhase(u64),
     /// Method `k` (in the order of `TransferKind::ALL`) on the experiment's new task.
     Transfer(u64),
+    /// Step `step` of evaluation episode `episode` (`prrd eval` against a server, which gets a
+    /// seed per step); distinct for steps below 2^20 and episodes below 2^36.
+    EvaluationStep {
+        /// The episode, from 0.
+        episode: u64,
+        /// The step within the episode, from 0.
+        step: u64,
+    },
 }
 
 impl SubRun {
@@ -75,6 +83,7 @@ impl SubRun {
             // Tag 0: the seeds acquisitions have always had (job checkpoints keep fitting).
             SubRun::AcquisitionPhase(i) => tagged(0, i),
             SubRun::Transfer(k) => tagged(1, k),
+            SubRun::EvaluationStep { episode, step } => tagged(2, ((episode << 20) | (step & 0xF_FFFF)) & MAX_INDEX),
         };
         phase_seed(seed, k)
     }
@@ -109,20 +118,28 @@ mod tests {
         let ids: HashSet<u64> = streams.iter().map(|s| s.id()).collect();
         assert_eq!(ids.len(), streams.len(), "two named streams share an id");
         assert!(!ids.contains(&0), "the default stream is nobody's");
-        // Every (seed, stream) pair of the experiment's sub-runs is distinct: the derived seeds
-        // differ from each other and from the run seeds, and the streams of one seed differ.
-        let mut pairs = HashSet::new();
+        // Every (seed, stream) pair is distinct: the seeds derived for sub-runs differ from each
+        // other and from the run seeds, and the streams of one seed differ (above). Checked
+        // pair by pair for the experiment's sub-runs, every named stream and the first 10,000
+        // slots.
         let mut seeds = HashSet::new();
         for run in 0..10u64 {
             seeds.insert(run);
-            let subs = (0..3).map(SubRun::AcquisitionPhase).chain((0..4).map(SubRun::Transfer));
+            let evaluation =
+                (0..3).flat_map(|episode| (0..200).map(move |step| SubRun::EvaluationStep { episode, step }));
+            let subs = (0..3).map(SubRun::AcquisitionPhase).chain((0..4).map(SubRun::Transfer)).chain(evaluation);
             for sub in subs {
                 assert!(seeds.insert(sub.seed(run)), "{sub:?} of run {run} repeats a seed");
-                for s in &streams {
-                    assert!(pairs.insert((sub.seed(run), s.id())));
-                }
             }
         }
+        let experiment: Vec<u64> = (0..10u64)
+            .flat_map(|run| {
+                (0..3).map(SubRun::AcquisitionPhase).chain((0..4).map(SubRun::Transfer)).map(move |s| s.seed(run))
+            })
+            .collect();
+        let pairs: HashSet<(u64, u64)> =
+            experiment.iter().flat_map(|seed| streams.iter().map(move |s| (*seed, s.id()))).collect();
+        assert_eq!(pairs.len(), experiment.len() * streams.len());
     }
 
     #[test]

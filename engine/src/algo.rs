@@ -482,4 +482,107 @@ mod tests {
         let err = ppo_scratch(&key(1), Budget::Episodes(100), 1, &tiny(), hooks).unwrap_err();
         assert!(matches!(err, Error::Cancelled));
     }
+
+    /// The caller's own error, as a server's job runner has one.
+    #[derive(Debug)]
+    enum JobError {
+        Engine(Error),
+        Refused(usize),
+    }
+
+    impl From<Error> for JobError {
+        fn from(e: Error) -> Self {
+            JobError::Engine(e)
+        }
+    }
+
+    /// An observer in the manner of a job runner: it borrows the caller's log, keeps a PPO
+    /// checkpoint of the running phase and the stack after each finished one, and can be told to
+    /// stop in a phase or to refuse a finished one.
+    struct Job<'a> {
+        log: &'a mut Vec<String>,
+        stop_in: Option<usize>,
+        refuse: Option<usize>,
+        checkpoint: Option<Vec<u8>>,
+        acquired: Option<(usize, Stack)>,
+    }
+
+    impl AcquireObserver for Job<'_> {
+        type Error = JobError;
+
+        fn run_phase(
+            &mut self,
+            phase: usize,
+            stack: &Stack,
+            train: PhaseTraining<'_>,
+        ) -> std::result::Result<(Stack, Outcome), JobError> {
+            self.log.push(format!("phase {phase} from {} modules", stack.modules.len()));
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let (stop_here, saved) = (self.stop_in == Some(phase), &mut self.checkpoint);
+            let mut on_checkpoint = |c: &Checkpoint| {
+                *saved = Some(c.to_bytes());
+                stop.store(stop_here, std::sync::atomic::Ordering::Relaxed);
+            };
+            let hooks = Hooks { cancel: Some(&stop), checkpoint: Some(&mut on_checkpoint), ..Hooks::default() };
+            Ok(train(hooks)?)
+        }
+
+        fn phase_done(&mut self, phase: usize, stack: &Stack, o: &Outcome) -> std::result::Result<(), JobError> {
+            self.log.push(format!(
+                "phase {phase} done: {} modules, {} episodes",
+                stack.modules.len(),
+                o.episodes.len()
+            ));
+            if self.refuse == Some(phase) {
+                return Err(JobError::Refused(phase));
+            }
+            self.acquired = Some((phase + 1, stack.clone()));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn acquisition_resumes_in_its_phase_and_stops_on_the_callers_error() {
+        let phases = vec![
+            MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
+            MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
+            MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
+        ];
+        let (whole, outcomes) = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut ()).unwrap();
+        assert_eq!(outcomes.len(), 3);
+        assert_eq!(whole, small_stack(7));
+        // Stopped in phase 1 after its first update ...
+        let mut log = Vec::new();
+        let mut job = Job { log: &mut log, stop_in: Some(1), refuse: None, checkpoint: None, acquired: None };
+        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut job).unwrap_err();
+        assert!(matches!(err, JobError::Engine(Error::Cancelled)), "{err:?}");
+        let (phase, stack) = job.acquired.take().unwrap();
+        let checkpoint = Checkpoint::from_bytes(&job.checkpoint.take().unwrap()).unwrap();
+        assert_eq!((phase, stack.modules.len()), (1, 1));
+        // ... and resumed there: the same stack as the uninterrupted acquisition, bit for bit.
+        let start = AcquireStart { phase, stack, checkpoint: Some(checkpoint) };
+        let mut job = Job { log: &mut log, stop_in: None, refuse: None, checkpoint: None, acquired: None };
+        let (resumed, outcomes) = acquire(&phases, 7, &tiny(), start, &mut job).unwrap();
+        assert_eq!(resumed, whole);
+        assert_eq!(outcomes.len(), 2);
+        assert_eq!(log[0], "phase 0 from 0 modules");
+        assert!(log[1].starts_with("phase 0 done: 1 modules, 8 episodes"), "{log:?}");
+        assert_eq!(log[2], "phase 1 from 1 modules");
+        assert_eq!(log[3], "phase 1 from 1 modules", "{log:?}");
+        assert_eq!(log.len(), 7, "{log:?}");
+        // The caller's error after a phase stops the acquisition there.
+        let mut log = Vec::new();
+        let mut job = Job { log: &mut log, stop_in: None, refuse: Some(0), checkpoint: None, acquired: None };
+        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut job).unwrap_err();
+        assert!(matches!(err, JobError::Refused(0)), "{err:?}");
+        assert_eq!(log.len(), 2, "phase 1 never started: {log:?}");
+        // Starting past the last phase returns the stack as it is; beyond that is refused.
+        let done = AcquireStart { phase: 3, stack: whole.clone(), checkpoint: None };
+        let (same, none) = acquire(&phases, 7, &tiny(), done, &mut ()).unwrap();
+        assert!(same == whole && none.is_empty());
+        let beyond = AcquireStart { phase: 4, stack: whole, checkpoint: None };
+        let err = acquire(&phases, 7, &tiny(), beyond, &mut ()).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "phase"), "{err}");
+        assert!(acquire(&[], 7, &tiny(), AcquireStart::default(), &mut ()).is_err());
+    }
 }

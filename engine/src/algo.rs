@@ -1,4 +1,4 @@
-//! The paper's algorithms on top of [`ppo::train`](crate::ppo::train):
+//! The paper's algorithms on top of [`ppo::train`]:
 //! Algorithm 1 ([`train_module`]), Algorithm 2 ([`acquire`]), Algorithm 3 ([`transfer_residual`]),
 //! the weights-only reuse ([`transfer_weights`]) and the two baselines of section 4.1
 //! ([`finetune_l0`], "L0-only", and [`ppo_scratch`]).
@@ -15,6 +15,7 @@ use crate::stack::{Module, Stack, Task};
 #[serde(rename_all = "snake_case")]
 pub enum TransferKind {
     /// Algorithm 3: append a residual module with mask `[0, ..., 0, 1]` and learn it with `w`.
+    #[doc(alias = "residual")]
     Residual,
     /// Learn only the weight vector, every module frozen.
     WeightsOnly,
@@ -60,11 +61,14 @@ impl TransferKind {
 }
 
 /// One phase of Algorithm 2: a new module at `level` trained on the tasks of its mask.
+#[doc(alias = "mask")]
+#[doc(alias = "level")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MaskPhase {
     /// The module's level (0 for `L0`).
     pub level: u32,
     /// The mask: the tasks (and their environments) the module is trained on.
+    #[doc(alias = "mask")]
     pub tasks: Vec<TaskEnv>,
     /// Training budget of this module.
     pub budget: Budget,
@@ -122,6 +126,7 @@ fn new_module_mlp(obs: usize, out: usize, cfg: &PpoConfig, seed: u64) -> Mlp {
 /// Algorithm 1: trains a new module at `level` with mask `tasks`, every existing module frozen,
 /// learning the module and `w` (the new module's weight starts at 0; the first module's at 1).
 /// Every task of the mask gets the learned weight vector.
+#[doc(alias = "Algorithm 1")]
 pub fn train_module(
     stack: &Stack,
     level: u32,
@@ -137,11 +142,7 @@ pub fn train_module(
     let mlp = outcome.trainable.clone().ok_or_else(|| Error::FailedPrecondition("no module was trained".into()))?;
     stack.push_module(Module { level, id, mask: tasks.iter().map(|t| t.name.clone()).collect(), mlp });
     for t in tasks {
-        stack.set_task(Task {
-            name: t.name.clone(),
-            weights: outcome.weights.clone(),
-            log_std: outcome.log_std.clone(),
-        });
+        stack.set_task(learned_task(&t.name, &outcome));
     }
     Ok((stack, outcome))
 }
@@ -166,17 +167,33 @@ pub fn module_setup(
     let mut weights = latest_weights(&stack);
     weights.push(if stack.modules.is_empty() { 1.0 } else { 0.0 });
     let setup = Setup {
-        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
         trainable: Some(new_module_mlp(stack.observation_size, stack.action_space.output_size(), cfg, seed)),
         weights,
+        ..weights_setup(&stack, tasks, budget, seed, cfg)
+    };
+    Ok((stack, setup))
+}
+
+/// The PPO run that learns only the weight vector over `stack`'s modules (all frozen) on
+/// `tasks`, from the latest task's weights and log-std; the other algorithms start from it and
+/// change what is trained.
+fn weights_setup(stack: &Stack, tasks: &[TaskEnv], budget: Budget, seed: u64, cfg: &PpoConfig) -> Setup {
+    Setup {
+        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
+        trainable: None,
+        weights: latest_weights(stack),
         train_weights: true,
         log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
         tasks: tasks.to_vec(),
         budget,
         seed,
         config: cfg.clone(),
-    };
-    Ok((stack, setup))
+    }
+}
+
+/// Task `name` as a run left it: its learned weight vector and log-std.
+fn learned_task(name: &str, outcome: &Outcome) -> Task {
+    Task { name: name.to_string(), weights: outcome.weights.clone(), log_std: outcome.log_std.clone() }
 }
 
 /// Where [`acquire`] starts: at phase `phase` (0 for a new acquisition) with the stack the
@@ -285,6 +302,8 @@ pub fn phase_seed(seed: u64, k: u64) -> u64 {
 
 /// Algorithm 3: a new task reuses the stack through a new residual module (mask `[0, ..., 1]`)
 /// at the finest level, learned with `w`; all existing modules stay frozen.
+#[doc(alias = "Algorithm 3")]
+#[doc(alias = "residual")]
 pub fn transfer_residual(
     stack: &Stack,
     task: &TaskEnv,
@@ -308,24 +327,9 @@ pub fn transfer_weights(
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
     check_new_task(stack, task)?;
-    let setup = Setup {
-        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
-        trainable: None,
-        weights: latest_weights(stack),
-        train_weights: true,
-        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
-        tasks: vec![task.clone()],
-        budget,
-        seed,
-        config: cfg.clone(),
-    };
-    let outcome = ppo::train(setup, hooks)?;
+    let outcome = ppo::train(weights_setup(stack, std::slice::from_ref(task), budget, seed, cfg), hooks)?;
     let mut stack = stack.clone();
-    stack.set_task(Task {
-        name: task.name.clone(),
-        weights: outcome.weights.clone(),
-        log_std: outcome.log_std.clone(),
-    });
+    stack.set_task(learned_task(&task.name, &outcome));
     Ok((stack, outcome))
 }
 
@@ -349,11 +353,7 @@ pub fn finetune_l0(
         trainable: Some(l0.mlp.clone()),
         weights: vec![1.0],
         train_weights: false,
-        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
-        tasks: vec![task.clone()],
-        budget,
-        seed,
-        config: cfg.clone(),
+        ..weights_setup(stack, std::slice::from_ref(task), budget, seed, cfg)
     };
     let outcome = ppo::train(setup, hooks)?;
     let mut out = Stack::new(stack.observation_size, stack.action_space);
@@ -481,5 +481,108 @@ mod tests {
         let hooks = Hooks { cancel: Some(&flag), ..Hooks::default() };
         let err = ppo_scratch(&key(1), Budget::Episodes(100), 1, &tiny(), hooks).unwrap_err();
         assert!(matches!(err, Error::Cancelled));
+    }
+
+    /// The caller's own error, as a server's job runner has one.
+    #[derive(Debug)]
+    enum JobError {
+        Engine(Error),
+        Refused(usize),
+    }
+
+    impl From<Error> for JobError {
+        fn from(e: Error) -> Self {
+            JobError::Engine(e)
+        }
+    }
+
+    /// An observer in the manner of a job runner: it borrows the caller's log, keeps a PPO
+    /// checkpoint of the running phase and the stack after each finished one, and can be told to
+    /// stop in a phase or to refuse a finished one.
+    struct Job<'a> {
+        log: &'a mut Vec<String>,
+        stop_in: Option<usize>,
+        refuse: Option<usize>,
+        checkpoint: Option<Vec<u8>>,
+        acquired: Option<(usize, Stack)>,
+    }
+
+    impl AcquireObserver for Job<'_> {
+        type Error = JobError;
+
+        fn run_phase(
+            &mut self,
+            phase: usize,
+            stack: &Stack,
+            train: PhaseTraining<'_>,
+        ) -> std::result::Result<(Stack, Outcome), JobError> {
+            self.log.push(format!("phase {phase} from {} modules", stack.modules.len()));
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let (stop_here, saved) = (self.stop_in == Some(phase), &mut self.checkpoint);
+            let mut on_checkpoint = |c: &Checkpoint| {
+                *saved = Some(c.to_bytes());
+                stop.store(stop_here, std::sync::atomic::Ordering::Relaxed);
+            };
+            let hooks = Hooks { cancel: Some(&stop), checkpoint: Some(&mut on_checkpoint), ..Hooks::default() };
+            Ok(train(hooks)?)
+        }
+
+        fn phase_done(&mut self, phase: usize, stack: &Stack, o: &Outcome) -> std::result::Result<(), JobError> {
+            self.log.push(format!(
+                "phase {phase} done: {} modules, {} episodes",
+                stack.modules.len(),
+                o.episodes.len()
+            ));
+            if self.refuse == Some(phase) {
+                return Err(JobError::Refused(phase));
+            }
+            self.acquired = Some((phase + 1, stack.clone()));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn acquisition_resumes_in_its_phase_and_stops_on_the_callers_error() {
+        let phases = vec![
+            MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
+            MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
+            MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
+        ];
+        let (whole, outcomes) = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut ()).unwrap();
+        assert_eq!(outcomes.len(), 3);
+        assert_eq!(whole, small_stack(7));
+        // Stopped in phase 1 after its first update ...
+        let mut log = Vec::new();
+        let mut job = Job { log: &mut log, stop_in: Some(1), refuse: None, checkpoint: None, acquired: None };
+        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut job).unwrap_err();
+        assert!(matches!(err, JobError::Engine(Error::Cancelled)), "{err:?}");
+        let (phase, stack) = job.acquired.take().unwrap();
+        let checkpoint = Checkpoint::from_bytes(&job.checkpoint.take().unwrap()).unwrap();
+        assert_eq!((phase, stack.modules.len()), (1, 1));
+        // ... and resumed there: the same stack as the uninterrupted acquisition, bit for bit.
+        let start = AcquireStart { phase, stack, checkpoint: Some(checkpoint) };
+        let mut job = Job { log: &mut log, stop_in: None, refuse: None, checkpoint: None, acquired: None };
+        let (resumed, outcomes) = acquire(&phases, 7, &tiny(), start, &mut job).unwrap();
+        assert_eq!(resumed, whole);
+        assert_eq!(outcomes.len(), 2);
+        assert_eq!(log[0], "phase 0 from 0 modules");
+        assert!(log[1].starts_with("phase 0 done: 1 modules, 8 episodes"), "{log:?}");
+        assert_eq!(log[2], "phase 1 from 1 modules");
+        assert_eq!(log[3], "phase 1 from 1 modules", "{log:?}");
+        assert_eq!(log.len(), 7, "{log:?}");
+        // The caller's error after a phase stops the acquisition there.
+        let mut log = Vec::new();
+        let mut job = Job { log: &mut log, stop_in: None, refuse: Some(0), checkpoint: None, acquired: None };
+        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut job).unwrap_err();
+        assert!(matches!(err, JobError::Refused(0)), "{err:?}");
+        assert_eq!(log.len(), 2, "phase 1 never started: {log:?}");
+        // Starting past the last phase returns the stack as it is; beyond that is refused.
+        let done = AcquireStart { phase: 3, stack: whole.clone(), checkpoint: None };
+        let (same, none) = acquire(&phases, 7, &tiny(), done, &mut ()).unwrap();
+        assert!(same == whole && none.is_empty());
+        let beyond = AcquireStart { phase: 4, stack: whole, checkpoint: None };
+        let err = acquire(&phases, 7, &tiny(), beyond, &mut ()).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "phase"), "{err}");
+        assert!(acquire(&[], 7, &tiny(), AcquireStart::default(), &mut ()).is_err());
     }
 }

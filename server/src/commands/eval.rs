@@ -11,7 +11,7 @@ use prr_client::act::PolicyTarget;
 use prr_client::{BearerToken, Remote, status_error};
 use prr_engine::artifact;
 use prr_engine::env::{EnvSpec, Rng};
-use prr_engine::rng::Stream;
+use prr_engine::rng::{Stream, SubRun};
 use prr_engine::runner;
 use prr_engine::space::Action;
 use prr_engine::stack::Distribution;
@@ -129,7 +129,7 @@ async fn play(
         let mut ret = 0.0f32;
         for step in 0u64.. {
             // A distinct seed per step: one seed for every step would draw the same number.
-            let step_seed = prr_engine::rng::phase_seed(a.seed, episode.wrapping_mul(1 << 20).wrapping_add(step));
+            let step_seed = SubRun::EvaluationStep { episode, step }.seed(a.seed);
             let action = act(&obs, step_seed).await?;
             let s = env.step(&action, &mut rng, &mut obs);
             ret += s.reward;

@@ -1,14 +1,13 @@
-//! The paper's algorithms on top of [`ppo::train`](crate::ppo::train):
+//! The paper's algorithms on top of [`ppo::train`]:
 //! Algorithm 1 ([`train_module`]), Algorithm 2 ([`acquire`]), Algorithm 3 ([`transfer_residual`]),
 //! the weights-only reuse ([`transfer_weights`]) and the two baselines of section 4.1
 //! ([`finetune_l0`], "L0-only", and [`ppo_scratch`]).
-use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use crate::env::Rng;
 use crate::error::{Error, Result};
 use crate::mlp::Mlp;
-use crate::ppo::{self, Budget, Hooks, Outcome, PpoConfig, Setup, TaskEnv};
+use crate::ppo::{self, Budget, Checkpoint, Hooks, Outcome, PpoConfig, Setup, TaskEnv};
+use crate::rng::{Stream, SubRun};
 use crate::stack::{Module, Stack, Task};
 
 /// How a new task reuses a stack, or which baseline runs instead.
@@ -16,6 +15,7 @@ use crate::stack::{Module, Stack, Task};
 #[serde(rename_all = "snake_case")]
 pub enum TransferKind {
     /// Algorithm 3: append a residual module with mask `[0, ..., 0, 1]` and learn it with `w`.
+    #[doc(alias = "residual")]
     Residual,
     /// Learn only the weight vector, every module frozen.
     WeightsOnly,
@@ -39,14 +39,36 @@ impl TransferKind {
             TransferKind::Scratch => "ppo-scratch",
         }
     }
+
+    /// Runs this method (or baseline) for the new `task` on `stack`: the one dispatch from a
+    /// kind to [`transfer_residual`], [`transfer_weights`], [`finetune_l0`] or [`ppo_scratch`].
+    pub fn run(
+        self,
+        stack: &Stack,
+        task: &TaskEnv,
+        budget: Budget,
+        seed: u64,
+        cfg: &PpoConfig,
+        hooks: Hooks<'_>,
+    ) -> Result<(Stack, Outcome)> {
+        match self {
+            TransferKind::Residual => transfer_residual(stack, task, budget, seed, cfg, hooks),
+            TransferKind::WeightsOnly => transfer_weights(stack, task, budget, seed, cfg, hooks),
+            TransferKind::FinetuneL0 => finetune_l0(stack, task, budget, seed, cfg, hooks),
+            TransferKind::Scratch => ppo_scratch(task, budget, seed, cfg, hooks),
+        }
+    }
 }
 
 /// One phase of Algorithm 2: a new module at `level` trained on the tasks of its mask.
+#[doc(alias = "mask")]
+#[doc(alias = "level")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MaskPhase {
     /// The module's level (0 for `L0`).
     pub level: u32,
     /// The mask: the tasks (and their environments) the module is trained on.
+    #[doc(alias = "mask")]
     pub tasks: Vec<TaskEnv>,
     /// Training budget of this module.
     pub budget: Budget,
@@ -96,8 +118,7 @@ pub fn check_new_task(stack: &Stack, task: &TaskEnv) -> Result<()> {
 }
 
 fn new_module_mlp(obs: usize, out: usize, cfg: &PpoConfig, seed: u64) -> Mlp {
-    let mut rng = Rng::seed_from_u64(seed);
-    rng.set_stream(7);
+    let mut rng = Stream::ModuleInit.rng(seed);
     // Small output gain (CleanRL's 0.01): a new residual starts near zero.
     Mlp::orthogonal(&[&[obs][..], &cfg.hidden, &[out]].concat(), 0.01, cfg.activation, &mut rng)
 }
@@ -105,6 +126,7 @@ fn new_module_mlp(obs: usize, out: usize, cfg: &PpoConfig, seed: u64) -> Mlp {
 /// Algorithm 1: trains a new module at `level` with mask `tasks`, every existing module frozen,
 /// learning the module and `w` (the new module's weight starts at 0; the first module's at 1).
 /// Every task of the mask gets the learned weight vector.
+#[doc(alias = "Algorithm 1")]
 pub fn train_module(
     stack: &Stack,
     level: u32,
@@ -120,11 +142,7 @@ pub fn train_module(
     let mlp = outcome.trainable.clone().ok_or_else(|| Error::FailedPrecondition("no module was trained".into()))?;
     stack.push_module(Module { level, id, mask: tasks.iter().map(|t| t.name.clone()).collect(), mlp });
     for t in tasks {
-        stack.set_task(Task {
-            name: t.name.clone(),
-            weights: outcome.weights.clone(),
-            log_std: outcome.log_std.clone(),
-        });
+        stack.set_task(learned_task(&t.name, &outcome));
     }
     Ok((stack, outcome))
 }
@@ -149,50 +167,143 @@ pub fn module_setup(
     let mut weights = latest_weights(&stack);
     weights.push(if stack.modules.is_empty() { 1.0 } else { 0.0 });
     let setup = Setup {
-        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
         trainable: Some(new_module_mlp(stack.observation_size, stack.action_space.output_size(), cfg, seed)),
         weights,
+        ..weights_setup(&stack, tasks, budget, seed, cfg)
+    };
+    Ok((stack, setup))
+}
+
+/// The PPO run that learns only the weight vector over `stack`'s modules (all frozen) on
+/// `tasks`, from the latest task's weights and log-std; the other algorithms start from it and
+/// change what is trained.
+fn weights_setup(stack: &Stack, tasks: &[TaskEnv], budget: Budget, seed: u64, cfg: &PpoConfig) -> Setup {
+    Setup {
+        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
+        trainable: None,
+        weights: latest_weights(stack),
         train_weights: true,
         log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
         tasks: tasks.to_vec(),
         budget,
         seed,
         config: cfg.clone(),
-    };
-    Ok((stack, setup))
+    }
 }
 
-/// Algorithm 2: experience acquisition, one module per mask, coarse to fine. `on_phase` gets
-/// each phase's index before it starts, and the hooks for it.
-pub fn acquire(
+/// Task `name` as a run left it: its learned weight vector and log-std.
+fn learned_task(name: &str, outcome: &Outcome) -> Task {
+    Task { name: name.to_string(), weights: outcome.weights.clone(), log_std: outcome.log_std.clone() }
+}
+
+/// Where [`acquire`] starts: at phase `phase` (0 for a new acquisition) with the stack the
+/// phases before it acquired and, when that phase was interrupted, its PPO checkpoint.
+#[derive(Clone, Debug)]
+pub struct AcquireStart {
+    /// The first phase to train.
+    pub phase: usize,
+    /// The stack acquired by phases `0..phase` ([`Stack::empty`] at phase 0).
+    pub stack: Stack,
+    /// Resume phase `phase` from this checkpoint (unless its hooks bring one of their own).
+    pub checkpoint: Option<Checkpoint>,
+}
+
+impl Default for AcquireStart {
+    /// A new acquisition: phase 0, an empty stack, no checkpoint.
+    fn default() -> Self {
+        AcquireStart { phase: 0, stack: Stack::empty(), checkpoint: None }
+    }
+}
+
+/// The training of one phase, handed to [`AcquireObserver::run_phase`]: call it once, with the
+/// phase's hooks; it returns the stack with the phase's module and the PPO outcome.
+pub type PhaseTraining<'a> = &'a mut dyn FnMut(Hooks<'_>) -> Result<(Stack, Outcome)>;
+
+/// What [`acquire`] asks of its caller phase by phase: the hooks of each phase's PPO run, and
+/// what to do once a phase is done (store a checkpoint, count episodes, ...). Errors of either
+/// stop the acquisition and are returned by [`acquire`]. `()` observes nothing.
+pub trait AcquireObserver {
+    /// The caller's error type; the engine's errors convert into it.
+    type Error: From<Error>;
+
+    /// Runs phase `phase`, which starts from `stack` (the modules acquired so far): builds the
+    /// phase's [`Hooks`], which may borrow the caller's state, and calls `train` with them.
+    /// The default trains without hooks.
+    fn run_phase(
+        &mut self,
+        phase: usize,
+        stack: &Stack,
+        train: PhaseTraining<'_>,
+    ) -> std::result::Result<(Stack, Outcome), Self::Error> {
+        let _ = (phase, stack);
+        Ok(train(Hooks::default())?)
+    }
+
+    /// Called once phase `phase` is done, with the stack it acquired and its outcome.
+    fn phase_done(&mut self, phase: usize, stack: &Stack, outcome: &Outcome) -> std::result::Result<(), Self::Error> {
+        let _ = (phase, stack, outcome);
+        Ok(())
+    }
+}
+
+impl AcquireObserver for () {
+    type Error = Error;
+}
+
+/// Algorithm 2: experience acquisition, one module per mask, coarse to fine, each phase an
+/// Algorithm 1 run ([`train_module`]) seeded with [`SubRun::AcquisitionPhase`]. Starts where
+/// `start` says; `observer` gives each phase its hooks and hears when it is done. Returns the
+/// acquired stack and the outcomes of the phases it ran, in order.
+#[doc(alias = "Algorithm 2")]
+#[doc(alias = "experience acquisition")]
+pub fn acquire<O: AcquireObserver>(
     phases: &[MaskPhase],
     seed: u64,
     cfg: &PpoConfig,
-    mut hooks_for: impl FnMut(usize) -> Hooks<'static>,
-) -> Result<(Stack, Vec<Outcome>)> {
-    let first = phases.first().ok_or_else(|| Error::param("masks", "at least one mask is needed"))?;
-    let probe = first.tasks.first().ok_or_else(|| Error::param("masks", "a mask selects no task"))?.env.make()?;
-    let mut stack = Stack::new(probe.observation_size(), probe.action_space());
-    let mut outcomes = Vec::with_capacity(phases.len());
-    for (i, p) in phases.iter().enumerate() {
-        let (s, o) = train_module(&stack, p.level, &p.tasks, p.budget, phase_seed(seed, i as u64), cfg, hooks_for(i))?;
+    start: AcquireStart,
+    observer: &mut O,
+) -> std::result::Result<(Stack, Vec<Outcome>), O::Error> {
+    if phases.is_empty() {
+        return Err(Error::param("masks", "at least one mask is needed").into());
+    }
+    if phases.iter().any(|p| p.tasks.is_empty()) {
+        return Err(Error::param("masks", "a mask selects no task").into());
+    }
+    if start.phase > phases.len() {
+        let reason = format!("phase {} of an acquisition with {} phases", start.phase, phases.len());
+        return Err(Error::param("phase", reason).into());
+    }
+    let AcquireStart { phase: first, mut stack, checkpoint: mut resume } = start;
+    let mut outcomes = Vec::with_capacity(phases.len() - first);
+    for (i, p) in phases.iter().enumerate().skip(first) {
+        let phase_seed = SubRun::AcquisitionPhase(i as u64).seed(seed);
+        let (s, o) = {
+            let before = &stack;
+            let mut train = |mut hooks: Hooks<'_>| {
+                if hooks.resume.is_none() {
+                    hooks.resume = resume.take();
+                }
+                train_module(before, p.level, &p.tasks, p.budget, phase_seed, cfg, hooks)
+            };
+            observer.run_phase(i, before, &mut train)?
+        };
+        observer.phase_done(i, &s, &o)?;
         stack = s;
         outcomes.push(o);
     }
     Ok((stack, outcomes))
 }
 
-/// A distinct, reproducible seed for sub-run `k` of a run seeded with `seed`.
+/// Moved to [`rng::phase_seed`](crate::rng::phase_seed); prefer a named [`SubRun`].
+#[deprecated(note = "use prr_engine::rng::phase_seed, or a named prr_engine::rng::SubRun")]
 pub fn phase_seed(seed: u64, k: u64) -> u64 {
-    // SplitMix64 step: decorrelates neighbouring seeds.
-    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(k + 1));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::rng::phase_seed(seed, k)
 }
 
 /// Algorithm 3: a new task reuses the stack through a new residual module (mask `[0, ..., 1]`)
 /// at the finest level, learned with `w`; all existing modules stay frozen.
+#[doc(alias = "Algorithm 3")]
+#[doc(alias = "residual")]
 pub fn transfer_residual(
     stack: &Stack,
     task: &TaskEnv,
@@ -216,24 +327,9 @@ pub fn transfer_weights(
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
     check_new_task(stack, task)?;
-    let setup = Setup {
-        frozen: stack.modules.iter().map(|m| m.mlp.clone()).collect(),
-        trainable: None,
-        weights: latest_weights(stack),
-        train_weights: true,
-        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
-        tasks: vec![task.clone()],
-        budget,
-        seed,
-        config: cfg.clone(),
-    };
-    let outcome = ppo::train(setup, hooks)?;
+    let outcome = ppo::train(weights_setup(stack, std::slice::from_ref(task), budget, seed, cfg), hooks)?;
     let mut stack = stack.clone();
-    stack.set_task(Task {
-        name: task.name.clone(),
-        weights: outcome.weights.clone(),
-        log_std: outcome.log_std.clone(),
-    });
+    stack.set_task(learned_task(&task.name, &outcome));
     Ok((stack, outcome))
 }
 
@@ -257,11 +353,7 @@ pub fn finetune_l0(
         trainable: Some(l0.mlp.clone()),
         weights: vec![1.0],
         train_weights: false,
-        log_std: stack.tasks.last().and_then(|t| t.log_std.clone()),
-        tasks: vec![task.clone()],
-        budget,
-        seed,
-        config: cfg.clone(),
+        ..weights_setup(stack, std::slice::from_ref(task), budget, seed, cfg)
     };
     let outcome = ppo::train(setup, hooks)?;
     let mut out = Stack::new(stack.observation_size, stack.action_space);
@@ -280,15 +372,7 @@ pub fn ppo_scratch(
     cfg: &PpoConfig,
     hooks: Hooks<'_>,
 ) -> Result<(Stack, Outcome)> {
-    train_module(
-        &Stack::new(0, crate::space::ActionSpace::Discrete { n: 1 }),
-        0,
-        std::slice::from_ref(task),
-        budget,
-        seed,
-        cfg,
-        hooks,
-    )
+    train_module(&Stack::empty(), 0, std::slice::from_ref(task), budget, seed, cfg, hooks)
 }
 
 #[cfg(test)]
@@ -310,7 +394,7 @@ mod tests {
             MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
             MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
         ];
-        acquire(&phases, seed, &tiny(), |_| Hooks::default()).unwrap().0
+        acquire(&phases, seed, &tiny(), AcquireStart::default(), &mut ()).unwrap().0
     }
 
     fn bits(m: &Mlp) -> Vec<u32> {
@@ -397,5 +481,108 @@ mod tests {
         let hooks = Hooks { cancel: Some(&flag), ..Hooks::default() };
         let err = ppo_scratch(&key(1), Budget::Episodes(100), 1, &tiny(), hooks).unwrap_err();
         assert!(matches!(err, Error::Cancelled));
+    }
+
+    /// The caller's own error, as a server's job runner has one.
+    #[derive(Debug)]
+    enum JobError {
+        Engine(Error),
+        Refused(usize),
+    }
+
+    impl From<Error> for JobError {
+        fn from(e: Error) -> Self {
+            JobError::Engine(e)
+        }
+    }
+
+    /// An observer in the manner of a job runner: it borrows the caller's log, keeps a PPO
+    /// checkpoint of the running phase and the stack after each finished one, and can be told to
+    /// stop in a phase or to refuse a finished one.
+    struct Job<'a> {
+        log: &'a mut Vec<String>,
+        stop_in: Option<usize>,
+        refuse: Option<usize>,
+        checkpoint: Option<Vec<u8>>,
+        acquired: Option<(usize, Stack)>,
+    }
+
+    impl AcquireObserver for Job<'_> {
+        type Error = JobError;
+
+        fn run_phase(
+            &mut self,
+            phase: usize,
+            stack: &Stack,
+            train: PhaseTraining<'_>,
+        ) -> std::result::Result<(Stack, Outcome), JobError> {
+            self.log.push(format!("phase {phase} from {} modules", stack.modules.len()));
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let (stop_here, saved) = (self.stop_in == Some(phase), &mut self.checkpoint);
+            let mut on_checkpoint = |c: &Checkpoint| {
+                *saved = Some(c.to_bytes());
+                stop.store(stop_here, std::sync::atomic::Ordering::Relaxed);
+            };
+            let hooks = Hooks { cancel: Some(&stop), checkpoint: Some(&mut on_checkpoint), ..Hooks::default() };
+            Ok(train(hooks)?)
+        }
+
+        fn phase_done(&mut self, phase: usize, stack: &Stack, o: &Outcome) -> std::result::Result<(), JobError> {
+            self.log.push(format!(
+                "phase {phase} done: {} modules, {} episodes",
+                stack.modules.len(),
+                o.episodes.len()
+            ));
+            if self.refuse == Some(phase) {
+                return Err(JobError::Refused(phase));
+            }
+            self.acquired = Some((phase + 1, stack.clone()));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn acquisition_resumes_in_its_phase_and_stops_on_the_callers_error() {
+        let phases = vec![
+            MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
+            MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
+            MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
+        ];
+        let (whole, outcomes) = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut ()).unwrap();
+        assert_eq!(outcomes.len(), 3);
+        assert_eq!(whole, small_stack(7));
+        // Stopped in phase 1 after its first update ...
+        let mut log = Vec::new();
+        let mut job = Job { log: &mut log, stop_in: Some(1), refuse: None, checkpoint: None, acquired: None };
+        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut job).unwrap_err();
+        assert!(matches!(err, JobError::Engine(Error::Cancelled)), "{err:?}");
+        let (phase, stack) = job.acquired.take().unwrap();
+        let checkpoint = Checkpoint::from_bytes(&job.checkpoint.take().unwrap()).unwrap();
+        assert_eq!((phase, stack.modules.len()), (1, 1));
+        // ... and resumed there: the same stack as the uninterrupted acquisition, bit for bit.
+        let start = AcquireStart { phase, stack, checkpoint: Some(checkpoint) };
+        let mut job = Job { log: &mut log, stop_in: None, refuse: None, checkpoint: None, acquired: None };
+        let (resumed, outcomes) = acquire(&phases, 7, &tiny(), start, &mut job).unwrap();
+        assert_eq!(resumed, whole);
+        assert_eq!(outcomes.len(), 2);
+        assert_eq!(log[0], "phase 0 from 0 modules");
+        assert!(log[1].starts_with("phase 0 done: 1 modules, 8 episodes"), "{log:?}");
+        assert_eq!(log[2], "phase 1 from 1 modules");
+        assert_eq!(log[3], "phase 1 from 1 modules", "{log:?}");
+        assert_eq!(log.len(), 7, "{log:?}");
+        // The caller's error after a phase stops the acquisition there.
+        let mut log = Vec::new();
+        let mut job = Job { log: &mut log, stop_in: None, refuse: Some(0), checkpoint: None, acquired: None };
+        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut job).unwrap_err();
+        assert!(matches!(err, JobError::Refused(0)), "{err:?}");
+        assert_eq!(log.len(), 2, "phase 1 never started: {log:?}");
+        // Starting past the last phase returns the stack as it is; beyond that is refused.
+        let done = AcquireStart { phase: 3, stack: whole.clone(), checkpoint: None };
+        let (same, none) = acquire(&phases, 7, &tiny(), done, &mut ()).unwrap();
+        assert!(same == whole && none.is_empty());
+        let beyond = AcquireStart { phase: 4, stack: whole, checkpoint: None };
+        let err = acquire(&phases, 7, &tiny(), beyond, &mut ()).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "phase"), "{err}");
+        assert!(acquire(&[], 7, &tiny(), AcquireStart::default(), &mut ()).is_err());
     }
 }

@@ -12,8 +12,7 @@
 //! and finally [`Stack::validate`]. Every refusal is an [`Error::Artifact`] naming the offending
 //! file.
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs::{self, File};
-use std::io::Write as _;
+use std::fs;
 use std::path::{Component, Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -22,6 +21,7 @@ use sha2::{Digest, Sha256};
 
 use crate::env::EnvSpec;
 use crate::error::{Error, Result};
+use crate::files::{sync_dir, write_synced};
 use crate::mlp::Activation;
 use crate::onnx::{module_from_onnx, module_to_onnx};
 use crate::space::ActionSpace;
@@ -223,16 +223,6 @@ fn encode(model: &Model) -> Result<(Manifest, ModuleFiles)> {
     Ok((manifest, files))
 }
 
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = File::create_new(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(path, e))?;
-    f.sync_all().map_err(|e| Error::io(path, e))
-}
-
-fn sync_dir(path: &Path) -> Result<()> {
-    File::open(path).and_then(|d| d.sync_all()).map_err(|e| Error::io(path, e))
-}
-
 /// Writes `model` to `models_root/<name>/<version>/` atomically (see the module docs) and returns
 /// that folder. Refuses with [`Error::FailedPrecondition`] if the version already exists, and
 /// with [`Error::InvalidParameter`] if the name, version or stack is invalid.
@@ -378,7 +368,6 @@ pub fn load(dir: &Path) -> Result<Model> {
         )));
     }
 
-    let width = manifest.action_space.output_size();
     let mut modules = Vec::with_capacity(manifest.modules.len());
     let (mut ids, mut files) = (BTreeSet::new(), BTreeSet::new());
     for entry in &manifest.modules {
@@ -388,38 +377,7 @@ pub fn load(dir: &Path) -> Result<Model> {
         if !files.insert(entry.file.as_str()) || entry.file == MANIFEST {
             return Err(bad(format!("module file `{}` is used twice", entry.file)));
         }
-        let path = module_path(dir, entry)?;
-        let bytes = read_module_file(&path, entry)?;
-        let mlp = module_from_onnx(&bytes)
-            .map_err(|r| Error::artifact(&path, format!("not a valid prr ONNX module: {r}")))?;
-        let shape_err = |what: String| Error::artifact(&path, format!("shape mismatch with the manifest: {what}"));
-        if mlp.input_size() != manifest.observation_size {
-            return Err(shape_err(format!(
-                "the module takes {} inputs, observation_size is {}",
-                mlp.input_size(),
-                manifest.observation_size
-            )));
-        }
-        if mlp.output_size() != width {
-            return Err(shape_err(format!(
-                "the module outputs {} numbers, the action size is {width}",
-                mlp.output_size()
-            )));
-        }
-        if mlp.hidden_sizes() != entry.hidden {
-            return Err(shape_err(format!(
-                "hidden sizes are {:?}, the manifest says {:?}",
-                mlp.hidden_sizes(),
-                entry.hidden
-            )));
-        }
-        if mlp.activation != entry.activation {
-            return Err(shape_err(format!(
-                "activation is {:?}, the manifest says {:?}",
-                mlp.activation, entry.activation
-            )));
-        }
-        modules.push(Module { level: entry.level, id: entry.id.clone(), mask: entry.mask.clone(), mlp });
+        modules.push(load_module(dir, &manifest, entry)?);
     }
 
     let mut task_names = BTreeSet::new();
@@ -440,6 +398,38 @@ pub fn load(dir: &Path) -> Result<Model> {
     };
     stack.validate().map_err(|r| bad(format!("invalid stack: {r}")))?;
     Ok(Model { name: manifest.name, version: manifest.version, stack, provenance: manifest.provenance })
+}
+
+/// Module `entry` of the folder `dir`: its file read, checked against its SHA-256 and parsed,
+/// and its shapes checked against the manifest.
+fn load_module(dir: &Path, manifest: &Manifest, entry: &ModuleEntry) -> Result<Module> {
+    let width = manifest.action_space.output_size();
+    let path = module_path(dir, entry)?;
+    let bytes = read_module_file(&path, entry)?;
+    let mlp =
+        module_from_onnx(&bytes).map_err(|r| Error::artifact(&path, format!("not a valid prr ONNX module: {r}")))?;
+    let shape_err = |what: String| Error::artifact(&path, format!("shape mismatch with the manifest: {what}"));
+    if mlp.input_size() != manifest.observation_size {
+        return Err(shape_err(format!(
+            "the module takes {} inputs, observation_size is {}",
+            mlp.input_size(),
+            manifest.observation_size
+        )));
+    }
+    if mlp.output_size() != width {
+        return Err(shape_err(format!("the module outputs {} numbers, the action size is {width}", mlp.output_size())));
+    }
+    if mlp.hidden_sizes() != entry.hidden {
+        return Err(shape_err(format!(
+            "hidden sizes are {:?}, the manifest says {:?}",
+            mlp.hidden_sizes(),
+            entry.hidden
+        )));
+    }
+    if mlp.activation != entry.activation {
+        return Err(shape_err(format!("activation is {:?}, the manifest says {:?}", mlp.activation, entry.activation)));
+    }
+    Ok(Module { level: entry.level, id: entry.id.clone(), mask: entry.mask.clone(), mlp })
 }
 
 /// The versions of model `name` under `models_root`, ascending: only folders whose name is a
@@ -794,6 +784,18 @@ pub(crate) mod tests {
     #[test]
     fn git_revision_is_hex_or_unknown() {
         let r = git_revision();
-        assert!(r == "unknown" || r.chars().all(|c| c.is_ascii_hexdigit()), "{r}");
+        let hex = matches!(r.len(), 40 | 64) && r.chars().all(|c| c.is_ascii_hexdigit());
+        assert!(r == "unknown" || hex, "`{r}` is neither a commit hash nor `unknown`");
+        // In a git checkout (as the tests run from) it is the checkout's HEAD.
+        let head = std::process::Command::new("git")
+            .args(["rev-parse", "HEAD"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+        if let Some(head) = head {
+            assert_eq!(r, head);
+        }
     }
 }

@@ -10,6 +10,9 @@ use crate::mlp::{Mlp, Scratch, standard_normal};
 use crate::space::{Action, ActionSpace};
 
 /// One module `L_ij`: an MLP from the state to one component of the action.
+#[doc(alias = "module")]
+#[doc(alias = "residual")]
+#[doc(alias = "level")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Module {
     /// Its level: 0 for `L0`, 1 for `L1.j`, ...
@@ -23,12 +26,14 @@ pub struct Module {
 }
 
 /// A task the stack can act for, with its own weight vector.
+#[doc(alias = "task")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Task {
     /// The task's name, e.g. `key1`.
     pub name: String,
     /// The weight vector `w`, one entry per module in module order, each in [0, 1]
     /// (not normalised; modules added after the task was trained have 0).
+    #[doc(alias = "weight vector")]
     pub weights: Vec<f32>,
     /// Per-dimension log standard deviation, for continuous action spaces only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -36,6 +41,8 @@ pub struct Task {
 }
 
 /// A PRR stack: modules in levels and the tasks they serve.
+#[doc(alias = "PRR")]
+#[doc(alias = "policy residual representation")]
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Stack {
     /// Length of the observation vector.
@@ -48,18 +55,33 @@ pub struct Stack {
     pub tasks: Vec<Task>,
 }
 
-/// `w / ||w||_1`. All-zero weights (never produced by training) give a uniform vector.
+/// The normalised weight vector `w_hat = w / sum(w)`, the paper's `normalize(w)`: for the
+/// weight vectors the model holds (entries in [0, 1]) that is `w / ||w||_1`. A vector whose sum
+/// is not positive (never left by training, see [`project`]) gives the uniform vector. The one
+/// definition: training, export and serving use it, and `torch::normalise` is it on tensors.
+#[doc(alias = "weight vector")]
+#[doc(alias = "normalize")]
 pub fn normalise(w: &[f32]) -> Vec<f32> {
-    let s: f32 = w.iter().map(|x| x.abs()).sum();
-    if s <= 0.0 {
-        return vec![1.0 / w.len().max(1) as f32; w.len()];
-    }
-    w.iter().map(|x| x / s).collect()
+    let s: f32 = w.iter().sum();
+    if s > 0.0 { w.iter().map(|x| x / s).collect() } else { vec![1.0 / w.len().max(1) as f32; w.len()] }
 }
 
-/// Projects a weight vector back into [0, 1] after an update.
-pub fn project(w: &mut [f32]) {
+/// Projects a weight vector back into the feasible set after an update: every entry into
+/// [0, 1]; the trained module's entry (index `trained`) up to at least `floor` (a weight held at
+/// 0 passes no gradient to its module, see `PpoConfig::min_trained_weight`); and a vector left
+/// all zero replaced by `fallback` (of the same length: training passes the vector before the
+/// update, normalised).
+#[doc(alias = "weight vector")]
+pub fn project(w: &mut [f32], trained: Option<usize>, floor: f32, fallback: &[f32]) {
     w.iter_mut().for_each(|x| *x = x.clamp(0.0, 1.0));
+    if let Some(x) = trained.and_then(|k| w.get_mut(k))
+        && *x < floor
+    {
+        *x = floor;
+    }
+    if w.iter().all(|x| *x == 0.0) {
+        w.copy_from_slice(fallback);
+    }
 }
 
 /// `out[b] = sum_k w_hat[k] * outputs[k][b]`, elementwise over rows of width `width`.
@@ -77,6 +99,12 @@ impl Stack {
     /// An empty stack for the given spaces.
     pub fn new(observation_size: usize, action_space: ActionSpace) -> Self {
         Stack { observation_size, action_space, modules: Vec::new(), tasks: Vec::new() }
+    }
+
+    /// A stack with no module, whose spaces are placeholders: the first module trained into it
+    /// (`algo::train_module`) gives it the spaces of that module's environment.
+    pub fn empty() -> Self {
+        Stack::new(0, ActionSpace::Discrete { n: 1 })
     }
 
     /// The task with this name.
@@ -220,7 +248,17 @@ pub enum Distribution<'a> {
 
 const HALF_LN_2PI: f32 = 0.918_938_5;
 
-impl Distribution<'_> {
+impl<'a> Distribution<'a> {
+    /// The distribution of `space` with the combined output `head` of one row: categorical over
+    /// logits for a discrete space, Gaussian with mean `head` and `log_std` for a continuous one
+    /// (`log_std` is not read for a discrete space).
+    pub fn for_space(space: ActionSpace, head: &'a [f32], log_std: &'a [f32]) -> Self {
+        match space {
+            ActionSpace::Discrete { .. } => Distribution::Categorical { logits: head },
+            ActionSpace::Continuous { .. } => Distribution::Gaussian { mean: head, log_std },
+        }
+    }
+
     /// Draws an action.
     pub fn sample(&self, rng: &mut Rng) -> Action {
         match *self {
@@ -327,8 +365,22 @@ mod tests {
         let w = normalise(&[0.5, 0.5, 1.0]);
         assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6 && (w[2] - 0.5).abs() < 1e-6);
         let mut p = vec![-0.3, 0.4, 1.7];
-        project(&mut p);
+        project(&mut p, None, 0.5, &[0.2, 0.3, 0.5]);
         assert_eq!(p, vec![0.0, 0.4, 1.0]);
+        // The trained module's floor, and the fallback for a vector clamped to all zeros.
+        let mut p = vec![0.3, -0.2, 0.001];
+        project(&mut p, Some(2), 0.01, &[0.2, 0.3, 0.5]);
+        assert_eq!(p, vec![0.3, 0.0, 0.01]);
+        let mut p = vec![-0.3, 0.0, -1.0];
+        project(&mut p, None, 0.01, &[0.2, 0.3, 0.5]);
+        assert_eq!(p, vec![0.2, 0.3, 0.5]);
+        let mut p = vec![-0.3, 0.0, -1.0];
+        project(&mut p, Some(1), 0.01, &[0.2, 0.3, 0.5]);
+        assert_eq!(p, vec![0.0, 0.01, 0.0], "the floor keeps the vector from collapsing");
+        // Sums that are not positive normalise to the uniform vector.
+        assert_eq!(normalise(&[0.0, 0.0]), [0.5, 0.5]);
+        assert_eq!(normalise(&[1e-9, 3e-9]), [0.25, 0.75]);
+        assert!(normalise(&[]).is_empty());
     }
 
     #[test]

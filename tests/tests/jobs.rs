@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use prr_client::AuthedChannel;
 use prr_engine::artifact;
+use prr_proto::job_state;
 use prr_proto::v1 as pb;
 use prr_proto::v1::training_client::TrainingClient;
 use prr_server::config::ServeConfig;
@@ -52,7 +53,7 @@ fn training(d: &TestDaemon) -> TrainingClient<AuthedChannel> {
 fn config(data: &Path) -> impl FnOnce(&mut ServeConfig) {
     let data = data.to_path_buf();
     move |c: &mut ServeConfig| {
-        c.admin_token_file = data.join(prr_server::auth::ADMIN_TOKEN_FILE);
+        c.auth.admin_token_file = data.join(prr_server::api::auth::ADMIN_TOKEN_FILE);
         c.data_dir = data;
     }
 }
@@ -156,8 +157,10 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     // The store has the history.
     let id: u64 = r.id.parse().unwrap();
     let events: Vec<String> = d.state.jobs.events(id).unwrap().into_iter().map(|e| e.1).collect();
-    assert_eq!(events.first().map(String::as_str), Some("queued"));
-    assert!(events.iter().any(|s| s == "running") && events.last().map(String::as_str) == Some("succeeded"));
+    let name = job_state::name;
+    assert_eq!(events.first().map(String::as_str), Some(name(pb::JobState::Queued)));
+    assert!(events.iter().any(|s| s == name(pb::JobState::Running)), "{events:?}");
+    assert_eq!(events.last().map(String::as_str), Some(name(pb::JobState::Succeeded)));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -373,7 +376,8 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
 
 /// A client of a `prrd` process with its admin token.
 async fn process_training(addr: &str, data: &Path) -> TrainingClient<AuthedChannel> {
-    let token = prr_client::BearerToken::from_file(&data.join(prr_server::auth::ADMIN_TOKEN_FILE)).expect("a token");
+    let token =
+        prr_client::BearerToken::from_file(&data.join(prr_server::api::auth::ADMIN_TOKEN_FILE)).expect("a token");
     let channel = prr_client::connect(addr).await.expect("prrd answers");
     TrainingClient::new(tonic::service::interceptor::InterceptedService::new(channel, token))
 }
@@ -410,7 +414,7 @@ async fn kill_9_during_a_job_leaves_models_and_store_consistent() {
                 |r| Ok((r.get(0)?, r.get(1)?)),
             )
             .unwrap();
-        assert_eq!((state.as_str(), checkpoints), ("running", 1));
+        assert_eq!((state.as_str(), checkpoints), (job_state::name(pb::JobState::Running), 1));
     }
     // A save interrupted by a crash (its writer is gone) is cleared away at the next start; one
     // whose writer lives is left alone.

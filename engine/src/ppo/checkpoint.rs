@@ -244,7 +244,10 @@ fn digest<T: Serialize + ?Sized>(v: &T) -> String {
     hex::encode(Sha256::digest(serde_json::to_vec(v).unwrap_or_default()))
 }
 
-/// One environment slot in a [`Checkpoint`] (see [`EnvBatch::snapshot`](super::EnvBatch::snapshot)).
+/// One environment slot in a [`Checkpoint`] (see [`EnvBatch::snapshot`](super::EnvBatch::snapshot)):
+/// the episode so far (task, return, length), which every batch has, and the slot's generator
+/// and environment states, which a batch without them (a remote game) fills as it can and
+/// checks in its [`EnvBatch::restore`](super::EnvBatch::restore).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SlotState {

@@ -297,9 +297,12 @@ impl Trainer {
         }
     }
 
-    /// Trains until the budget is used up (or `hooks.cancel` is set); `hooks.resume` is
-    /// [`train`]'s business and ignored here.
+    /// Trains until the budget is used up (or `hooks.cancel` is set). A trainer resumes through
+    /// [`restore`](Self::restore): hooks with `resume` set are refused.
     pub fn run(mut self, mut hooks: Hooks<'_>) -> Result<Outcome> {
+        if hooks.resume.is_some() {
+            return Err(Error::param("resume", "a Trainer resumes through Trainer::restore"));
+        }
         self.started = Instant::now();
         let mut last_checkpoint = self.started;
         loop {

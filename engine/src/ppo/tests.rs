@@ -354,3 +354,14 @@ fn local_envs_report_steps_and_episodes() {
     let total: u32 = finished.iter().map(|e| e.length).sum();
     assert!(total <= 3 * steps);
 }
+
+#[test]
+fn a_trainer_resumes_only_through_restore() {
+    let setup = residual_setup(&tiny(), Budget::Episodes(60));
+    let ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 1)).unwrap();
+    let hooks = Hooks { resume: Some(ck.clone()), ..Hooks::default() };
+    let err = Trainer::new(setup.clone()).unwrap().run(hooks).unwrap_err();
+    assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "resume"), "{err}");
+    // Restored, it checkpoints what it was restored from.
+    assert!(Trainer::restore(setup, ck.clone()).unwrap().checkpoint().same_state(&ck));
+}

@@ -1,4 +1,4 @@
-//! Every random number of the engine comes from here: one generator type, the seeds of a run's
+//! Every random number the engine draws comes from here: one generator type, the seeds of a run's
 //! sub-runs ([`SubRun`]) and the named streams ([`Stream`]) that one seed is split into.
 //!
 //! A PPO run with seed `s` draws everything from `Stream::X.rng(s)` for its named streams `X`;

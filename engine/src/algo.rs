@@ -294,12 +294,6 @@ pub fn acquire<O: AcquireObserver>(
     Ok((stack, outcomes))
 }
 
-/// Moved to [`rng::phase_seed`](crate::rng::phase_seed); prefer a named [`SubRun`].
-#[deprecated(note = "use prr_engine::rng::phase_seed, or a named prr_engine::rng::SubRun")]
-pub fn phase_seed(seed: u64, k: u64) -> u64 {
-    crate::rng::phase_seed(seed, k)
-}
-
 /// Algorithm 3: a new task reuses the stack through a new residual module (mask `[0, ..., 1]`)
 /// at the finest level, learned with `w`; all existing modules stay frozen.
 #[doc(alias = "Algorithm 3")]

@@ -162,20 +162,6 @@ impl AcquireObserver for EpisodeTicker<'_> {
     }
 }
 
-/// Runs one transfer method (or baseline) on a new task.
-#[deprecated(note = "use TransferKind::run")]
-pub fn run_transfer(
-    kind: TransferKind,
-    stack: &Stack,
-    task: &TaskEnv,
-    budget: Budget,
-    seed: u64,
-    cfg: &PpoConfig,
-    hooks: Hooks<'_>,
-) -> Result<(Stack, Outcome)> {
-    kind.run(stack, task, budget, seed, cfg, hooks)
-}
-
 /// Runs every seed, `p.workers` at a time; `tick` gets finished-episode counts from all threads.
 pub fn run_all(p: &Protocol, tick: &(dyn Fn(u64) + Sync)) -> Result<Vec<SeedResult>> {
     let next = AtomicUsize::new(0);

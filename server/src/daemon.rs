@@ -23,6 +23,7 @@ use crate::api::models::ModelsApi;
 use crate::api::policy::PolicyApi;
 use crate::api::training::TrainingApi;
 use crate::config::{ConfigError, ServeConfig};
+use crate::datadir::DataDirLock;
 use crate::jobs::Jobs;
 use crate::serving::registry::Registry;
 use crate::telemetry::metrics::{self, Metrics};
@@ -43,6 +44,8 @@ pub struct AppState {
     pub jobs: Arc<Jobs>,
     /// The tokens; the call layer checks them before any service sees a call.
     pub auth: Arc<Auth>,
+    /// The data folder's lock, held for the daemon's life.
+    pub data_lock: DataDirLock,
 }
 
 /// Why the daemon could not start.
@@ -76,6 +79,8 @@ impl Daemon {
         }
         std::fs::create_dir_all(&config.data_dir)
             .map_err(|e| ConfigError(format!("cannot create the data folder {}: {e}", config.data_dir.display())))?;
+        // First: a second daemon must not touch the tokens or the job store of the first.
+        let data_lock = DataDirLock::acquire(&config.data_dir)?;
         let auth = Arc::new(Auth::load(&config.auth)?);
         let tls = config.tls.as_ref().map(|t| t.load()).transpose()?;
         prr_engine::runtime::init().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -111,6 +116,7 @@ impl Daemon {
             calls: Arc::new(Calls::default()),
             auth,
             jobs,
+            data_lock,
         });
         Ok(Daemon { state, listener, metrics_listener, tls })
     }

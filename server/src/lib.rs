@@ -8,12 +8,14 @@
 //!   call layer, tokens, deadlines and TLS.
 //! - [`telemetry`]: metrics and logging.
 //! - [`commands`]: `prrd experiment`, `env`, `bench` and `eval`.
+//! - [`datadir`]: the lock that keeps one daemon per data folder.
 //! - [`daemon`]: the wiring of `prrd serve`; [`cli`]: the command line.
 pub mod api;
 pub mod cli;
 pub mod commands;
 pub mod config;
 pub mod daemon;
+pub mod datadir;
 pub mod jobs;
 pub mod serving;
 pub mod telemetry;

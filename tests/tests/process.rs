@@ -213,6 +213,30 @@ fn configuration_errors_exit_64() {
 }
 
 #[test]
+fn a_second_daemon_on_one_data_folder_exits_64_naming_the_first() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let mut first = Prrd::start(root.path(), data.path());
+    first.wait_for("prrd serving", "listen");
+    let out = prrd()
+        .args(["serve", "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--models"])
+        .arg(root.path())
+        .arg("--data-dir")
+        .arg(data.path())
+        .env_remove("PRRD_CONFIG")
+        .output()
+        .expect("prrd runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(64), "{stderr}");
+    assert!(stderr.contains(&format!("pid {}", first.child.id())), "{stderr}");
+    first.signal("TERM");
+    assert_eq!(first.wait_exit(Duration::from_secs(20)), 0);
+    // The lock goes with the process: a new daemon starts.
+    let mut again = Prrd::start(root.path(), data.path());
+    again.wait_for("prrd serving", "listen");
+}
+
+#[test]
 fn json_logs_are_one_object_per_line() {
     let root = root_with_test_model();
     let data = tempfile::tempdir().unwrap();

@@ -48,6 +48,13 @@ impl Error {
     pub fn artifact(path: impl Into<PathBuf>, reason: impl Into<String>) -> Self {
         Error::Artifact { path: path.into(), reason: reason.into() }
     }
+    /// A run whose losses or parameters stopped being finite at `update` (counted from 1 over
+    /// the run): [`Error::FailedPrecondition`] with the message `diverged at update N`. Not a
+    /// variant of its own: `prr-server` matches the variants exhaustively, and a new one would
+    /// not compile there until it chooses a status code for it.
+    pub fn diverged(update: u64) -> Self {
+        Error::FailedPrecondition(format!("diverged at update {update}"))
+    }
     /// Wraps an I/O error with the path it happened on.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io { path: path.into(), source }

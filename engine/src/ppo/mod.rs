@@ -35,6 +35,8 @@ pub mod rollout;
 mod update;
 
 #[cfg(test)]
+mod stop_tests;
+#[cfg(test)]
 mod tests;
 
 use adam::Adam;
@@ -135,7 +137,8 @@ pub struct Outcome {
 pub struct Hooks<'a> {
     /// Called after every update.
     pub progress: Option<&'a mut dyn FnMut(&Progress)>,
-    /// Checked before every rollout: set it to stop with [`Error::Cancelled`].
+    /// Checked before every rollout step, epoch and minibatch: set it to stop with
+    /// [`Error::Cancelled`] within one environment step or one minibatch.
     pub cancel: Option<&'a AtomicBool>,
     /// Called after an update once `checkpoint_every` has passed since the run started or since
     /// the last call (never after the last update: the run is then finished).
@@ -305,13 +308,13 @@ impl Trainer {
         }
         self.started = Instant::now();
         let mut last_checkpoint = self.started;
+        let cancel = hooks.cancel;
+        let cancelled = || cancel.is_some_and(|c| c.load(Ordering::Relaxed));
         loop {
-            if hooks.cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
-                return Err(Error::Cancelled);
-            }
+            stop_if(&cancelled)?;
             let lr = self.learning_rate();
             let w_hat = normalise(&self.params.w);
-            let rollout = self.collect_rollout(&w_hat);
+            let rollout = self.collect_rollout(&w_hat, &cancelled)?;
             if let Budget::Episodes(b) = self.setup.budget {
                 self.episodes.truncate(b as usize);
             }
@@ -320,7 +323,8 @@ impl Trainer {
                 break;
             }
             let (adv, ret) = self.advantages();
-            let losses = self.update(&adv, &ret, lr)?;
+            let losses = self.update(&adv, &ret, lr, &cancelled)?;
+            self.check_finite(losses)?;
             self.project_weights(&w_hat);
             self.pull_parameters();
             let progress = self.progress(losses);
@@ -339,6 +343,23 @@ impl Trainer {
             }
         }
         Ok(self.outcome())
+    }
+
+    /// Refuses to go on once the last update's losses or the parameters it left (`theta`: the
+    /// critic, the module and the log-std; and `w`) are not all finite: a run that diverged
+    /// would otherwise train on, and checkpoint, garbage. Non-finite gradients show here too:
+    /// Adam's step carries them into the parameters.
+    fn check_finite(&self, losses: Losses) -> Result<()> {
+        let losses_finite = [losses.policy, losses.value, losses.entropy].iter().all(|x| x.is_finite());
+        let all_finite = |t: &Tensor| t.isfinite().all().int64_value(&[]) != 0;
+        let params_finite = all_finite(&self.params.theta) && self.params.w_var.as_ref().is_none_or(all_finite);
+        if losses_finite && params_finite {
+            Ok(())
+        } else {
+            // Counted from 1 over the whole run: the weight history has one entry per update
+            // before this one, resumed runs included (it is in the checkpoint).
+            Err(Error::diverged(self.weight_history.len() as u64 + 1))
+        }
     }
 
     /// Width of a module's output.
@@ -459,8 +480,15 @@ fn check_spaces(setup: &Setup, envs: &dyn EnvBatch) -> Result<()> {
     Ok(())
 }
 
+/// [`Error::Cancelled`] once `cancelled` says so; polled inside every loop of a run.
+fn stop_if(cancelled: &dyn Fn() -> bool) -> Result<()> {
+    if cancelled() { Err(Error::Cancelled) } else { Ok(()) }
+}
+
 /// Runs PPO as `setup` says, from `hooks.resume` if it is given.
 pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
+    // Building the environments is work too: a run cancelled before it starts does none.
+    stop_if(&|| hooks.cancel.is_some_and(|c| c.load(Ordering::Relaxed)))?;
     let trainer = match hooks.resume.take() {
         Some(ck) => Trainer::restore(setup, ck)?,
         None => Trainer::new(setup)?,

@@ -240,20 +240,22 @@ pub(super) struct Collected {
 
 impl Trainer {
     /// Collects up to `num_steps` steps of every environment with the current policy and
-    /// weights `w_hat` into the buffer, stopping early once the budget is reached.
-    pub(super) fn collect_rollout(&mut self, w_hat: &[f32]) -> Collected {
+    /// weights `w_hat` into the buffer, stopping early once the budget is reached, and with
+    /// [`Error::Cancelled`] (the buffer then half written) once `cancelled` says so.
+    pub(super) fn collect_rollout(&mut self, w_hat: &[f32], cancelled: &dyn Fn() -> bool) -> Result<Collected> {
         let t_len = self.setup.config.num_steps;
         for t in 0..t_len {
+            super::stop_if(cancelled)?;
             self.act(t, w_hat);
             let step = self.envs.step(&self.work.actions);
             record_step(&mut self.buf, t, step, &self.policy.critic, self.setup.config.gamma as f32);
             self.episodes.extend_from_slice(&step.finished);
             self.steps += self.envs.num_envs() as u64;
             if self.setup.budget.reached(self.episodes.len() as u64, self.steps) {
-                return Collected { filled: t + 1, budget_reached: true };
+                return Ok(Collected { filled: t + 1, budget_reached: true });
             }
         }
-        Collected { filled: t_len, budget_reached: false }
+        Ok(Collected { filled: t_len, budget_reached: false })
     }
 
     /// Step `t`'s observations, frozen outputs, values and sampled actions (into `work.actions`).

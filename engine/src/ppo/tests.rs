@@ -42,17 +42,17 @@ impl Checkpoint {
     }
 }
 
-fn key_task(k: usize) -> TaskEnv {
+pub(super) fn key_task(k: usize) -> TaskEnv {
     TaskEnv { name: format!("key{k}"), env: crate::env::EnvSpec::new("fetch-the-key").with("keys", k) }
 }
 
-fn tiny() -> PpoConfig {
+pub(super) fn tiny() -> PpoConfig {
     PpoConfig { num_envs: 4, num_steps: 32, epochs: 2, minibatches: 2, hidden: vec![16], ..PpoConfig::default() }
 }
 
 /// Algorithm 3's shape: a frozen module, a new trainable residual (weight 0), `w` learned;
 /// two tasks, so that slots switch tasks and environments.
-fn residual_setup(cfg: &PpoConfig, budget: Budget) -> Setup {
+pub(super) fn residual_setup(cfg: &PpoConfig, budget: Budget) -> Setup {
     let mut rng = Rng::seed_from_u64(5);
     let frozen = Mlp::orthogonal(&[27, 16, 4], 1.0, Activation::Tanh, &mut rng);
     let trainable = Mlp::orthogonal(&[27, 16, 4], 0.01, Activation::Tanh, &mut rng);

@@ -28,8 +28,10 @@ struct Columns {
 }
 
 impl Trainer {
-    /// Epochs of minibatch updates on the rollout in the buffer at learning rate `lr`.
-    pub(super) fn update(&mut self, adv: &[f32], ret: &[f32], lr: f64) -> Result<Losses> {
+    /// Epochs of minibatch updates on the rollout in the buffer at learning rate `lr`; stops
+    /// with [`Error::Cancelled`](crate::error::Error::Cancelled) before the next epoch or
+    /// minibatch once `cancelled` says so.
+    pub(super) fn update(&mut self, adv: &[f32], ret: &[f32], lr: f64, cancelled: &dyn Fn() -> bool) -> Result<Losses> {
         let (table, cols) = self.sample_table(adv, ret);
         let rows = adv.len();
         // Without a learned w the normalised weights are constants.
@@ -40,9 +42,11 @@ impl Trainer {
         let mut idx: Vec<i64> = (0..rows as i64).collect();
         let mut last = None;
         for _ in 0..cfg.epochs {
+            super::stop_if(cancelled)?;
             idx.shuffle(&mut self.policy_rng);
             let shuffled = table.index_select(0, &Tensor::from_slice(&idx));
             for k in 0..cfg.minibatches {
+                super::stop_if(cancelled)?;
                 let m = shuffled.narrow(0, (k * mb) as i64, mb as i64);
                 let (pg_loss, v_loss, entropy) = self.minibatch_losses(&m, cols, &fixed_w_hat, log_std.as_ref())?;
                 let loss = &pg_loss - &entropy * cfg.entropy_coef + &v_loss * cfg.value_coef;

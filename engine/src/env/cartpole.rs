@@ -12,7 +12,9 @@ use std::collections::BTreeMap;
 
 use rand::Rng as _;
 
-use crate::env::{Environment, Rng, Step, check_param_names, check_snapshot_len, parse_param, snapshot_count};
+use crate::env::{
+    Environment, Rng, Step, check_max_steps, check_param_names, check_snapshot_len, parse_param, snapshot_count,
+};
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -45,7 +47,8 @@ pub const SNAPSHOT_SIZE: usize = 6;
 /// Parameters (`max_steps`).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Config {
-    /// Steps after which an episode is truncated, at least 1 (default 500, as CartPole-v1).
+    /// Steps after which an episode is truncated, 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS) (default 500, as
+    /// CartPole-v1).
     pub max_steps: usize,
 }
 
@@ -67,12 +70,9 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Checks that `max_steps` is at least 1.
+    /// Checks that `max_steps` is in 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS).
     pub fn validate(&self) -> Result<()> {
-        if self.max_steps == 0 {
-            return Err(Error::param("max_steps", "must be at least 1, got 0"));
-        }
-        Ok(())
+        check_max_steps(self.max_steps)
     }
 }
 
@@ -466,7 +466,9 @@ mod tests {
     fn params_are_checked() {
         let p = |k: &str, v: &str| BTreeMap::from([(k.to_string(), v.to_string())]);
         assert_eq!(Config::from_params(&p("max_steps", "200")).unwrap().max_steps, 200);
-        for (k, v) in [("max_steps", "0"), ("max_steps", "x"), ("keys", "1")] {
+        let at_most = crate::env::MAX_EPISODE_STEPS.to_string();
+        assert_eq!(Config::from_params(&p("max_steps", &at_most)).unwrap().max_steps, crate::env::MAX_EPISODE_STEPS);
+        for (k, v) in [("max_steps", "0"), ("max_steps", "x"), ("max_steps", "100001"), ("keys", "1")] {
             match Config::from_params(&p(k, v)) {
                 Err(Error::InvalidParameter { name, .. }) => assert_eq!(name, k),
                 other => panic!("{k}={v}: {other:?}"),

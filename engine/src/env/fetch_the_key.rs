@@ -62,7 +62,9 @@ use std::collections::BTreeMap;
 
 use rand::Rng as _;
 
-use crate::env::{Environment, Rng, Step, check_param_names, check_snapshot_len, parse_param, snapshot_count};
+use crate::env::{
+    Environment, Rng, Step, check_max_steps, check_param_names, check_snapshot_len, parse_param, snapshot_count,
+};
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -123,7 +125,8 @@ pub fn map_width(keys: usize) -> usize {
 pub struct Config {
     /// Number of keys, 1..=5 (default 1); the map has `keys + 2` rooms.
     pub keys: usize,
-    /// Steps after which an episode is truncated, at least 1 (default `40 * (keys + 2)`).
+    /// Steps after which an episode is truncated, 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS) (default
+    /// `40 * (keys + 2)`).
     pub max_steps: usize,
     /// Multiply every reward by `10 / (2 keys + 10)` so that the best return is 10 (default true).
     pub scale_rewards: bool,
@@ -153,6 +156,8 @@ impl Config {
     pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
         check_param_names(p, Self::PARAMS)?;
         let keys = parse_param::<usize>(p, "keys")?.unwrap_or(1);
+        // Checked before the default step limit is computed from it (it could overflow).
+        Config { keys, ..Config::default() }.validate()?;
         let max_steps = parse_param::<usize>(p, "max_steps")?.unwrap_or(Self::default_max_steps(keys));
         let scale_rewards = parse_param::<bool>(p, "scale_rewards")?.unwrap_or(true);
         let cfg = Config { keys, max_steps, scale_rewards };
@@ -160,15 +165,12 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Checks the ranges: `keys` in 1..=5, `max_steps` at least 1.
+    /// Checks the ranges: `keys` in 1..=5, `max_steps` in 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS).
     pub fn validate(&self) -> Result<()> {
         if !(1..=MAX_KEYS).contains(&self.keys) {
             return Err(Error::param("keys", format!("must be in 1..={MAX_KEYS}, got {}", self.keys)));
         }
-        if self.max_steps == 0 {
-            return Err(Error::param("max_steps", "must be at least 1, got 0"));
-        }
-        Ok(())
+        check_max_steps(self.max_steps)
     }
 
     /// The factor applied to every reward: `10 / (2 keys + 10)` with scaling, else 1.
@@ -934,6 +936,9 @@ mod tests {
             (&[("keys", "-1")][..], "keys"),
             (&[("max_steps", "0")][..], "max_steps"),
             (&[("max_steps", "1.5")][..], "max_steps"),
+            (&[("max_steps", "100001")][..], "max_steps"),
+            // Refused before the default step limit, 40 (keys + 2), would overflow.
+            (&[("keys", "18446744073709551615")][..], "keys"),
             (&[("scale_rewards", "maybe")][..], "scale_rewards"),
             (&[("key", "1")][..], "key"),
         ] {

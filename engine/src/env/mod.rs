@@ -83,6 +83,18 @@ impl EnvSpec {
     }
 }
 
+/// The longest episode step limit (`max_steps`) a built-in environment accepts: an episode
+/// budget counts finished episodes, so a run must not wait on one for ever.
+pub const MAX_EPISODE_STEPS: usize = 100_000;
+
+/// Refuses a `max_steps` outside 1..=[`MAX_EPISODE_STEPS`], naming it.
+pub(crate) fn check_max_steps(max_steps: usize) -> Result<()> {
+    if !(1..=MAX_EPISODE_STEPS).contains(&max_steps) {
+        return Err(Error::param("max_steps", format!("must be in 1..={MAX_EPISODE_STEPS}, got {max_steps}")));
+    }
+    Ok(())
+}
+
 /// Reads an optional parameter, parsing it; unknown names are the caller's check.
 pub fn parse_param<T: std::str::FromStr>(params: &BTreeMap<String, String>, name: &str) -> Result<Option<T>>
 where

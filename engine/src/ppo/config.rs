@@ -8,43 +8,46 @@ use crate::mlp::Activation;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
-    /// Environments stepped in lock-step (default 8).
+    /// Environments stepped in lock-step, 1..=[`MAX_NUM_ENVS`] (default 8).
     pub num_envs: usize,
-    /// Steps per environment per rollout (default 128).
+    /// Steps per environment per rollout, 1..=[`MAX_NUM_STEPS`] (default 128); `num_envs *
+    /// num_steps`, the rows of a rollout, at most [`MAX_ROLLOUT_ROWS`].
     pub num_steps: usize,
-    /// Discount factor (default 0.99).
+    /// Discount factor, in [0, 1] (default 0.99).
     pub gamma: f64,
-    /// GAE lambda (default 0.95).
+    /// GAE lambda, in [0, 1] (default 0.95).
     pub gae_lambda: f64,
-    /// Surrogate clipping coefficient (default 0.2).
+    /// Surrogate clipping coefficient, in [0, 10] (default 0.2).
     pub clip: f64,
     /// Clip the value loss around the old values as CleanRL does (default true).
     pub clip_value_loss: bool,
-    /// Entropy bonus coefficient (default 0.01).
+    /// Entropy bonus coefficient, in [0, 10] (default 0.01).
     pub entropy_coef: f64,
-    /// Value loss coefficient (default 0.5).
+    /// Value loss coefficient, in [0, 100] (default 0.5).
     pub value_coef: f64,
-    /// Adam learning rate (default 2.5e-4).
+    /// Adam learning rate, in (0, 1] (default 2.5e-4).
     pub learning_rate: f64,
     /// Anneal the learning rate linearly to 0 over the budget (default true).
     pub anneal_lr: bool,
-    /// Learning-rate multiplier for the weight vector `w` (default 1.0).
+    /// Learning-rate multiplier for the weight vector `w`, in [0, 100] (default 1.0).
     pub weight_lr_scale: f64,
-    /// Passes over each rollout (default 4).
+    /// Passes over each rollout, 1..=[`MAX_EPOCHS`] (default 4).
     pub epochs: usize,
-    /// Minibatches per pass (default 4).
+    /// Minibatches per pass, 1..=[`MAX_MINIBATCHES`] and at most the rows of a rollout
+    /// (default 4).
     pub minibatches: usize,
-    /// Global gradient-norm clip (default 0.5).
+    /// Global gradient-norm clip, in [0, 1000] (default 0.5).
     pub max_grad_norm: f64,
     /// Normalise advantages per minibatch (default true).
     pub normalize_advantages: bool,
-    /// Hidden layer sizes of new modules and of the critic (default [64, 64]).
+    /// Hidden layer sizes of new modules and of the critic: 1..=[`MAX_HIDDEN_LAYERS`] layers of
+    /// 1..=[`MAX_HIDDEN_SIZE`] units (default [64, 64]).
     pub hidden: Vec<usize>,
     /// Nonlinearity of new modules and of the critic (default tanh).
     pub activation: Activation,
-    /// Initial log-std of a new continuous task (default 0).
+    /// Initial log-std of a new continuous task, in [-20, 2] (default 0).
     pub init_log_std: f32,
-    /// Floor of the trained module's weight after each projection (default 0.01). The new
+    /// Floor of the trained module's weight after each projection, in [0, 1] (default 0.01). The new
     /// module's weight starts at 0 (Algorithm 1), but a weight held at exactly 0 passes no
     /// gradient to the module, so the residual could never start to learn; 0 disables the floor.
     pub min_trained_weight: f32,
@@ -76,51 +79,130 @@ impl Default for PpoConfig {
     }
 }
 
+/// The most environments a run steps ([`PpoConfig::num_envs`]): stepping is serial on one core.
+pub const MAX_NUM_ENVS: usize = 1024;
+/// The most steps per environment in a rollout ([`PpoConfig::num_steps`]).
+pub const MAX_NUM_STEPS: usize = 8192;
+/// The most rows of a rollout (`num_envs * num_steps`): 2^18, about 100 MB of sample table and
+/// shuffled copy for FetchTheKey with a few modules (see [`PpoConfig::memory_estimate_bytes`]).
+pub const MAX_ROLLOUT_ROWS: usize = 1 << 18;
+/// The most passes over a rollout ([`PpoConfig::epochs`]).
+pub const MAX_EPOCHS: usize = 64;
+/// The most minibatches per pass ([`PpoConfig::minibatches`]).
+pub const MAX_MINIBATCHES: usize = 4096;
+/// The most hidden layers of a new module or the critic ([`PpoConfig::hidden`]).
+pub const MAX_HIDDEN_LAYERS: usize = 8;
+/// The widest hidden layer ([`PpoConfig::hidden`]): 2048 x 2048 is 16 MB of f32 per layer, and
+/// a run holds about seven copies of what it trains.
+pub const MAX_HIDDEN_SIZE: usize = 2048;
+
+/// The most memory one run may need by [`PpoConfig::memory_estimate_bytes`]: 8 GiB, a third
+/// of the machine, so that a second job and the server still fit. Each limit above allows more
+/// on its own (e.g. one minibatch of 2^18 rows through eight 2048-wide layers).
+pub const MAX_RUN_BYTES: u64 = 8 << 30;
+
+/// Bytes of one f32.
+const F32: u64 = 4;
+
 impl PpoConfig {
-    /// Rejects values that cannot train, naming the field.
+    /// Rejects values that cannot train, that diverge at once, or that size an allocation or a
+    /// loop beyond the limits above, naming the field and the limit.
     pub fn validate(&self) -> Result<()> {
-        let positive = [
-            ("num_envs", self.num_envs),
-            ("num_steps", self.num_steps),
-            ("epochs", self.epochs),
-            ("minibatches", self.minibatches),
+        let counts = [
+            ("num_envs", self.num_envs, MAX_NUM_ENVS),
+            ("num_steps", self.num_steps, MAX_NUM_STEPS),
+            ("epochs", self.epochs, MAX_EPOCHS),
+            ("minibatches", self.minibatches, MAX_MINIBATCHES),
+            ("hidden", self.hidden.len(), MAX_HIDDEN_LAYERS),
         ];
-        for (name, v) in positive {
+        for (name, v, max) in counts {
             if v == 0 {
                 return Err(Error::param(name, "must be at least 1"));
             }
+            if v > max {
+                return Err(Error::param(name, format!("must be at most {max}, got {v}")));
+            }
         }
-        if self.minibatches > self.num_envs * self.num_steps {
+        if let Some(&size) = self.hidden.iter().find(|&&h| h == 0 || h > MAX_HIDDEN_SIZE) {
+            return Err(Error::param("hidden", format!("layer sizes must be in 1..={MAX_HIDDEN_SIZE}, got {size}")));
+        }
+        // Both factors are bounded above, so the product cannot overflow.
+        let rows = self.num_envs * self.num_steps;
+        if rows > MAX_ROLLOUT_ROWS {
+            let reason =
+                format!("num_envs * num_steps (rows of a rollout) must be at most {MAX_ROLLOUT_ROWS}, got {rows}");
+            return Err(Error::param("num_steps", reason));
+        }
+        if self.minibatches > rows {
             return Err(Error::param("minibatches", "more minibatches than samples per rollout"));
         }
-        let unit = [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)];
-        for (name, v) in unit {
-            if !(0.0..=1.0).contains(&v) {
-                return Err(Error::param(name, "must be in [0, 1]"));
-            }
-        }
-        let nonneg = [
-            ("clip", self.clip),
-            ("entropy_coef", self.entropy_coef),
-            ("value_coef", self.value_coef),
-            ("max_grad_norm", self.max_grad_norm),
-            ("weight_lr_scale", self.weight_lr_scale),
+        let ranges = [
+            ("gamma", self.gamma, 0.0, 1.0),
+            ("gae_lambda", self.gae_lambda, 0.0, 1.0),
+            ("clip", self.clip, 0.0, 10.0),
+            ("entropy_coef", self.entropy_coef, 0.0, 10.0),
+            ("value_coef", self.value_coef, 0.0, 100.0),
+            ("max_grad_norm", self.max_grad_norm, 0.0, 1000.0),
+            ("weight_lr_scale", self.weight_lr_scale, 0.0, 100.0),
+            ("min_trained_weight", f64::from(self.min_trained_weight), 0.0, 1.0),
+            ("init_log_std", f64::from(self.init_log_std), -20.0, 2.0),
         ];
-        for (name, v) in nonneg {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::param(name, "must be a finite number >= 0"));
+        for (name, v, lo, hi) in ranges {
+            // Also refuses NaN, which no range contains.
+            if !(lo..=hi).contains(&v) {
+                return Err(Error::param(name, format!("must be in [{lo}, {hi}], got {v}")));
             }
         }
-        if !(0.0..=1.0).contains(&self.min_trained_weight) {
-            return Err(Error::param("min_trained_weight", "must be in [0, 1]"));
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err(Error::param("learning_rate", "must be > 0"));
-        }
-        if self.hidden.is_empty() || self.hidden.contains(&0) {
-            return Err(Error::param("hidden", "needs at least one layer, all sizes >= 1"));
+        if !(self.learning_rate > 0.0 && self.learning_rate <= 1.0) {
+            return Err(Error::param("learning_rate", format!("must be in (0, 1], got {}", self.learning_rate)));
         }
         Ok(())
+    }
+
+    /// An estimate of a run's peak memory in bytes, from these hyperparameters, the
+    /// environment's `observation_size` and `action_width` (a module's output size) and the
+    /// stack's `modules` (the trained one included; the others frozen, all taken as `hidden`
+    /// wide). With `R = num_envs * num_steps` rows and `C = observation_size + (modules - 1)
+    /// action_width + action_width + 4` numbers per row (observation, cached frozen outputs,
+    /// action, old log-prob, old value, advantage, return), it adds, in f32s unless said:
+    /// the rollout buffer, `R (C - 2)` plus an i64 action per row; advantages and returns, `2 R`;
+    /// the sample table twice, `2 R C` (the host table and its tensor while it is built, then the
+    /// tensor and one epoch's shuffled copy), and the shuffle's indices, two i64 per row; one
+    /// minibatch's autograd graph, `(R / minibatches) (4 H + (modules + 4) action_width + 16 +
+    /// 4 W)` with `H` the sum and `W` the largest of `hidden` (each layer's input and activation
+    /// saved for the module and the critic, the combined output and the loss terms, and the
+    /// backward pass's widest gradients); the trained numbers (critic, module, log-std) seven times (variable,
+    /// gradient, Adam's two moments, the host copy, the rollouts' plain copy and the initial
+    /// vector) and each frozen module once; and the rollout's per-step room.
+    ///
+    /// Not bounded by the configuration, and not included: what grows with the budget. Every
+    /// finished episode is kept (16 bytes, up to twice that while the list grows) and every
+    /// update adds an entry to the weight history (about `40 + 4 modules` bytes); a checkpoint
+    /// copies both and encodes them (see [`Checkpoint::to_bytes`](super::Checkpoint::to_bytes)).
+    pub fn memory_estimate_bytes(&self, observation_size: usize, action_width: usize, modules: usize) -> u64 {
+        let n = |x: usize| x as u64;
+        let (o, a, k) = (n(observation_size), n(action_width), n(modules.max(1)));
+        let rows = n(self.num_envs).saturating_mul(n(self.num_steps));
+        let cols = o.saturating_add((k - 1).saturating_mul(a)).saturating_add(a).saturating_add(4);
+        let mlp = |out: u64| {
+            let sizes: Vec<u64> = [o].into_iter().chain(self.hidden.iter().map(|&h| n(h))).chain([out]).collect();
+            sizes.windows(2).fold(0u64, |acc, w| acc.saturating_add(w[0].saturating_mul(w[1]).saturating_add(w[1])))
+        };
+        let (module, critic) = (mlp(a), mlp(1));
+        let theta = critic.saturating_add(module).saturating_add(a);
+        let buffer = rows.saturating_mul(cols - 2).saturating_mul(F32).saturating_add(rows.saturating_mul(8));
+        let advantages = rows.saturating_mul(2 * F32);
+        let table = rows.saturating_mul(cols).saturating_mul(2 * F32).saturating_add(rows.saturating_mul(16));
+        let hidden: u64 = self.hidden.iter().map(|&h| n(h)).sum();
+        let widest = self.hidden.iter().map(|&h| n(h)).max().unwrap_or(0);
+        let minibatch_rows = rows.div_ceil(n(self.minibatches.max(1)));
+        let per_row = [hidden.saturating_mul(4), k.saturating_add(4).saturating_mul(a), 16, widest.saturating_mul(4)];
+        let graph = minibatch_rows.saturating_mul(per_row.into_iter().fold(0, u64::saturating_add)).saturating_mul(F32);
+        let parameters = theta.saturating_mul(7).saturating_add((k - 1).saturating_mul(module)).saturating_mul(F32);
+        let step_room = [k.saturating_mul(a), a, widest.saturating_mul(2), o.saturating_mul(3)];
+        let step =
+            n(self.num_envs).saturating_mul(step_room.into_iter().fold(0, u64::saturating_add)).saturating_mul(F32);
+        [buffer, advantages, table, graph, parameters, step].into_iter().fold(0u64, u64::saturating_add)
     }
 }
 
@@ -150,5 +232,101 @@ impl Budget {
             Budget::Steps(x) => (steps, x),
         };
         (done as f64 / total.max(1) as f64).min(1.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The field `cfg` is refused on, and the reason.
+    fn refused(cfg: &PpoConfig) -> (String, String) {
+        match cfg.validate() {
+            Err(Error::InvalidParameter { name, reason }) => (name, reason),
+            other => panic!("{cfg:?}: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn defaults_and_the_limits_themselves_pass() {
+        PpoConfig::default().validate().unwrap();
+        crate::bench::cleanrl_cartpole().validate().unwrap();
+        let edge = PpoConfig {
+            num_envs: MAX_NUM_ENVS,
+            num_steps: MAX_ROLLOUT_ROWS / MAX_NUM_ENVS,
+            epochs: MAX_EPOCHS,
+            minibatches: MAX_MINIBATCHES,
+            hidden: vec![MAX_HIDDEN_SIZE; MAX_HIDDEN_LAYERS],
+            learning_rate: 1.0,
+            clip: 10.0,
+            entropy_coef: 10.0,
+            value_coef: 100.0,
+            max_grad_norm: 1000.0,
+            weight_lr_scale: 100.0,
+            init_log_std: -20.0,
+            ..PpoConfig::default()
+        };
+        edge.validate().unwrap();
+        PpoConfig { num_envs: 1, num_steps: MAX_NUM_STEPS, init_log_std: 2.0, ..PpoConfig::default() }
+            .validate()
+            .unwrap();
+    }
+
+    #[test]
+    fn values_beyond_the_limits_are_refused_with_field_and_limit() {
+        let d = PpoConfig::default;
+        let cases = [
+            (PpoConfig { num_envs: MAX_NUM_ENVS + 1, ..d() }, "num_envs", "1024"),
+            (PpoConfig { num_envs: usize::MAX, num_steps: usize::MAX, ..d() }, "num_envs", "1024"),
+            (PpoConfig { num_steps: MAX_NUM_STEPS + 1, ..d() }, "num_steps", "8192"),
+            (PpoConfig { num_envs: 1024, num_steps: 1024, ..d() }, "num_steps", "262144"),
+            (PpoConfig { epochs: MAX_EPOCHS + 1, ..d() }, "epochs", "64"),
+            (PpoConfig { minibatches: MAX_MINIBATCHES + 1, ..d() }, "minibatches", "4096"),
+            (PpoConfig { hidden: vec![8; MAX_HIDDEN_LAYERS + 1], ..d() }, "hidden", "8"),
+            (PpoConfig { hidden: vec![64, MAX_HIDDEN_SIZE + 1], ..d() }, "hidden", "2048"),
+            (PpoConfig { hidden: vec![], ..d() }, "hidden", "at least 1"),
+            (PpoConfig { learning_rate: 1.5, ..d() }, "learning_rate", "(0, 1]"),
+            (PpoConfig { learning_rate: f64::NAN, ..d() }, "learning_rate", "(0, 1]"),
+            (PpoConfig { weight_lr_scale: 1e3, ..d() }, "weight_lr_scale", "100"),
+            (PpoConfig { entropy_coef: 11.0, ..d() }, "entropy_coef", "10"),
+            (PpoConfig { value_coef: 1e3, ..d() }, "value_coef", "100"),
+            (PpoConfig { clip: f64::INFINITY, ..d() }, "clip", "10"),
+            (PpoConfig { max_grad_norm: 1e9, ..d() }, "max_grad_norm", "1000"),
+            (PpoConfig { init_log_std: -21.0, ..d() }, "init_log_std", "-20"),
+            (PpoConfig { init_log_std: 2.5, ..d() }, "init_log_std", "2]"),
+            (PpoConfig { min_trained_weight: f32::NAN, ..d() }, "min_trained_weight", "[0, 1]"),
+        ];
+        for (cfg, field, limit) in cases {
+            let (name, reason) = refused(&cfg);
+            assert_eq!(name, field, "{reason}");
+            assert!(reason.contains(limit), "{field}: `{reason}` does not name {limit}");
+        }
+    }
+
+    #[test]
+    fn memory_estimate_grows_with_the_rollout_and_the_default_is_small() {
+        // FetchTheKey: 27 observation numbers, 4 logits; a stack of 4 modules.
+        let d = PpoConfig::default();
+        let default = d.memory_estimate_bytes(27, 4, 4);
+        assert!(default < 8 << 20, "{default} bytes for the defaults");
+        let more_envs = PpoConfig { num_envs: 64, ..d.clone() }.memory_estimate_bytes(27, 4, 4);
+        let more_steps = PpoConfig { num_envs: 64, num_steps: 1024, ..d.clone() }.memory_estimate_bytes(27, 4, 4);
+        assert!(default < more_envs && more_envs < more_steps);
+        // The rows dominate: 8 times the rows (8192 -> 65536) is more than 6 times the memory.
+        assert!(more_steps > 6 * more_envs && more_envs > 6 * default, "{default} -> {more_envs} -> {more_steps}");
+        // The sample table alone, twice 4 bytes per number of a row, is a lower bound.
+        let rows = (64 * 1024) as u64;
+        assert!(more_steps > 2 * 4 * rows * (27 + 3 * 4 + 4 + 4));
+        // Wider modules and more of them cost more; nothing overflows.
+        assert!(PpoConfig { hidden: vec![512, 512], ..d.clone() }.memory_estimate_bytes(27, 4, 4) > default);
+        assert!(d.memory_estimate_bytes(27, 4, 8) > default);
+        assert_eq!(d.memory_estimate_bytes(usize::MAX, usize::MAX, usize::MAX), u64::MAX);
+        // The largest rollout with FetchTheKey's sizes stays below the run limit; the widest
+        // layers in one minibatch of it do not.
+        let big = PpoConfig { num_envs: 1024, num_steps: 256, ..d.clone() };
+        assert!(big.memory_estimate_bytes(27, 4, 8) < MAX_RUN_BYTES);
+        let huge = PpoConfig { minibatches: 1, hidden: vec![MAX_HIDDEN_SIZE; MAX_HIDDEN_LAYERS], ..big };
+        huge.validate().unwrap();
+        assert!(huge.memory_estimate_bytes(27, 4, 8) > MAX_RUN_BYTES);
     }
 }

@@ -42,7 +42,10 @@ mod tests;
 use adam::Adam;
 use checkpoint::Fingerprint;
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, EnvState, SlotState};
-pub use config::{Budget, PpoConfig};
+pub use config::{
+    Budget, MAX_EPOCHS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE, MAX_MINIBATCHES, MAX_NUM_ENVS, MAX_NUM_STEPS,
+    MAX_ROLLOUT_ROWS, MAX_RUN_BYTES, PpoConfig,
+};
 use rollout::{Buffer, Work};
 pub use rollout::{EnvBatch, LocalEnvs, StepBatch};
 use update::Losses;
@@ -468,6 +471,16 @@ fn check_spaces(setup: &Setup, envs: &dyn EnvBatch) -> Result<()> {
         return Err(Error::param("num_envs", reason));
     }
     let (obs_size, width) = (envs.observation_size(), envs.action_space().output_size());
+    let n_modules = setup.frozen.len() + usize::from(setup.trainable.is_some());
+    let bytes = setup.config.memory_estimate_bytes(obs_size, width, n_modules);
+    if bytes > MAX_RUN_BYTES {
+        let reason = format!(
+            "a run of these hyperparameters needs about {} MiB; at most {} MiB",
+            bytes >> 20,
+            MAX_RUN_BYTES >> 20
+        );
+        return Err(Error::param("config", reason));
+    }
     for m in setup.frozen.iter().chain(&setup.trainable) {
         if m.input_size() != obs_size || m.output_size() != width {
             return Err(Error::FailedPrecondition(format!(

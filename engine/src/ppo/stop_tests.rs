@@ -192,3 +192,23 @@ fn non_finite_progress_values_do_not_panic() {
     let json = serde_json::to_string(&p).unwrap();
     assert!(json.contains("\"recent_return\":null"), "{json}");
 }
+
+#[test]
+fn a_run_needing_too_much_memory_is_refused_before_it_allocates() {
+    let huge = PpoConfig {
+        num_envs: 1024,
+        num_steps: 256,
+        minibatches: 1,
+        hidden: vec![MAX_HIDDEN_SIZE; MAX_HIDDEN_LAYERS],
+        ..PpoConfig::default()
+    };
+    let setup = Setup { config: huge, ..residual_setup(&tiny(), Budget::Episodes(60)) };
+    match Trainer::new(setup) {
+        Err(Error::InvalidParameter { name, reason }) => {
+            assert_eq!(name, "config");
+            assert!(reason.contains("at most 8192 MiB"), "{reason}");
+        }
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("accepted"),
+    }
+}

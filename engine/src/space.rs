@@ -19,6 +19,18 @@ impl ActionSpace {
             ActionSpace::Continuous { dim } => dim,
         }
     }
+
+    /// Whether `action` belongs to this space: a discrete index below `n`, or `dim` finite
+    /// numbers.
+    pub fn contains(&self, action: &Action) -> bool {
+        match (*self, action) {
+            (ActionSpace::Discrete { n }, Action::Discrete(a)) => *a < n,
+            (ActionSpace::Continuous { dim }, Action::Continuous(x)) => {
+                x.len() == dim && x.iter().all(|v| v.is_finite())
+            }
+            _ => false,
+        }
+    }
 }
 
 /// One action, as an environment takes it.

@@ -140,8 +140,12 @@ impl CartPole {
 
     /// One Euler step of the dynamics from `state` with the push of `action` (0 left, 1 right).
     pub fn dynamics(state: [f64; 4], action: usize) -> [f64; 4] {
+        Self::pushed(state, if action == 1 { FORCE_MAG } else { -FORCE_MAG })
+    }
+
+    /// One Euler step of the dynamics from `state` with a push of `force` newtons.
+    fn pushed(state: [f64; 4], force: f64) -> [f64; 4] {
         let [x, x_dot, theta, theta_dot] = state;
-        let force = if action == 1 { FORCE_MAG } else { -FORCE_MAG };
         let total_mass = MASS_CART + MASS_POLE;
         let polemass_length = MASS_POLE * HALF_LENGTH;
         let (sintheta, costheta) = theta.sin_cos();
@@ -171,15 +175,19 @@ impl Environment for CartPole {
         self.observe(obs);
     }
 
+    /// An action other than `Discrete(0..2)` is an idle move: no push (the cart and the pole
+    /// move on under gravity alone), an ordinary step otherwise. The trainer never sends one; a
+    /// caller with actions from outside refuses them with `check_action` first, and a
+    /// long-running daemon must not die of one it missed.
+    ///
     /// # Panics
-    /// If `action` is not `Discrete(0..2)` or `obs` is not 4 long.
+    /// If `obs` is not 4 long.
     fn step(&mut self, action: &Action, _rng: &mut Rng, obs: &mut [f32]) -> Step {
-        let a = match action {
-            Action::Discrete(a) if *a < 2 => *a,
-            other => panic!("cartpole takes Discrete(0..2) actions, got {other:?}"),
-        };
         let was_terminated = self.terminated;
-        self.state = Self::dynamics(self.state, a);
+        self.state = match action {
+            Action::Discrete(a) if *a < 2 => Self::dynamics(self.state, *a),
+            _ => Self::pushed(self.state, 0.0),
+        };
         self.steps += 1;
         let terminated = Self::out_of_bounds(&self.state);
         self.terminated = terminated;
@@ -460,6 +468,25 @@ mod tests {
         }
         e.restore(&[0.0, 0.0, 0.5, 0.0, 7.0, 1.0]).unwrap();
         assert_eq!(e.steps(), 7);
+    }
+
+    #[test]
+    fn a_wrong_action_is_an_idle_move() {
+        let mut e = CartPole::new(Config::default());
+        let start = [0.01, 0.02, 0.03, 0.04];
+        for (i, a) in
+            [Action::Discrete(2), Action::Discrete(usize::MAX), Action::Continuous(vec![1.0])].iter().enumerate()
+        {
+            assert!(matches!(e.check_action(a), Err(Error::InvalidInput { ref field, .. }) if field == "action"));
+            e.set_state(start);
+            let mut obs = [0.0; OBS_SIZE];
+            let s = e.step(a, &mut rng(0), &mut obs);
+            assert_eq!((s.reward, s.terminated, s.truncated), (1.0, false, false), "{a:?}");
+            assert_eq!(e.state(), CartPole::pushed(start, 0.0), "case {i}: no push");
+            assert_ne!(e.state(), CartPole::dynamics(start, 0));
+            assert_ne!(e.state(), CartPole::dynamics(start, 1));
+        }
+        e.check_action(&Action::Discrete(1)).unwrap();
     }
 
     #[test]

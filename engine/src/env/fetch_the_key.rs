@@ -447,25 +447,29 @@ impl Environment for FetchTheKey {
         self.observe(obs);
     }
 
+    /// An action other than `Discrete(0..4)` is an idle move: the agent stays where it is and
+    /// the step counts (towards `max_steps`), like a move into a wall. The trainer never sends
+    /// one; a caller with actions from outside refuses them with `check_action` first, and a
+    /// long-running daemon must not die of one it missed.
+    ///
     /// # Panics
-    /// If `action` is not `Discrete(0..4)` or `obs` is not 27 long.
+    /// If `obs` is not 27 long.
     fn step(&mut self, action: &Action, _rng: &mut Rng, obs: &mut [f32]) -> Step {
-        let a = match action {
-            Action::Discrete(a) if *a < 4 => *a,
-            other => panic!("fetch-the-key takes Discrete(0..4) actions, got {other:?}"),
-        };
         // The agent never stands on the outer wall, so the neighbours exist.
         let (x, y) = self.agent;
-        let (nx, ny) = match a {
-            UP => (x, y - 1),
-            DOWN => (x, y + 1),
-            LEFT => (x - 1, y),
-            _ => (x + 1, y),
+        let target = match action {
+            Action::Discrete(UP) => Some((x, y - 1)),
+            Action::Discrete(DOWN) => Some((x, y + 1)),
+            Action::Discrete(LEFT) => Some((x - 1, y)),
+            Action::Discrete(RIGHT) => Some((x + 1, y)),
+            _ => None,
         };
-        let cell = self.grid[self.pidx(nx, ny)];
         let mut reward = 0.0;
         let mut terminated = false;
-        if self.cell_passable(cell) {
+        if let Some((nx, ny)) = target
+            && let cell = self.grid[self.pidx(nx, ny)]
+            && self.cell_passable(cell)
+        {
             self.agent = (nx, ny);
             if self.held < self.cfg.keys && self.agent == self.keys[self.held + 1] {
                 self.held += 1;
@@ -1058,11 +1062,21 @@ mod tests {
     }
 
     #[test]
-    #[should_panic(expected = "Discrete(0..4)")]
-    fn bad_action_panics() {
-        let mut e = env(1, true);
+    fn a_wrong_action_is_an_idle_move() {
+        let mut e = FetchTheKey::new(Config { max_steps: 3, ..Config::new(1) });
         let mut obs = [0.0; OBS_SIZE];
         e.reset(&mut rng(0), &mut obs);
-        e.step(&Action::Discrete(4), &mut rng(0), &mut obs);
+        let (before, agent) = (obs, e.agent());
+        let wrong = [Action::Discrete(4), Action::Discrete(usize::MAX), Action::Continuous(vec![0.5])];
+        for (i, a) in wrong.iter().enumerate() {
+            let err = e.check_action(a).unwrap_err();
+            assert!(matches!(err, Error::InvalidInput { ref field, .. } if field == "action"), "{err}");
+            let s = e.step(a, &mut rng(0), &mut obs);
+            assert_eq!((s.reward, s.terminated, s.truncated), (0.0, false, i == 2), "{a:?}");
+            assert_eq!(e.agent(), agent);
+            assert_eq!(e.steps(), i + 1, "an idle move counts as a step");
+            assert_eq!(obs, before, "{a:?} changed what the agent sees");
+        }
+        e.check_action(&Action::Discrete(3)).unwrap();
     }
 }

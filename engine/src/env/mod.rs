@@ -31,8 +31,20 @@ pub trait Environment: Send {
     fn action_space(&self) -> ActionSpace;
     /// Starts a new episode and writes its first observation into `obs`.
     fn reset(&mut self, rng: &mut Rng, obs: &mut [f32]);
-    /// Applies `action` and writes the following observation into `obs`.
+    /// Applies `action` and writes the following observation into `obs`. An action outside
+    /// [`action_space`](Environment::action_space) must not panic: the built-in environments
+    /// take it as an idle move (documented on each). Callers with actions from outside (a
+    /// served policy, a user) refuse them first with [`check_action`](Environment::check_action).
     fn step(&mut self, action: &Action, rng: &mut Rng, obs: &mut [f32]) -> Step;
+    /// Refuses an action outside the action space with [`Error::InvalidInput`] (`action`).
+    fn check_action(&self, action: &Action) -> Result<()> {
+        let space = self.action_space();
+        if space.contains(action) {
+            Ok(())
+        } else {
+            Err(Error::InvalidInput { field: "action".into(), reason: format!("{action:?} is not in {space:?}") })
+        }
+    }
     /// The environment's whole mutable state, mid-episode or not, as numbers (for checkpoints):
     /// an environment of the same configuration given it by [`restore`](Environment::restore)
     /// steps exactly as this one would from here, with the same random numbers.

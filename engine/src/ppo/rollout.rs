@@ -134,6 +134,9 @@ impl EnvBatch for LocalEnvs {
         let out = &mut self.out;
         out.finished.clear();
         for (e, (slot, action)) in self.slots.iter_mut().zip(actions).enumerate() {
+            // The trainer samples from the batch's own space; the environments would take
+            // anything else as an idle move.
+            debug_assert!(self.action_space.contains(action), "{action:?} is not in {:?}", self.action_space);
             let o = &mut self.obs[e * size..(e + 1) * size];
             let step = slot.envs[slot.task].step(action, &mut slot.rng, o);
             slot.ret += step.reward;

@@ -262,12 +262,10 @@ fn packed_numbers_round_trip_exactly() {
     assert_eq!(serde_json::from_str::<Checkpoint>(&json).unwrap(), ck);
 }
 
-#[test]
-fn checkpoint_of_a_long_transfer_stays_small() {
-    // The FetchTheKey key=3 transfer of section 4.1 with the default hyperparameters: three
-    // frozen 64x64 modules and a residual; taken after one update and grown to 7000 episodes
-    // and 1400 updates (every episode running to the 200-step limit gives 1367).
-    let cfg = PpoConfig::default();
+/// A FetchTheKey transfer with the default hyperparameters, three frozen 64x64 modules and a
+/// residual, checkpointed after one update and grown to `episodes` episodes of `ep` and
+/// `updates` entries of weight history (without training for them).
+fn grown_transfer_checkpoint(keys: usize, episodes: usize, ep: Episode, updates: usize) -> Checkpoint {
     let mut rng = Rng::seed_from_u64(1);
     let mut mlp = || Mlp::orthogonal(&[27, 64, 64, 4], 1.0, Activation::Tanh, &mut rng);
     let setup = Setup {
@@ -276,16 +274,24 @@ fn checkpoint_of_a_long_transfer_stays_small() {
         weights: vec![0.4, 0.3, 0.3, 0.0],
         train_weights: true,
         log_std: None,
-        tasks: vec![key_task(3)],
-        budget: Budget::Episodes(7000),
+        tasks: vec![key_task(keys)],
+        // At least enough that the run is not over before its first checkpoint.
+        budget: Budget::Episodes(episodes.max(1000) as u64),
         seed: 1,
-        config: cfg,
+        config: PpoConfig::default(),
     };
     let mut ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 1)).unwrap();
-    let ep = Episode { task: 0, ret: 3.3333333, length: 200 };
-    ck.episodes.resize(7000, ep);
+    ck.episodes.resize(episodes, ep);
     let h = ck.weight_history[0].clone();
-    ck.weight_history.resize(1400, h);
+    ck.weight_history.resize(updates, h);
+    ck
+}
+
+#[test]
+fn checkpoint_of_a_long_transfer_stays_small() {
+    // The FetchTheKey key=3 transfer of section 4.1 grown to 7000 episodes and 1400 updates
+    // (every episode running to the 200-step limit gives 1367).
+    let ck = grown_transfer_checkpoint(3, 7000, Episode { task: 0, ret: 3.3333333, length: 200 }, 1400);
     let size = ck.to_bytes().len();
     println!("checkpoint of a 7000-episode key=3 transfer: {size} bytes");
     assert!(size < 600_000, "{size} bytes");
@@ -364,4 +370,34 @@ fn a_trainer_resumes_only_through_restore() {
     assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "resume"), "{err}");
     // Restored, it checkpoints what it was restored from.
     assert!(Trainer::restore(setup, ck.clone()).unwrap().checkpoint().same_state(&ck));
+}
+
+/// Not a test but a measurement (run with `--ignored --nocapture`): the size and the cost of a
+/// checkpoint of a FetchTheKey key=1 transfer after 1,000 and after 100,000 episodes (about 100
+/// steps per episode, 1024 steps per update), grown to those counts rather than trained for.
+#[test]
+#[ignore = "a measurement; prints figures"]
+fn measure_checkpoint_cost_by_run_length() {
+    let ep = Episode { task: 0, ret: 7.5, length: 100 };
+    let fixed = grown_transfer_checkpoint(1, 1, ep.clone(), 1).to_bytes().len();
+    for episodes in [1_000usize, 100_000] {
+        let ck = grown_transfer_checkpoint(1, episodes, ep.clone(), (episodes * 100).div_ceil(1024));
+        let t = std::time::Instant::now();
+        let cloned = ck.clone();
+        let clone_time = t.elapsed();
+        let t = std::time::Instant::now();
+        let bytes = cloned.to_bytes();
+        let encode_time = t.elapsed();
+        let t = std::time::Instant::now();
+        let back = Checkpoint::from_bytes(&bytes).unwrap();
+        let decode_time = t.elapsed();
+        assert_eq!(back, ck);
+        println!(
+            "{episodes} episodes, {} updates: {} bytes ({} of them episodes and history), clone {clone_time:?}, \
+             to_bytes {encode_time:?}, from_bytes {decode_time:?}",
+            ck.weight_history.len(),
+            bytes.len(),
+            bytes.len() - fixed,
+        );
+    }
 }

@@ -62,7 +62,9 @@ use std::collections::BTreeMap;
 
 use rand::Rng as _;
 
-use crate::env::{Environment, Rng, Step, check_param_names, check_snapshot_len, parse_param, snapshot_count};
+use crate::env::{
+    Environment, Rng, Step, check_max_steps, check_param_names, check_snapshot_len, parse_param, snapshot_count,
+};
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -123,7 +125,8 @@ pub fn map_width(keys: usize) -> usize {
 pub struct Config {
     /// Number of keys, 1..=5 (default 1); the map has `keys + 2` rooms.
     pub keys: usize,
-    /// Steps after which an episode is truncated, at least 1 (default `40 * (keys + 2)`).
+    /// Steps after which an episode is truncated, 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS) (default
+    /// `40 * (keys + 2)`).
     pub max_steps: usize,
     /// Multiply every reward by `10 / (2 keys + 10)` so that the best return is 10 (default true).
     pub scale_rewards: bool,
@@ -153,6 +156,8 @@ impl Config {
     pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
         check_param_names(p, Self::PARAMS)?;
         let keys = parse_param::<usize>(p, "keys")?.unwrap_or(1);
+        // Checked before the default step limit is computed from it (it could overflow).
+        Config { keys, ..Config::default() }.validate()?;
         let max_steps = parse_param::<usize>(p, "max_steps")?.unwrap_or(Self::default_max_steps(keys));
         let scale_rewards = parse_param::<bool>(p, "scale_rewards")?.unwrap_or(true);
         let cfg = Config { keys, max_steps, scale_rewards };
@@ -160,15 +165,12 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Checks the ranges: `keys` in 1..=5, `max_steps` at least 1.
+    /// Checks the ranges: `keys` in 1..=5, `max_steps` in 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS).
     pub fn validate(&self) -> Result<()> {
         if !(1..=MAX_KEYS).contains(&self.keys) {
             return Err(Error::param("keys", format!("must be in 1..={MAX_KEYS}, got {}", self.keys)));
         }
-        if self.max_steps == 0 {
-            return Err(Error::param("max_steps", "must be at least 1, got 0"));
-        }
-        Ok(())
+        check_max_steps(self.max_steps)
     }
 
     /// The factor applied to every reward: `10 / (2 keys + 10)` with scaling, else 1.
@@ -445,25 +447,29 @@ impl Environment for FetchTheKey {
         self.observe(obs);
     }
 
+    /// An action other than `Discrete(0..4)` is an idle move: the agent stays where it is and
+    /// the step counts (towards `max_steps`), like a move into a wall. The trainer never sends
+    /// one; a caller with actions from outside refuses them with `check_action` first, and a
+    /// long-running daemon must not die of one it missed.
+    ///
     /// # Panics
-    /// If `action` is not `Discrete(0..4)` or `obs` is not 27 long.
+    /// If `obs` is not 27 long.
     fn step(&mut self, action: &Action, _rng: &mut Rng, obs: &mut [f32]) -> Step {
-        let a = match action {
-            Action::Discrete(a) if *a < 4 => *a,
-            other => panic!("fetch-the-key takes Discrete(0..4) actions, got {other:?}"),
-        };
         // The agent never stands on the outer wall, so the neighbours exist.
         let (x, y) = self.agent;
-        let (nx, ny) = match a {
-            UP => (x, y - 1),
-            DOWN => (x, y + 1),
-            LEFT => (x - 1, y),
-            _ => (x + 1, y),
+        let target = match action {
+            Action::Discrete(UP) => Some((x, y - 1)),
+            Action::Discrete(DOWN) => Some((x, y + 1)),
+            Action::Discrete(LEFT) => Some((x - 1, y)),
+            Action::Discrete(RIGHT) => Some((x + 1, y)),
+            _ => None,
         };
-        let cell = self.grid[self.pidx(nx, ny)];
         let mut reward = 0.0;
         let mut terminated = false;
-        if self.cell_passable(cell) {
+        if let Some((nx, ny)) = target
+            && let cell = self.grid[self.pidx(nx, ny)]
+            && self.cell_passable(cell)
+        {
             self.agent = (nx, ny);
             if self.held < self.cfg.keys && self.agent == self.keys[self.held + 1] {
                 self.held += 1;
@@ -934,6 +940,9 @@ mod tests {
             (&[("keys", "-1")][..], "keys"),
             (&[("max_steps", "0")][..], "max_steps"),
             (&[("max_steps", "1.5")][..], "max_steps"),
+            (&[("max_steps", "100001")][..], "max_steps"),
+            // Refused before the default step limit, 40 (keys + 2), would overflow.
+            (&[("keys", "18446744073709551615")][..], "keys"),
             (&[("scale_rewards", "maybe")][..], "scale_rewards"),
             (&[("key", "1")][..], "key"),
         ] {
@@ -1053,11 +1062,21 @@ mod tests {
     }
 
     #[test]
-    #[should_panic(expected = "Discrete(0..4)")]
-    fn bad_action_panics() {
-        let mut e = env(1, true);
+    fn a_wrong_action_is_an_idle_move() {
+        let mut e = FetchTheKey::new(Config { max_steps: 3, ..Config::new(1) });
         let mut obs = [0.0; OBS_SIZE];
         e.reset(&mut rng(0), &mut obs);
-        e.step(&Action::Discrete(4), &mut rng(0), &mut obs);
+        let (before, agent) = (obs, e.agent());
+        let wrong = [Action::Discrete(4), Action::Discrete(usize::MAX), Action::Continuous(vec![0.5])];
+        for (i, a) in wrong.iter().enumerate() {
+            let err = e.check_action(a).unwrap_err();
+            assert!(matches!(err, Error::InvalidInput { ref field, .. } if field == "action"), "{err}");
+            let s = e.step(a, &mut rng(0), &mut obs);
+            assert_eq!((s.reward, s.terminated, s.truncated), (0.0, false, i == 2), "{a:?}");
+            assert_eq!(e.agent(), agent);
+            assert_eq!(e.steps(), i + 1, "an idle move counts as a step");
+            assert_eq!(obs, before, "{a:?} changed what the agent sees");
+        }
+        e.check_action(&Action::Discrete(3)).unwrap();
     }
 }

@@ -237,6 +237,34 @@ async fn a_job_that_wrote_its_version_before_a_crash_is_not_trained_again() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_the_daemon_died_during_too_often_fails_instead_of_resuming() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let poison = submit(&d, transfer(20, 1)).await.unwrap();
+    let other = submit(&d, transfer(20, 2)).await.unwrap();
+    wait_until(&d, &other, ended).await;
+    d.stop().await.unwrap();
+    // As if the daemon had died during the last runs of both: the first as often as
+    // --job-max-restarts allows (2), the second once.
+    let db = rusqlite::Connection::open(data.path().join(prr_server::jobs::STORE_FILE)).unwrap();
+    for (id, restarts) in [(&poison, 2), (&other, 1)] {
+        db.execute(
+            "UPDATE jobs SET state = 'running', finished_ms = NULL, result_version = 0, restarts = ?2 WHERE id = ?1",
+            [id.parse::<i64>().unwrap(), restarts],
+        )
+        .unwrap();
+    }
+    drop(db);
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let j = wait_until(&d, &poison, ended).await;
+    assert_eq!(state(&j), pb::JobState::Failed, "{j:?}");
+    assert!(j.error.contains("2 times in a row") && j.error.contains("--job-max-restarts 2"), "{}", j.error);
+    let j = wait_until(&d, &other, ended).await;
+    assert_eq!(state(&j), pb::JobState::Succeeded, "below the limit it runs again: {j:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn acquisition_and_baselines_write_their_models() {
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), |_| {}).await;

@@ -97,6 +97,11 @@ pub struct ServeArgs {
     /// fraction of the time; 1 never pauses [default: 0.25].
     #[arg(long, env = "PRRD_JOB_DUTY_WHILE_SERVING", value_name = "FRACTION")]
     pub job_duty_while_serving: Option<f64>,
+    /// Runs of one job in a row that the daemon may stop during (crash, `kill -9`, OOM kill)
+    /// without a clean checkpoint; at the next start such a job is FAILED instead of resumed, so
+    /// that a job that kills the daemon cannot crash-loop it [default: 2].
+    #[arg(long, env = "PRRD_JOB_MAX_RESTARTS", value_name = "N")]
+    pub job_max_restarts: Option<u32>,
 }
 
 /// The optional TOML file: the same options as the flags.
@@ -126,4 +131,5 @@ pub(super) struct FileConfig {
     pub(super) job_checkpoint_secs: Option<f64>,
     pub(super) job_nice: Option<i32>,
     pub(super) job_duty_while_serving: Option<f64>,
+    pub(super) job_max_restarts: Option<u32>,
 }

@@ -134,6 +134,7 @@ impl ServeArgs {
             self.job_checkpoint_secs.or(file.job_checkpoint_secs),
             self.job_nice.or(file.job_nice),
             self.job_duty_while_serving.or(file.job_duty_while_serving),
+            self.job_max_restarts.or(file.job_max_restarts),
         )?;
         Ok(ServeConfig {
             listen,

@@ -20,6 +20,9 @@ pub struct JobsConfig {
     /// batch ran since its last update): after such an update it pauses so long that it trained
     /// at most this fraction of the time. 1 never pauses.
     pub duty_while_serving: f64,
+    /// Runs in a row that the daemon may stop during (crash, `kill -9`) without a clean
+    /// checkpoint before the job is failed at the next start instead of resumed.
+    pub max_restarts: u32,
 }
 
 /// Default number of concurrent jobs.
@@ -34,6 +37,8 @@ pub const DEFAULT_JOB_CHECKPOINT_SECS: f64 = 10.0;
 pub const DEFAULT_JOB_NICE: i32 = 10;
 /// Default largest fraction of the time a job trains while serving is busy.
 pub const DEFAULT_JOB_DUTY_WHILE_SERVING: f64 = 0.25;
+/// Default runs in a row cut short by the daemon stopping before a job is failed.
+pub const DEFAULT_JOB_MAX_RESTARTS: u32 = 2;
 
 impl Default for JobsConfig {
     fn default() -> Self {
@@ -44,6 +49,7 @@ impl Default for JobsConfig {
             checkpoint_every: Duration::from_secs_f64(DEFAULT_JOB_CHECKPOINT_SECS),
             nice: DEFAULT_JOB_NICE,
             duty_while_serving: DEFAULT_JOB_DUTY_WHILE_SERVING,
+            max_restarts: DEFAULT_JOB_MAX_RESTARTS,
         }
     }
 }
@@ -57,6 +63,7 @@ impl JobsConfig {
         checkpoint_secs: Option<f64>,
         nice: Option<i32>,
         duty: Option<f64>,
+        max_restarts: Option<u32>,
     ) -> Result<JobsConfig, ConfigError> {
         let secs = checkpoint_secs.unwrap_or(DEFAULT_JOB_CHECKPOINT_SECS);
         let checkpoint_every = Duration::try_from_secs_f64(secs)
@@ -75,6 +82,10 @@ impl JobsConfig {
         if !(duty_while_serving > 0.0 && duty_while_serving <= 1.0) {
             return Err(ConfigError(format!("job_duty_while_serving is {duty_while_serving}, must be in (0, 1]")));
         }
+        let max_restarts = max_restarts.unwrap_or(DEFAULT_JOB_MAX_RESTARTS);
+        if max_restarts == 0 {
+            return Err(ConfigError("job_max_restarts must be at least 1".into()));
+        }
         Ok(JobsConfig {
             max_concurrent: positive("max_concurrent_jobs", concurrent, DEFAULT_MAX_CONCURRENT_JOBS)?,
             max_queued: positive("max_queued_jobs", queued, DEFAULT_MAX_QUEUED_JOBS)?,
@@ -82,6 +93,7 @@ impl JobsConfig {
             checkpoint_every,
             nice,
             duty_while_serving,
+            max_restarts,
         })
     }
 }

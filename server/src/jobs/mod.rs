@@ -114,7 +114,7 @@ impl Jobs {
         let mut inner = Inner::default();
         for mut record in store.jobs()? {
             if record.state == State::Running {
-                recovery::recover(&mut store, &models_root, &mut record)?;
+                recovery::recover(&mut store, &models_root, &mut record, config.max_restarts)?;
             }
             if record.state == State::Queued {
                 inner.queue.push_back(record.id);
@@ -192,6 +192,7 @@ impl Jobs {
             finished_ms: None,
             resumes: 0,
             final_return: None,
+            restarts: 0,
         };
         let (watch, _) = watch::channel(record.clone());
         inner.jobs.insert(id, Entry { record: record.clone(), watch, stop: Arc::default(), cancel_requested: false });
@@ -332,15 +333,23 @@ impl Jobs {
             (e.record.spec.clone(), e.stop.clone(), e.record.resumes)
         };
         let event = if resumes > 0 { "running (resumed)" } else { "running" };
+        // Counted before the run: a run that takes the daemon down is counted too.
         if let Err(e) = self.change(id, Some(event), |r| {
             r.state = State::Running;
             r.started_ms = Some(now_ms());
+            r.restarts += 1;
         }) {
             tracing::error!(job = id, error = %e, "cannot mark the job running");
             return;
         }
         tracing::info!(job = id, kind = ?spec.kind, "job running");
-        let outcome = self.train(id, &spec, &stop);
+        // tch raises panics on libtorch errors: one job's panic fails that job, not the pool.
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            #[cfg(test)]
+            tests::maybe_panic(id);
+            self.train(id, &spec, &stop)
+        }))
+        .unwrap_or_else(|panic| Err(Stop::Failed(format!("the job panicked: {}", panic_message(&*panic)))));
         let cancel_requested = lock(&self.inner).jobs.get(&id).is_some_and(|e| e.cancel_requested);
         let result = match outcome {
             Ok((version, final_return)) => self.change(id, Some("succeeded"), |r| {
@@ -350,9 +359,11 @@ impl Jobs {
                 r.finished_ms = Some(now_ms());
             }),
             Err(Stop::Cancelled) if !cancel_requested && self.shutting_down.load(Ordering::SeqCst) => {
-                // Stays RUNNING in the store: the next start resumes it from the checkpoint.
-                if let Some(r) = self.get(id) {
-                    let _ = lock(&self.store).update(&r, Some("interrupted by shutdown; resumes at the next start"));
+                // Stays RUNNING in the store: the next start resumes it from the checkpoint, which
+                // it wrote on the way out, so this run does not count against the restarts.
+                let event = Some("interrupted by shutdown; resumes at the next start");
+                if let Err(e) = self.change(id, event, |r| r.restarts = 0) {
+                    tracing::error!(job = id, error = %e, "cannot record the job's interruption");
                 }
                 tracing::info!(job = id, "job interrupted by shutdown; it resumes at the next start");
                 return;
@@ -378,6 +389,18 @@ impl Jobs {
         }
     }
 }
+
+/// The message of a caught panic (a `&str` or `String` payload, as `panic!` makes).
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    match (payload.downcast_ref::<&str>(), payload.downcast_ref::<String>()) {
+        (Some(s), _) => (*s).to_string(),
+        (_, Some(s)) => s.clone(),
+        _ => "a panic without a message".to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests;
 
 /// Served models, as job validation sees them.
 struct RegistryModels<'a>(&'a Registry);

@@ -55,8 +55,15 @@ pub(super) fn remove_stale_tmp(models_root: &Path) {
 }
 
 /// A job found RUNNING at start: the daemon stopped while it ran. If its model version was
-/// already written, it is done; otherwise it is queued again to resume from its checkpoint.
-pub(super) fn recover(store: &mut Store, models_root: &Path, record: &mut JobRecord) -> anyhow::Result<()> {
+/// already written, it is done; if the daemon stopped `max_restarts` times in a row during its
+/// runs without a clean checkpoint, it is failed (a poison job must not crash-loop the daemon);
+/// otherwise it is queued again to resume from its checkpoint.
+pub(super) fn recover(
+    store: &mut Store,
+    models_root: &Path,
+    record: &mut JobRecord,
+    max_restarts: u32,
+) -> anyhow::Result<()> {
     if record.result_version > 0 {
         let dir = artifact::version_dir(models_root, &record.result_model, record.result_version);
         let written =
@@ -70,6 +77,18 @@ pub(super) fn recover(store: &mut Store, models_root: &Path, record: &mut JobRec
         }
         record.result_model.clear();
         record.result_version = 0;
+    }
+    if record.restarts >= max_restarts {
+        record.state = State::Failed;
+        record.finished_ms = Some(now_ms());
+        record.error = format!(
+            "the daemon stopped {} times in a row while this job ran, without a clean checkpoint \
+             (--job-max-restarts {max_restarts}); not resumed",
+            record.restarts
+        );
+        store.update(record, Some("failed: too many restarts in a row"))?;
+        tracing::warn!(job = record.id, restarts = record.restarts, "job failed: too many restarts in a row");
+        return Ok(());
     }
     let checkpoint = store.checkpoint(record.id)?;
     record.state = State::Queued;

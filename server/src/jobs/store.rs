@@ -77,6 +77,9 @@ pub struct JobRecord {
     pub finished_ms: Option<i64>,
     /// Resumptions from a checkpoint after a restart.
     pub resumes: u32,
+    /// Runs started in a row that did not end cleanly (a clean end, or a checkpoint at a
+    /// shutdown, resets it): recovery fails a job whose count reaches `--job-max-restarts`.
+    pub restarts: u32,
     /// Mean return of the last 100 episodes at the end.
     pub final_return: Option<f32>,
 }
@@ -112,7 +115,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     started_ms INTEGER,
     finished_ms INTEGER,
     resumes INTEGER NOT NULL DEFAULT 0,
-    final_return REAL
+    final_return REAL,
+    restarts INTEGER NOT NULL DEFAULT 0
 );
 CREATE TABLE IF NOT EXISTS job_events (
     job_id INTEGER NOT NULL REFERENCES jobs(id),
@@ -141,6 +145,20 @@ pub fn now_ms() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
 }
 
+/// Columns added after the first release, for stores that an older prrd created.
+const ADDED_COLUMNS: [(&str, &str); 1] = [("restarts", "INTEGER NOT NULL DEFAULT 0")];
+
+fn add_missing_columns(db: &Connection) -> anyhow::Result<()> {
+    let mut q = db.prepare("SELECT name FROM pragma_table_info('jobs')")?;
+    let have: Vec<String> = q.query_map([], |r| r.get(0))?.collect::<Result<_, _>>()?;
+    for (name, decl) in ADDED_COLUMNS {
+        if !have.iter().any(|h| h == name) {
+            db.execute_batch(&format!("ALTER TABLE jobs ADD COLUMN {name} {decl}"))?;
+        }
+    }
+    Ok(())
+}
+
 impl Store {
     /// Opens (creating if needed) the store at `path`.
     pub fn open(path: &Path) -> anyhow::Result<Store> {
@@ -150,6 +168,7 @@ impl Store {
         db.pragma_update(None, "foreign_keys", "ON")?;
         db.busy_timeout(std::time::Duration::from_secs(5))?;
         db.execute_batch(SCHEMA).with_context(|| format!("creating the tables of {}", path.display()))?;
+        add_missing_columns(&db).with_context(|| format!("upgrading the tables of {}", path.display()))?;
         Ok(Store { db })
     }
 
@@ -181,7 +200,7 @@ impl Store {
         let progress = job.progress.as_ref().map(serde_json::to_string).transpose()?;
         let changed = tx.execute(
             "UPDATE jobs SET state = ?2, progress = ?3, error = ?4, result_model = ?5, result_version = ?6,
-             started_ms = ?7, finished_ms = ?8, resumes = ?9, final_return = ?10 WHERE id = ?1",
+             started_ms = ?7, finished_ms = ?8, resumes = ?9, final_return = ?10, restarts = ?11 WHERE id = ?1",
             params![
                 job.id as i64,
                 job.state.as_str(),
@@ -192,7 +211,8 @@ impl Store {
                 job.started_ms,
                 job.finished_ms,
                 job.resumes,
-                job.final_return
+                job.final_return,
+                job.restarts
             ],
         )?;
         anyhow::ensure!(changed == 1, "job {} is not in the job store", job.id);
@@ -252,7 +272,7 @@ impl Store {
     pub fn jobs(&self) -> anyhow::Result<Vec<JobRecord>> {
         let mut q = self.db.prepare(
             "SELECT id, spec, state, progress, error, result_model, result_version, created_ms, started_ms,
-             finished_ms, resumes, final_return FROM jobs ORDER BY id",
+             finished_ms, resumes, final_return, restarts FROM jobs ORDER BY id",
         )?;
         let rows = q.query_map([], |r| {
             Ok((
@@ -268,6 +288,7 @@ impl Store {
                 r.get::<_, Option<i64>>(9)?,
                 r.get::<_, u32>(10)?,
                 r.get::<_, Option<f64>>(11)?,
+                r.get::<_, u32>(12)?,
             ))
         })?;
         let mut out = Vec::new();
@@ -285,6 +306,7 @@ impl Store {
                 finished_ms,
                 resumes,
                 fr,
+                restarts,
             ) = row?;
             out.push(JobRecord {
                 id: id as u64,
@@ -302,6 +324,7 @@ impl Store {
                 finished_ms,
                 resumes,
                 final_return: fr.map(|x| x as f32),
+                restarts,
             });
         }
         Ok(out)

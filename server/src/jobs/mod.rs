@@ -24,6 +24,7 @@ use tokio::sync::watch;
 
 pub mod config;
 pub mod error;
+mod finite;
 pub mod progress;
 pub mod recovery;
 pub mod spec;

@@ -18,7 +18,8 @@ const HISTORY_INTERVAL: Duration = Duration::from_secs(1);
 
 /// A progress report of a job: the engine's [`ppo::Progress`] of the phase running, with the
 /// phase and the ETA of the whole job. Its own fields, not the engine's type: the job store reads
-/// it back (and the engine's report is not `Deserialize`).
+/// it back (and the engine's report is not `Deserialize`). Its floats go through
+/// `finite`: a diverged run reports NaN.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct JobProgress {
     /// The phase running (the mask of an acquisition), 0-based.
@@ -32,18 +33,25 @@ pub struct JobProgress {
     /// Environment steps in this phase.
     pub steps: u64,
     /// Mean return of the last 100 episodes.
+    #[serde(with = "super::finite::f32")]
     pub recent_return: f32,
     /// The normalised weight vector.
+    #[serde(with = "super::finite::vec_f32")]
     pub weights: Vec<f32>,
     /// Surrogate loss of the last minibatch.
+    #[serde(with = "super::finite::f32")]
     pub policy_loss: f32,
     /// Value loss of the last minibatch.
+    #[serde(with = "super::finite::f32")]
     pub value_loss: f32,
     /// Entropy of the last minibatch.
+    #[serde(with = "super::finite::f32")]
     pub entropy: f32,
     /// Environment steps per second.
+    #[serde(with = "super::finite::f64")]
     pub steps_per_second: f64,
     /// Estimated seconds to the end of the job.
+    #[serde(with = "super::finite::f64")]
     pub eta_seconds: f64,
 }
 

@@ -5,6 +5,7 @@ use std::time::{Duration, Instant};
 use prr_engine::algo::TransferKind;
 use prr_engine::env::EnvSpec;
 
+use super::progress::JobProgress;
 use super::spec::Kind;
 use super::*;
 use crate::serving::batcher::BatchConfig;
@@ -69,5 +70,56 @@ async fn a_panicking_job_fails_with_the_message_and_the_next_job_still_runs() {
     let next = tokio::task::block_in_place(|| wait_final(&jobs, second.id));
     assert_eq!(next.state, State::Succeeded, "{}", next.error);
     tokio::task::block_in_place(|| jobs.shutdown(Duration::from_secs(10)));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// No served model: enough for base-less jobs.
+struct NoModels;
+
+impl spec::Models for NoModels {
+    fn stack(&self, name: &str, _: u32) -> Result<(Stack, u32)> {
+        Err(Error::NotFound(name.to_string()))
+    }
+}
+
+#[test]
+fn non_finite_progress_round_trips_and_old_null_rows_and_columns_still_open() {
+    let dir = std::env::temp_dir().join(format!("prrd-store-nan-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(STORE_FILE);
+    let spec = spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10 }).unwrap();
+    let progress = JobProgress {
+        recent_return: f32::NAN,
+        weights: vec![1.0, f32::INFINITY, f32::NEG_INFINITY],
+        policy_loss: f32::NAN,
+        value_loss: f32::INFINITY,
+        steps_per_second: f64::NAN,
+        eta_seconds: f64::INFINITY,
+        ..Default::default()
+    };
+    {
+        let mut store = Store::open(&path).unwrap();
+        let id = store.insert(&spec, now_ms()).unwrap();
+        store.add_progress(id, &progress).unwrap();
+        // A store that an older prrd wrote: NaN as `null`, and no `restarts` column.
+        let id = store.insert(&spec, now_ms()).unwrap();
+        let old = r#"{"phase":0,"phases":1,"episodes":1,"total_episodes":3,"steps":9,"recent_return":null,
+            "weights":[null,1.0],"policy_loss":null,"value_loss":0.5,"entropy":null,"steps_per_second":null,
+            "eta_seconds":1.0}"#;
+        drop(store);
+        let db = rusqlite::Connection::open(&path).unwrap();
+        db.execute("UPDATE jobs SET progress = ?2 WHERE id = ?1", rusqlite::params![id as i64, old]).unwrap();
+        db.execute_batch("ALTER TABLE jobs DROP COLUMN restarts").unwrap();
+    }
+    let store = Store::open(&path).expect("the store reopens");
+    let jobs = store.jobs().unwrap();
+    let back = jobs[0].progress.clone().unwrap();
+    assert!(back.recent_return.is_nan() && back.policy_loss.is_nan() && back.steps_per_second.is_nan());
+    assert_eq!((back.value_loss, back.eta_seconds), (f32::INFINITY, f64::INFINITY));
+    assert_eq!(&back.weights[..1], &[1.0]);
+    assert_eq!(&back.weights[1..], &[f32::INFINITY, f32::NEG_INFINITY]);
+    let old = jobs[1].progress.clone().unwrap();
+    assert!(old.recent_return.is_nan() && old.weights[0].is_nan() && old.entropy.is_nan());
+    assert_eq!((old.value_loss, old.weights[1], jobs[1].restarts), (0.5, 1.0, 0));
     std::fs::remove_dir_all(dir).unwrap();
 }

@@ -46,8 +46,11 @@ async fn models_mutations_need_the_admin_token() {
     let reload = || pb::ReloadModelRequest { name: String::new() };
 
     let mut none = ModelsClient::new(d.channel_with(None));
-    let missing = ["missing `authorization: Bearer <token>`", "admin token", file.as_str()];
+    let missing = ["missing `authorization: Bearer <token>`", "admin token"];
     unauthenticated(none.load_model(load()).await, &missing);
+    // The server's token path is not told to a caller without a token.
+    let refused = none.load_model(load()).await.unwrap_err();
+    assert!(!refused.message().contains(&file) && !refused.message().contains("admin.token"), "{refused:?}");
     unauthenticated(none.unload_model(unload()).await, &missing);
     unauthenticated(none.reload_model(reload()).await, &missing);
     let mut wrong = ModelsClient::new(d.channel_with(Some("not-the-token")));
@@ -57,9 +60,9 @@ async fn models_mutations_need_the_admin_token() {
     // A prefix of the right token is still wrong.
     let mut prefix = ModelsClient::new(d.channel_with(Some(&d.admin_token[..63])));
     unauthenticated(prefix.reload_model(reload()).await, &["invalid token"]);
-    // The refusals are served (nothing was unloaded) and counted.
+    // The refusals are served (nothing was unloaded) and counted (3 LoadModel: none twice, wrong).
     assert_eq!(d.state.registry.snapshot().version_count(), 1);
-    wait_for_metric(&d, "prrd_requests_total{method=\"prr.v1.Models/LoadModel\",code=\"UNAUTHENTICATED\"} 2").await;
+    wait_for_metric(&d, "prrd_requests_total{method=\"prr.v1.Models/LoadModel\",code=\"UNAUTHENTICATED\"} 3").await;
     wait_for_metric(&d, "prrd_requests_total{method=\"prr.v1.Models/ReloadModel\",code=\"UNAUTHENTICATED\"} 3").await;
 
     // Open calls need no token, and the wrong one does not hurt them.
@@ -89,6 +92,7 @@ async fn a_policy_token_closes_policy_to_calls_without_it() {
     let dir = tempfile::tempdir().unwrap();
     let policy_file = dir.path().join("policy.token");
     std::fs::write(&policy_file, "policy-secret\n").unwrap();
+    std::fs::set_permissions(&policy_file, std::fs::Permissions::from_mode(0o600)).unwrap();
     let d = TestDaemon::start(root.path(), |c| c.auth.policy_token_file = Some(policy_file.clone())).await;
     let obs = observations(2, 1, OBS);
     let batch = || pb::GetActionsRequest {
@@ -137,6 +141,7 @@ async fn the_admin_token_file_is_written_once_with_mode_0600() {
 
     // A token written by hand, with white space around it, works as it is.
     std::fs::write(&file, "  hand-made-token \n").unwrap();
+    std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o600)).unwrap();
     let d = TestDaemon::start(root.path(), |c| c.auth.admin_token_file = file.clone()).await;
     assert_eq!(d.admin_token, "hand-made-token");
     let mut m = ModelsClient::new(d.channel_with(Some("hand-made-token")));

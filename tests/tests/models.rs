@@ -25,6 +25,9 @@ async fn list_and_get_model_describe_the_manifest() {
         Some(pb::action_space::Kind::Discrete(pb::DiscreteSpace { n: 4 }))
     );
     assert_eq!(got.module_order, ["L0", "L1.1", "L1.2"]);
+    // Relative to the models root: no server path is sent.
+    assert_eq!(got.path, format!("{SHIPPED}/2"));
+    assert!(!got.path.contains(&*root.path().to_string_lossy()), "{}", got.path);
     assert_eq!(got.levels.len(), 2);
     assert_eq!(got.levels[0].modules[0].mask, ["key1", "key2"]);
     let l1: Vec<(&str, Vec<String>)> = got.levels[1].modules.iter().map(|x| (x.id.as_str(), x.mask.clone())).collect();

@@ -32,16 +32,12 @@ pub struct AuthConfig {
 /// Why a call was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum AuthError {
-    /// No `authorization` metadata.
-    #[error(
-        "missing `authorization: Bearer <token>` metadata; this call needs {needs} to {})",
-        admin_token_file.display()
-    )]
+    /// No `authorization` metadata. The message does not say where the token file is: that is
+    /// the server's layout, which an unauthenticated caller has no business learning.
+    #[error("missing `authorization: Bearer <token>` metadata; this call needs {needs}")]
     Missing {
-        /// Which token the call needs, and who writes it.
+        /// Which token the call needs, and who has it.
         needs: &'static str,
-        /// Where the admin token is.
-        admin_token_file: PathBuf,
     },
     /// Metadata that is not `Bearer <token>`.
     #[error("invalid token: the `authorization` metadata must be `Bearer <token>`")]
@@ -169,10 +165,10 @@ impl Auth {
         };
         let Some(value) = authorization else {
             let needs = match access {
-                Access::Policy => "the policy token or the admin token (prrd writes the admin token",
-                _ => "the admin token (prrd writes it",
+                Access::Policy => "the policy token or the admin token (the operator of prrd has them)",
+                _ => "the admin token (prrd writes it into its data folder; the operator has it)",
             };
-            return Err(AuthError::Missing { needs, admin_token_file: self.admin_token_file.clone() });
+            return Err(AuthError::Missing { needs });
         };
         let token = bearer(value).ok_or(AuthError::Malformed)?;
         let presented = digest(token);
@@ -213,10 +209,17 @@ fn read_token(path: &Path, which: &str) -> Result<String, ConfigError> {
             path.display()
         )));
     }
-    if let Ok(meta) = std::fs::metadata(path)
-        && meta.permissions().mode() & 0o077 != 0
-    {
-        tracing::warn!(file = %path.display(), mode = format!("{:o}", meta.permissions().mode() & 0o777), "the {which} token file is readable by others; chmod 600 it");
+    // A token that others on the machine can read is no secret: refuse to start on it.
+    let mode = std::fs::metadata(path)
+        .map_err(|e| ConfigError(format!("cannot read the {which} token file {}: {e}", path.display())))?
+        .permissions()
+        .mode();
+    if mode & 0o077 != 0 {
+        return Err(ConfigError(format!(
+            "the {which} token file {} is readable or writable by group or others (mode {:o}); chmod 600 it",
+            path.display(),
+            mode & 0o777
+        )));
     }
     Ok(token.to_string())
 }
@@ -299,7 +302,8 @@ mod tests {
         // A Training call without a token.
         let e = status(open.check(access("/prr.v1.Training/SubmitJob"), None).unwrap_err());
         assert_eq!(e.code(), tonic::Code::Unauthenticated);
-        assert!(e.message().contains("admin token") && e.message().contains("/data/admin.token"), "{}", e.message());
+        assert!(e.message().contains("admin token"), "{}", e.message());
+        assert!(!e.message().contains("/data") && !e.message().contains(".token"), "{}", e.message());
         assert_eq!(code(open.check(Access::Admin, Some(b"Bearer admin-secret"))), Ok(()));
         assert_eq!(code(open.check(Access::Admin, Some(b"bearer  admin-secret "))), Ok(()));
         assert_eq!(code(open.check(Access::Admin, Some(b"Bearer admin-secreT"))), unauth);
@@ -332,6 +336,13 @@ mod tests {
         assert_eq!(leftovers, 1, "only the token file remains");
         std::fs::write(&path, " \n").unwrap();
         assert!(read_token(&path, "admin").unwrap_err().0.contains("empty"));
+        // Readable by others: not a secret, a configuration error.
+        std::fs::write(&path, "a-token\n").unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o640)).unwrap();
+        let err = read_token(&path, "admin").unwrap_err().0;
+        assert!(err.contains("mode 640") && err.contains("chmod 600"), "{err}");
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        assert_eq!(read_token(&path, "admin").unwrap(), "a-token");
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

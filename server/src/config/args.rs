@@ -92,7 +92,7 @@ pub struct ServeArgs {
     /// Nice value (0-19) of job threads, so that serving threads come first [default: 10].
     #[arg(long, env = "PRRD_JOB_NICE", value_name = "NICE")]
     pub job_nice: Option<i32>,
-    /// Largest fraction of the time a job trains while serving is busy, in (0, 1]: after an
+    /// Largest fraction of the time a job trains while serving is busy, in [0.001, 1]: after an
     /// update during which inference ran, the job pauses so long that it trained at most this
     /// fraction of the time; 1 never pauses [default: 0.25].
     #[arg(long, env = "PRRD_JOB_DUTY_WHILE_SERVING", value_name = "FRACTION")]

@@ -37,6 +37,10 @@ pub const DEFAULT_JOB_CHECKPOINT_SECS: f64 = 10.0;
 pub const DEFAULT_JOB_NICE: i32 = 10;
 /// Default largest fraction of the time a job trains while serving is busy.
 pub const DEFAULT_JOB_DUTY_WHILE_SERVING: f64 = 0.25;
+/// Smallest fraction of the time a job trains while serving is busy: the pause after an update
+/// is (1 - duty) / duty times the update's time, which smaller fractions overflow (and a pause
+/// of a thousand updates is already a stopped job).
+pub const MIN_JOB_DUTY_WHILE_SERVING: f64 = 0.001;
 /// Default runs in a row cut short by the daemon stopping before a job is failed.
 pub const DEFAULT_JOB_MAX_RESTARTS: u32 = 2;
 
@@ -79,8 +83,10 @@ impl JobsConfig {
             return Err(ConfigError("max_job_episodes must be at least 1".into()));
         }
         let duty_while_serving = duty.unwrap_or(DEFAULT_JOB_DUTY_WHILE_SERVING);
-        if !(duty_while_serving > 0.0 && duty_while_serving <= 1.0) {
-            return Err(ConfigError(format!("job_duty_while_serving is {duty_while_serving}, must be in (0, 1]")));
+        if !(MIN_JOB_DUTY_WHILE_SERVING..=1.0).contains(&duty_while_serving) {
+            return Err(ConfigError(format!(
+                "job_duty_while_serving is {duty_while_serving}, must be in [{MIN_JOB_DUTY_WHILE_SERVING}, 1]"
+            )));
         }
         let max_restarts = max_restarts.unwrap_or(DEFAULT_JOB_MAX_RESTARTS);
         if max_restarts == 0 {

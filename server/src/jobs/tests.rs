@@ -123,3 +123,13 @@ fn non_finite_progress_round_trips_and_old_null_rows_and_columns_still_open() {
     assert_eq!((old.value_loss, old.weights[1], jobs[1].restarts), (0.5, 1.0, 0));
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn a_duty_whose_pause_overflows_is_refused() {
+    for duty in [1e-300, 1e-4, 0.0, -1.0, 1.5, f64::NAN] {
+        let err = JobsConfig::new(None, None, None, None, None, Some(duty), None).unwrap_err();
+        assert!(err.0.contains("job_duty_while_serving"), "{duty}: {}", err.0);
+    }
+    assert_eq!(JobsConfig::new(None, None, None, None, None, Some(0.001), None).unwrap().duty_while_serving, 0.001);
+    assert!(JobsConfig::new(None, None, None, None, None, None, Some(0)).unwrap_err().0.contains("job_max_restarts"));
+}

@@ -86,7 +86,8 @@ impl From<Manifest<'_>> for pb::GetModelResponse {
                 })
                 .collect(),
             provenance: Some(provenance(&served.model.provenance)),
-            path: served.dir.display().to_string(),
+            // Relative to the models root: the server's own folders are not the caller's business.
+            path: format!("{}/{}", served.name(), served.version()),
             module_order: stack.modules.iter().map(|m| m.id.clone()).collect(),
         }
     }

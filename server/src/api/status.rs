@@ -49,15 +49,39 @@ impl ApiError {
 
 impl From<ApiError> for Status {
     fn from(e: ApiError) -> Status {
-        match e {
+        let s = match e {
             ApiError::Serving(e) => serving_status(e),
             ApiError::Jobs(e) => jobs_status(e),
             ApiError::Auth(e) => Status::unauthenticated(e.to_string()),
             e @ ApiError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
             e @ ApiError::ShuttingDown { .. } => Status::unavailable(e.to_string()),
             ApiError::Internal(detail) => internal(&detail, "internal error; see the prrd log"),
+        };
+        Status::new(s.code(), shorten_quoted(s.message()))
+    }
+}
+
+/// Longest name, in characters, that an error message repeats back to the caller.
+pub const MAX_ECHOED_CHARS: usize = 64;
+
+/// `message` with every backquoted span (the names, fields and values it echoes: `model \`x\``)
+/// cut to [`MAX_ECHOED_CHARS`] characters and an ellipsis: a caller's 10 kB name is not sent
+/// back, nor logged by whoever prints the error. Every domain's message goes through here.
+fn shorten_quoted(message: &str) -> String {
+    let mut out = String::with_capacity(message.len().min(1024));
+    for (i, part) in message.split('`').enumerate() {
+        if i > 0 {
+            out.push('`');
+        }
+        // Odd parts lie between backquotes.
+        if i % 2 == 1 && part.chars().count() > MAX_ECHOED_CHARS {
+            out.extend(part.chars().take(MAX_ECHOED_CHARS));
+            out.push('…');
+        } else {
+            out.push_str(part);
         }
     }
+    out
 }
 
 /// `Status` from each domain error, so that handlers can use `?`.
@@ -163,5 +187,17 @@ mod tests {
         assert_eq!((s.code(), s.message()), (Code::NotFound, "no job with id `7`"));
         let s = Status::from(ApiError::ShuttingDown { hint: "" });
         assert_eq!((s.code(), s.message()), (Code::Unavailable, "prrd is shutting down"));
+    }
+
+    #[test]
+    fn echoed_names_are_cut_to_64_characters() {
+        let long = "é".repeat(10_000);
+        let s = Status::from(jobs::Error::BaseModel(ServeError::UnknownModel(long.clone())));
+        let cut = format!("{}…", "é".repeat(MAX_ECHOED_CHARS));
+        assert_eq!(s.message(), format!("`base_model`: model `{cut}` is not loaded"));
+        let s = Status::from(jobs::Error::invalid(format!("hyperparameters.{long}"), "unknown"));
+        assert!(s.message().len() < 200, "{}", s.message());
+        let short = Status::from(ServeError::UnknownModel("x".repeat(MAX_ECHOED_CHARS)));
+        assert!(!short.message().contains('…'), "{}", short.message());
     }
 }

@@ -264,6 +264,9 @@ fn acquisition_tasks(tasks: &[TaskRequest]) -> Result<Vec<TaskEnv>> {
         if t.name.is_empty() {
             return Err(Error::invalid(format!("tasks[{i}].name"), "is required"));
         }
+        // Task names travel like model names (manifests, metrics, logs): the same rules.
+        artifact::validate_name(&t.name)
+            .map_err(|e| Error::invalid(format!("tasks[{i}].name"), e.replace("model name", "task name")))?;
         if !names.insert(t.name.clone()) {
             return Err(Error::invalid(format!("tasks[{i}].name"), format!("`{}` is given twice", t.name)));
         }
@@ -403,5 +406,21 @@ mod tests {
         let mut o = serde_json::Map::new();
         o.insert("gamma".into(), serde_json::json!(2.0));
         assert!(ppo_config(&o).unwrap_err().starts_with("gamma:"));
+    }
+
+    #[test]
+    fn acquisition_task_names_follow_the_model_name_rules() {
+        let env = EnvSpec { id: prr_engine::env::cartpole::ID.into(), params: Default::default() };
+        let task = |name: &str| TaskRequest { name: name.into(), environment: Some(env.clone()) };
+        assert!(acquisition_tasks(&[task("key1"), task("pole.2_b-c")]).is_ok());
+        for bad in ["Key1", "../etc", "a b", "-x", &"k".repeat(65)] {
+            match acquisition_tasks(&[task(bad)]) {
+                Err(Error::InvalidArgument { field, reason }) => {
+                    assert_eq!(field, "tasks[0].name");
+                    assert!(reason.contains("task name"), "{bad}: {reason}");
+                }
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
     }
 }

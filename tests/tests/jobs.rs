@@ -46,6 +46,11 @@ fn transfer(episodes: u64, seed: u64) -> pb::SubmitJobRequest {
     }
 }
 
+/// [`transfer`] to another task name: jobs waiting at once train different tasks.
+fn transfer_as(task: &str, episodes: u64, seed: u64) -> pb::SubmitJobRequest {
+    pb::SubmitJobRequest { task: task.into(), ..transfer(episodes, seed) }
+}
+
 fn training(d: &TestDaemon) -> TrainingClient<AuthedChannel> {
     TrainingClient::new(d.admin_channel())
 }
@@ -168,7 +173,7 @@ async fn queued_and_running_jobs_cancel() {
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), |_| {}).await;
     let long = submit(&d, transfer(200_000, 1)).await.unwrap();
-    let queued = submit(&d, transfer(200_000, 2)).await.unwrap();
+    let queued = submit(&d, transfer_as("key3b", 200_000, 2)).await.unwrap();
     wait_until(&d, &long, |j| j.progress.as_ref().is_some_and(|p| p.episodes > 0)).await;
     let j = training(&d).get_job(pb::GetJobRequest { id: queued.clone() }).await.unwrap().into_inner();
     assert_eq!(state(&j), pb::JobState::Queued, "one job at a time by default");
@@ -242,7 +247,7 @@ async fn a_job_the_daemon_died_during_too_often_fails_instead_of_resuming() {
     let data = tempfile::tempdir().unwrap();
     let d = TestDaemon::start(root.path(), config(data.path())).await;
     let poison = submit(&d, transfer(20, 1)).await.unwrap();
-    let other = submit(&d, transfer(20, 2)).await.unwrap();
+    let other = submit(&d, transfer_as("key3b", 20, 2)).await.unwrap();
     wait_until(&d, &other, ended).await;
     d.stop().await.unwrap();
     // As if the daemon had died during the last runs of both: the first as often as
@@ -262,6 +267,45 @@ async fn a_job_the_daemon_died_during_too_often_fails_instead_of_resuming() {
     assert!(j.error.contains("2 times in a row") && j.error.contains("--job-max-restarts 2"), "{}", j.error);
     let j = wait_until(&d, &other, ended).await;
     assert_eq!(state(&j), pb::JobState::Succeeded, "below the limit it runs again: {j:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_that_would_lose_a_task_are_refused_at_submission() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    // The same new task on one model, twice while the first waits or runs.
+    let first = submit(&d, transfer(200_000, 1)).await.unwrap();
+    let err = submit(&d, transfer(200_000, 2)).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains(&format!("job {first}")) && err.message().contains("`key3`"), "{err:?}");
+    // Another task on the same model is taken.
+    let other = submit(&d, transfer_as("key3b", 200_000, 2)).await.unwrap();
+    for id in [other, first] {
+        training(&d).cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap();
+        wait_until(&d, &id, ended).await;
+    }
+    // Once the first has ended, the task can be trained again.
+    let again = submit(&d, transfer(200_000, 3)).await.unwrap();
+    training(&d).cancel_job(pb::CancelJobRequest { id: again }).await.unwrap();
+    // A whole new stack into the served model, whose tasks are key1 and key2.
+    let scratch = pb::SubmitJobRequest {
+        kind: pb::JobKind::PpoScratch as i32,
+        base_model: String::new(),
+        model: SHIPPED.into(),
+        ..transfer(10, 1)
+    };
+    let err = submit(&d, scratch).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains("other tasks") && err.message().contains("key1, key2"), "{err:?}");
+    let mut acquire = acquisition("x", [16, 8, 8], 3);
+    acquire.model = SHIPPED.into();
+    acquire.tasks.retain(|t| t.name == "key1");
+    acquire.masks.truncate(1);
+    acquire.masks[0].tasks = vec!["key1".into()];
+    let err = submit(&d, acquire).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    let l0 = pb::SubmitJobRequest { kind: pb::JobKind::FinetuneL0 as i32, model: SHIPPED.into(), ..transfer(10, 1) };
+    assert_eq!(submit(&d, l0).await.unwrap_err().code(), Code::FailedPrecondition);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -394,8 +438,8 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
     // A full queue: one running, one queued, the next refused.
     let running = submit(&d, transfer(1000, 1)).await.unwrap();
     wait_until(&d, &running, |j| state(j) == pb::JobState::Running).await;
-    let queued = submit(&d, transfer(1000, 2)).await.unwrap();
-    let err = submit(&d, transfer(1000, 3)).await.unwrap_err();
+    let queued = submit(&d, transfer_as("key3b", 1000, 2)).await.unwrap();
+    let err = submit(&d, transfer_as("key3c", 1000, 3)).await.unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
     for id in [queued, running] {
         training(&d).cancel_job(pb::CancelJobRequest { id }).await.unwrap();

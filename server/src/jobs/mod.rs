@@ -178,6 +178,21 @@ impl Jobs {
         if inner.queue.len() >= self.config.max_queued {
             return Err(Error::QueueFull { queued: inner.queue.len() });
         }
+        // Under the lock: two submissions cannot both pass.
+        if let Some((other, task)) = inner.jobs.values().find_map(|e| {
+            let r = &e.record;
+            let task = (!r.state.is_final() && r.spec.model == spec.model)
+                .then(|| r.spec.new_tasks().find(|t| spec.new_tasks().any(|u| u == *t)))
+                .flatten()?;
+            Some((r, task))
+        }) {
+            return Err(Error::FailedPrecondition(format!(
+                "job {} ({}) already trains task `{task}` into model `{}`; wait for it or cancel it",
+                other.id,
+                other.state.as_str(),
+                spec.model
+            )));
+        }
         let created_ms = now_ms();
         let id = lock(&self.store).insert(&spec, created_ms).map_err(Error::Store)?;
         let record = JobRecord {

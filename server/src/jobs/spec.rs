@@ -119,6 +119,11 @@ impl JobSpec {
             .collect()
     }
 
+    /// The names of the tasks the job trains into its model.
+    pub fn new_tasks(&self) -> impl Iterator<Item = &str> {
+        self.task.iter().chain(&self.tasks).map(|t| t.name.as_str())
+    }
+
     /// Episode budgets of the phases, in order.
     pub fn phase_budgets(&self) -> Vec<u64> {
         match self.kind {
@@ -231,14 +236,14 @@ pub fn validate(r: &Submission, models: &dyn Models, limits: Limits) -> Result<J
         masks: vec![],
     };
     match r.kind {
-        Kind::Acquire => validate_acquisition(r, limits, &mut spec)?,
+        Kind::Acquire => validate_acquisition(r, models, limits, &mut spec)?,
         Kind::Transfer(t) => validate_transfer(r, t, models, limits, &mut spec)?,
     }
     Ok(spec)
 }
 
 /// ACQUIRE: a model name, tasks and masks, no base.
-fn validate_acquisition(r: &Submission, limits: Limits, spec: &mut JobSpec) -> Result<()> {
+fn validate_acquisition(r: &Submission, models: &dyn Models, limits: Limits, spec: &mut JobSpec) -> Result<()> {
     for (field, set) in [("base_model", !r.base_model.is_empty()), ("task", !r.task.is_empty())] {
         if set {
             return Err(Error::invalid(field, "is not used by ACQUIRE (give `tasks` and `masks`)"));
@@ -250,7 +255,31 @@ fn validate_acquisition(r: &Submission, limits: Limits, spec: &mut JobSpec) -> R
     spec.model = model_name("model", &r.model)?;
     spec.tasks = acquisition_tasks(&r.tasks)?;
     spec.masks = acquisition_masks(&r.masks, &spec.tasks, limits)?;
-    same_spaces(&spec.tasks)
+    same_spaces(&spec.tasks)?;
+    replaces_nothing(models, spec)
+}
+
+/// A job that writes a whole new stack (ACQUIRE, FINETUNE_L0, PPO_SCRATCH) into a served model
+/// name must have that model's spaces and tasks: its version would become latest and the
+/// tasks it lacks would vanish from it.
+fn replaces_nothing(models: &dyn Models, spec: &JobSpec) -> Result<()> {
+    // Not served (or not loadable): nothing to lose.
+    let Ok((latest, version)) = models.stack(&spec.model, 0) else { return Ok(()) };
+    let Some(first) = spec.task.as_ref().or(spec.tasks.first()) else { return Ok(()) };
+    let env = first.env.make().map_err(precondition)?;
+    let theirs: BTreeSet<&str> = latest.tasks.iter().map(|t| t.name.as_str()).collect();
+    let ours: BTreeSet<&str> = spec.new_tasks().collect();
+    let spaces = env.observation_size() == latest.observation_size && env.action_space() == latest.action_space;
+    if spaces && theirs == ours {
+        return Ok(());
+    }
+    let what = if spaces { "other tasks" } else { "other observation or action spaces" };
+    Err(Error::FailedPrecondition(format!(
+        "model `{}` is served (version {version}) with {what} (tasks: {}); this job would write its next \
+         version without them: give another `model`",
+        spec.model,
+        theirs.into_iter().collect::<Vec<_>>().join(", ")
+    )))
 }
 
 /// The task set of an acquisition: named once each, with valid environments.
@@ -352,7 +381,7 @@ fn validate_transfer(
     }
     spec.model = transfer_model_name(r, t, &task, spec)?;
     spec.task = Some(task);
-    Ok(())
+    if spec.kind.extends_base() { Ok(()) } else { replaces_nothing(models, spec) }
 }
 
 /// Whether the new task can use the base stack as the kind needs.

@@ -309,6 +309,37 @@ async fn jobs_that_would_lose_a_task_are_refused_at_submission() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_transfers_on_one_base_both_reach_latest() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    // Both on version 1; one pool thread runs them one after the other.
+    let a = submit(&d, transfer(20, 1)).await.unwrap();
+    let b = submit(&d, transfer_as("key3b", 20, 2)).await.unwrap();
+    assert_eq!(wait_until(&d, &a, ended).await.result_version, 2);
+    let j = wait_until(&d, &b, ended).await;
+    assert_eq!((state(&j), j.result_version), (pb::JobState::Succeeded, 3), "{j:?}");
+    let load = |v: u32| artifact::load(&artifact::version_dir(root.path(), SHIPPED, v)).unwrap().stack;
+    let (v2, v3) = (load(2), load(3));
+    let tasks: Vec<&str> = v3.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(tasks, ["key1", "key2", "key3", "key3b"], "the later job's version keeps the earlier's task");
+    let ids: Vec<&str> = v3.modules.iter().map(|m| m.id.as_str()).collect();
+    assert_eq!(ids.len(), 5, "{ids:?}");
+    assert_eq!(v3.modules[..4], v2.modules[..], "version 2's modules, untouched");
+    // Every task of version 2 acts as it did: 0 for the module it did not know.
+    for t in &v2.tasks {
+        let mut w = t.weights.clone();
+        w.push(0.0);
+        assert_eq!(v3.task(&t.name).unwrap().weights, w, "{}", t.name);
+    }
+    // The new task knew version 1's modules and its own, not key3's.
+    let w = &v3.task("key3b").unwrap().weights;
+    assert_eq!(w[3], 0.0, "{w:?}");
+    assert!(w[4] > 0.0, "{w:?}");
+    assert_eq!(greedy_action(&d, "key3", 3).await.unwrap().version, 3);
+    assert_eq!(greedy_action(&d, "key3b", 3).await.unwrap().version, 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn acquisition_and_baselines_write_their_models() {
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), |_| {}).await;

@@ -89,12 +89,31 @@ impl Jobs {
     fn write_model(&self, id: u64, spec: &JobSpec, stack: Stack, cfg: &PpoConfig) -> Result<u32, Stop> {
         let _writing = lock(&self.writing);
         let name = spec.model.clone();
-        let version = artifact::versions(&self.models_root, &name)?.last().copied().unwrap_or(0) + 1;
+        let latest = artifact::versions(&self.models_root, &name)?.last().copied().unwrap_or(0);
+        let version = latest + 1;
+        // Another job wrote a version since this one's base: build on that one instead, or its
+        // task would vanish from latest. Unless latest has the job's task already (the same task
+        // trained again on an older base): then the job's version is its base plus its task, as
+        // asked.
+        let newer = match spec.kind.extends_base() && latest > spec.base_version {
+            true => Some(artifact::load(&artifact::version_dir(&self.models_root, &name, latest))?.stack),
+            false => None,
+        };
+        let (stack, extended) = match newer {
+            Some(newer) if spec.new_tasks().all(|t| newer.task(t).is_err()) => {
+                let merged = merge_onto(&newer, &self.base_stack(spec)?, &stack).map_err(|e| {
+                    Stop::Failed(format!("cannot merge the job's task into {name} version {latest}: {e}"))
+                })?;
+                tracing::info!(job = id, model = %name, base = spec.base_version, onto = latest, "merged onto a newer version");
+                (merged, latest)
+            }
+            _ => (stack, spec.base_version),
+        };
         self.change(id, Some(&format!("writing {name} version {version}")), |r| {
             r.result_model = name.clone();
             r.result_version = version;
         })?;
-        let provenance = self.provenance(id, spec, cfg)?;
+        let provenance = self.provenance(id, spec, cfg, extended)?;
         let model = Model { name: name.clone(), version, stack, provenance };
         artifact::save(&model, &self.models_root)?;
         let status = self.runtime.block_on(self.registry.load(&name, version));
@@ -108,10 +127,12 @@ impl Jobs {
         }
     }
 
-    fn provenance(&self, id: u64, spec: &JobSpec, cfg: &PpoConfig) -> anyhow::Result<Provenance> {
+    /// The provenance of the job's version: that of version `extended` of the base model (the
+    /// base, or the newer version merged onto) with the job's own added.
+    fn provenance(&self, id: u64, spec: &JobSpec, cfg: &PpoConfig, extended: u32) -> anyhow::Result<Provenance> {
         let mut p = Provenance::default();
         if spec.kind.extends_base() {
-            let dir = artifact::version_dir(&self.models_root, &spec.base_model, spec.base_version);
+            let dir = artifact::version_dir(&self.models_root, &spec.base_model, extended);
             p = artifact::read_manifest(&dir).map_err(|e| anyhow::anyhow!("{e}"))?.provenance;
         }
         match spec.kind {
@@ -137,6 +158,37 @@ impl Jobs {
         p.notes = job_note(id, spec);
         Ok(p)
     }
+}
+
+/// `trained` (= `base` + new modules + the new task) rebuilt on `latest` (= `base` + what other
+/// jobs added): `latest` with the new modules (renamed to the next free ids of their levels) and
+/// the new task. Exact, by PRR's additive structure: a module enters a task's policy only
+/// through that task's weight, so the new task gets 0 for the modules it did not know, and every
+/// other task 0 for the new modules (what [`Stack::push_module`] gives them). The new task must
+/// not be in `latest`.
+fn merge_onto(latest: &Stack, base: &Stack, trained: &Stack) -> Result<Stack, String> {
+    let mut merged = latest.clone();
+    // Where each of `trained`'s modules sits in `merged`.
+    let mut at = Vec::with_capacity(trained.modules.len());
+    for (i, m) in trained.modules.iter().enumerate() {
+        if i < base.modules.len() {
+            at.push(latest.module_index(&m.id).ok_or_else(|| format!("module {} of the base is not in it", m.id))?);
+        } else {
+            let mut m = m.clone();
+            m.id = merged.next_module_id(m.level);
+            merged.push_module(m);
+            at.push(merged.modules.len() - 1);
+        }
+    }
+    for task in trained.tasks.iter().filter(|t| base.task(&t.name).is_err()) {
+        let mut weights = vec![0.0; merged.modules.len()];
+        for (w, &k) in task.weights.iter().zip(&at) {
+            weights[k] = *w;
+        }
+        merged.set_task(prr_engine::stack::Task { weights, ..task.clone() });
+    }
+    merged.validate()?;
+    Ok(merged)
 }
 
 /// An acquisition job as Algorithm 2 sees it: each phase runs with the job's reporter, and each

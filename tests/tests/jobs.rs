@@ -340,6 +340,45 @@ async fn two_transfers_on_one_base_both_reach_latest() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_beyond_the_bounds_are_refused_at_submission() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |c| c.jobs.max_memory_mb = 64).await;
+    let number = |x: f64| prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(x)) };
+    let with = |name: &str, x: f64| {
+        let mut hp = tiny();
+        hp.fields.insert(name.into(), number(x));
+        hp
+    };
+    // The issue's `prrctl jobs submit scratch --env cartpole --task big --episodes 100 --model
+    // bigtest --hp num_envs=100000000`.
+    let big = pb::SubmitJobRequest {
+        kind: pb::JobKind::PpoScratch as i32,
+        environment: Some(pb::Environment { id: "cartpole".into(), params: Default::default() }),
+        task: "big".into(),
+        episodes: 100,
+        model: "bigtest".into(),
+        hyperparameters: Some(with("num_envs", 1e8)),
+        ..Default::default()
+    };
+    let err = submit(&d, big.clone()).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("num_envs") && err.message().contains("1024"), "{err:?}");
+    let lr = pb::SubmitJobRequest { hyperparameters: Some(with("learning_rate", 1e30)), ..big.clone() };
+    let err = submit(&d, lr).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("learning_rate"), "{err:?}");
+    // Within every bound, but more memory than this daemon's 64 MiB.
+    let mut hp = with("num_envs", 256.0);
+    hp.fields.insert("num_steps".into(), number(1024.0));
+    let err = submit(&d, pb::SubmitJobRequest { hyperparameters: Some(hp), ..big.clone() }).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    assert!(err.message().contains("MiB") && err.message().contains("max_job_memory_mb is 64 MiB"), "{err:?}");
+    // The small job fits.
+    let id = submit(&d, pb::SubmitJobRequest { hyperparameters: Some(tiny()), ..big }).await.unwrap();
+    training(&d).cancel_job(pb::CancelJobRequest { id }).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn acquisition_and_baselines_write_their_models() {
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), |_| {}).await;

@@ -126,7 +126,7 @@ fn jobs_status(e: jobs::Error) -> Status {
         E::InvalidArgument { .. } => Code::InvalidArgument,
         E::NotFound(_) | E::NoSuchJob(_) => Code::NotFound,
         E::FailedPrecondition(_) => Code::FailedPrecondition,
-        E::QueueFull { .. } => Code::ResourceExhausted,
+        E::QueueFull { .. } | E::ResourceExhausted(_) => Code::ResourceExhausted,
         E::ShuttingDown => Code::Unavailable,
         E::BaseModel(_) | E::Store(_) => Code::Internal,
     };

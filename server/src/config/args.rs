@@ -102,6 +102,11 @@ pub struct ServeArgs {
     /// that a job that kills the daemon cannot crash-loop it [default: 2].
     #[arg(long, env = "PRRD_JOB_MAX_RESTARTS", value_name = "N")]
     pub job_max_restarts: Option<u32>,
+    /// Largest memory, in MiB, that a job may need by the engine's estimate (rollout buffers,
+    /// minibatch graphs, parameters and optimiser state); a bigger job is refused at SubmitJob
+    /// with RESOURCE_EXHAUSTED [default: 4096].
+    #[arg(long, env = "PRRD_MAX_JOB_MEMORY_MB", value_name = "MIB")]
+    pub max_job_memory_mb: Option<u64>,
 }
 
 /// The optional TOML file: the same options as the flags.
@@ -132,4 +137,5 @@ pub(super) struct FileConfig {
     pub(super) job_nice: Option<i32>,
     pub(super) job_duty_while_serving: Option<f64>,
     pub(super) job_max_restarts: Option<u32>,
+    pub(super) max_job_memory_mb: Option<u64>,
 }

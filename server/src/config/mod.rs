@@ -16,7 +16,7 @@ pub use check::ConfigError;
 
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
-use crate::jobs::config::JobsConfig;
+use crate::jobs::config::{JobsConfig, JobsOptions};
 use crate::serving::batcher::BatchConfig;
 use crate::telemetry::logging::{DEFAULT_LOG, LogFormat};
 use check::positive;
@@ -127,15 +127,16 @@ impl ServeArgs {
             policy_token_file: self.policy_token_file.or(file.policy_token_file),
         };
         let tls = TlsFiles::from_options(self.tls_cert.or(file.tls_cert), self.tls_key.or(file.tls_key))?;
-        let jobs = JobsConfig::new(
-            self.max_concurrent_jobs.or(file.max_concurrent_jobs),
-            self.max_queued_jobs.or(file.max_queued_jobs),
-            self.max_job_episodes.or(file.max_job_episodes),
-            self.job_checkpoint_secs.or(file.job_checkpoint_secs),
-            self.job_nice.or(file.job_nice),
-            self.job_duty_while_serving.or(file.job_duty_while_serving),
-            self.job_max_restarts.or(file.job_max_restarts),
-        )?;
+        let jobs = JobsConfig::new(JobsOptions {
+            concurrent: self.max_concurrent_jobs.or(file.max_concurrent_jobs),
+            queued: self.max_queued_jobs.or(file.max_queued_jobs),
+            episodes: self.max_job_episodes.or(file.max_job_episodes),
+            checkpoint_secs: self.job_checkpoint_secs.or(file.job_checkpoint_secs),
+            nice: self.job_nice.or(file.job_nice),
+            duty: self.job_duty_while_serving.or(file.job_duty_while_serving),
+            max_restarts: self.job_max_restarts.or(file.job_max_restarts),
+            max_memory_mb: self.max_job_memory_mb.or(file.max_job_memory_mb),
+        })?;
         Ok(ServeConfig {
             listen,
             models: self.models.or(file.models).unwrap_or_else(|| PathBuf::from(DEFAULT_MODELS)),

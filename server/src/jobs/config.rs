@@ -23,6 +23,9 @@ pub struct JobsConfig {
     /// Runs in a row that the daemon may stop during (crash, `kill -9`) without a clean
     /// checkpoint before the job is failed at the next start instead of resumed.
     pub max_restarts: u32,
+    /// Largest memory, in MiB, a job may need by the engine's estimate; more is refused at
+    /// submission.
+    pub max_memory_mb: u64,
 }
 
 /// Default number of concurrent jobs.
@@ -41,6 +44,8 @@ pub const DEFAULT_JOB_DUTY_WHILE_SERVING: f64 = 0.25;
 /// is (1 - duty) / duty times the update's time, which smaller fractions overflow (and a pause
 /// of a thousand updates is already a stopped job).
 pub const MIN_JOB_DUTY_WHILE_SERVING: f64 = 0.001;
+/// Default largest memory of a job, in MiB: a sixth of a 24 GB machine shared with serving.
+pub const DEFAULT_MAX_JOB_MEMORY_MB: u64 = 4096;
 /// Default runs in a row cut short by the daemon stopping before a job is failed.
 pub const DEFAULT_JOB_MAX_RESTARTS: u32 = 2;
 
@@ -54,21 +59,37 @@ impl Default for JobsConfig {
             nice: DEFAULT_JOB_NICE,
             duty_while_serving: DEFAULT_JOB_DUTY_WHILE_SERVING,
             max_restarts: DEFAULT_JOB_MAX_RESTARTS,
+            max_memory_mb: DEFAULT_MAX_JOB_MEMORY_MB,
         }
     }
 }
 
+/// The job options as given (`None`: the default), before [`JobsConfig::new`] checks them.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct JobsOptions {
+    /// `max_concurrent_jobs`.
+    pub concurrent: Option<usize>,
+    /// `max_queued_jobs`.
+    pub queued: Option<usize>,
+    /// `max_job_episodes`.
+    pub episodes: Option<u64>,
+    /// `job_checkpoint_secs`.
+    pub checkpoint_secs: Option<f64>,
+    /// `job_nice`.
+    pub nice: Option<i32>,
+    /// `job_duty_while_serving`.
+    pub duty: Option<f64>,
+    /// `job_max_restarts`.
+    pub max_restarts: Option<u32>,
+    /// `max_job_memory_mb`.
+    pub max_memory_mb: Option<u64>,
+}
+
 impl JobsConfig {
-    /// The options as given (`None`: the default), checked.
-    pub fn new(
-        concurrent: Option<usize>,
-        queued: Option<usize>,
-        episodes: Option<u64>,
-        checkpoint_secs: Option<f64>,
-        nice: Option<i32>,
-        duty: Option<f64>,
-        max_restarts: Option<u32>,
-    ) -> Result<JobsConfig, ConfigError> {
+    /// The options as given, checked.
+    pub fn new(options: JobsOptions) -> Result<JobsConfig, ConfigError> {
+        let JobsOptions { concurrent, queued, episodes, checkpoint_secs, nice, duty, max_restarts, max_memory_mb } =
+            options;
         let secs = checkpoint_secs.unwrap_or(DEFAULT_JOB_CHECKPOINT_SECS);
         let checkpoint_every = Duration::try_from_secs_f64(secs)
             .ok()
@@ -88,6 +109,13 @@ impl JobsConfig {
                 "job_duty_while_serving is {duty_while_serving}, must be in [{MIN_JOB_DUTY_WHILE_SERVING}, 1]"
             )));
         }
+        let max_memory_mb = max_memory_mb.unwrap_or(DEFAULT_MAX_JOB_MEMORY_MB);
+        if max_memory_mb == 0 || max_memory_mb > u64::MAX >> 20 {
+            return Err(ConfigError(format!(
+                "max_job_memory_mb is {max_memory_mb}, must be in 1..={}",
+                u64::MAX >> 20
+            )));
+        }
         let max_restarts = max_restarts.unwrap_or(DEFAULT_JOB_MAX_RESTARTS);
         if max_restarts == 0 {
             return Err(ConfigError("job_max_restarts must be at least 1".into()));
@@ -100,6 +128,7 @@ impl JobsConfig {
             nice,
             duty_while_serving,
             max_restarts,
+            max_memory_mb,
         })
     }
 }

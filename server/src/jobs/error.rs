@@ -24,6 +24,9 @@ pub enum Error {
     /// The base model cannot be resolved; the serving error says why.
     #[error("`base_model`: {0}")]
     BaseModel(#[source] serving::Error),
+    /// The job would need more than the daemon allows (its memory estimate).
+    #[error("{0}")]
+    ResourceExhausted(String),
     /// The queue holds `max_queued_jobs` jobs.
     #[error("the job queue is full ({queued} queued, the daemon's max_queued_jobs); retry when a job has started")]
     QueueFull {

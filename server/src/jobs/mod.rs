@@ -163,7 +163,8 @@ impl Jobs {
     /// Validates a submission into a job spec, against the served models and the daemon's
     /// limits.
     pub fn validate(&self, submission: &Submission) -> Result<JobSpec> {
-        let limits = Limits { max_episodes: self.config.max_episodes };
+        let limits =
+            Limits { max_episodes: self.config.max_episodes, max_memory_bytes: self.config.max_memory_mb << 20 };
         spec::validate(submission, &RegistryModels(&self.registry), limits)
     }
 

@@ -159,6 +159,8 @@ pub fn ppo_config(overrides: &serde_json::Map<String, serde_json::Value>) -> Res
 pub struct Limits {
     /// Largest episode budget of a job (or of one mask).
     pub max_episodes: u64,
+    /// Largest memory a job may need by the engine's estimate, in bytes.
+    pub max_memory_bytes: u64,
 }
 
 /// What validation needs to know about served models: the stack of `name` at `version`
@@ -235,11 +237,33 @@ pub fn validate(r: &Submission, models: &dyn Models, limits: Limits) -> Result<J
         tasks: vec![],
         masks: vec![],
     };
-    match r.kind {
-        Kind::Acquire => validate_acquisition(r, models, limits, &mut spec)?,
+    let modules = match r.kind {
+        Kind::Acquire => {
+            validate_acquisition(r, models, limits, &mut spec)?;
+            spec.masks.len()
+        }
         Kind::Transfer(t) => validate_transfer(r, t, models, limits, &mut spec)?,
-    }
+    };
+    fits_in_memory(&spec, modules, limits)?;
     Ok(spec)
+}
+
+/// The engine's estimate of the job's memory ([`PpoConfig::memory_estimate_bytes`]) against
+/// the daemon's `--max-job-memory-mb`: the job shares the machine with serving.
+fn fits_in_memory(spec: &JobSpec, modules: usize, limits: Limits) -> Result<()> {
+    let Some(first) = spec.task.as_ref().or(spec.tasks.first()) else { return Ok(()) };
+    let env = first.env.make().map_err(precondition)?;
+    let cfg = spec.ppo_config().map_err(|e| Error::invalid("hyperparameters", e))?;
+    let bytes = cfg.memory_estimate_bytes(env.observation_size(), env.action_space().output_size(), modules);
+    if bytes > limits.max_memory_bytes {
+        return Err(Error::ResourceExhausted(format!(
+            "the job needs about {} MiB by the engine's estimate (num_envs x num_steps rows, hidden sizes, \
+             minibatches); the daemon's max_job_memory_mb is {} MiB",
+            bytes.div_ceil(1 << 20),
+            limits.max_memory_bytes >> 20
+        )));
+    }
+    Ok(())
 }
 
 /// ACQUIRE: a model name, tasks and masks, no base.
@@ -353,13 +377,14 @@ fn same_spaces(tasks: &[TaskEnv]) -> Result<()> {
 
 /// The transfer kinds and baselines: a new task and its budget on a served base (optional for
 /// PPO_SCRATCH) that it fits.
+/// Returns the number of modules the job trains with (for its memory estimate).
 fn validate_transfer(
     r: &Submission,
     t: TransferKind,
     models: &dyn Models,
     limits: Limits,
     spec: &mut JobSpec,
-) -> Result<()> {
+) -> Result<usize> {
     if !r.tasks.is_empty() || !r.masks.is_empty() {
         return Err(Error::invalid("tasks", "only ACQUIRE takes `tasks` and `masks`"));
     }
@@ -369,6 +394,7 @@ fn validate_transfer(
     let env = env_spec("environment", r.environment.as_ref())?;
     let task = TaskEnv { name: r.task.clone(), env };
     spec.episodes = budget("episodes", r.episodes, limits)?;
+    let mut modules = 1;
     if r.base_model.is_empty() {
         if t != TransferKind::Scratch {
             return Err(Error::invalid("base_model", "is required for this kind"));
@@ -378,10 +404,18 @@ fn validate_transfer(
         spec.base_model = r.base_model.clone();
         spec.base_version = version;
         check_base_fits(&stack, t, &task, spec)?;
+        modules = match t {
+            TransferKind::Residual => stack.modules.len() + 1,
+            TransferKind::WeightsOnly => stack.modules.len(),
+            TransferKind::FinetuneL0 | TransferKind::Scratch => 1,
+        };
     }
     spec.model = transfer_model_name(r, t, &task, spec)?;
     spec.task = Some(task);
-    if spec.kind.extends_base() { Ok(()) } else { replaces_nothing(models, spec) }
+    if !spec.kind.extends_base() {
+        replaces_nothing(models, spec)?;
+    }
+    Ok(modules)
 }
 
 /// Whether the new task can use the base stack as the kind needs.

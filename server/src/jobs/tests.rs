@@ -5,6 +5,7 @@ use std::time::{Duration, Instant};
 use prr_engine::algo::TransferKind;
 use prr_engine::env::EnvSpec;
 
+use super::config::JobsOptions;
 use super::progress::JobProgress;
 use super::spec::Kind;
 use super::*;
@@ -87,7 +88,8 @@ fn non_finite_progress_round_trips_and_old_null_rows_and_columns_still_open() {
     let dir = std::env::temp_dir().join(format!("prrd-store-nan-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join(STORE_FILE);
-    let spec = spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10 }).unwrap();
+    let spec =
+        spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10, max_memory_bytes: 1 << 30 }).unwrap();
     let progress = JobProgress {
         recent_return: f32::NAN,
         weights: vec![1.0, f32::INFINITY, f32::NEG_INFINITY],
@@ -127,9 +129,17 @@ fn non_finite_progress_round_trips_and_old_null_rows_and_columns_still_open() {
 #[test]
 fn a_duty_whose_pause_overflows_is_refused() {
     for duty in [1e-300, 1e-4, 0.0, -1.0, 1.5, f64::NAN] {
-        let err = JobsConfig::new(None, None, None, None, None, Some(duty), None).unwrap_err();
+        let err = JobsConfig::new(JobsOptions { duty: Some(duty), ..Default::default() }).unwrap_err();
         assert!(err.0.contains("job_duty_while_serving"), "{duty}: {}", err.0);
     }
-    assert_eq!(JobsConfig::new(None, None, None, None, None, Some(0.001), None).unwrap().duty_while_serving, 0.001);
-    assert!(JobsConfig::new(None, None, None, None, None, None, Some(0)).unwrap_err().0.contains("job_max_restarts"));
+    assert_eq!(
+        JobsConfig::new(JobsOptions { duty: Some(0.001), ..Default::default() }).unwrap().duty_while_serving,
+        0.001
+    );
+    assert!(
+        JobsConfig::new(JobsOptions { max_restarts: Some(0), ..Default::default() })
+            .unwrap_err()
+            .0
+            .contains("job_max_restarts")
+    );
 }

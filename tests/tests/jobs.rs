@@ -46,6 +46,11 @@ fn transfer(episodes: u64, seed: u64) -> pb::SubmitJobRequest {
     }
 }
 
+/// [`transfer`] to another task name: jobs waiting at once train different tasks.
+fn transfer_as(task: &str, episodes: u64, seed: u64) -> pb::SubmitJobRequest {
+    pb::SubmitJobRequest { task: task.into(), ..transfer(episodes, seed) }
+}
+
 fn training(d: &TestDaemon) -> TrainingClient<AuthedChannel> {
     TrainingClient::new(d.admin_channel())
 }
@@ -168,7 +173,7 @@ async fn queued_and_running_jobs_cancel() {
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), |_| {}).await;
     let long = submit(&d, transfer(200_000, 1)).await.unwrap();
-    let queued = submit(&d, transfer(200_000, 2)).await.unwrap();
+    let queued = submit(&d, transfer_as("key3b", 200_000, 2)).await.unwrap();
     wait_until(&d, &long, |j| j.progress.as_ref().is_some_and(|p| p.episodes > 0)).await;
     let j = training(&d).get_job(pb::GetJobRequest { id: queued.clone() }).await.unwrap().into_inner();
     assert_eq!(state(&j), pb::JobState::Queued, "one job at a time by default");
@@ -234,6 +239,143 @@ async fn a_job_that_wrote_its_version_before_a_crash_is_not_trained_again() {
     let j = wait_until(&d, &id, ended).await;
     assert_eq!((state(&j), j.result_version, j.resumes), (pb::JobState::Succeeded, 2, 0));
     assert_eq!(artifact::versions(root.path(), SHIPPED).unwrap(), vec![1, 2], "no second version");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_the_daemon_died_during_too_often_fails_instead_of_resuming() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let poison = submit(&d, transfer(20, 1)).await.unwrap();
+    let other = submit(&d, transfer_as("key3b", 20, 2)).await.unwrap();
+    wait_until(&d, &other, ended).await;
+    d.stop().await.unwrap();
+    // As if the daemon had died during the last runs of both: the first as often as
+    // --job-max-restarts allows (2), the second once.
+    let db = rusqlite::Connection::open(data.path().join(prr_server::jobs::STORE_FILE)).unwrap();
+    for (id, restarts) in [(&poison, 2), (&other, 1)] {
+        db.execute(
+            "UPDATE jobs SET state = 'running', finished_ms = NULL, result_version = 0, restarts = ?2 WHERE id = ?1",
+            [id.parse::<i64>().unwrap(), restarts],
+        )
+        .unwrap();
+    }
+    drop(db);
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let j = wait_until(&d, &poison, ended).await;
+    assert_eq!(state(&j), pb::JobState::Failed, "{j:?}");
+    assert!(j.error.contains("2 times in a row") && j.error.contains("--job-max-restarts 2"), "{}", j.error);
+    let j = wait_until(&d, &other, ended).await;
+    assert_eq!(state(&j), pb::JobState::Succeeded, "below the limit it runs again: {j:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_that_would_lose_a_task_are_refused_at_submission() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    // The same new task on one model, twice while the first waits or runs.
+    let first = submit(&d, transfer(200_000, 1)).await.unwrap();
+    let err = submit(&d, transfer(200_000, 2)).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains(&format!("job {first}")) && err.message().contains("`key3`"), "{err:?}");
+    // Another task on the same model is taken.
+    let other = submit(&d, transfer_as("key3b", 200_000, 2)).await.unwrap();
+    for id in [other, first] {
+        training(&d).cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap();
+        wait_until(&d, &id, ended).await;
+    }
+    // Once the first has ended, the task can be trained again.
+    let again = submit(&d, transfer(200_000, 3)).await.unwrap();
+    training(&d).cancel_job(pb::CancelJobRequest { id: again }).await.unwrap();
+    // A whole new stack into the served model, whose tasks are key1 and key2.
+    let scratch = pb::SubmitJobRequest {
+        kind: pb::JobKind::PpoScratch as i32,
+        base_model: String::new(),
+        model: SHIPPED.into(),
+        ..transfer(10, 1)
+    };
+    let err = submit(&d, scratch).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains("other tasks") && err.message().contains("key1, key2"), "{err:?}");
+    let mut acquire = acquisition("x", [16, 8, 8], 3);
+    acquire.model = SHIPPED.into();
+    acquire.tasks.retain(|t| t.name == "key1");
+    acquire.masks.truncate(1);
+    acquire.masks[0].tasks = vec!["key1".into()];
+    let err = submit(&d, acquire).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    let l0 = pb::SubmitJobRequest { kind: pb::JobKind::FinetuneL0 as i32, model: SHIPPED.into(), ..transfer(10, 1) };
+    assert_eq!(submit(&d, l0).await.unwrap_err().code(), Code::FailedPrecondition);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_transfers_on_one_base_both_reach_latest() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    // Both on version 1; one pool thread runs them one after the other.
+    let a = submit(&d, transfer(20, 1)).await.unwrap();
+    let b = submit(&d, transfer_as("key3b", 20, 2)).await.unwrap();
+    assert_eq!(wait_until(&d, &a, ended).await.result_version, 2);
+    let j = wait_until(&d, &b, ended).await;
+    assert_eq!((state(&j), j.result_version), (pb::JobState::Succeeded, 3), "{j:?}");
+    let load = |v: u32| artifact::load(&artifact::version_dir(root.path(), SHIPPED, v)).unwrap().stack;
+    let (v2, v3) = (load(2), load(3));
+    let tasks: Vec<&str> = v3.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(tasks, ["key1", "key2", "key3", "key3b"], "the later job's version keeps the earlier's task");
+    let ids: Vec<&str> = v3.modules.iter().map(|m| m.id.as_str()).collect();
+    assert_eq!(ids.len(), 5, "{ids:?}");
+    assert_eq!(v3.modules[..4], v2.modules[..], "version 2's modules, untouched");
+    // Every task of version 2 acts as it did: 0 for the module it did not know.
+    for t in &v2.tasks {
+        let mut w = t.weights.clone();
+        w.push(0.0);
+        assert_eq!(v3.task(&t.name).unwrap().weights, w, "{}", t.name);
+    }
+    // The new task knew version 1's modules and its own, not key3's.
+    let w = &v3.task("key3b").unwrap().weights;
+    assert_eq!(w[3], 0.0, "{w:?}");
+    assert!(w[4] > 0.0, "{w:?}");
+    assert_eq!(greedy_action(&d, "key3", 3).await.unwrap().version, 3);
+    assert_eq!(greedy_action(&d, "key3b", 3).await.unwrap().version, 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_beyond_the_bounds_are_refused_at_submission() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |c| c.jobs.max_memory_mb = 64).await;
+    let number = |x: f64| prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(x)) };
+    let with = |name: &str, x: f64| {
+        let mut hp = tiny();
+        hp.fields.insert(name.into(), number(x));
+        hp
+    };
+    // The issue's `prrctl jobs submit scratch --env cartpole --task big --episodes 100 --model
+    // bigtest --hp num_envs=100000000`.
+    let big = pb::SubmitJobRequest {
+        kind: pb::JobKind::PpoScratch as i32,
+        environment: Some(pb::Environment { id: "cartpole".into(), params: Default::default() }),
+        task: "big".into(),
+        episodes: 100,
+        model: "bigtest".into(),
+        hyperparameters: Some(with("num_envs", 1e8)),
+        ..Default::default()
+    };
+    let err = submit(&d, big.clone()).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("num_envs") && err.message().contains("1024"), "{err:?}");
+    let lr = pb::SubmitJobRequest { hyperparameters: Some(with("learning_rate", 1e30)), ..big.clone() };
+    let err = submit(&d, lr).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("learning_rate"), "{err:?}");
+    // Within every bound, but more memory than this daemon's 64 MiB.
+    let mut hp = with("num_envs", 256.0);
+    hp.fields.insert("num_steps".into(), number(1024.0));
+    let err = submit(&d, pb::SubmitJobRequest { hyperparameters: Some(hp), ..big.clone() }).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    assert!(err.message().contains("MiB") && err.message().contains("max_job_memory_mb is 64 MiB"), "{err:?}");
+    // The small job fits.
+    let id = submit(&d, pb::SubmitJobRequest { hyperparameters: Some(tiny()), ..big }).await.unwrap();
+    training(&d).cancel_job(pb::CancelJobRequest { id }).await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -366,8 +508,8 @@ async fn bad_jobs_are_refused_with_the_field_and_reason() {
     // A full queue: one running, one queued, the next refused.
     let running = submit(&d, transfer(1000, 1)).await.unwrap();
     wait_until(&d, &running, |j| state(j) == pb::JobState::Running).await;
-    let queued = submit(&d, transfer(1000, 2)).await.unwrap();
-    let err = submit(&d, transfer(1000, 3)).await.unwrap_err();
+    let queued = submit(&d, transfer_as("key3b", 1000, 2)).await.unwrap();
+    let err = submit(&d, transfer_as("key3c", 1000, 3)).await.unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
     for id in [queued, running] {
         training(&d).cancel_job(pb::CancelJobRequest { id }).await.unwrap();

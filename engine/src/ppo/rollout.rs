@@ -134,6 +134,9 @@ impl EnvBatch for LocalEnvs {
         let out = &mut self.out;
         out.finished.clear();
         for (e, (slot, action)) in self.slots.iter_mut().zip(actions).enumerate() {
+            // The trainer samples from the batch's own space; the environments would take
+            // anything else as an idle move.
+            debug_assert!(self.action_space.contains(action), "{action:?} is not in {:?}", self.action_space);
             let o = &mut self.obs[e * size..(e + 1) * size];
             let step = slot.envs[slot.task].step(action, &mut slot.rng, o);
             slot.ret += step.reward;
@@ -240,20 +243,22 @@ pub(super) struct Collected {
 
 impl Trainer {
     /// Collects up to `num_steps` steps of every environment with the current policy and
-    /// weights `w_hat` into the buffer, stopping early once the budget is reached.
-    pub(super) fn collect_rollout(&mut self, w_hat: &[f32]) -> Collected {
+    /// weights `w_hat` into the buffer, stopping early once the budget is reached, and with
+    /// [`Error::Cancelled`] (the buffer then half written) once `cancelled` says so.
+    pub(super) fn collect_rollout(&mut self, w_hat: &[f32], cancelled: &dyn Fn() -> bool) -> Result<Collected> {
         let t_len = self.setup.config.num_steps;
         for t in 0..t_len {
+            super::stop_if(cancelled)?;
             self.act(t, w_hat);
             let step = self.envs.step(&self.work.actions);
             record_step(&mut self.buf, t, step, &self.policy.critic, self.setup.config.gamma as f32);
             self.episodes.extend_from_slice(&step.finished);
             self.steps += self.envs.num_envs() as u64;
             if self.setup.budget.reached(self.episodes.len() as u64, self.steps) {
-                return Collected { filled: t + 1, budget_reached: true };
+                return Ok(Collected { filled: t + 1, budget_reached: true });
             }
         }
-        Collected { filled: t_len, budget_reached: false }
+        Ok(Collected { filled: t_len, budget_reached: false })
     }
 
     /// Step `t`'s observations, frozen outputs, values and sampled actions (into `work.actions`).

@@ -92,11 +92,21 @@ pub struct ServeArgs {
     /// Nice value (0-19) of job threads, so that serving threads come first [default: 10].
     #[arg(long, env = "PRRD_JOB_NICE", value_name = "NICE")]
     pub job_nice: Option<i32>,
-    /// Largest fraction of the time a job trains while serving is busy, in (0, 1]: after an
+    /// Largest fraction of the time a job trains while serving is busy, in [0.001, 1]: after an
     /// update during which inference ran, the job pauses so long that it trained at most this
     /// fraction of the time; 1 never pauses [default: 0.25].
     #[arg(long, env = "PRRD_JOB_DUTY_WHILE_SERVING", value_name = "FRACTION")]
     pub job_duty_while_serving: Option<f64>,
+    /// Runs of one job in a row that the daemon may stop during (crash, `kill -9`, OOM kill)
+    /// without a clean checkpoint; at the next start such a job is FAILED instead of resumed, so
+    /// that a job that kills the daemon cannot crash-loop it [default: 2].
+    #[arg(long, env = "PRRD_JOB_MAX_RESTARTS", value_name = "N")]
+    pub job_max_restarts: Option<u32>,
+    /// Largest memory, in MiB, that a job may need by the engine's estimate (rollout buffers,
+    /// minibatch graphs, parameters and optimiser state); a bigger job is refused at SubmitJob
+    /// with RESOURCE_EXHAUSTED [default: 4096].
+    #[arg(long, env = "PRRD_MAX_JOB_MEMORY_MB", value_name = "MIB")]
+    pub max_job_memory_mb: Option<u64>,
 }
 
 /// The optional TOML file: the same options as the flags.
@@ -126,4 +136,6 @@ pub(super) struct FileConfig {
     pub(super) job_checkpoint_secs: Option<f64>,
     pub(super) job_nice: Option<i32>,
     pub(super) job_duty_while_serving: Option<f64>,
+    pub(super) job_max_restarts: Option<u32>,
+    pub(super) max_job_memory_mb: Option<u64>,
 }

@@ -119,6 +119,11 @@ impl JobSpec {
             .collect()
     }
 
+    /// The names of the tasks the job trains into its model.
+    pub fn new_tasks(&self) -> impl Iterator<Item = &str> {
+        self.task.iter().chain(&self.tasks).map(|t| t.name.as_str())
+    }
+
     /// Episode budgets of the phases, in order.
     pub fn phase_budgets(&self) -> Vec<u64> {
         match self.kind {
@@ -154,6 +159,8 @@ pub fn ppo_config(overrides: &serde_json::Map<String, serde_json::Value>) -> Res
 pub struct Limits {
     /// Largest episode budget of a job (or of one mask).
     pub max_episodes: u64,
+    /// Largest memory a job may need by the engine's estimate, in bytes.
+    pub max_memory_bytes: u64,
 }
 
 /// What validation needs to know about served models: the stack of `name` at `version`
@@ -230,15 +237,37 @@ pub fn validate(r: &Submission, models: &dyn Models, limits: Limits) -> Result<J
         tasks: vec![],
         masks: vec![],
     };
-    match r.kind {
-        Kind::Acquire => validate_acquisition(r, limits, &mut spec)?,
+    let modules = match r.kind {
+        Kind::Acquire => {
+            validate_acquisition(r, models, limits, &mut spec)?;
+            spec.masks.len()
+        }
         Kind::Transfer(t) => validate_transfer(r, t, models, limits, &mut spec)?,
-    }
+    };
+    fits_in_memory(&spec, modules, limits)?;
     Ok(spec)
 }
 
+/// The engine's estimate of the job's memory ([`PpoConfig::memory_estimate_bytes`]) against
+/// the daemon's `--max-job-memory-mb`: the job shares the machine with serving.
+fn fits_in_memory(spec: &JobSpec, modules: usize, limits: Limits) -> Result<()> {
+    let Some(first) = spec.task.as_ref().or(spec.tasks.first()) else { return Ok(()) };
+    let env = first.env.make().map_err(precondition)?;
+    let cfg = spec.ppo_config().map_err(|e| Error::invalid("hyperparameters", e))?;
+    let bytes = cfg.memory_estimate_bytes(env.observation_size(), env.action_space().output_size(), modules);
+    if bytes > limits.max_memory_bytes {
+        return Err(Error::ResourceExhausted(format!(
+            "the job needs about {} MiB by the engine's estimate (num_envs x num_steps rows, hidden sizes, \
+             minibatches); the daemon's max_job_memory_mb is {} MiB",
+            bytes.div_ceil(1 << 20),
+            limits.max_memory_bytes >> 20
+        )));
+    }
+    Ok(())
+}
+
 /// ACQUIRE: a model name, tasks and masks, no base.
-fn validate_acquisition(r: &Submission, limits: Limits, spec: &mut JobSpec) -> Result<()> {
+fn validate_acquisition(r: &Submission, models: &dyn Models, limits: Limits, spec: &mut JobSpec) -> Result<()> {
     for (field, set) in [("base_model", !r.base_model.is_empty()), ("task", !r.task.is_empty())] {
         if set {
             return Err(Error::invalid(field, "is not used by ACQUIRE (give `tasks` and `masks`)"));
@@ -250,7 +279,31 @@ fn validate_acquisition(r: &Submission, limits: Limits, spec: &mut JobSpec) -> R
     spec.model = model_name("model", &r.model)?;
     spec.tasks = acquisition_tasks(&r.tasks)?;
     spec.masks = acquisition_masks(&r.masks, &spec.tasks, limits)?;
-    same_spaces(&spec.tasks)
+    same_spaces(&spec.tasks)?;
+    replaces_nothing(models, spec)
+}
+
+/// A job that writes a whole new stack (ACQUIRE, FINETUNE_L0, PPO_SCRATCH) into a served model
+/// name must have that model's spaces and tasks: its version would become latest and the
+/// tasks it lacks would vanish from it.
+fn replaces_nothing(models: &dyn Models, spec: &JobSpec) -> Result<()> {
+    // Not served (or not loadable): nothing to lose.
+    let Ok((latest, version)) = models.stack(&spec.model, 0) else { return Ok(()) };
+    let Some(first) = spec.task.as_ref().or(spec.tasks.first()) else { return Ok(()) };
+    let env = first.env.make().map_err(precondition)?;
+    let theirs: BTreeSet<&str> = latest.tasks.iter().map(|t| t.name.as_str()).collect();
+    let ours: BTreeSet<&str> = spec.new_tasks().collect();
+    let spaces = env.observation_size() == latest.observation_size && env.action_space() == latest.action_space;
+    if spaces && theirs == ours {
+        return Ok(());
+    }
+    let what = if spaces { "other tasks" } else { "other observation or action spaces" };
+    Err(Error::FailedPrecondition(format!(
+        "model `{}` is served (version {version}) with {what} (tasks: {}); this job would write its next \
+         version without them: give another `model`",
+        spec.model,
+        theirs.into_iter().collect::<Vec<_>>().join(", ")
+    )))
 }
 
 /// The task set of an acquisition: named once each, with valid environments.
@@ -264,6 +317,9 @@ fn acquisition_tasks(tasks: &[TaskRequest]) -> Result<Vec<TaskEnv>> {
         if t.name.is_empty() {
             return Err(Error::invalid(format!("tasks[{i}].name"), "is required"));
         }
+        // Task names travel like model names (manifests, metrics, logs): the same rules.
+        artifact::validate_name(&t.name)
+            .map_err(|e| Error::invalid(format!("tasks[{i}].name"), e.replace("model name", "task name")))?;
         if !names.insert(t.name.clone()) {
             return Err(Error::invalid(format!("tasks[{i}].name"), format!("`{}` is given twice", t.name)));
         }
@@ -321,13 +377,14 @@ fn same_spaces(tasks: &[TaskEnv]) -> Result<()> {
 
 /// The transfer kinds and baselines: a new task and its budget on a served base (optional for
 /// PPO_SCRATCH) that it fits.
+/// Returns the number of modules the job trains with (for its memory estimate).
 fn validate_transfer(
     r: &Submission,
     t: TransferKind,
     models: &dyn Models,
     limits: Limits,
     spec: &mut JobSpec,
-) -> Result<()> {
+) -> Result<usize> {
     if !r.tasks.is_empty() || !r.masks.is_empty() {
         return Err(Error::invalid("tasks", "only ACQUIRE takes `tasks` and `masks`"));
     }
@@ -337,6 +394,7 @@ fn validate_transfer(
     let env = env_spec("environment", r.environment.as_ref())?;
     let task = TaskEnv { name: r.task.clone(), env };
     spec.episodes = budget("episodes", r.episodes, limits)?;
+    let mut modules = 1;
     if r.base_model.is_empty() {
         if t != TransferKind::Scratch {
             return Err(Error::invalid("base_model", "is required for this kind"));
@@ -346,10 +404,18 @@ fn validate_transfer(
         spec.base_model = r.base_model.clone();
         spec.base_version = version;
         check_base_fits(&stack, t, &task, spec)?;
+        modules = match t {
+            TransferKind::Residual => stack.modules.len() + 1,
+            TransferKind::WeightsOnly => stack.modules.len(),
+            TransferKind::FinetuneL0 | TransferKind::Scratch => 1,
+        };
     }
     spec.model = transfer_model_name(r, t, &task, spec)?;
     spec.task = Some(task);
-    Ok(())
+    if !spec.kind.extends_base() {
+        replaces_nothing(models, spec)?;
+    }
+    Ok(modules)
 }
 
 /// Whether the new task can use the base stack as the kind needs.
@@ -403,5 +469,21 @@ mod tests {
         let mut o = serde_json::Map::new();
         o.insert("gamma".into(), serde_json::json!(2.0));
         assert!(ppo_config(&o).unwrap_err().starts_with("gamma:"));
+    }
+
+    #[test]
+    fn acquisition_task_names_follow_the_model_name_rules() {
+        let env = EnvSpec { id: prr_engine::env::cartpole::ID.into(), params: Default::default() };
+        let task = |name: &str| TaskRequest { name: name.into(), environment: Some(env.clone()) };
+        assert!(acquisition_tasks(&[task("key1"), task("pole.2_b-c")]).is_ok());
+        for bad in ["Key1", "../etc", "a b", "-x", &"k".repeat(65)] {
+            match acquisition_tasks(&[task(bad)]) {
+                Err(Error::InvalidArgument { field, reason }) => {
+                    assert_eq!(field, "tasks[0].name");
+                    assert!(reason.contains("task name"), "{bad}: {reason}");
+                }
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
     }
 }

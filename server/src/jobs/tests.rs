@@ -1,0 +1,145 @@
+//! The pool with a job that panics (injected here: [`maybe_panic`] runs only in unit tests).
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use prr_engine::algo::TransferKind;
+use prr_engine::env::EnvSpec;
+
+use super::config::JobsOptions;
+use super::progress::JobProgress;
+use super::spec::Kind;
+use super::*;
+use crate::serving::batcher::BatchConfig;
+
+/// The id of the job whose run panics; 0 for none.
+static PANICKING_JOB: AtomicU64 = AtomicU64::new(0);
+
+/// Panics when `id` is the job chosen by the test, as a libtorch error raised by tch would.
+pub(super) fn maybe_panic(id: u64) {
+    if PANICKING_JOB.load(Ordering::SeqCst) == id {
+        panic!("injected: libtorch said no");
+    }
+}
+
+fn scratch(task: &str) -> Submission {
+    let tiny = serde_json::json!({"num_envs": 2, "num_steps": 16, "epochs": 1, "minibatches": 1, "hidden": [8]});
+    Submission {
+        kind: Kind::Transfer(TransferKind::Scratch),
+        base_model: String::new(),
+        base_version: 0,
+        environment: Some(EnvSpec { id: prr_engine::env::cartpole::ID.into(), params: Default::default() }),
+        task: task.into(),
+        episodes: 3,
+        seed: 1,
+        hyperparameters: tiny.as_object().cloned().unwrap_or_default(),
+        model: String::new(),
+        tasks: vec![],
+        masks: vec![],
+    }
+}
+
+fn wait_final(jobs: &Jobs, id: u64) -> JobRecord {
+    let until = Instant::now() + Duration::from_secs(120);
+    loop {
+        let r = jobs.get(id).expect("the job");
+        if r.state.is_final() {
+            return r;
+        }
+        assert!(Instant::now() < until, "job {id} never ended: {r:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panicking_job_fails_with_the_message_and_the_next_job_still_runs() {
+    prr_engine::runtime::init().unwrap();
+    let dir = std::env::temp_dir().join(format!("prrd-pool-panic-{}", std::process::id()));
+    let (models, data) = (dir.join("models"), dir.join("data"));
+    std::fs::create_dir_all(&models).unwrap();
+    std::fs::create_dir_all(&data).unwrap();
+    let metrics = Metrics::new();
+    let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
+    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default()).unwrap();
+    // Chosen before the submission: job ids start at 1 in a new store.
+    PANICKING_JOB.store(1, Ordering::SeqCst);
+    let first = jobs.submit(jobs.validate(&scratch("first")).unwrap()).unwrap();
+    let second = jobs.submit(jobs.validate(&scratch("second")).unwrap()).unwrap();
+    assert_eq!(first.id, 1);
+    let failed = tokio::task::block_in_place(|| wait_final(&jobs, first.id));
+    assert_eq!(failed.state, State::Failed);
+    assert!(failed.error.contains("panicked") && failed.error.contains("libtorch said no"), "{}", failed.error);
+    let next = tokio::task::block_in_place(|| wait_final(&jobs, second.id));
+    assert_eq!(next.state, State::Succeeded, "{}", next.error);
+    tokio::task::block_in_place(|| jobs.shutdown(Duration::from_secs(10)));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// No served model: enough for base-less jobs.
+struct NoModels;
+
+impl spec::Models for NoModels {
+    fn stack(&self, name: &str, _: u32) -> Result<(Stack, u32)> {
+        Err(Error::NotFound(name.to_string()))
+    }
+}
+
+#[test]
+fn non_finite_progress_round_trips_and_old_null_rows_and_columns_still_open() {
+    let dir = std::env::temp_dir().join(format!("prrd-store-nan-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(STORE_FILE);
+    let spec =
+        spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10, max_memory_bytes: 1 << 30 }).unwrap();
+    let progress = JobProgress {
+        recent_return: f32::NAN,
+        weights: vec![1.0, f32::INFINITY, f32::NEG_INFINITY],
+        policy_loss: f32::NAN,
+        value_loss: f32::INFINITY,
+        steps_per_second: f64::NAN,
+        eta_seconds: f64::INFINITY,
+        ..Default::default()
+    };
+    {
+        let mut store = Store::open(&path).unwrap();
+        let id = store.insert(&spec, now_ms()).unwrap();
+        store.add_progress(id, &progress).unwrap();
+        // A store that an older prrd wrote: NaN as `null`, and no `restarts` column.
+        let id = store.insert(&spec, now_ms()).unwrap();
+        let old = r#"{"phase":0,"phases":1,"episodes":1,"total_episodes":3,"steps":9,"recent_return":null,
+            "weights":[null,1.0],"policy_loss":null,"value_loss":0.5,"entropy":null,"steps_per_second":null,
+            "eta_seconds":1.0}"#;
+        drop(store);
+        let db = rusqlite::Connection::open(&path).unwrap();
+        db.execute("UPDATE jobs SET progress = ?2 WHERE id = ?1", rusqlite::params![id as i64, old]).unwrap();
+        db.execute_batch("ALTER TABLE jobs DROP COLUMN restarts").unwrap();
+    }
+    let store = Store::open(&path).expect("the store reopens");
+    let jobs = store.jobs().unwrap();
+    let back = jobs[0].progress.clone().unwrap();
+    assert!(back.recent_return.is_nan() && back.policy_loss.is_nan() && back.steps_per_second.is_nan());
+    assert_eq!((back.value_loss, back.eta_seconds), (f32::INFINITY, f64::INFINITY));
+    assert_eq!(&back.weights[..1], &[1.0]);
+    assert_eq!(&back.weights[1..], &[f32::INFINITY, f32::NEG_INFINITY]);
+    let old = jobs[1].progress.clone().unwrap();
+    assert!(old.recent_return.is_nan() && old.weights[0].is_nan() && old.entropy.is_nan());
+    assert_eq!((old.value_loss, old.weights[1], jobs[1].restarts), (0.5, 1.0, 0));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_duty_whose_pause_overflows_is_refused() {
+    for duty in [1e-300, 1e-4, 0.0, -1.0, 1.5, f64::NAN] {
+        let err = JobsConfig::new(JobsOptions { duty: Some(duty), ..Default::default() }).unwrap_err();
+        assert!(err.0.contains("job_duty_while_serving"), "{duty}: {}", err.0);
+    }
+    assert_eq!(
+        JobsConfig::new(JobsOptions { duty: Some(0.001), ..Default::default() }).unwrap().duty_while_serving,
+        0.001
+    );
+    assert!(
+        JobsConfig::new(JobsOptions { max_restarts: Some(0), ..Default::default() })
+            .unwrap_err()
+            .0
+            .contains("job_max_restarts")
+    );
+}

@@ -483,6 +483,44 @@ mod tests {
         assert!(matches!(err, Error::Cancelled));
     }
 
+    /// Cancels through one flag that every phase's hooks share, set once phase `stop_after`
+    /// is done; counts the progress reports of each phase.
+    struct CancelAfter<'a> {
+        flag: &'a std::sync::atomic::AtomicBool,
+        stop_after: usize,
+        reports: Vec<usize>,
+    }
+
+    impl AcquireObserver for CancelAfter<'_> {
+        type Error = Error;
+
+        fn run_phase(&mut self, phase: usize, _: &Stack, train: PhaseTraining<'_>) -> Result<(Stack, Outcome)> {
+            self.reports.push(0);
+            let count = &mut self.reports[phase];
+            let mut progress = |_: &ppo::Progress| *count += 1;
+            train(Hooks { cancel: Some(self.flag), progress: Some(&mut progress), ..Hooks::default() })
+        }
+
+        fn phase_done(&mut self, phase: usize, _: &Stack, _: &Outcome) -> Result<()> {
+            self.flag.store(phase == self.stop_after, std::sync::atomic::Ordering::Relaxed);
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn cancel_between_phases_stops_before_the_next_one_trains() {
+        let phases = vec![
+            MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
+            MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
+        ];
+        let flag = std::sync::atomic::AtomicBool::new(false);
+        let mut observer = CancelAfter { flag: &flag, stop_after: 0, reports: Vec::new() };
+        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut observer).unwrap_err();
+        assert!(matches!(err, Error::Cancelled), "{err}");
+        assert_eq!(observer.reports.len(), 2, "phase 1 was entered");
+        assert!(observer.reports[0] > 0 && observer.reports[1] == 0, "{:?}", observer.reports);
+    }
+
     /// The caller's own error, as a server's job runner has one.
     #[derive(Debug)]
     enum JobError {

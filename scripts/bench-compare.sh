@@ -5,7 +5,7 @@
 #  - `prrctl bench --concurrency 64` unary GetAction on the shipped model (each build's prrctl
 #    against its own prrd).
 # Runs alternate (old, new, old, new, ...) so that drift of the machine hits both alike, and it
-# prints every run, the means and the ratio new/old.
+# prints every run, the medians (and means) and the ratio new/old.
 # Usage: scripts/bench-compare.sh OLD_BIN_DIR NEW_BIN_DIR [ROUNDS]   (dirs holding prrd and prrctl)
 # PRR_BENCH_STEPS (100000) sets the training runs' steps, PRR_BENCH_SECS (5) each serving run.
 set -euo pipefail
@@ -33,17 +33,22 @@ serve() { # bin dir -> unary GetAction actions/s at concurrency 64
   python3 -c 'import json,sys; print(round(json.load(open(sys.argv[1]))["load"]["actions_per_sec"]))' "$work/bench.json"
 }
 
-declare -A sum
+declare -A runs
 for r in $(seq "$rounds"); do
   for which in old new; do
     dir="${!which}"
     t="$(train "$dir")"; s="$(serve "$dir")"
     echo "round $r $which: bench train cleanrl-shape $t env steps/s; prrctl bench c=64 unary $s actions/s"
-    sum[$which-train]=$(( ${sum[$which-train]:-0} + ${t%.*} ))
-    sum[$which-serve]=$(( ${sum[$which-serve]:-0} + s ))
+    runs[$which-train]+=" ${t%.*}"
+    runs[$which-serve]+=" $s"
   done
 done
+# Medians: one disturbed run on a shared machine moves a mean, hardly a median.
 for f in train serve; do
-  o=$(( ${sum[old-$f]} / rounds )) n=$(( ${sum[new-$f]} / rounds ))
-  echo "mean $f: old $o, new $n, new/old $(python3 -c "print(f'{$n/$o:.3f}')")"
+  python3 - "$f" "${runs[old-$f]}" "${runs[new-$f]}" <<'PY'
+import statistics, sys
+f, old, new = sys.argv[1], [float(x) for x in sys.argv[2].split()], [float(x) for x in sys.argv[3].split()]
+mo, mn = statistics.median(old), statistics.median(new)
+print(f"median {f}: old {mo:.0f}, new {mn:.0f}, new/old {mn / mo:.3f} (means {statistics.mean(old):.0f} / {statistics.mean(new):.0f})")
+PY
 done

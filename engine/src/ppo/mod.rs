@@ -144,10 +144,15 @@ pub struct Hooks<'a> {
     /// [`Error::Cancelled`] within one environment step or one minibatch.
     pub cancel: Option<&'a AtomicBool>,
     /// Called after an update once `checkpoint_every` has passed since the run started or since
-    /// the last call (never after the last update: the run is then finished).
+    /// the last call, or when `checkpoint_now` is set (never after the last update: the run is
+    /// then finished). The [`Checkpoint`] is only built for a call.
     pub checkpoint: Option<&'a mut dyn FnMut(&Checkpoint)>,
     /// How often `checkpoint` is called (`Duration::ZERO` = after every update).
     pub checkpoint_every: Duration,
+    /// Set it to have `checkpoint` called after the next update, however long ago the last call
+    /// was (e.g. to checkpoint and stop at a shutdown). The run only reads it: while it stays
+    /// set, `checkpoint` is called after every update.
+    pub checkpoint_now: Option<&'a AtomicBool>,
     /// Continue from this checkpoint instead of starting fresh (it must come from a run with the
     /// same [`Setup`]; another is refused with [`Error::InvalidInput`]).
     pub resume: Option<Checkpoint>,
@@ -338,8 +343,10 @@ impl Trainer {
                 break;
             }
             // The next rollout is the resume point; a finished run has none.
+            let due = last_checkpoint.elapsed() >= hooks.checkpoint_every
+                || hooks.checkpoint_now.is_some_and(|f| f.load(Ordering::Relaxed));
             if let Some(cb) = hooks.checkpoint.as_mut()
-                && last_checkpoint.elapsed() >= hooks.checkpoint_every
+                && due
             {
                 cb(&self.checkpoint());
                 last_checkpoint = Instant::now();

@@ -151,6 +151,72 @@ fn resume_from_a_checkpoint_is_exact() {
     }
 }
 
+const HOUR: Duration = Duration::from_secs(3600);
+
+/// A run with checkpoints every hour and asked for through `now`.
+fn train_asking(
+    setup: Setup,
+    now: &AtomicBool,
+    progress: &mut dyn FnMut(&Progress),
+    checkpoint: &mut dyn FnMut(&Checkpoint),
+) -> Outcome {
+    let hooks = Hooks {
+        progress: Some(progress),
+        checkpoint: Some(checkpoint),
+        checkpoint_every: HOUR,
+        checkpoint_now: Some(now),
+        ..Hooks::default()
+    };
+    train(setup, hooks).unwrap()
+}
+
+#[test]
+fn checkpoints_are_taken_when_due_or_when_asked_for() {
+    let setup = cartpole_setup();
+    // Not due within a short run, and not asked for: never taken.
+    let mut calls = 0;
+    let mut cb = |_: &Checkpoint| calls += 1;
+    let hooks = Hooks { checkpoint: Some(&mut cb), checkpoint_every: HOUR, ..Hooks::default() };
+    let o = train(setup.clone(), hooks).unwrap();
+    assert_eq!(calls, 0);
+    let updates = o.weight_history.len();
+    assert!(updates >= 10, "{updates} updates");
+    // Asked for in the progress report of update k (and cleared when taken): taken once, right
+    // after update k, and the run is not disturbed.
+    let k = 3;
+    let now = AtomicBool::new(false);
+    let reports = std::cell::RefCell::new(Vec::new());
+    let mut progress = |p: &Progress| {
+        reports.borrow_mut().push((p.episodes, p.steps));
+        if reports.borrow().len() == k {
+            now.store(true, Ordering::Relaxed);
+        }
+    };
+    let mut taken = Vec::new();
+    let mut cb = |c: &Checkpoint| {
+        taken.push((reports.borrow().len(), c.episodes(), c.steps()));
+        now.store(false, Ordering::Relaxed);
+    };
+    let asked = train_asking(setup.clone(), &now, &mut progress, &mut cb);
+    assert_eq!(outcome_bits(&asked), outcome_bits(&o));
+    let (episodes, steps) = reports.borrow()[k - 1];
+    assert_eq!(taken, vec![(k, episodes, steps)]);
+    // Left set: taken after update k and every later one (but the last, unless the budget then
+    // ran out mid-rollout).
+    let now = AtomicBool::new(false);
+    let mut seen = 0;
+    let mut progress = |_: &Progress| {
+        seen += 1;
+        if seen == k {
+            now.store(true, Ordering::Relaxed);
+        }
+    };
+    let mut calls = 0;
+    let mut cb = |_: &Checkpoint| calls += 1;
+    train_asking(setup, &now, &mut progress, &mut cb);
+    assert!((updates - k..=updates - k + 1).contains(&calls), "{calls} checkpoints of {updates} updates");
+}
+
 #[test]
 fn checkpoint_of_another_setup_is_refused() {
     let cfg = tiny();

@@ -136,14 +136,14 @@ impl PhaseReporter<'_> {
             tracing::info!(job = id, phase, episodes = c.episodes(), steps = c.steps(), "resuming from the checkpoint");
         }
         let mut reports = Reports::new(self);
-        let mut checkpoints = Checkpoints { reporter: self, last: Instant::now() };
         let mut on_progress = |p: &ppo::Progress| reports.report(p);
-        let mut on_checkpoint = |c: &ppo::Checkpoint| checkpoints.save(c);
+        let mut on_checkpoint = |c: &ppo::Checkpoint| self.save_checkpoint(c);
         let hooks = Hooks {
             progress: Some(&mut on_progress),
             cancel: Some(self.job.stop),
             checkpoint: Some(&mut on_checkpoint),
-            checkpoint_every: Duration::ZERO,
+            checkpoint_every: self.job.jobs.config.checkpoint_every,
+            checkpoint_now: Some(&self.job.jobs.shutting_down),
             resume,
         };
         Ok(f(hooks)?)
@@ -201,26 +201,18 @@ impl<'a> Reports<'a> {
     }
 }
 
-/// Checkpoints of a phase: every `checkpoint_every`, and at once when the daemon shuts down
-/// (which then stops the phase; it resumes at the next start).
-struct Checkpoints<'a> {
-    reporter: &'a PhaseReporter<'a>,
-    last: Instant,
-}
-
-impl Checkpoints<'_> {
-    fn save(&mut self, c: &ppo::Checkpoint) {
-        let (r, job) = (self.reporter, self.reporter.job);
+impl PhaseReporter<'_> {
+    /// Stores a checkpoint of the phase. The engine takes one every `checkpoint_every`, and after
+    /// the next update once the daemon shuts down (the hooks' `checkpoint_now` is the pool's
+    /// `shutting_down`): that one then stops the phase; it resumes at the next start.
+    fn save_checkpoint(&self, c: &ppo::Checkpoint) {
+        let job = self.job;
         let shutting_down = job.jobs.shutting_down.load(Ordering::SeqCst);
-        if !shutting_down && self.last.elapsed() < job.jobs.config.checkpoint_every {
-            return;
-        }
-        self.last = Instant::now();
-        let checkpoint = Checkpoint { phase: r.phase as u32, stack: r.stack.cloned(), ppo: Some(c.to_bytes()) };
+        let checkpoint = Checkpoint { phase: self.phase as u32, stack: self.stack.cloned(), ppo: Some(c.to_bytes()) };
         match lock(&job.jobs.store).save_checkpoint(job.id, &checkpoint) {
             Ok(()) => {
                 job.jobs.metrics.job_checkpoints.inc();
-                tracing::debug!(job = job.id, phase = r.phase, episodes = c.episodes(), "checkpoint");
+                tracing::debug!(job = job.id, phase = self.phase, episodes = c.episodes(), "checkpoint");
             }
             Err(e) => tracing::warn!(job = job.id, error = %e, "cannot store the job's checkpoint"),
         }

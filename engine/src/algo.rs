@@ -382,13 +382,17 @@ mod tests {
         PpoConfig { num_envs: 4, num_steps: 32, epochs: 2, minibatches: 2, hidden: vec![16], ..PpoConfig::default() }
     }
 
-    fn small_stack(seed: u64) -> Stack {
-        let phases = vec![
+    /// The paper's masks in small: L0 on key1 and key2, L1.1 on key1, L1.2 on key2.
+    fn small_phases() -> Vec<MaskPhase> {
+        vec![
             MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
             MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
             MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
-        ];
-        acquire(&phases, seed, &tiny(), AcquireStart::default(), &mut ()).unwrap().0
+        ]
+    }
+
+    fn small_stack(seed: u64) -> Stack {
+        acquire(&small_phases(), seed, &tiny(), AcquireStart::default(), &mut ()).unwrap().0
     }
 
     fn bits(m: &Mlp) -> Vec<u32> {
@@ -503,13 +507,10 @@ mod tests {
 
     #[test]
     fn cancel_between_phases_stops_before_the_next_one_trains() {
-        let phases = vec![
-            MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
-            MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
-        ];
+        let phases = &small_phases()[..2];
         let flag = std::sync::atomic::AtomicBool::new(false);
         let mut observer = CancelAfter { flag: &flag, stop_after: 0, reports: Vec::new() };
-        let err = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut observer).unwrap_err();
+        let err = acquire(phases, 7, &tiny(), AcquireStart::default(), &mut observer).unwrap_err();
         assert!(matches!(err, Error::Cancelled), "{err}");
         assert_eq!(observer.reports.len(), 2, "phase 1 was entered");
         assert!(observer.reports[0] > 0 && observer.reports[1] == 0, "{:?}", observer.reports);
@@ -575,11 +576,7 @@ mod tests {
 
     #[test]
     fn acquisition_resumes_in_its_phase_and_stops_on_the_callers_error() {
-        let phases = vec![
-            MaskPhase { level: 0, tasks: vec![key(1), key(2)], budget: Budget::Episodes(8) },
-            MaskPhase { level: 1, tasks: vec![key(1)], budget: Budget::Episodes(4) },
-            MaskPhase { level: 1, tasks: vec![key(2)], budget: Budget::Episodes(4) },
-        ];
+        let phases = small_phases();
         let (whole, outcomes) = acquire(&phases, 7, &tiny(), AcquireStart::default(), &mut ()).unwrap();
         assert_eq!(outcomes.len(), 3);
         assert_eq!(whole, small_stack(7));

@@ -124,6 +124,11 @@ pub fn normalise(w: &Tensor) -> Tensor {
 /// `[batch, width]` module outputs `a_k` in module order, the first ones possibly given
 /// `stacked` as `[batch, k, width]` (PPO's cached frozen outputs), the rest one by one.
 pub fn combine(w_hat: &Tensor, stacked: Option<&Tensor>, single: &[Tensor]) -> Result<Tensor> {
+    if let ([a], None, 1) = (single, stacked, w_hat.numel()) {
+        // One module: `w_hat` is [1] (and `w / sum(w)` has no gradient), so `a * 1 == a` exactly;
+        // skipping the product saves two autograd nodes per minibatch of PPO from scratch.
+        return Ok(a.shallow_clone());
+    }
     let mut out: Option<Tensor> = None;
     let mut k = 0;
     if let Some(s) = stacked {

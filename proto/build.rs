@@ -6,7 +6,13 @@ use std::path::PathBuf;
 fn main() {
     let out = PathBuf::from(std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
     let protoc = protoc_bin_vendored::protoc_bin_path().expect("protoc-bin-vendored has no protoc for this platform");
-    let protos = ["prr/v1/common.proto", "prr/v1/policy.proto", "prr/v1/models.proto", "prr/v1/training.proto"];
+    let protos = [
+        "prr/v1/common.proto",
+        "prr/v1/policy.proto",
+        "prr/v1/models.proto",
+        "prr/v1/training.proto",
+        "prr/v1/environments.proto",
+    ];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }

@@ -141,6 +141,9 @@ impl From<&JobProgress> for pb::JobProgress {
             entropy: p.entropy,
             steps_per_second: p.steps_per_second,
             eta_seconds: p.eta_seconds,
+            // Remote environments (issue 10) fill these in; built-in ones have no games.
+            attached_instances: 0,
+            waiting_for_environment: false,
         }
     }
 }

@@ -564,7 +564,7 @@ mod tests {
             self.log.push(format!(
                 "phase {phase} done: {} modules, {} episodes",
                 stack.modules.len(),
-                o.episodes.len()
+                o.episodes.count()
             ));
             if self.refuse == Some(phase) {
                 return Err(JobError::Refused(phase));

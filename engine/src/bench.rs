@@ -4,7 +4,7 @@ use std::time::Instant;
 use crate::algo;
 use crate::env::EnvSpec;
 use crate::error::Result;
-use crate::ppo::{Budget, Episode, Hooks, PpoConfig, TaskEnv};
+use crate::ppo::{Budget, Episode, Hooks, Outcome, PpoConfig, TaskEnv};
 use crate::stack::Stack;
 
 /// CleanRL's `ppo.py` CartPole defaults: 4 envs x 128 steps, 4 epochs of 4 minibatches.
@@ -37,16 +37,21 @@ impl Throughput {
 
 /// Times a from-scratch PPO run of `budget` on `task` (whole loop: rollouts and updates).
 pub fn time_training(task: &TaskEnv, cfg: &PpoConfig, budget: Budget, seed: u64) -> Result<Throughput> {
-    let t0 = Instant::now();
-    let (_, o) = algo::ppo_scratch(task, budget, seed, cfg, Hooks::default())?;
-    Ok(Throughput { steps: o.steps, seconds: t0.elapsed().as_secs_f64(), episodes: o.episodes })
+    timed(|hooks| algo::ppo_scratch(task, budget, seed, cfg, hooks))
 }
 
 /// Times a residual transfer of `stack` to `task` (frozen modules cached in the buffer).
 pub fn time_transfer(stack: &Stack, task: &TaskEnv, cfg: &PpoConfig, budget: Budget, seed: u64) -> Result<Throughput> {
+    timed(|hooks| algo::transfer_residual(stack, task, budget, seed, cfg, hooks))
+}
+
+/// Times one training, keeping its episodes.
+fn timed(train: impl FnOnce(Hooks<'_>) -> Result<(Stack, Outcome)>) -> Result<Throughput> {
+    let mut episodes = Vec::new();
+    let mut keep = |finished: &[Episode]| episodes.extend_from_slice(finished);
     let t0 = Instant::now();
-    let (_, o) = algo::transfer_residual(stack, task, budget, seed, cfg, Hooks::default())?;
-    Ok(Throughput { steps: o.steps, seconds: t0.elapsed().as_secs_f64(), episodes: o.episodes })
+    let (_, o) = train(Hooks { episodes: Some(&mut keep), ..Hooks::default() })?;
+    Ok(Throughput { steps: o.steps, seconds: t0.elapsed().as_secs_f64(), episodes })
 }
 
 /// Environment steps after which the 100-episode moving mean return first reaches `target`.

@@ -100,15 +100,11 @@ pub struct SeedResult {
 
 /// Runs one seed of the protocol; `tick` is called with the number of episodes just finished.
 pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<SeedResult> {
-    let mut ticker = EpisodeTicker { tick, done: 0 };
+    let mut ticker = EpisodeTicker { tick, done: 0, episodes: Vec::new(), weights: Vec::new(), runs: Vec::new() };
     let (stack, outcomes) = algo::acquire(&acquisition_phases(p), seed, &p.ppo, AcquireStart::default(), &mut ticker)?;
-    let mut steps = 0;
+    let mut steps: u64 = outcomes.iter().map(|o| o.steps).sum();
     let names = ["L0", "L1.1", "L1.2"];
-    let mut acquisition = Vec::new();
-    for (name, o) in names.iter().zip(outcomes) {
-        steps += o.steps;
-        acquisition.push((name.to_string(), o.episodes, o.weight_history));
-    }
+    let acquisition = names.iter().zip(ticker.runs.drain(..)).map(|(n, (e, w))| (n.to_string(), e, w)).collect();
     let task = key_task(3);
     let budget = Budget::Episodes(p.transfer_episodes);
     let mut transfer = Vec::new();
@@ -117,35 +113,47 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
         let (_, o) = ticker.train(|hooks| kind.run(&stack, &task, budget, s, &p.ppo, hooks))?;
         ticker.finish(&o);
         steps += o.steps;
-        transfer.push((kind, o.episodes, o.weight_history));
+        let (episodes, weights) = ticker.runs.pop().unwrap_or_default();
+        transfer.push((kind, episodes, weights));
     }
     Ok(SeedResult { seed, stack, acquisition, transfer, steps })
 }
 
-/// Tells `tick` how many episodes finished, after every update and at the end of each run.
+/// Tells `tick` how many episodes finished, after every update and at the end of each run, and
+/// keeps every episode and weight vector of each run (the outcomes keep them downsampled).
 struct EpisodeTicker<'a> {
     tick: &'a (dyn Fn(u64) + Sync),
     /// Episodes of the current run already told.
     done: u64,
+    /// The current run's episodes.
+    episodes: Vec<Episode>,
+    /// The current run's weight vectors after each update.
+    weights: WeightHistory,
+    /// The episodes and weight vectors of each finished run, in order.
+    runs: Vec<(Vec<Episode>, WeightHistory)>,
 }
 
 impl EpisodeTicker<'_> {
-    /// Runs one training with a progress hook that ticks.
+    /// Runs one training with hooks that tick and keep the episodes and weights.
     fn train<T>(&mut self, f: impl FnOnce(Hooks<'_>) -> Result<T>) -> Result<T> {
         self.done = 0;
-        let (tick, done) = (self.tick, &mut self.done);
+        let (tick, done, weights, episodes) = (self.tick, &mut self.done, &mut self.weights, &mut self.episodes);
         let mut counter = |pr: &Progress| {
             tick(pr.episodes.saturating_sub(*done));
             *done = pr.episodes;
+            weights.push((pr.episodes, pr.weights.clone()));
         };
-        f(Hooks { progress: Some(&mut counter), ..Hooks::default() })
+        let mut keep = |finished: &[Episode]| episodes.extend_from_slice(finished);
+        f(Hooks { progress: Some(&mut counter), episodes: Some(&mut keep), ..Hooks::default() })
     }
 
-    /// The episodes of the run's last rollout, which no update (and no progress report) follows.
+    /// The episodes of the run's last rollout, which no update (and no progress report) follows;
+    /// the run's episodes and weights go to `runs`.
     fn finish(&mut self, o: &Outcome) {
-        let total = o.episodes.len() as u64;
+        let total = o.episodes.count();
         (self.tick)(total.saturating_sub(self.done));
         self.done = total;
+        self.runs.push((std::mem::take(&mut self.episodes), std::mem::take(&mut self.weights)));
     }
 }
 

@@ -1,16 +1,20 @@
 //! A PPO run's [`Checkpoint`]: its encoding, its consistency checks, the `Fingerprint` of the
-//! setup it belongs to, and the packed serde forms of its numbers.
+//! setup it belongs to, and the conversion of format-1 checkpoints.
+use std::collections::VecDeque;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use super::packed;
+use super::record::{Curve, EpisodeRecord};
 use super::{Budget, Episode, Setup};
 use crate::env::Rng;
 use crate::error::{Error, Result};
 
-/// The checkpoint format this build writes and reads.
-pub const CHECKPOINT_FORMAT: u32 = 1;
+/// The checkpoint format this build writes. It reads it and format 1 (every episode and the
+/// whole weight history), which it converts on load.
+pub const CHECKPOINT_FORMAT: u32 = 2;
 
 /// The first bytes of an encoded [`Checkpoint`]; then the format (u32, little-endian), the
 /// SHA-256 of the rest, and the rest: the checkpoint as JSON.
@@ -20,8 +24,10 @@ pub(super) const CHECKPOINT_MAGIC: &[u8; 8] = b"PRR-CKPT";
 /// [`train`](super::train) gives bit for bit the [`Outcome`](super::Outcome) of the uninterrupted run. It holds the trainable
 /// parameters (the trained module, the critic, the log-std: one flat vector) and the weight
 /// vector `w`, the Adam moments, every random number generator, each environment slot's task,
-/// episode so far and environment state, the current observations, the episodes, the weight
-/// history, the step count and the training time so far, and a fingerprint of the [`Setup`].
+/// episode so far and environment state, the current observations, the [`EpisodeRecord`], the
+/// weight curve, the step count and the training time so far, and a fingerprint of the
+/// [`Setup`]. Its size does not grow with the run: the episodes and weights are kept downsampled
+/// to at most [`MAX_CURVE_POINTS`](super::record::MAX_CURVE_POINTS) points each.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Checkpoint {
@@ -44,12 +50,11 @@ pub struct Checkpoint {
     /// The current observation of every slot, `num_envs * observation size` numbers.
     #[serde(with = "packed::f32s")]
     pub(super) obs: Vec<f32>,
-    /// The finished episodes.
-    #[serde(with = "packed::episodes")]
-    pub(super) episodes: Vec<Episode>,
-    /// (episodes finished, normalised weights) after every update so far.
-    #[serde(with = "packed::history")]
-    pub(super) weight_history: Vec<(u64, Vec<f32>)>,
+    /// The finished episodes: count, the last 100, the learning curve.
+    pub(super) episodes: EpisodeRecord,
+    /// The normalised weight vector after every update so far (x: episodes finished),
+    /// downsampled; its samples are the updates.
+    pub(super) weight_curve: Curve,
     /// Environment steps so far.
     pub(super) steps: u64,
     /// Training time so far (over every resumed part).
@@ -59,7 +64,7 @@ pub struct Checkpoint {
 impl Checkpoint {
     /// The encoded checkpoint: a magic number, the format version, a SHA-256 checksum and the
     /// checkpoint as JSON with every float vector packed as base64 of its little-endian bytes
-    /// (about 0.4 MB for a FetchTheKey transfer with 64x64 modules after 7000 episodes).
+    /// (about 0.2 MB for a FetchTheKey transfer with 64x64 modules, whatever the episodes).
     pub fn to_bytes(&self) -> Vec<u8> {
         // Serialising plain numbers, strings and sequences into JSON cannot fail.
         let json = serde_json::to_vec(self).expect("a checkpoint serialises to JSON");
@@ -80,21 +85,27 @@ impl Checkpoint {
             return Err(bad_checkpoint("not a PPO checkpoint"));
         }
         let format = u32::from_le_bytes([bytes[head], bytes[head + 1], bytes[head + 2], bytes[head + 3]]);
-        if format != CHECKPOINT_FORMAT {
-            return Err(bad_checkpoint(format!("format version {format}; this build reads {CHECKPOINT_FORMAT}")));
+        if !(1..=CHECKPOINT_FORMAT).contains(&format) {
+            return Err(bad_checkpoint(format!(
+                "format version {format}; this build reads versions 1 to {CHECKPOINT_FORMAT}"
+            )));
         }
         let (sum, json) = bytes[head + 4..].split_at(32);
         if Sha256::digest(json).as_slice() != sum {
             return Err(bad_checkpoint("checksum mismatch: the checkpoint is truncated or corrupted"));
         }
-        let ck: Checkpoint = serde_json::from_slice(json).map_err(|e| bad_checkpoint(e.to_string()))?;
+        let bad = |e: serde_json::Error| bad_checkpoint(e.to_string());
+        let ck: Checkpoint = match format {
+            1 => serde_json::from_slice::<CheckpointV1>(json).map_err(bad)?.converted()?,
+            _ => serde_json::from_slice(json).map_err(bad)?,
+        };
         ck.check()?;
         Ok(ck)
     }
 
     /// Episodes finished when it was taken.
     pub fn episodes(&self) -> u64 {
-        self.episodes.len() as u64
+        self.episodes.count()
     }
 
     /// Environment steps taken when it was taken.
@@ -131,16 +142,17 @@ impl Checkpoint {
         for s in &self.slots {
             lengths.push(("slot environments", s.envs.len(), f.tasks));
         }
-        for (_, w) in &self.weight_history {
-            lengths.push(("weight history entry", w.len(), f.modules));
-        }
+        lengths.push(("weight curve point", self.weight_curve.width(), f.modules));
         if let Some((what, got, want)) = lengths.into_iter().find(|(_, got, want)| got != want) {
             return Err(bad_checkpoint(format!("{what}: {got} numbers where the fingerprint says {want}")));
         }
-        if self.slots.iter().map(|s| s.task).chain(self.episodes.iter().map(|e| e.task)).any(|t| t >= f.tasks) {
+        if self.slots.iter().any(|s| s.task >= f.tasks) {
             return Err(bad_checkpoint(format!("a task index beyond the {} tasks", f.tasks)));
         }
-        Ok(())
+        match self.episodes.inconsistency(f.tasks) {
+            Some(reason) => Err(bad_checkpoint(format!("episodes: {reason}"))),
+            None => Ok(()),
+        }
     }
 
     /// Refuses a checkpoint of another setup, naming what differs.
@@ -286,128 +298,58 @@ pub(super) struct AdamMoments {
     pub(super) v: Vec<f32>,
 }
 
-/// Serde helpers that store numbers exactly and compactly in JSON: float vectors as base64 of
-/// their little-endian bytes, episodes and the weight history as packed records.
-pub(super) mod packed {
-    use serde::de::Error as _;
-    use serde::{Deserialize, Deserializer, Serializer};
+/// A format-1 checkpoint: every episode and every update's weights.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CheckpointV1 {
+    format: u32,
+    fingerprint: Fingerprint,
+    #[serde(with = "packed::f32s")]
+    theta: Vec<f32>,
+    #[serde(with = "packed::f32s")]
+    weights: Vec<f32>,
+    adam: AdamState,
+    policy_rng: Rng,
+    slots: Vec<SlotState>,
+    #[serde(with = "packed::f32s")]
+    obs: Vec<f32>,
+    #[serde(with = "packed::episodes")]
+    episodes: VecDeque<Episode>,
+    #[serde(with = "packed::history")]
+    weight_history: Vec<(u64, Vec<f32>)>,
+    steps: u64,
+    elapsed: Duration,
+}
 
-    use base64::Engine as _;
-    use base64::engine::general_purpose::STANDARD;
-
-    /// Standard base64 with padding.
-    pub fn encode(bytes: &[u8]) -> String {
-        STANDARD.encode(bytes)
-    }
-
-    /// Decodes [`encode`]; refuses any other text (wrong length, misplaced padding, other
-    /// characters, nonzero trailing bits).
-    pub fn decode(s: &str) -> Result<Vec<u8>, String> {
-        STANDARD.decode(s).map_err(|e| format!("not base64: {e}"))
-    }
-
-    fn bytes_of<'de, D: Deserializer<'de>>(d: D, record: usize) -> Result<Vec<u8>, D::Error> {
-        let b = decode(&String::deserialize(d)?).map_err(D::Error::custom)?;
-        if !b.len().is_multiple_of(record) {
-            return Err(D::Error::custom(format!("{} bytes are not whole {record}-byte records", b.len())));
+impl CheckpointV1 {
+    /// The checkpoint the run would have taken in this format: the episodes and weights go into
+    /// the record and the curve as the run adds them. (The rest is checked afterwards.)
+    fn converted(mut self) -> Result<Checkpoint> {
+        let modules = self.fingerprint.modules;
+        if let Some((_, w)) = self.weight_history.iter().find(|(_, w)| w.len() != modules) {
+            let reason = format!("weight history entry: {} numbers where the fingerprint says {modules}", w.len());
+            return Err(bad_checkpoint(reason));
         }
-        Ok(b)
-    }
-
-    /// `Vec<f32>` as base64 of little-endian bytes.
-    pub mod f32s {
-        use super::*;
-        pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
-            s.serialize_str(&encode(&v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()))
+        let mut episodes = EpisodeRecord::default();
+        episodes.add(self.episodes.make_contiguous(), u64::MAX);
+        let mut weight_curve = Curve::new(modules);
+        for (x, w) in &self.weight_history {
+            weight_curve.push(*x, w);
         }
-        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
-            let b = bytes_of(d, 4)?;
-            Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
-        }
-    }
-
-    /// `Vec<f64>` as base64 of little-endian bytes.
-    pub mod f64s {
-        use super::*;
-        pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
-            s.serialize_str(&encode(&v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>()))
-        }
-        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
-            let b = bytes_of(d, 8)?;
-            Ok(b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect())
-        }
-    }
-
-    /// One `f32` as its bit pattern (a `u32`), so that it round-trips exactly.
-    pub mod f32_bits {
-        use super::*;
-        pub fn serialize<S: Serializer>(v: &f32, s: S) -> Result<S::Ok, S::Error> {
-            s.serialize_u32(v.to_bits())
-        }
-        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f32, D::Error> {
-            Ok(f32::from_bits(u32::deserialize(d)?))
-        }
-    }
-
-    /// Episodes as base64 of 12-byte records: task (u32), return (f32), length (u32).
-    pub mod episodes {
-        use super::*;
-        use crate::ppo::Episode;
-        use serde::ser::Error as _;
-        pub fn serialize<S: Serializer>(v: &[Episode], s: S) -> Result<S::Ok, S::Error> {
-            let mut b = Vec::with_capacity(v.len() * 12);
-            for e in v {
-                b.extend_from_slice(&u32::try_from(e.task).map_err(S::Error::custom)?.to_le_bytes());
-                b.extend_from_slice(&e.ret.to_le_bytes());
-                b.extend_from_slice(&e.length.to_le_bytes());
-            }
-            s.serialize_str(&encode(&b))
-        }
-        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Episode>, D::Error> {
-            let b = bytes_of(d, 12)?;
-            let u = |c: &[u8]| [c[0], c[1], c[2], c[3]];
-            Ok(b.chunks_exact(12)
-                .map(|c| Episode {
-                    task: u32::from_le_bytes(u(&c[0..4])) as usize,
-                    ret: f32::from_le_bytes(u(&c[4..8])),
-                    length: u32::from_le_bytes(u(&c[8..12])),
-                })
-                .collect())
-        }
-    }
-
-    /// The weight history as base64 of records: episodes (u64), length k (u32), k f32s.
-    pub mod history {
-        use super::*;
-        use serde::ser::Error as _;
-        pub fn serialize<S: Serializer>(v: &[(u64, Vec<f32>)], s: S) -> Result<S::Ok, S::Error> {
-            let mut b = Vec::new();
-            for (e, w) in v {
-                b.extend_from_slice(&e.to_le_bytes());
-                b.extend_from_slice(&u32::try_from(w.len()).map_err(S::Error::custom)?.to_le_bytes());
-                w.iter().for_each(|x| b.extend_from_slice(&x.to_le_bytes()));
-            }
-            s.serialize_str(&encode(&b))
-        }
-        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<(u64, Vec<f32>)>, D::Error> {
-            let b = bytes_of(d, 1)?;
-            let mut out = Vec::new();
-            let mut rest = &b[..];
-            while !rest.is_empty() {
-                if rest.len() < 12 {
-                    return Err(D::Error::custom("a truncated weight history record"));
-                }
-                let e = u64::from_le_bytes(rest[..8].try_into().unwrap_or([0; 8]));
-                let k = u32::from_le_bytes(rest[8..12].try_into().unwrap_or([0; 4])) as usize;
-                rest = &rest[12..];
-                if rest.len() / 4 < k {
-                    return Err(D::Error::custom("a truncated weight history record"));
-                }
-                let w = rest[..4 * k].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-                rest = &rest[4 * k..];
-                out.push((e, w));
-            }
-            Ok(out)
-        }
+        let format = if self.format == 1 { CHECKPOINT_FORMAT } else { self.format };
+        Ok(Checkpoint {
+            format,
+            fingerprint: self.fingerprint,
+            theta: self.theta,
+            weights: self.weights,
+            adam: self.adam,
+            policy_rng: self.policy_rng,
+            slots: self.slots,
+            obs: self.obs,
+            episodes,
+            weight_curve,
+            steps: self.steps,
+            elapsed: self.elapsed,
+        })
     }
 }

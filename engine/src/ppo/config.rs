@@ -225,6 +225,15 @@ impl Budget {
         }
     }
 
+    /// Most episodes a run of it records: the budget's for an episode budget (the episodes beyond
+    /// it that finish in the same step are not counted), none for a step budget.
+    pub(crate) fn episode_cap(self) -> u64 {
+        match self {
+            Budget::Episodes(x) => x,
+            Budget::Steps(_) => u64::MAX,
+        }
+    }
+
     /// The fraction of it used, in [0, 1].
     pub(crate) fn fraction(self, episodes: u64, steps: u64) -> f64 {
         let (done, total) = match self {

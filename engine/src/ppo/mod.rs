@@ -31,6 +31,8 @@ mod adam;
 pub mod checkpoint;
 mod config;
 mod gae;
+mod packed;
+pub mod record;
 pub mod rollout;
 mod update;
 
@@ -46,6 +48,7 @@ pub use config::{
     Budget, MAX_EPOCHS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE, MAX_MINIBATCHES, MAX_NUM_ENVS, MAX_NUM_STEPS,
     MAX_ROLLOUT_ROWS, MAX_RUN_BYTES, PpoConfig,
 };
+pub use record::{Curve, CurvePoint, EpisodeRecord, MAX_CURVE_POINTS, RECENT_EPISODES};
 use rollout::{Buffer, Work};
 pub use rollout::{EnvBatch, LocalEnvs, StepBatch};
 use update::Losses;
@@ -125,10 +128,12 @@ pub struct Outcome {
     pub weights: Vec<f32>,
     /// The final log-std (continuous action spaces).
     pub log_std: Option<Vec<f32>>,
-    /// Every finished episode, in order of completion (exactly the budget for episode budgets).
-    pub episodes: Vec<Episode>,
-    /// (episodes finished, normalised weights) after every update.
-    pub weight_history: Vec<(u64, Vec<f32>)>,
+    /// The finished episodes (exactly the budget for episode budgets): how many, the last 100
+    /// and the learning curve. [`Hooks::episodes`] hands out every one of them.
+    pub episodes: EpisodeRecord,
+    /// The normalised weight vector after every update (x: episodes finished), downsampled;
+    /// its [`samples`](Curve::samples) are the updates. [`Hooks::progress`] has every one.
+    pub weight_curve: Curve,
     /// Environment steps taken.
     pub steps: u64,
     /// The trained critic.
@@ -140,6 +145,11 @@ pub struct Outcome {
 pub struct Hooks<'a> {
     /// Called after every update.
     pub progress: Option<&'a mut dyn FnMut(&Progress)>,
+    /// Called after every rollout with the episodes it finished within the budget, in order:
+    /// for a caller that wants every episode (the outcome and the checkpoints keep only the
+    /// last 100 and a downsampled curve). A resumed run hands out the episodes after its
+    /// checkpoint.
+    pub episodes: Option<&'a mut dyn FnMut(&[Episode])>,
     /// Checked before every rollout step, epoch and minibatch: set it to stop with
     /// [`Error::Cancelled`] within one environment step or one minibatch.
     pub cancel: Option<&'a AtomicBool>,
@@ -197,8 +207,10 @@ pub struct Trainer {
     policy_rng: Rng,
     buf: Buffer,
     work: Work,
-    episodes: Vec<Episode>,
-    weight_history: Vec<(u64, Vec<f32>)>,
+    episodes: EpisodeRecord,
+    /// The episodes of the current rollout, for [`Hooks::episodes`].
+    finished: Vec<Episode>,
+    weight_curve: Curve,
     steps: u64,
     /// Training time of the parts before the last resume.
     elapsed_before: Duration,
@@ -251,6 +263,7 @@ impl Trainer {
         let rows = cfg.num_envs * cfg.num_steps;
         let buf = Buffer::new(rows, obs_size, setup.frozen.len(), width, log_std_at.is_some());
         let policy_rng = Stream::Policy.rng(setup.seed);
+        let weight_curve = Curve::new(setup.weights.len());
         Ok(Trainer {
             setup,
             fingerprint,
@@ -262,8 +275,9 @@ impl Trainer {
             policy_rng,
             buf,
             work: Work::default(),
-            episodes: Vec::new(),
-            weight_history: Vec::new(),
+            episodes: EpisodeRecord::default(),
+            finished: Vec::new(),
+            weight_curve,
             steps: 0,
             elapsed_before: Duration::ZERO,
             started: Instant::now(),
@@ -285,7 +299,7 @@ impl Trainer {
         self.opt.restore(&ck.adam);
         self.refresh_policy();
         self.policy_rng = ck.policy_rng;
-        (self.episodes, self.weight_history) = (ck.episodes, ck.weight_history);
+        (self.episodes, self.weight_curve) = (ck.episodes, ck.weight_curve);
         (self.steps, self.elapsed_before) = (ck.steps, ck.elapsed);
         Ok(self)
     }
@@ -302,7 +316,7 @@ impl Trainer {
             slots: self.envs.snapshot(),
             obs: self.envs.observations().to_vec(),
             episodes: self.episodes.clone(),
-            weight_history: self.weight_history.clone(),
+            weight_curve: self.weight_curve.clone(),
             steps: self.steps,
             elapsed: self.elapsed_before + self.started.elapsed(),
         }
@@ -323,9 +337,10 @@ impl Trainer {
             let lr = self.learning_rate();
             let w_hat = normalise(&self.params.w);
             let rollout = self.collect_rollout(&w_hat, &cancelled)?;
-            if let Budget::Episodes(b) = self.setup.budget {
-                self.episodes.truncate(b as usize);
+            if let Some(cb) = hooks.episodes.as_mut() {
+                cb(&self.finished);
             }
+            self.finished.clear();
             if rollout.filled < self.setup.config.num_steps {
                 // The budget ran out mid-rollout: the partial rollout is not used for an update.
                 break;
@@ -366,9 +381,9 @@ impl Trainer {
         if losses_finite && params_finite {
             Ok(())
         } else {
-            // Counted from 1 over the whole run: the weight history has one entry per update
+            // Counted from 1 over the whole run: the weight curve has one sample per update
             // before this one, resumed runs included (it is in the checkpoint).
-            Err(Error::diverged(self.weight_history.len() as u64 + 1))
+            Err(Error::diverged(self.weight_curve.samples() + 1))
         }
     }
 
@@ -380,7 +395,7 @@ impl Trainer {
     /// The learning rate of the next update, annealed over the budget when asked.
     fn learning_rate(&self) -> f64 {
         let cfg = &self.setup.config;
-        let fraction = self.setup.budget.fraction(self.episodes.len() as u64, self.steps);
+        let fraction = self.setup.budget.fraction(self.episodes.count(), self.steps);
         if cfg.anneal_lr { cfg.learning_rate * (1.0 - fraction).max(0.0) } else { cfg.learning_rate }
     }
 
@@ -425,14 +440,14 @@ impl Trainer {
     /// Records the weights after an update and reports on it.
     fn progress(&mut self, losses: Losses) -> Progress {
         let w_hat = normalise(&self.params.w);
-        let episodes = self.episodes.len() as u64;
-        self.weight_history.push((episodes, w_hat.clone()));
+        let episodes = self.episodes.count();
+        self.weight_curve.push(episodes, &w_hat);
         let elapsed = (self.elapsed_before + self.started.elapsed()).as_secs_f64();
         Progress {
             episodes,
             steps: self.steps,
             fraction: self.setup.budget.fraction(episodes, self.steps),
-            recent_return: recent_mean(&self.episodes, 100),
+            recent_return: self.episodes.recent_return(),
             weights: w_hat,
             policy_loss: losses.policy,
             value_loss: losses.value,
@@ -447,7 +462,7 @@ impl Trainer {
             weights: self.params.w,
             log_std: self.params.log_std_at.map(|_| self.policy.log_std),
             episodes: self.episodes,
-            weight_history: self.weight_history,
+            weight_curve: self.weight_curve,
             steps: self.steps,
             critic: self.policy.critic,
         }

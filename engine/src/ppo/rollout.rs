@@ -252,9 +252,10 @@ impl Trainer {
             self.act(t, w_hat);
             let step = self.envs.step(&self.work.actions);
             record_step(&mut self.buf, t, step, &self.policy.critic, self.setup.config.gamma as f32);
-            self.episodes.extend_from_slice(&step.finished);
+            let taken = self.episodes.add(&step.finished, self.setup.budget.episode_cap());
+            self.finished.extend_from_slice(&step.finished[..taken]);
             self.steps += self.envs.num_envs() as u64;
-            if self.setup.budget.reached(self.episodes.len() as u64, self.steps) {
+            if self.setup.budget.reached(self.episodes.count(), self.steps) {
                 return Ok(Collected { filled: t + 1, budget_reached: true });
             }
         }

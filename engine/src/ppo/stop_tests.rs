@@ -163,7 +163,7 @@ fn non_finite_rewards_make_the_run_diverge() {
     assert_eq!((msg.as_str(), reports), ("diverged at update 2", 1));
     // The same run undisturbed does not diverge.
     let (result, _, _) = run_probe(&setup, Probe::counting(&setup), None);
-    assert_eq!(result.unwrap().episodes.len(), 60);
+    assert_eq!(result.unwrap().episodes.count(), 60);
 }
 
 #[test]

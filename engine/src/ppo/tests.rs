@@ -4,7 +4,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use rand::SeedableRng;
 use sha2::{Digest, Sha256};
 
-use super::checkpoint::{CHECKPOINT_MAGIC, packed};
+use super::checkpoint::CHECKPOINT_MAGIC;
+use super::packed;
 use super::*;
 use crate::bench::{cartpole_task, cleanrl_cartpole};
 use crate::mlp::Activation;
@@ -13,13 +14,19 @@ use crate::stack::Stack;
 
 #[test]
 fn ppo_learns_cartpole_within_a_small_budget() {
+    let mut episodes = Vec::new();
+    let mut keep = |finished: &[Episode]| episodes.extend_from_slice(finished);
+    let hooks = Hooks { episodes: Some(&mut keep), ..Hooks::default() };
     let (_, o) =
-        crate::algo::ppo_scratch(&cartpole_task(), Budget::Steps(80_000), 1, &cleanrl_cartpole(), Hooks::default())
-            .unwrap();
-    let last = recent_mean(&o.episodes, 50);
+        crate::algo::ppo_scratch(&cartpole_task(), Budget::Steps(80_000), 1, &cleanrl_cartpole(), hooks).unwrap();
+    let last = recent_mean(&episodes, 50);
     assert!(last >= 195.0, "mean return of the last 50 episodes: {last}");
     // Returns climbed from the random policy's ~20.
-    assert!(recent_mean(&o.episodes[..20], 20) < 60.0);
+    assert!(recent_mean(&episodes[..20], 20) < 60.0);
+    // The outcome keeps the count, the last 100 and the curve of the same episodes.
+    assert_eq!(o.episodes.count(), episodes.len() as u64);
+    assert_eq!(o.episodes.recent_return(), recent_mean(&episodes, 100));
+    assert!(o.episodes.recent().iter().eq(&episodes[episodes.len() - 100..]));
 }
 
 #[test]
@@ -29,7 +36,7 @@ fn progress_is_reported_and_budget_is_exact() {
     let cfg = PpoConfig { num_envs: 2, num_steps: 64, hidden: vec![8], ..PpoConfig::default() };
     let hooks = Hooks { progress: Some(&mut cb), ..Hooks::default() };
     let (_, o) = crate::algo::ppo_scratch(&cartpole_task(), Budget::Episodes(30), 3, &cfg, hooks).unwrap();
-    assert_eq!(o.episodes.len(), 30);
+    assert_eq!(o.episodes.count(), 30);
     assert!(!seen.is_empty());
     assert!(seen.windows(2).all(|w| w[0].episodes <= w[1].episodes && w[0].steps < w[1].steps));
     assert!(seen.iter().all(|p| p.weights == vec![1.0] && p.fraction <= 1.0));
@@ -78,9 +85,8 @@ fn mlp_bits(m: &Mlp) -> Vec<u32> {
     m.layers.iter().flat_map(|l| l.weight.iter().chain(&l.bias)).map(|x| x.to_bits()).collect()
 }
 
-/// Every number of an outcome, floats as bits.
-type OutcomeBits =
-    (Option<Vec<u32>>, Vec<u32>, Option<Vec<u32>>, Vec<(usize, u32, u32)>, Vec<(u64, Vec<u32>)>, u64, Vec<u32>);
+/// Every number of an outcome, floats as bits (the record and the curve in their packed form).
+type OutcomeBits = (Option<Vec<u32>>, Vec<u32>, Option<Vec<u32>>, String, String, u64, Vec<u32>);
 
 fn outcome_bits(o: &Outcome) -> OutcomeBits {
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
@@ -88,8 +94,8 @@ fn outcome_bits(o: &Outcome) -> OutcomeBits {
         o.trainable.as_ref().map(mlp_bits),
         bits(&o.weights),
         o.log_std.as_deref().map(bits),
-        o.episodes.iter().map(|e| (e.task, e.ret.to_bits(), e.length)).collect(),
-        o.weight_history.iter().map(|(e, w)| (*e, bits(w))).collect(),
+        serde_json::to_string(&o.episodes).unwrap(),
+        serde_json::to_string(&o.weight_curve).unwrap(),
         o.steps,
         mlp_bits(&o.critic),
     )
@@ -124,7 +130,8 @@ fn resume_from_a_checkpoint_is_exact() {
         assert_eq!(outcome_bits(&o), a);
         assert!(all.len() >= 10, "{} checkpoints", all.len());
         // (The last update has none unless the budget then ran out mid-rollout.)
-        assert!(all.len() + 1 >= o.weight_history.len() && all.len() <= o.weight_history.len());
+        let updates = o.weight_curve.samples() as usize;
+        assert!(all.len() + 1 >= updates && all.len() <= updates);
         assert!(all.windows(2).all(|w| w[0].steps() < w[1].steps() && w[0].episodes() <= w[1].episodes()));
         assert!(all.last().unwrap().steps() < o.steps);
         assert!(all.windows(2).all(|w| w[0].elapsed() <= w[1].elapsed()));
@@ -139,7 +146,7 @@ fn resume_from_a_checkpoint_is_exact() {
         let hooks = Hooks { progress: Some(&mut progress), resume: Some(second), ..Hooks::default() };
         let c = train(setup.clone(), hooks).unwrap();
         assert_eq!(outcome_bits(&c), a);
-        assert_eq!(reported.len() + 8, c.weight_history.len(), "progress continues from the checkpoint");
+        assert_eq!(reported.len() + 8, c.weight_curve.samples() as usize, "progress continues from the checkpoint");
         assert!(reported[0].steps > all[7].steps() && reported.iter().all(|p| p.steps_per_sec > 0.0));
         // Every other checkpoint, through bytes, resumes to the same outcome too.
         for k in [0, all.len() / 2, all.len() - 1] {
@@ -179,7 +186,7 @@ fn checkpoints_are_taken_when_due_or_when_asked_for() {
     let hooks = Hooks { checkpoint: Some(&mut cb), checkpoint_every: HOUR, ..Hooks::default() };
     let o = train(setup.clone(), hooks).unwrap();
     assert_eq!(calls, 0);
-    let updates = o.weight_history.len();
+    let updates = o.weight_curve.samples() as usize;
     assert!(updates >= 10, "{updates} updates");
     // Asked for in the progress report of update k (and cleared when taken): taken once, right
     // after update k, and the run is not disturbed.
@@ -269,8 +276,8 @@ fn garbage_is_not_a_checkpoint() {
     rejected(b"{\"theta\": []}", "not a PPO checkpoint");
     rejected(&good[..20], "not a PPO checkpoint");
     let mut v2 = good.clone();
-    v2[8] = 2;
-    rejected(&v2, "format version 2");
+    v2[8] = 3;
+    rejected(&v2, "format version 3; this build reads versions 1 to 2");
     rejected(&good[..good.len() - 1], "checksum");
     let mut flipped = good.clone();
     let mid = flipped.len() / 2;
@@ -317,11 +324,11 @@ fn packed_numbers_round_trip_exactly() {
     let mut odd = ck.clone();
     odd.slots[0].ret = f32::from_bits(0x3f80_0001);
     odd.slots[0].envs[0].0[1] = f64::from_bits(0x3ff0_0000_0000_0001);
-    odd.episodes.push(Episode { task: 0, ret: -0.0, length: u32::MAX });
-    odd.weight_history.push((u64::MAX, vec![1e-45]));
+    odd.episodes.add(&[Episode { task: 0, ret: -0.0, length: u32::MAX }], u64::MAX);
+    odd.weight_curve.push(u64::MAX, &[1e-45]);
     let back = Checkpoint::from_bytes(&odd.to_bytes()).unwrap();
     assert_eq!(back, odd);
-    assert_eq!(back.episodes.last().unwrap().ret.to_bits(), (-0.0f32).to_bits());
+    assert_eq!(back.episodes.recent().back().unwrap().ret.to_bits(), (-0.0f32).to_bits());
     assert_eq!(back.slots[0].envs[0].0[1].to_bits(), 0x3ff0_0000_0000_0001);
     // The serde form is plain JSON too (for callers that embed checkpoints in records).
     let json = serde_json::to_string(&ck).unwrap();
@@ -329,9 +336,16 @@ fn packed_numbers_round_trip_exactly() {
 }
 
 /// A FetchTheKey transfer with the default hyperparameters, three frozen 64x64 modules and a
-/// residual, checkpointed after one update and grown to `episodes` episodes of `ep` and
-/// `updates` entries of weight history (without training for them).
-fn grown_transfer_checkpoint(keys: usize, episodes: usize, ep: Episode, updates: usize) -> Checkpoint {
+/// residual, with a budget of `budget` episodes, checkpointed after one update and grown to
+/// `episodes` episodes of `ep` and `updates` updates (without training for them: the weight
+/// curve gets the run's weights again).
+fn grown_transfer_checkpoint(
+    keys: usize,
+    budget: u64,
+    episodes: u64,
+    ep: Episode,
+    updates: u64,
+) -> (Setup, Checkpoint) {
     let mut rng = Rng::seed_from_u64(1);
     let mut mlp = || Mlp::orthogonal(&[27, 64, 64, 4], 1.0, Activation::Tanh, &mut rng);
     let setup = Setup {
@@ -341,27 +355,42 @@ fn grown_transfer_checkpoint(keys: usize, episodes: usize, ep: Episode, updates:
         train_weights: true,
         log_std: None,
         tasks: vec![key_task(keys)],
-        // At least enough that the run is not over before its first checkpoint.
-        budget: Budget::Episodes(episodes.max(1000) as u64),
+        budget: Budget::Episodes(budget),
         seed: 1,
         config: PpoConfig::default(),
     };
     let mut ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 1)).unwrap();
-    ck.episodes.resize(episodes, ep);
-    let h = ck.weight_history[0].clone();
-    ck.weight_history.resize(updates, h);
-    ck
+    let more = episodes.saturating_sub(ck.episodes()) as usize;
+    ck.episodes.add(&vec![ep; more], u64::MAX);
+    let w_hat = normalise(&ck.weights);
+    for u in ck.weight_curve.samples()..updates {
+        ck.weight_curve.push((u + 1) * episodes / updates.max(1), &w_hat);
+    }
+    (setup, ck)
+}
+
+/// The most bytes the episodes and the weight curve of a checkpoint with `modules` modules
+/// take, whatever the run's length: full curves and the last 100 episodes, in base64.
+fn record_bytes_bound(modules: usize) -> usize {
+    let raw = MAX_CURVE_POINTS * ((16 + 8) + (16 + 8 * modules)) + 12 * RECENT_EPISODES;
+    raw.div_ceil(3) * 4 + 200
 }
 
 #[test]
-fn checkpoint_of_a_long_transfer_stays_small() {
-    // The FetchTheKey key=3 transfer of section 4.1 grown to 7000 episodes and 1400 updates
-    // (every episode running to the 200-step limit gives 1367).
-    let ck = grown_transfer_checkpoint(3, 7000, Episode { task: 0, ret: 3.3333333, length: 200 }, 1400);
-    let size = ck.to_bytes().len();
-    println!("checkpoint of a 7000-episode key=3 transfer: {size} bytes");
-    assert!(size < 600_000, "{size} bytes");
-    assert_eq!(Checkpoint::from_bytes(&ck.to_bytes()).unwrap(), ck);
+fn checkpoint_size_does_not_grow_with_the_run() {
+    // The FetchTheKey key=3 transfer of section 4.1 (7000 episodes; every episode running to
+    // the 200-step limit gives 1367 updates), and the same grown to 1,000,000 episodes.
+    let ep = Episode { task: 0, ret: 3.3333333, length: 200 };
+    let (_, first) = grown_transfer_checkpoint(3, 1_000_000, 1, ep.clone(), 1);
+    let fixed = first.to_bytes().len();
+    for (episodes, updates) in [(7000, 1367), (999_999, 195_313)] {
+        let (_, ck) = grown_transfer_checkpoint(3, 1_000_000, episodes, ep.clone(), updates);
+        let size = ck.to_bytes().len();
+        assert!(size <= fixed + record_bytes_bound(4), "{episodes} episodes: {size} bytes, {fixed} after one update");
+        assert!(ck.episodes.curve().points().len() <= MAX_CURVE_POINTS);
+        assert_eq!((ck.episodes(), ck.weight_curve.samples()), (episodes, updates));
+        assert_eq!(Checkpoint::from_bytes(&ck.to_bytes()).unwrap(), ck);
+    }
 }
 
 #[test]
@@ -375,16 +404,33 @@ fn bad_config_is_rejected_with_the_field() {
 }
 
 #[test]
-fn checkpoints_written_before_the_base64_crate_still_decode() {
-    // The second checkpoint of `residual_setup` with the tiny hyperparameters, as the engine's
-    // own base64 encoder wrote it before the `base64` crate replaced it.
+fn format_1_checkpoints_are_converted_on_load() {
+    // The second checkpoint of `residual_setup` with the tiny hyperparameters in format 1 (every
+    // episode and the whole weight history), as the engine's own base64 encoder wrote it before
+    // the `base64` crate replaced it.
     let old: &[u8] = include_bytes!("testdata/checkpoint-v1.bin");
+    assert_eq!(old[8], 1, "a format-1 checkpoint");
     let ck = Checkpoint::from_bytes(old).unwrap();
-    assert_eq!(ck.to_bytes(), old, "it encodes back to the same bytes");
     assert_eq!(ck.steps(), 2 * 4 * 32, "two rollouts of 4 environments and 32 steps");
+    assert_eq!(ck.weight_curve.samples(), 2, "two updates");
+    // Its episodes and weight history, read from its JSON here, are in the record and the curve.
+    let json: serde_json::Value = serde_json::from_slice(&old[8 + 4 + 32..]).unwrap();
+    let field = |k: &str| packed::decode(json[k].as_str().unwrap()).unwrap();
+    let u32_at = |c: &[u8]| u32::from_le_bytes(c[..4].try_into().unwrap());
+    let episodes: Vec<(u32, f32)> =
+        field("episodes").chunks_exact(12).map(|c| (u32_at(c), f32::from_bits(u32_at(&c[4..])))).collect();
+    assert!(episodes.len() < RECENT_EPISODES);
+    assert_eq!(ck.episodes(), episodes.len() as u64);
+    assert!(ck.episodes.recent().iter().map(|e| (e.task as u32, e.ret)).eq(episodes.iter().copied()));
+    let history = field("weight_history");
+    let first: Vec<f64> = (0..2).map(|k| f32::from_bits(u32_at(&history[12 + 4 * k..])) as f64).collect();
+    assert_eq!(ck.weight_curve.points()[0].mean(), first);
+    // Converted, it is a format-2 checkpoint, and it resumes.
+    assert_eq!(&ck.to_bytes()[8..12], &CHECKPOINT_FORMAT.to_le_bytes());
+    assert_eq!(Checkpoint::from_bytes(&ck.to_bytes()).unwrap(), ck);
     let setup = residual_setup(&tiny(), Budget::Episodes(60));
     let o = train(setup, Hooks { resume: Some(ck), ..Hooks::default() }).unwrap();
-    assert_eq!(o.episodes.len(), 60);
+    assert_eq!(o.episodes.count(), 60);
 }
 
 #[test]
@@ -438,32 +484,37 @@ fn a_trainer_resumes_only_through_restore() {
     assert!(Trainer::restore(setup, ck.clone()).unwrap().checkpoint().same_state(&ck));
 }
 
-/// Not a test but a measurement (run with `--ignored --nocapture`): the size and the cost of a
-/// checkpoint of a FetchTheKey key=1 transfer after 1,000 and after 100,000 episodes (about 100
-/// steps per episode, 1024 steps per update), grown to those counts rather than trained for.
+/// Not a test but a measurement (run with `--ignored --nocapture`): the size of the checkpoint
+/// of a FetchTheKey key=1 transfer with 1,000- and 1,000,000-episode budgets, one episode before
+/// the end (about 100 steps per episode, 1024 steps per update), and the time to build it
+/// (`Trainer::checkpoint`), encode it and write it to a file (`write_atomic`, fsync included).
+/// The episode history is grown to those counts rather than trained for.
 #[test]
 #[ignore = "a measurement; prints figures"]
 fn measure_checkpoint_cost_by_run_length() {
     let ep = Episode { task: 0, ret: 7.5, length: 100 };
-    let fixed = grown_transfer_checkpoint(1, 1, ep.clone(), 1).to_bytes().len();
-    for episodes in [1_000usize, 100_000] {
-        let ck = grown_transfer_checkpoint(1, episodes, ep.clone(), (episodes * 100).div_ceil(1024));
+    let dir = tempfile::tempdir().unwrap();
+    for budget in [1_000u64, 1_000_000] {
+        let episodes = budget - 1;
+        let (setup, ck) = grown_transfer_checkpoint(1, budget, episodes, ep.clone(), (episodes * 100).div_ceil(1024));
+        let trainer = Trainer::restore(setup, ck.clone()).unwrap();
+        let path = dir.path().join(format!("checkpoint-{budget}"));
         let t = std::time::Instant::now();
-        let cloned = ck.clone();
-        let clone_time = t.elapsed();
+        let built = trainer.checkpoint();
+        let build_time = t.elapsed();
+        let bytes = built.to_bytes();
+        let encode_time = t.elapsed() - build_time;
+        crate::files::write_atomic(&path, &bytes).unwrap();
+        let total = t.elapsed();
         let t = std::time::Instant::now();
-        let bytes = cloned.to_bytes();
-        let encode_time = t.elapsed();
-        let t = std::time::Instant::now();
-        let back = Checkpoint::from_bytes(&bytes).unwrap();
+        let back = Checkpoint::from_bytes(&std::fs::read(&path).unwrap()).unwrap();
         let decode_time = t.elapsed();
-        assert_eq!(back, ck);
+        assert!(back.same_state(&ck));
         println!(
-            "{episodes} episodes, {} updates: {} bytes ({} of them episodes and history), clone {clone_time:?}, \
-             to_bytes {encode_time:?}, from_bytes {decode_time:?}",
-            ck.weight_history.len(),
+            "budget {budget}: {episodes} episodes, {} updates: {} bytes; build {build_time:?}, to_bytes \
+             {encode_time:?}, build+encode+write {total:?}; read+from_bytes {decode_time:?}",
+            ck.weight_curve.samples(),
             bytes.len(),
-            bytes.len() - fixed,
         );
     }
 }

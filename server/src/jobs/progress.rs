@@ -86,9 +86,9 @@ impl JobProgress {
     /// The last report of a phase, from its outcome: PPO reports after each update, and the last
     /// episodes of the budget finish in a rollout that no update follows.
     pub fn finish_phase(&mut self, o: &ppo::Outcome) {
-        self.episodes = o.episodes.len() as u64;
+        self.episodes = o.episodes.count();
         self.steps = o.steps;
-        self.recent_return = ppo::recent_mean(&o.episodes, 100);
+        self.recent_return = o.episodes.recent_return();
         self.weights = prr_engine::stack::normalise(&o.weights);
         self.eta_seconds = 0.0;
     }
@@ -140,6 +140,7 @@ impl PhaseReporter<'_> {
         let mut on_checkpoint = |c: &ppo::Checkpoint| self.save_checkpoint(c);
         let hooks = Hooks {
             progress: Some(&mut on_progress),
+            episodes: None,
             cancel: Some(self.job.stop),
             checkpoint: Some(&mut on_checkpoint),
             checkpoint_every: self.job.jobs.config.checkpoint_every,

@@ -33,7 +33,7 @@ impl Jobs {
                 let (s, o) =
                     job.phase(0, None).run(resume, |hooks| kind.run(&base, task, budget, spec.seed, &cfg, hooks))?;
                 self.phase_done(id, &o);
-                (s, ppo::recent_mean(&o.episodes, 100))
+                (s, o.episodes.recent_return())
             }
         };
         // A cancellation that came with the last update wins; a shutdown does not stop a job
@@ -218,7 +218,7 @@ impl AcquireObserver for JobAcquisition<'_> {
     fn phase_done(&mut self, phase: usize, stack: &Stack, outcome: &ppo::Outcome) -> Result<(), Stop> {
         let (jobs, id) = (self.job.jobs, self.job.id);
         jobs.phase_done(id, outcome);
-        self.final_return = ppo::recent_mean(&outcome.episodes, 100);
+        self.final_return = outcome.episodes.recent_return();
         let boundary = Checkpoint { phase: phase as u32 + 1, stack: Some(stack.clone()), ppo: None };
         lock(&jobs.store).save_checkpoint(id, &boundary)?;
         Ok(())

@@ -355,6 +355,23 @@ async fn watch(
     Ok(if j.state == pb::JobState::Succeeded as i32 { 0 } else { 1 })
 }
 
+/// Every job in `states` (every job when empty), newest first: `ListJobs` page by page.
+async fn list_all(client: &mut TrainingClient<crate::AuthedChannel>, states: Vec<i32>) -> anyhow::Result<Vec<pb::Job>> {
+    let mut jobs = Vec::new();
+    let mut page_token = String::new();
+    loop {
+        let request = pb::ListJobsRequest { states: states.clone(), page_size: 0, page_token: page_token.clone() };
+        let page = client.list_jobs(request).await.map_err(|s| status_error("ListJobs", s))?.into_inner();
+        jobs.extend(page.jobs);
+        if page.next_page_token.is_empty() {
+            return Ok(jobs);
+        }
+        // A daemon that answers the same token again would keep this loop going for ever.
+        anyhow::ensure!(page.next_page_token != page_token, "ListJobs answered the page token it was given");
+        page_token = page.next_page_token;
+    }
+}
+
 /// `prrctl jobs ls`: a table, or a JSON array.
 async fn ls(
     client: &mut TrainingClient<crate::AuthedChannel>,
@@ -362,8 +379,7 @@ async fn ls(
     as_json: bool,
     out: &mut dyn Write,
 ) -> anyhow::Result<i32> {
-    let jobs = client.list_jobs(pb::ListJobsRequest { states }).await.map_err(|s| status_error("ListJobs", s))?;
-    let jobs = jobs.into_inner().jobs;
+    let jobs = list_all(client, states).await?;
     if as_json {
         writeln!(out, "{}", serde_json::to_string_pretty(&jobs.iter().map(job_json).collect::<Vec<_>>())?)?;
         return Ok(0);

@@ -9,7 +9,7 @@ use tokio_stream::Stream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 
-use crate::api::convert::training::{job_id, state};
+use crate::api::convert::training::{Page, job_id, page_token, state};
 use crate::api::status::ApiError;
 use crate::jobs::Jobs;
 use crate::jobs::spec::Submission;
@@ -54,9 +54,12 @@ impl Training for TrainingApi {
     }
 
     async fn list_jobs(&self, request: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsResponse>, Status> {
-        let states = request.into_inner().states.into_iter().map(state).collect::<Result<Vec<_>, _>>()?;
-        let jobs = self.jobs.list(&states).iter().map(Into::into).collect();
-        Ok(Response::new(pb::ListJobsResponse { jobs }))
+        let r = request.into_inner();
+        let page = Page::try_from(&r)?;
+        let states = r.states.into_iter().map(state).collect::<Result<Vec<_>, _>>()?;
+        let (jobs, next) = self.jobs.list(&states, page.size, page.before);
+        let next_page_token = next.map(page_token).unwrap_or_default();
+        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(Into::into).collect(), next_page_token }))
     }
 
     async fn cancel_job(&self, request: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {

@@ -107,6 +107,11 @@ pub struct ServeArgs {
     /// with RESOURCE_EXHAUSTED [default: 4096].
     #[arg(long, env = "PRRD_MAX_JOB_MEMORY_MB", value_name = "MIB")]
     pub max_job_memory_mb: Option<u64>,
+    /// How long finished jobs (SUCCEEDED, FAILED, CANCELLED) are kept, e.g. `30d`, `12h`, `90m`;
+    /// then they are deleted with their history (at the start and hourly); 0 keeps them for
+    /// ever [default: 30d].
+    #[arg(long, env = "PRRD_JOB_RETENTION", value_name = "DURATION")]
+    pub job_retention: Option<String>,
 }
 
 /// The optional TOML file: the same options as the flags.
@@ -138,4 +143,5 @@ pub(super) struct FileConfig {
     pub(super) job_duty_while_serving: Option<f64>,
     pub(super) job_max_restarts: Option<u32>,
     pub(super) max_job_memory_mb: Option<u64>,
+    pub(super) job_retention: Option<String>,
 }

@@ -19,7 +19,7 @@ use crate::api::tls::TlsFiles;
 use crate::jobs::config::{JobsConfig, JobsOptions};
 use crate::serving::batcher::BatchConfig;
 use crate::telemetry::logging::{DEFAULT_LOG, LogFormat};
-use check::positive;
+use check::{duration_or_never, positive};
 
 /// Default gRPC listen address.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
@@ -127,6 +127,8 @@ impl ServeArgs {
             policy_token_file: self.policy_token_file.or(file.policy_token_file),
         };
         let tls = TlsFiles::from_options(self.tls_cert.or(file.tls_cert), self.tls_key.or(file.tls_key))?;
+        let retention = self.job_retention.or(file.job_retention);
+        let retention = retention.map(|r| duration_or_never("job_retention", &r)).transpose()?;
         let jobs = JobsConfig::new(JobsOptions {
             concurrent: self.max_concurrent_jobs.or(file.max_concurrent_jobs),
             queued: self.max_queued_jobs.or(file.max_queued_jobs),
@@ -136,6 +138,7 @@ impl ServeArgs {
             duty: self.job_duty_while_serving.or(file.job_duty_while_serving),
             max_restarts: self.job_max_restarts.or(file.job_max_restarts),
             max_memory_mb: self.max_job_memory_mb.or(file.max_job_memory_mb),
+            retention,
         })?;
         Ok(ServeConfig {
             listen,

@@ -26,6 +26,10 @@ pub struct JobsConfig {
     /// Largest memory, in MiB, a job may need by the engine's estimate; more is refused at
     /// submission.
     pub max_memory_mb: u64,
+    /// How long finished jobs are kept (then deleted with their history); `None`: for ever.
+    pub retention: Option<Duration>,
+    /// How often finished jobs past `retention` are looked for (and once at the start).
+    pub retention_check_every: Duration,
 }
 
 /// Default number of concurrent jobs.
@@ -48,6 +52,10 @@ pub const MIN_JOB_DUTY_WHILE_SERVING: f64 = 0.001;
 pub const DEFAULT_MAX_JOB_MEMORY_MB: u64 = 4096;
 /// Default runs in a row cut short by the daemon stopping before a job is failed.
 pub const DEFAULT_JOB_MAX_RESTARTS: u32 = 2;
+/// Default time finished jobs are kept: 30 days.
+pub const DEFAULT_JOB_RETENTION: Duration = Duration::from_secs(30 * 86_400);
+/// How often finished jobs past their retention are deleted: hourly.
+pub const RETENTION_CHECK_EVERY: Duration = Duration::from_secs(3600);
 
 impl Default for JobsConfig {
     fn default() -> Self {
@@ -60,6 +68,8 @@ impl Default for JobsConfig {
             duty_while_serving: DEFAULT_JOB_DUTY_WHILE_SERVING,
             max_restarts: DEFAULT_JOB_MAX_RESTARTS,
             max_memory_mb: DEFAULT_MAX_JOB_MEMORY_MB,
+            retention: Some(DEFAULT_JOB_RETENTION),
+            retention_check_every: RETENTION_CHECK_EVERY,
         }
     }
 }
@@ -83,13 +93,24 @@ pub struct JobsOptions {
     pub max_restarts: Option<u32>,
     /// `max_job_memory_mb`.
     pub max_memory_mb: Option<u64>,
+    /// `job_retention`, parsed (`Some(None)`: for ever).
+    pub retention: Option<Option<Duration>>,
 }
 
 impl JobsConfig {
     /// The options as given, checked.
     pub fn new(options: JobsOptions) -> Result<JobsConfig, ConfigError> {
-        let JobsOptions { concurrent, queued, episodes, checkpoint_secs, nice, duty, max_restarts, max_memory_mb } =
-            options;
+        let JobsOptions {
+            concurrent,
+            queued,
+            episodes,
+            checkpoint_secs,
+            nice,
+            duty,
+            max_restarts,
+            max_memory_mb,
+            retention,
+        } = options;
         let secs = checkpoint_secs.unwrap_or(DEFAULT_JOB_CHECKPOINT_SECS);
         let checkpoint_every = Duration::try_from_secs_f64(secs)
             .ok()
@@ -129,6 +150,8 @@ impl JobsConfig {
             duty_while_serving,
             max_restarts,
             max_memory_mb,
+            retention: retention.unwrap_or(Some(DEFAULT_JOB_RETENTION)),
+            retention_check_every: RETENTION_CHECK_EVERY,
         })
     }
 }

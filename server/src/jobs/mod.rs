@@ -11,7 +11,8 @@
 //!
 //! Modules: [`spec`] (what a job is asked, validated), [`store`] (SQLite), [`progress`] (reports
 //! and checkpoints of a running phase), `train` (running the engine's algorithms, writing the
-//! version), [`recovery`] (after a restart), [`config`] and [`error`]. No gRPC type appears
+//! version), [`recovery`] (after a restart), `retention` (deleting old finished jobs),
+//! [`config`] and [`error`]. No gRPC type appears
 //! here: the API converts requests and answers, and maps [`Error`] to statuses.
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -27,6 +28,7 @@ pub mod error;
 mod finite;
 pub mod progress;
 pub mod recovery;
+mod retention;
 pub mod spec;
 pub mod store;
 mod train;
@@ -61,6 +63,8 @@ struct Inner {
 pub struct Jobs {
     inner: Mutex<Inner>,
     wake: Condvar,
+    /// Wakes the retention thread (at the shutdown); waited on with `inner`.
+    retention_wake: Condvar,
     store: Mutex<Store>,
     config: JobsConfig,
     models_root: PathBuf,
@@ -127,6 +131,7 @@ impl Jobs {
         let jobs = Arc::new(Jobs {
             inner: Mutex::new(inner),
             wake: Condvar::new(),
+            retention_wake: Condvar::new(),
             store: Mutex::new(store),
             config,
             models_root,
@@ -143,6 +148,9 @@ impl Jobs {
             let handle = std::thread::Builder::new().name(format!("prrd-job-{i}")).spawn(move || me.worker())?;
             lock(&jobs.workers).push(handle);
         }
+        let me = jobs.clone();
+        let handle = std::thread::Builder::new().name("prrd-job-retention".into()).spawn(move || me.retention_loop())?;
+        lock(&jobs.workers).push(handle);
         tracing::info!(queued, pool = config.max_concurrent, "job pool started");
         Ok(jobs)
     }
@@ -226,16 +234,20 @@ impl Jobs {
         lock(&self.inner).jobs.get(&id).map(|e| e.record.clone())
     }
 
-    /// Jobs in `states` (every job when empty), newest first.
-    pub fn list(&self, states: &[State]) -> Vec<JobRecord> {
+    /// One page of the jobs in `states` (every job when empty), newest first: at most `size`
+    /// of those with an id below `before` (every id when `None`), and, when more follow, the
+    /// `before` of the next page (the last id of this one).
+    pub fn list(&self, states: &[State], size: usize, before: Option<u64>) -> (Vec<JobRecord>, Option<u64>) {
         let inner = lock(&self.inner);
-        inner
+        let mut matching = inner
             .jobs
-            .values()
+            .range(..before.unwrap_or(u64::MAX))
             .rev()
-            .filter(|e| states.is_empty() || states.contains(&e.record.state))
-            .map(|e| e.record.clone())
-            .collect()
+            .map(|(_, e)| &e.record)
+            .filter(|r| states.is_empty() || states.contains(&r.state));
+        let page: Vec<JobRecord> = matching.by_ref().take(size).cloned().collect();
+        let next = page.last().filter(|_| matching.next().is_some()).map(|r| r.id);
+        (page, next)
     }
 
     /// One job, or [`Error::NoSuchJob`].
@@ -281,7 +293,11 @@ impl Jobs {
     /// and resume at the next start); waits at most `timeout` for the job threads.
     pub fn shutdown(&self, timeout: Duration) {
         self.shutting_down.store(true, Ordering::SeqCst);
+        // Taken and released: a thread between its check of the flag and its wait (both under
+        // this lock) is then waiting, and is woken.
+        drop(lock(&self.inner));
         self.wake.notify_all();
+        self.retention_wake.notify_all();
         let deadline = Instant::now() + timeout;
         let handles: Vec<_> = lock(&self.workers).drain(..).collect();
         for h in handles {

@@ -13,7 +13,8 @@ use super::{Jobs, Stop, lock};
 
 /// Progress reports closer together than this reach watchers as one.
 const WATCH_INTERVAL: Duration = Duration::from_millis(100);
-/// Progress history rows closer together than this are not stored.
+/// Progress history rows closer together than this are not stored (at first: the interval
+/// doubles whenever the store thins a long job's history).
 const HISTORY_INTERVAL: Duration = Duration::from_secs(1);
 
 /// A progress report of a job: the engine's [`ppo::Progress`] of the phase running, with the
@@ -157,6 +158,8 @@ struct Reports<'a> {
     reporter: &'a PhaseReporter<'a>,
     last_watch: Instant,
     last_history: Instant,
+    /// The least time between two rows of the progress history.
+    history_interval: Duration,
     last_update: Instant,
     last_batches: u64,
 }
@@ -165,17 +168,22 @@ impl<'a> Reports<'a> {
     fn new(reporter: &'a PhaseReporter<'a>) -> Self {
         let now = Instant::now();
         let last_batches = reporter.job.jobs.metrics.inference_batches.get();
-        Reports { reporter, last_watch: now - WATCH_INTERVAL, last_history: now, last_update: now, last_batches }
+        let last_watch = now - WATCH_INTERVAL;
+        let history_interval = HISTORY_INTERVAL;
+        Reports { reporter, last_watch, last_history: now, history_interval, last_update: now, last_batches }
     }
 
     fn report(&mut self, p: &ppo::Progress) {
         let (jobs, id) = (self.reporter.job.jobs, self.reporter.job.id);
         self.yield_to_serving();
         let progress = JobProgress::of_phase(p, self.reporter.phase, &self.reporter.job.budgets);
-        if self.last_history.elapsed() >= HISTORY_INTERVAL {
+        if self.last_history.elapsed() >= self.history_interval {
             self.last_history = Instant::now();
-            if let Err(e) = lock(&jobs.store).add_progress(id, &progress) {
-                tracing::warn!(job = id, error = %e, "cannot store the job's progress");
+            match lock(&jobs.store).add_progress(id, &progress) {
+                // The history was thinned to every other report: report half as often.
+                Ok(true) => self.history_interval *= 2,
+                Ok(false) => {}
+                Err(e) => tracing::warn!(job = id, error = %e, "cannot store the job's progress"),
             }
         }
         let mut inner = lock(&jobs.inner);

@@ -96,6 +96,9 @@ pub struct Checkpoint {
     pub ppo: Option<Vec<u8>>,
 }
 
+/// Most progress reports the history holds per job, whatever the job's length.
+pub const MAX_PROGRESS_ROWS: u64 = 1000;
+
 /// The job store.
 pub struct Store {
     db: Connection,
@@ -229,8 +232,11 @@ impl Store {
         Ok(())
     }
 
-    /// Appends a progress report to the job's history and makes it the latest.
-    pub fn add_progress(&mut self, id: u64, p: &JobProgress) -> anyhow::Result<()> {
+    /// Appends a progress report to the job's history and makes it the latest. The history
+    /// holds at most [`MAX_PROGRESS_ROWS`] reports per job: one more thins it to every other
+    /// report (the latest kept), and the answer is then `true` (the caller should report half
+    /// as often from then on, so that the history stays evenly spaced).
+    pub fn add_progress(&mut self, id: u64, p: &JobProgress) -> anyhow::Result<bool> {
         let json = serde_json::to_string(p)?;
         let tx = self.db.transaction()?;
         tx.execute(
@@ -238,8 +244,42 @@ impl Store {
             params![id as i64, now_ms(), json],
         )?;
         tx.execute("UPDATE jobs SET progress = ?2 WHERE id = ?1", params![id as i64, json])?;
+        let rows: i64 =
+            tx.query_row("SELECT COUNT(*) FROM job_progress WHERE job_id = ?1", params![id as i64], |r| r.get(0))?;
+        let thinned = rows as u64 > MAX_PROGRESS_ROWS;
+        if thinned {
+            tx.execute(
+                "DELETE FROM job_progress WHERE rowid IN (SELECT rowid FROM (SELECT rowid, \
+                 ROW_NUMBER() OVER (ORDER BY rowid) AS n FROM job_progress WHERE job_id = ?1) \
+                 WHERE n % 2 = 0 AND n < ?2)",
+                params![id as i64, rows],
+            )?;
+        }
         tx.commit()?;
-        Ok(())
+        Ok(thinned)
+    }
+
+    /// Deletes finished jobs (SUCCEEDED, FAILED, CANCELLED) that ended before `before_ms` (ms
+    /// since the epoch; a job without an end time counts from its submission), with their
+    /// state changes, progress history and checkpoints; returns their ids.
+    pub fn delete_finished_before(&mut self, before_ms: i64) -> anyhow::Result<Vec<u64>> {
+        let tx = self.db.transaction()?;
+        let ids: Vec<i64> = {
+            let mut q = tx.prepare(
+                "SELECT id FROM jobs WHERE state IN (?1, ?2, ?3) AND COALESCE(finished_ms, created_ms) < ?4 ORDER BY id",
+            )?;
+            let finals = [State::Succeeded, State::Failed, State::Cancelled].map(State::as_str);
+            let rows = q.query_map(params![finals[0], finals[1], finals[2], before_ms], |r| r.get(0))?;
+            rows.collect::<Result<_, _>>()?
+        };
+        for id in &ids {
+            for table in ["job_events", "job_progress", "checkpoints"] {
+                tx.execute(&format!("DELETE FROM {table} WHERE job_id = ?1"), params![id])?;
+            }
+            tx.execute("DELETE FROM jobs WHERE id = ?1", params![id])?;
+        }
+        tx.commit()?;
+        Ok(ids.into_iter().map(|id| id as u64).collect())
     }
 
     /// Replaces the job's checkpoint.

@@ -143,3 +143,91 @@ fn a_duty_whose_pause_overflows_is_refused() {
             .contains("job_max_restarts")
     );
 }
+
+#[test]
+fn the_progress_history_of_a_long_job_stays_bounded_and_keeps_the_latest() {
+    let dir = scratch_dir("history");
+    let mut store = Store::open(&dir.join(STORE_FILE)).unwrap();
+    let spec =
+        spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10, max_memory_bytes: 1 << 30 }).unwrap();
+    let (long, short) = (store.insert(&spec, now_ms()).unwrap(), store.insert(&spec, now_ms()).unwrap());
+    let mut thinned = 0;
+    for i in 0..2500u64 {
+        thinned += u32::from(store.add_progress(long, &JobProgress { episodes: i, ..Default::default() }).unwrap());
+        assert!(store.progress_count(long).unwrap() <= store::MAX_PROGRESS_ROWS, "after report {i}");
+    }
+    store.add_progress(short, &JobProgress::default()).unwrap();
+    // Thinned at the 1001st and the 1501st... report: never more than the bound, never empty.
+    assert!(thinned >= 2, "{thinned}");
+    assert!(store.progress_count(long).unwrap() > store::MAX_PROGRESS_ROWS / 2);
+    assert_eq!(store.progress_count(short).unwrap(), 1, "another job's history is left alone");
+    let latest = store.jobs().unwrap()[0].progress.clone().unwrap();
+    assert_eq!(latest.episodes, 2499);
+    let db = rusqlite::Connection::open(dir.join(STORE_FILE)).unwrap();
+    let (first, last): (String, String) = db
+        .query_row(
+            "SELECT (SELECT progress FROM job_progress WHERE job_id = ?1 ORDER BY rowid LIMIT 1),
+                    (SELECT progress FROM job_progress WHERE job_id = ?1 ORDER BY rowid DESC LIMIT 1)",
+            [long as i64],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .unwrap();
+    assert!(first.contains("\"episodes\":0,") && last.contains("\"episodes\":2499,"), "{first} {last}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn finished_jobs_are_deleted_with_their_history_after_the_retention() {
+    prr_engine::runtime::init().unwrap();
+    let dir = scratch_dir("retention");
+    let (models, data) = (dir.join("models"), dir.join("data"));
+    std::fs::create_dir_all(&models).unwrap();
+    std::fs::create_dir_all(&data).unwrap();
+    let open = |retention| {
+        let metrics = Metrics::new();
+        let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
+        let every = Duration::from_millis(50);
+        let config = JobsConfig { retention, retention_check_every: every, ..JobsConfig::default() };
+        Jobs::open(&data, registry, metrics, config).unwrap()
+    };
+    // Kept for ever (0): a finished job stays, also across a restart.
+    let jobs = open(None);
+    let kept = jobs.submit(jobs.validate(&scratch("kept")).unwrap()).unwrap();
+    assert_eq!(tokio::task::block_in_place(|| wait_final(&jobs, kept.id)).state, State::Succeeded);
+    tokio::task::block_in_place(|| jobs.shutdown(Duration::from_secs(10)));
+    // Reopened with a retention of 2 s: the old job is deleted once 2 s have passed since it
+    // ended; a new one is kept until then.
+    let jobs = open(Some(Duration::from_secs(2)));
+    let fresh = jobs.submit(jobs.validate(&scratch("fresh")).unwrap()).unwrap();
+    tokio::task::block_in_place(|| wait_final(&jobs, fresh.id));
+    assert!(jobs.get(fresh.id).is_some(), "deleted before its retention");
+    let until = Instant::now() + Duration::from_secs(30);
+    while jobs.get(kept.id).is_some() || jobs.get(fresh.id).is_some() {
+        assert!(Instant::now() < until, "never deleted");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(matches!(jobs.find(kept.id), Err(Error::NoSuchJob(_))));
+    assert!(jobs.events(fresh.id).unwrap().is_empty() && jobs.progress_count(fresh.id).unwrap() == 0);
+    let db = rusqlite::Connection::open(data.join(STORE_FILE)).unwrap();
+    let rows: i64 = db
+        .query_row(
+            "SELECT (SELECT COUNT(*) FROM jobs) + (SELECT COUNT(*) FROM job_events)
+                  + (SELECT COUNT(*) FROM job_progress) + (SELECT COUNT(*) FROM checkpoints)",
+            [],
+            |r| r.get(0),
+        )
+        .unwrap();
+    assert_eq!(rows, 0, "every row of the two jobs is gone");
+    let started = Instant::now();
+    tokio::task::block_in_place(|| jobs.shutdown(Duration::from_secs(10)));
+    assert!(started.elapsed() < Duration::from_secs(2), "the retention thread stops at the shutdown");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// A new empty folder for one test.
+fn scratch_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("prrd-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}

@@ -148,6 +148,48 @@ impl From<&JobProgress> for pb::JobProgress {
     }
 }
 
+/// Jobs in a `ListJobs` answer when `page_size` is 0.
+pub const DEFAULT_PAGE_SIZE: usize = 100;
+/// Most jobs in a `ListJobs` answer.
+pub const MAX_PAGE_SIZE: usize = 1000;
+/// What every page token starts with (the rest is the last id of the page before).
+const PAGE_TOKEN_PREFIX: &str = "jobs-before-";
+
+/// One page of `ListJobs`: how many jobs, and below which id (none for the first page).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Page {
+    /// Jobs in the page.
+    pub size: usize,
+    /// Only jobs with an id below this one.
+    pub before: Option<u64>,
+}
+
+impl TryFrom<&pb::ListJobsRequest> for Page {
+    type Error = ApiError;
+    fn try_from(r: &pb::ListJobsRequest) -> Result<Self, ApiError> {
+        let size = match r.page_size as usize {
+            0 => DEFAULT_PAGE_SIZE,
+            n if n > MAX_PAGE_SIZE => {
+                return Err(ApiError::invalid("page_size", format!("is {n}; at most {MAX_PAGE_SIZE}")));
+            }
+            n => n,
+        };
+        if r.page_token.is_empty() {
+            return Ok(Page { size, before: None });
+        }
+        let id = r.page_token.strip_prefix(PAGE_TOKEN_PREFIX).and_then(|id| id.parse::<u64>().ok());
+        match id.filter(|id| *id > 0 && r.page_token == page_token(*id)) {
+            Some(id) => Ok(Page { size, before: Some(id) }),
+            None => Err(ApiError::invalid("page_token", "is not a next_page_token that ListJobs gave")),
+        }
+    }
+}
+
+/// The token of the page after one whose last job has id `last`.
+pub fn page_token(last: u64) -> String {
+    format!("{PAGE_TOKEN_PREFIX}{last}")
+}
+
 fn timestamp(ms: i64) -> prost_types::Timestamp {
     prost_types::Timestamp { seconds: ms.div_euclid(1000), nanos: (ms.rem_euclid(1000) * 1_000_000) as i32 }
 }
@@ -188,5 +230,20 @@ mod tests {
             assert_eq!((kind(p as i32).unwrap(), pb::JobKind::from(k)), (k, p));
         }
         assert!(kind(0).is_err());
+    }
+
+    #[test]
+    fn page_sizes_and_tokens_are_checked() {
+        let page = |size: u32, token: &str| {
+            Page::try_from(&pb::ListJobsRequest { page_size: size, page_token: token.into(), ..Default::default() })
+        };
+        assert_eq!(page(0, "").unwrap(), Page { size: DEFAULT_PAGE_SIZE, before: None });
+        assert_eq!(page(1000, &page_token(17)).unwrap(), Page { size: 1000, before: Some(17) });
+        let too_big = format!("{:?}", page(1001, "").unwrap_err());
+        assert!(too_big.contains("page_size") && too_big.contains("at most 1000"), "{too_big}");
+        for bad in ["17", "jobs-before-", "jobs-before-0", "jobs-before-x", "jobs-before-+17", "jobs-before-017"] {
+            let err = format!("{:?}", page(1, bad).unwrap_err());
+            assert!(err.contains("page_token"), "{bad}: {err}");
+        }
     }
 }

@@ -151,9 +151,9 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     assert_eq!(v2.provenance.episodes.get("key3"), Some(&60));
     // The module bits of the base modules did not move.
     assert_eq!(module_bits(root.path(), 1)[..], module_bits(root.path(), 2)[..3]);
-    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Succeeded as i32] }).await;
+    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Succeeded as i32], ..Default::default() }).await;
     assert_eq!(list.unwrap().into_inner().jobs.len(), 1);
-    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32] }).await;
+    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32], ..Default::default() }).await;
     assert!(list.unwrap().into_inner().jobs.is_empty());
     let metrics = d.state.metrics.encode();
     for want in ["prrd_jobs{state=\"succeeded\"} 1", "prrd_jobs{state=\"running\"} 0", "prrd_job_checkpoints_total"] {
@@ -678,4 +678,65 @@ async fn an_acquisition_resumes_in_its_phase_after_a_restart() {
     assert_eq!(state(&wait_until(&d, &again, ended).await), pb::JobState::Succeeded);
     let load = |name: &str| artifact::load(&artifact::version_dir(root.path(), name, 1)).unwrap().stack;
     assert_eq!(load("resumed"), load("uninterrupted"), "the resumed acquisition is the uninterrupted one");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn list_jobs_pages_and_prrctl_follows_the_pages() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |c| c.jobs.max_queued = 200).await;
+    // 101 jobs (one more than a default page), cancelled at once: PPO from scratch on
+    // CartPole, each its own task.
+    let mut ids = Vec::new();
+    for i in 0..101 {
+        let r = pb::SubmitJobRequest {
+            kind: pb::JobKind::PpoScratch as i32,
+            base_model: String::new(),
+            base_version: 0,
+            environment: Some(pb::Environment { id: "cartpole".into(), params: Default::default() }),
+            task: format!("t{i}"),
+            ..transfer(100_000, 1)
+        };
+        let id = submit(&d, r).await.unwrap();
+        training(&d).cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap();
+        ids.push(id.parse::<u64>().unwrap());
+    }
+    let list = |size: u32, token: &str, states: Vec<i32>| {
+        let r = pb::ListJobsRequest { states, page_size: size, page_token: token.into() };
+        let mut t = training(&d);
+        async move { t.list_jobs(r).await.map(|r| r.into_inner()) }
+    };
+    // Pages of 40, newest first, without gaps or overlaps; the last has no next token.
+    let (mut seen, mut token, mut pages) = (Vec::new(), String::new(), 0);
+    loop {
+        let page = list(40, &token, vec![]).await.unwrap();
+        assert!(page.jobs.len() <= 40);
+        seen.extend(page.jobs.iter().map(|j| j.id.parse::<u64>().unwrap()));
+        pages += 1;
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    ids.reverse();
+    assert_eq!((seen, pages), (ids.clone(), 3));
+    // The default page is 100 jobs; a state filter pages the same way.
+    let first = list(0, "", vec![]).await.unwrap();
+    assert_eq!((first.jobs.len(), first.jobs[0].id.clone()), (100, ids[0].to_string()));
+    let rest = list(0, &first.next_page_token, vec![pb::JobState::Cancelled as i32]).await.unwrap();
+    assert_eq!(rest.jobs.iter().map(|j| j.id.parse::<u64>().unwrap()).collect::<Vec<_>>(), [ids[100]]);
+    assert!(rest.next_page_token.is_empty());
+    // Pages too large and tokens that ListJobs did not give are refused, naming the field.
+    let err = list(1001, "", vec![]).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("page_size") && err.message().contains("1000"), "{err:?}");
+    for bad in ["garbage", "jobs-before-0", "jobs-before--3"] {
+        let err = list(10, bad, vec![]).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{bad}");
+        assert!(err.message().contains("page_token"), "{err:?}");
+    }
+    // `prrctl jobs ls` shows every job, over two pages.
+    let (code, ls) = prrctl(&d, &["jobs", "ls"]).await;
+    assert_eq!((code, ls.lines().count()), (0, 1 + 101), "{ls}");
+    let (_, json) = prrctl(&d, &["--json", "jobs", "ls", "--state", "cancelled"]).await;
+    assert_eq!(serde_json::from_str::<serde_json::Value>(&json).unwrap().as_array().map(Vec::len), Some(101));
 }

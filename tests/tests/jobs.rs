@@ -337,6 +337,24 @@ async fn two_transfers_on_one_base_both_reach_latest() {
     assert!(w[4] > 0.0, "{w:?}");
     assert_eq!(greedy_action(&d, "key3", 3).await.unwrap().version, 3);
     assert_eq!(greedy_action(&d, "key3b", 3).await.unwrap().version, 3);
+    // key3 trained again on version 1, two versions behind latest: merged onto latest too, so
+    // key3b (added since version 1) stays; key3 is the new training, on version 1's modules
+    // and its own residual.
+    let c = submit(&d, transfer(20, 3)).await.unwrap();
+    let j = wait_until(&d, &c, ended).await;
+    assert_eq!((state(&j), j.result_version), (pb::JobState::Succeeded, 4), "{j:?}");
+    let v4 = load(4);
+    let tasks: Vec<&str> = v4.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(tasks, ["key1", "key2", "key3", "key3b"], "no task added since the base is lost");
+    assert_eq!(v4.modules.len(), 6);
+    assert_eq!(v4.modules[..5], v3.modules[..], "version 3's modules, untouched");
+    let mut w = v3.task("key3b").unwrap().weights.clone();
+    w.push(0.0);
+    assert_eq!(v4.task("key3b").unwrap().weights, w);
+    let w = &v4.task("key3").unwrap().weights;
+    assert_eq!((w[3], w[4]), (0.0, 0.0), "the new key3 knows neither residual added since: {w:?}");
+    assert!(w[5] > 0.0, "{w:?}");
+    assert_eq!(greedy_action(&d, "key3b", 4).await.unwrap().version, 4);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -91,16 +91,16 @@ impl Jobs {
         let name = spec.model.clone();
         let latest = artifact::versions(&self.models_root, &name)?.last().copied().unwrap_or(0);
         let version = latest + 1;
-        // Another job wrote a version since this one's base: build on that one instead, or its
-        // task would vanish from latest. Unless latest has the job's task already (the same task
-        // trained again on an older base): then the job's version is its base plus its task, as
-        // asked.
+        // Other jobs wrote versions since this one's base (concurrent transfers, or a job that
+        // named an older base): build on latest instead, or the tasks they added would vanish
+        // from latest. Latest may have the job's task already (the same task trained again on
+        // an older base): the job's training of it then replaces latest's weight vector for it.
         let newer = match spec.kind.extends_base() && latest > spec.base_version {
             true => Some(artifact::load(&artifact::version_dir(&self.models_root, &name, latest))?.stack),
             false => None,
         };
         let (stack, extended) = match newer {
-            Some(newer) if spec.new_tasks().all(|t| newer.task(t).is_err()) => {
+            Some(newer) => {
                 let merged = merge_onto(&newer, &self.base_stack(spec)?, &stack).map_err(|e| {
                     Stop::Failed(format!("cannot merge the job's task into {name} version {latest}: {e}"))
                 })?;
@@ -164,8 +164,8 @@ impl Jobs {
 /// jobs added): `latest` with the new modules (renamed to the next free ids of their levels) and
 /// the new task. Exact, by PRR's additive structure: a module enters a task's policy only
 /// through that task's weight, so the new task gets 0 for the modules it did not know, and every
-/// other task 0 for the new modules (what [`Stack::push_module`] gives them). The new task must
-/// not be in `latest`.
+/// other task 0 for the new modules (what [`Stack::push_module`] gives them). A new task that
+/// `latest` has already is replaced by the trained one; every other task of `latest` stays.
 fn merge_onto(latest: &Stack, base: &Stack, trained: &Stack) -> Result<Stack, String> {
     let mut merged = latest.clone();
     // Where each of `trained`'s modules sits in `merged`.

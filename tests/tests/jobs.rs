@@ -151,9 +151,13 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     assert_eq!(v2.provenance.episodes.get("key3"), Some(&60));
     // The module bits of the base modules did not move.
     assert_eq!(module_bits(root.path(), 1)[..], module_bits(root.path(), 2)[..3]);
-    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Succeeded as i32], ..Default::default() }).await;
+    let list = training(&d)
+        .list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Succeeded as i32], ..Default::default() })
+        .await;
     assert_eq!(list.unwrap().into_inner().jobs.len(), 1);
-    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32], ..Default::default() }).await;
+    let list = training(&d)
+        .list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32], ..Default::default() })
+        .await;
     assert!(list.unwrap().into_inner().jobs.is_empty());
     let metrics = d.state.metrics.encode();
     for want in ["prrd_jobs{state=\"succeeded\"} 1", "prrd_jobs{state=\"running\"} 0", "prrd_job_checkpoints_total"] {

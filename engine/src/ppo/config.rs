@@ -171,14 +171,15 @@ impl PpoConfig {
     /// minibatch's autograd graph, `(R / minibatches) (4 H + (modules + 4) action_width + 16 +
     /// 4 W)` with `H` the sum and `W` the largest of `hidden` (each layer's input and activation
     /// saved for the module and the critic, the combined output and the loss terms, and the
-    /// backward pass's widest gradients); the trained numbers (critic, module, log-std) seven times (variable,
-    /// gradient, Adam's two moments, the host copy, the rollouts' plain copy and the initial
-    /// vector) and each frozen module once; and the rollout's per-step room.
+    /// backward pass's widest gradients); the trained numbers (critic, module, log-std) fourteen
+    /// times (variable, gradient, Adam's two moments, the host copy, the rollouts' plain copy
+    /// and the initial vector; a checkpoint's copy of the vector and the moments, and its
+    /// encoding, about four more: see [`Checkpoint::to_bytes`](super::Checkpoint::to_bytes))
+    /// and each frozen module once; and the rollout's per-step room.
     ///
-    /// Not bounded by the configuration, and not included: what grows with the budget. Every
-    /// finished episode is kept (16 bytes, up to twice that while the list grows) and every
-    /// update adds an entry to the weight history (about `40 + 4 modules` bytes); a checkpoint
-    /// copies both and encodes them (see [`Checkpoint::to_bytes`](super::Checkpoint::to_bytes)).
+    /// What a run keeps of its past does not grow with the budget: the last 100 episodes and
+    /// two curves of at most [`MAX_CURVE_POINTS`](super::MAX_CURVE_POINTS) points (under
+    /// 100 kB), in the run and in each checkpoint.
     pub fn memory_estimate_bytes(&self, observation_size: usize, action_width: usize, modules: usize) -> u64 {
         let n = |x: usize| x as u64;
         let (o, a, k) = (n(observation_size), n(action_width), n(modules.max(1)));
@@ -198,7 +199,7 @@ impl PpoConfig {
         let minibatch_rows = rows.div_ceil(n(self.minibatches.max(1)));
         let per_row = [hidden.saturating_mul(4), k.saturating_add(4).saturating_mul(a), 16, widest.saturating_mul(4)];
         let graph = minibatch_rows.saturating_mul(per_row.into_iter().fold(0, u64::saturating_add)).saturating_mul(F32);
-        let parameters = theta.saturating_mul(7).saturating_add((k - 1).saturating_mul(module)).saturating_mul(F32);
+        let parameters = theta.saturating_mul(14).saturating_add((k - 1).saturating_mul(module)).saturating_mul(F32);
         let step_room = [k.saturating_mul(a), a, widest.saturating_mul(2), o.saturating_mul(3)];
         let step =
             n(self.num_envs).saturating_mul(step_room.into_iter().fold(0, u64::saturating_add)).saturating_mul(F32);
@@ -321,8 +322,8 @@ mod tests {
         let more_envs = PpoConfig { num_envs: 64, ..d.clone() }.memory_estimate_bytes(27, 4, 4);
         let more_steps = PpoConfig { num_envs: 64, num_steps: 1024, ..d.clone() }.memory_estimate_bytes(27, 4, 4);
         assert!(default < more_envs && more_envs < more_steps);
-        // The rows dominate: 8 times the rows (8192 -> 65536) is more than 6 times the memory.
-        assert!(more_steps > 6 * more_envs && more_envs > 6 * default, "{default} -> {more_envs} -> {more_steps}");
+        // The rows dominate: 8 times the rows (8192 -> 65536) is more than 5 times the memory.
+        assert!(more_steps > 5 * more_envs && more_envs > 5 * default, "{default} -> {more_envs} -> {more_steps}");
         // The sample table alone, twice 4 bytes per number of a row, is a lower bound.
         let rows = (64 * 1024) as u64;
         assert!(more_steps > 2 * 4 * rows * (27 + 3 * 4 + 4 + 4));

@@ -159,6 +159,13 @@ pub struct Hooks<'a> {
     pub checkpoint: Option<&'a mut dyn FnMut(&Checkpoint)>,
     /// How often `checkpoint` is called (`Duration::ZERO` = after every update).
     pub checkpoint_every: Duration,
+    /// Set it to stop as `cancel` does (within one environment step or one minibatch, with
+    /// [`Error::Cancelled`]), but with `checkpoint` called first with the state of the last
+    /// update boundary (the start of the rollout or update in progress), which a resumed run
+    /// continues from exactly: for a shutdown that cannot wait for a long update. While it is
+    /// given, the run keeps that state (theta, `w` and the Adam moments copied, and the bounded
+    /// rest of a [`Checkpoint`]) at every boundary where it took no checkpoint.
+    pub interrupt: Option<&'a AtomicBool>,
     /// Set it to have `checkpoint` called after the next update, however long ago the last call
     /// was (e.g. to checkpoint and stop at a shutdown). The run only reads it: while it stays
     /// set, `checkpoint` is called after every update.
@@ -166,6 +173,14 @@ pub struct Hooks<'a> {
     /// Continue from this checkpoint instead of starting fresh (it must come from a run with the
     /// same [`Setup`]; another is refused with [`Error::InvalidInput`]).
     pub resume: Option<Checkpoint>,
+}
+
+/// What follows an iteration of [`Trainer::run`].
+enum Next {
+    /// Another rollout, from the checkpoint taken after the update if one was.
+    Rollout(Option<Checkpoint>),
+    /// Nothing: the budget is used up.
+    Done,
 }
 
 /// The trainable numbers as `tch` variables, and where each part sits in the flat vector.
@@ -330,44 +345,73 @@ impl Trainer {
         }
         self.started = Instant::now();
         let mut last_checkpoint = self.started;
-        let cancel = hooks.cancel;
-        let cancelled = || cancel.is_some_and(|c| c.load(Ordering::Relaxed));
+        let (cancel, interrupt) = (hooks.cancel, hooks.interrupt);
+        let is_set = |f: Option<&AtomicBool>| f.is_some_and(|c| c.load(Ordering::Relaxed));
+        let cancelled = || is_set(cancel) || is_set(interrupt);
+        // With an interrupt hook: the state at the last update boundary, which it hands out.
+        let mut boundary = None;
         loop {
-            stop_if(&cancelled)?;
-            let lr = self.learning_rate();
-            let w_hat = normalise(&self.params.w);
-            let rollout = self.collect_rollout(&w_hat, &cancelled)?;
-            if let Some(cb) = hooks.episodes.as_mut() {
-                cb(&self.finished);
+            if interrupt.is_some() && boundary.is_none() {
+                boundary = Some(self.checkpoint());
             }
-            self.finished.clear();
-            if rollout.filled < self.setup.config.num_steps {
-                // The budget ran out mid-rollout: the partial rollout is not used for an update.
-                break;
-            }
-            let (adv, ret) = self.advantages();
-            let losses = self.update(&adv, &ret, lr, &cancelled)?;
-            self.check_finite(losses)?;
-            self.project_weights(&w_hat);
-            self.pull_parameters();
-            let progress = self.progress(losses);
-            if let Some(cb) = hooks.progress.as_mut() {
-                cb(&progress);
-            }
-            if rollout.budget_reached {
-                break;
-            }
-            // The next rollout is the resume point; a finished run has none.
-            let due = last_checkpoint.elapsed() >= hooks.checkpoint_every
-                || hooks.checkpoint_now.is_some_and(|f| f.load(Ordering::Relaxed));
-            if let Some(cb) = hooks.checkpoint.as_mut()
-                && due
-            {
-                cb(&self.checkpoint());
-                last_checkpoint = Instant::now();
+            match self.iteration(&mut hooks, &cancelled, &mut last_checkpoint) {
+                Ok(Next::Rollout(taken)) => boundary = taken,
+                Ok(Next::Done) => return Ok(self.outcome()),
+                Err(Error::Cancelled) if is_set(interrupt) && !is_set(cancel) => {
+                    if let (Some(cb), Some(b)) = (hooks.checkpoint.as_mut(), &boundary) {
+                        cb(b);
+                    }
+                    return Err(Error::Cancelled);
+                }
+                Err(e) => return Err(e),
             }
         }
-        Ok(self.outcome())
+    }
+
+    /// One rollout and the update on it, with the hooks' reports and, when due, a checkpoint
+    /// (which the answer carries).
+    fn iteration(
+        &mut self,
+        hooks: &mut Hooks<'_>,
+        cancelled: &dyn Fn() -> bool,
+        last_checkpoint: &mut Instant,
+    ) -> Result<Next> {
+        stop_if(cancelled)?;
+        let lr = self.learning_rate();
+        let w_hat = normalise(&self.params.w);
+        let rollout = self.collect_rollout(&w_hat, cancelled)?;
+        if let Some(cb) = hooks.episodes.as_mut() {
+            cb(&self.finished);
+        }
+        self.finished.clear();
+        if rollout.filled < self.setup.config.num_steps {
+            // The budget ran out mid-rollout: the partial rollout is not used for an update.
+            return Ok(Next::Done);
+        }
+        let (adv, ret) = self.advantages();
+        let losses = self.update(&adv, &ret, lr, cancelled)?;
+        self.check_finite(losses)?;
+        self.project_weights(&w_hat);
+        self.pull_parameters();
+        let progress = self.progress(losses);
+        if let Some(cb) = hooks.progress.as_mut() {
+            cb(&progress);
+        }
+        if rollout.budget_reached {
+            return Ok(Next::Done);
+        }
+        // The next rollout is the resume point; a finished run has none.
+        let due = last_checkpoint.elapsed() >= hooks.checkpoint_every
+            || hooks.checkpoint_now.is_some_and(|f| f.load(Ordering::Relaxed));
+        match hooks.checkpoint.as_mut() {
+            Some(cb) if due => {
+                let ck = self.checkpoint();
+                cb(&ck);
+                *last_checkpoint = Instant::now();
+                Ok(Next::Rollout(Some(ck)))
+            }
+            _ => Ok(Next::Rollout(None)),
+        }
     }
 
     /// Refuses to go on once the last update's losses or the parameters it left (`theta`: the

@@ -3,7 +3,7 @@ use std::cell::Cell;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-use super::tests::{residual_setup, tiny};
+use super::tests::{HOUR, outcome_bits, residual_setup, tiny};
 use super::*;
 use crate::space::Action;
 
@@ -127,6 +127,49 @@ fn cancel_inside_an_update_stops_before_the_next_minibatch() {
         }
         assert_eq!(before == after, adam_steps == 0, "parameters move iff an Adam step was taken");
     }
+}
+
+#[test]
+fn an_interrupt_hands_out_the_last_boundary_which_resumes_exactly() {
+    let setup = residual_setup(&tiny(), Budget::Episodes(60));
+    let t = setup.config.num_steps;
+    let whole = outcome_bits(&train(setup.clone(), Hooks::default()).unwrap());
+    let mut all = Vec::new();
+    let mut cb = |c: &Checkpoint| all.push(c.clone());
+    train(setup.clone(), Hooks { checkpoint: Some(&mut cb), ..Hooks::default() }).unwrap();
+    // Inside the third rollout, and at its end (the flag is then first seen by the update's
+    // first poll); without and with checkpoints after every update.
+    for (stop_after, every) in [(2 * t + 5, HOUR), (3 * t, HOUR), (2 * t + 5, Duration::ZERO)] {
+        let probe = Probe::new(&setup, stop_after, usize::MAX, 0.0);
+        let (steps, flag) = (probe.steps.clone(), probe.stop.clone());
+        let mut taken = Vec::new();
+        let mut cb = |c: &Checkpoint| taken.push(c.clone());
+        let hooks =
+            Hooks { interrupt: Some(&flag), checkpoint: Some(&mut cb), checkpoint_every: every, ..Hooks::default() };
+        let result = Trainer::with_envs(setup.clone(), Box::new(probe)).unwrap().run(hooks);
+        assert!(matches!(result, Err(Error::Cancelled)), "{:?}", result.err());
+        assert_eq!(steps.load(Ordering::Relaxed), stop_after);
+        let last = taken.pop().expect("a checkpoint at the interrupt");
+        assert_eq!(taken.len(), if every == HOUR { 0 } else { 2 }, "{stop_after} {every:?}");
+        assert!(last.same_state(&all[1]), "the state after update 2, where the third rollout starts");
+        let resumed = train(setup.clone(), Hooks { resume: Some(last), ..Hooks::default() }).unwrap();
+        assert_eq!(outcome_bits(&resumed), whole, "resumed from the interrupt: the uninterrupted run");
+    }
+    // A cancel (with or without the interrupt) hands out nothing.
+    let probe = Probe::new(&setup, 2 * t + 5, usize::MAX, 0.0);
+    let flag = probe.stop.clone();
+    let mut calls = 0;
+    let mut cb = |_: &Checkpoint| calls += 1;
+    let hooks = Hooks {
+        cancel: Some(&flag),
+        interrupt: Some(&flag),
+        checkpoint: Some(&mut cb),
+        checkpoint_every: HOUR,
+        ..Hooks::default()
+    };
+    let result = Trainer::with_envs(setup.clone(), Box::new(probe)).unwrap().run(hooks);
+    assert!(matches!(result, Err(Error::Cancelled)));
+    assert_eq!(calls, 0);
 }
 
 #[test]

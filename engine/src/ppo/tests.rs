@@ -44,7 +44,7 @@ fn progress_is_reported_and_budget_is_exact() {
 
 impl Checkpoint {
     /// Equal but for the training time.
-    fn same_state(&self, other: &Checkpoint) -> bool {
+    pub(super) fn same_state(&self, other: &Checkpoint) -> bool {
         *self == Checkpoint { elapsed: self.elapsed, ..other.clone() }
     }
 }
@@ -86,9 +86,9 @@ fn mlp_bits(m: &Mlp) -> Vec<u32> {
 }
 
 /// Every number of an outcome, floats as bits (the record and the curve in their packed form).
-type OutcomeBits = (Option<Vec<u32>>, Vec<u32>, Option<Vec<u32>>, String, String, u64, Vec<u32>);
+pub(super) type OutcomeBits = (Option<Vec<u32>>, Vec<u32>, Option<Vec<u32>>, String, String, u64, Vec<u32>);
 
-fn outcome_bits(o: &Outcome) -> OutcomeBits {
+pub(super) fn outcome_bits(o: &Outcome) -> OutcomeBits {
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
     (
         o.trainable.as_ref().map(mlp_bits),
@@ -158,7 +158,7 @@ fn resume_from_a_checkpoint_is_exact() {
     }
 }
 
-const HOUR: Duration = Duration::from_secs(3600);
+pub(super) const HOUR: Duration = Duration::from_secs(3600);
 
 /// A run with checkpoints every hour and asked for through `now`.
 fn train_asking(

@@ -149,7 +149,8 @@ impl Jobs {
             lock(&jobs.workers).push(handle);
         }
         let me = jobs.clone();
-        let handle = std::thread::Builder::new().name("prrd-job-retention".into()).spawn(move || me.retention_loop())?;
+        let handle =
+            std::thread::Builder::new().name("prrd-job-retention".into()).spawn(move || me.retention_loop())?;
         lock(&jobs.workers).push(handle);
         tracing::info!(queued, pool = config.max_concurrent, "job pool started");
         Ok(jobs)

@@ -1,7 +1,7 @@
 //! Job progress: [`JobProgress`], built from the engine's PPO reports, and the
 //! [`PhaseReporter`] that turns one phase's PPO hooks into progress reports (for watchers and
 //! the store's history), checkpoints and the pause that lets serving go first.
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use prr_engine::ppo::{self, Hooks};
@@ -145,7 +145,10 @@ impl PhaseReporter<'_> {
             cancel: Some(self.job.stop),
             checkpoint: Some(&mut on_checkpoint),
             checkpoint_every: self.job.jobs.config.checkpoint_every,
-            checkpoint_now: Some(&self.job.jobs.shutting_down),
+            // A shutdown stops the run within a step or a minibatch, with the checkpoint of
+            // the last update boundary: a long update does not hold it past the grace period.
+            interrupt: Some(&self.job.jobs.shutting_down),
+            checkpoint_now: None,
             resume,
         };
         Ok(f(hooks)?)
@@ -211,12 +214,11 @@ impl<'a> Reports<'a> {
 }
 
 impl PhaseReporter<'_> {
-    /// Stores a checkpoint of the phase. The engine takes one every `checkpoint_every`, and after
-    /// the next update once the daemon shuts down (the hooks' `checkpoint_now` is the pool's
-    /// `shutting_down`): that one then stops the phase; it resumes at the next start.
+    /// Stores a checkpoint of the phase. The engine takes one every `checkpoint_every`, and one
+    /// of the last update boundary when the daemon shuts down (the hooks' `interrupt` is the
+    /// pool's `shutting_down`), after which it stops; the phase resumes from it at the next start.
     fn save_checkpoint(&self, c: &ppo::Checkpoint) {
         let job = self.job;
-        let shutting_down = job.jobs.shutting_down.load(Ordering::SeqCst);
         let checkpoint = Checkpoint { phase: self.phase as u32, stack: self.stack.cloned(), ppo: Some(c.to_bytes()) };
         match lock(&job.jobs.store).save_checkpoint(job.id, &checkpoint) {
             Ok(()) => {
@@ -224,9 +226,6 @@ impl PhaseReporter<'_> {
                 tracing::debug!(job = job.id, phase = self.phase, episodes = c.episodes(), "checkpoint");
             }
             Err(e) => tracing::warn!(job = job.id, error = %e, "cannot store the job's checkpoint"),
-        }
-        if shutting_down {
-            job.stop.store(true, Ordering::SeqCst);
         }
     }
 }

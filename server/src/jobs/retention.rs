@@ -21,7 +21,12 @@ impl Jobs {
         }
         if !ids.is_empty() {
             self.count_states(&inner);
-            tracing::info!(jobs = ids.len(), first = ids[0], last = ids[ids.len() - 1], "deleted finished jobs past their retention");
+            tracing::info!(
+                jobs = ids.len(),
+                first = ids[0],
+                last = ids[ids.len() - 1],
+                "deleted finished jobs past their retention"
+            );
         }
         Ok(ids)
     }
@@ -36,7 +41,8 @@ impl Jobs {
             let inner = lock(&self.inner);
             let every = self.config.retention_check_every;
             let stopping = |_: &mut _| !self.shutting_down.load(Ordering::SeqCst);
-            let (_inner, _) = self.retention_wake.wait_timeout_while(inner, every, stopping).unwrap_or_else(|e| e.into_inner());
+            let (_inner, _) =
+                self.retention_wake.wait_timeout_while(inner, every, stopping).unwrap_or_else(|e| e.into_inner());
             if self.shutting_down.load(Ordering::SeqCst) {
                 return;
             }

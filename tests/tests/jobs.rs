@@ -762,3 +762,78 @@ async fn list_jobs_pages_and_prrctl_follows_the_pages() {
     let (_, json) = prrctl(&d, &["--json", "jobs", "ls", "--state", "cancelled"]).await;
     assert_eq!(serde_json::from_str::<serde_json::Value>(&json).unwrap().as_array().map(Vec::len), Some(101));
 }
+
+/// PPO hyperparameters with a long update: 8 environments of 512 steps, then 64 epochs (the most) of 8
+/// minibatches through 256-256 networks (8-17 s here), after a rollout of a fraction of that.
+fn long_update() -> prost_types::Struct {
+    let v = |x: f64| prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(x)) };
+    let list = prost_types::Value {
+        kind: Some(prost_types::value::Kind::ListValue(prost_types::ListValue { values: vec![v(256.0), v(256.0)] })),
+    };
+    let fields = [("num_envs", v(8.0)), ("num_steps", v(512.0)), ("epochs", v(64.0)), ("minibatches", v(8.0))];
+    let mut s = prost_types::Struct { fields: fields.into_iter().map(|(k, v)| (k.to_string(), v)).collect() };
+    s.fields.insert("hidden".into(), list);
+    s
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_during_a_long_update_checkpoints_within_the_grace_period_and_the_job_resumes() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    // No periodic checkpoint: the only one is the shutdown's.
+    let env = [("PRRD_GRACE_PERIOD_SECS", "2"), ("PRRD_JOB_CHECKPOINT_SECS", "3600")];
+    let mut p = crate::process::Prrd::start_with(root.path(), data.path(), &env);
+    let addr = p.wait_for("prrd serving", "listen");
+    let mut t = process_training(&addr, data.path()).await;
+    let r = pb::SubmitJobRequest { hyperparameters: Some(long_update()), ..transfer(100_000, 5) };
+    let id = t.submit_job(r).await.unwrap().into_inner().id;
+    // After the first update's report, the second rollout (a fraction of a second) and then
+    // the second update run: SIGTERM lands in that update.
+    let until = Instant::now() + Duration::from_secs(120);
+    let first_update = loop {
+        let j = t.get_job(pb::GetJobRequest { id: id.clone() }).await.unwrap().into_inner();
+        if let Some(progress) = j.progress.as_ref().filter(|p| p.steps > 0) {
+            break Instant::now() - Duration::from_secs_f64(progress.steps as f64 / progress.steps_per_second);
+        }
+        assert!(!ended(&j) && Instant::now() < until, "{j:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let update = first_update.elapsed();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let signalled = Instant::now();
+    p.signal("TERM");
+    assert_eq!(p.wait_exit(Duration::from_secs(10)), 0);
+    let took = signalled.elapsed();
+    assert!(took < Duration::from_secs(3), "exited {took:?} after SIGTERM (grace 2 s, an update {update:?})");
+    p.wait_for("job interrupted by shutdown", "job");
+    assert!(!p.log_contains("did not stop in time"));
+    // RUNNING in the store, with a clean shutdown's restart count and the checkpoint of the
+    // last update boundary (after one update, 8 x 512 steps, or more).
+    let steps = {
+        let db = rusqlite::Connection::open(data.path().join(prr_server::jobs::STORE_FILE)).unwrap();
+        let (state, restarts, ppo): (String, u32, Vec<u8>) = db
+            .query_row(
+                "SELECT state, restarts, ppo FROM jobs JOIN checkpoints ON job_id = id WHERE id = ?1",
+                [id.parse::<i64>().unwrap()],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+            )
+            .expect("the job and its checkpoint");
+        assert_eq!((state.as_str(), restarts), (job_state::name(pb::JobState::Running), 0));
+        prr_engine::ppo::Checkpoint::from_bytes(&ppo).expect("a valid checkpoint").steps()
+    };
+    assert!(steps >= 4096 && steps % 4096 == 0, "{steps} steps");
+    // The next start resumes it from there; a cancel then stops it within a second, mid-update.
+    let mut p = crate::process::Prrd::start_with(root.path(), data.path(), &env);
+    let addr = p.wait_for("prrd serving", "listen");
+    assert_eq!(p.wait_for("resuming from the checkpoint", "steps"), steps.to_string());
+    let mut t = process_training(&addr, data.path()).await;
+    let j = t.get_job(pb::GetJobRequest { id: id.clone() }).await.unwrap().into_inner();
+    assert_eq!((state(&j), j.resumes), (pb::JobState::Running, 1), "{j:?}");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let cancelled = Instant::now();
+    let j = t.cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap().into_inner();
+    assert_eq!(state(&j), pb::JobState::Cancelled, "{j:?}");
+    assert!(cancelled.elapsed() < Duration::from_secs(1), "cancelled after {:?}", cancelled.elapsed());
+    p.signal("TERM");
+    assert_eq!(p.wait_exit(Duration::from_secs(10)), 0);
+}

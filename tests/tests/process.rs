@@ -72,6 +72,14 @@ impl Prrd {
         panic!("no `{what}` in the log:\n{}", self.log.join("\n"));
     }
 
+    /// Whether a log line read so far, or arriving within 100 ms, contains `what`.
+    pub(crate) fn log_contains(&mut self, what: &str) -> bool {
+        while let Ok(line) = self.lines.recv_timeout(Duration::from_millis(100)) {
+            self.log.push(line);
+        }
+        self.log.iter().any(|l| l.contains(what))
+    }
+
     pub(crate) fn signal(&self, name: &str) {
         let ok = Command::new("kill").args(["-s", name, &self.child.id().to_string()]).status().expect("kill runs");
         assert!(ok.success());

@@ -140,6 +140,9 @@ pub struct Outcome {
     pub critic: Mlp,
 }
 
+/// What [`Hooks::episodes`] calls with a rollout's finished episodes.
+pub type EpisodesHook<'a> = dyn FnMut(&[Episode]) + 'a;
+
 /// Callbacks into a running training, and where it starts from.
 #[derive(Default)]
 pub struct Hooks<'a> {
@@ -149,7 +152,7 @@ pub struct Hooks<'a> {
     /// for a caller that wants every episode (the outcome and the checkpoints keep only the
     /// last 100 and a downsampled curve). A resumed run hands out the episodes after its
     /// checkpoint.
-    pub episodes: Option<&'a mut dyn FnMut(&[Episode])>,
+    pub episodes: Option<&'a mut EpisodesHook<'a>>,
     /// Checked before every rollout step, epoch and minibatch: set it to stop with
     /// [`Error::Cancelled`] within one environment step or one minibatch.
     pub cancel: Option<&'a AtomicBool>,
@@ -178,7 +181,7 @@ pub struct Hooks<'a> {
 /// What follows an iteration of [`Trainer::run`].
 enum Next {
     /// Another rollout, from the checkpoint taken after the update if one was.
-    Rollout(Option<Checkpoint>),
+    Rollout(Option<Box<Checkpoint>>),
     /// Nothing: the budget is used up.
     Done,
 }
@@ -355,7 +358,7 @@ impl Trainer {
                 boundary = Some(self.checkpoint());
             }
             match self.iteration(&mut hooks, &cancelled, &mut last_checkpoint) {
-                Ok(Next::Rollout(taken)) => boundary = taken,
+                Ok(Next::Rollout(taken)) => boundary = taken.map(|ck| *ck),
                 Ok(Next::Done) => return Ok(self.outcome()),
                 Err(Error::Cancelled) if is_set(interrupt) && !is_set(cancel) => {
                     if let (Some(cb), Some(b)) = (hooks.checkpoint.as_mut(), &boundary) {
@@ -408,7 +411,7 @@ impl Trainer {
                 let ck = self.checkpoint();
                 cb(&ck);
                 *last_checkpoint = Instant::now();
-                Ok(Next::Rollout(Some(ck)))
+                Ok(Next::Rollout(Some(Box::new(ck))))
             }
             _ => Ok(Next::Rollout(None)),
         }

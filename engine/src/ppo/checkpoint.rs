@@ -64,7 +64,7 @@ pub struct Checkpoint {
 impl Checkpoint {
     /// The encoded checkpoint: a magic number, the format version, a SHA-256 checksum and the
     /// checkpoint as JSON with every float vector packed as base64 of its little-endian bytes
-    /// (about 0.2 MB for a FetchTheKey transfer with 64x64 modules, whatever the episodes).
+    /// (about 0.25 MB for a FetchTheKey transfer with 64x64 modules, whatever the episodes).
     pub fn to_bytes(&self) -> Vec<u8> {
         // Serialising plain numbers, strings and sequences into JSON cannot fail.
         let json = serde_json::to_vec(self).expect("a checkpoint serialises to JSON");

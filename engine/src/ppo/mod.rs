@@ -158,7 +158,8 @@ pub struct Hooks<'a> {
     pub cancel: Option<&'a AtomicBool>,
     /// Called after an update once `checkpoint_every` has passed since the run started or since
     /// the last call, or when `checkpoint_now` is set (never after the last update: the run is
-    /// then finished). The [`Checkpoint`] is only built for a call.
+    /// then finished), and once more when `interrupt` stops the run. Without `interrupt`, the
+    /// [`Checkpoint`] is only built for a call.
     pub checkpoint: Option<&'a mut dyn FnMut(&Checkpoint)>,
     /// How often `checkpoint` is called (`Duration::ZERO` = after every update).
     pub checkpoint_every: Duration,

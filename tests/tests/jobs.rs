@@ -214,16 +214,22 @@ async fn a_restart_resumes_the_job_from_its_checkpoint_exactly() {
     let events: Vec<String> = d.state.jobs.events(n).unwrap().into_iter().map(|e| e.2).collect();
     assert!(events.iter().any(|e| e.contains("interrupted by shutdown")), "{events:?}");
     assert!(events.iter().any(|e| e.contains("resumes from its checkpoint")), "{events:?}");
-    // The same job without interruption writes the very same model.
+    // The same job without interruption trains the very same residual and weights. (Its base,
+    // version 1, is behind latest, so its version 3 is version 2 with this residual added and
+    // key3 replaced: version 2's residual then has weight 0.)
     let again = submit(&d, transfer(400, 5)).await.unwrap();
     let j = wait_until(&d, &again, ended).await;
     assert_eq!((state(&j), j.result_version), (pb::JobState::Succeeded, 3));
-    assert_eq!(module_bits(root.path(), 2), module_bits(root.path(), 3), "resumption is exact");
+    let (v2, v3) = (module_bits(root.path(), 2), module_bits(root.path(), 3));
+    assert_eq!((v2.len(), v3.len()), (4, 5));
+    assert_eq!(v2[..], v3[..4]);
+    assert_eq!(v2[3], v3[4], "resumption is exact");
     let w = |v: u32| {
         let m = artifact::load(&artifact::version_dir(root.path(), SHIPPED, v)).unwrap();
         m.stack.task("key3").unwrap().weights.clone()
     };
-    assert_eq!(w(2), w(3));
+    let (w2, w3) = (w(2), w(3));
+    assert_eq!(w3, [&w2[..3], &[0.0, w2[3]]].concat());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -43,11 +43,12 @@ pub fn from_value(v: &Value) -> Result<Json, String> {
     })
 }
 
-/// A `google.protobuf.Struct` as a JSON object; see [`from_value`]. An error names the field.
+/// A `google.protobuf.Struct` as a JSON object; see [`from_value`]. An error names the field,
+/// between backquotes (the caller's key: the server cuts what it quotes back).
 pub fn from_struct(s: &Struct) -> Result<Map<String, Json>, String> {
     let mut out = Map::new();
     for (k, v) in &s.fields {
-        out.insert(k.clone(), from_value(v).map_err(|e| format!("{k}: {e}"))?);
+        out.insert(k.clone(), from_value(v).map_err(|e| format!("`{k}`: {e}"))?);
     }
     Ok(out)
 }
@@ -71,6 +72,6 @@ mod tests {
     fn non_finite_numbers_are_refused_with_their_field() {
         let s = Struct { fields: [("gamma".to_string(), Value { kind: Some(Kind::NumberValue(f64::NAN)) })].into() };
         let e = from_struct(&s).unwrap_err();
-        assert!(e.starts_with("gamma:") && e.contains("not a finite number"), "{e}");
+        assert!(e.starts_with("`gamma`:") && e.contains("not a finite number"), "{e}");
     }
 }

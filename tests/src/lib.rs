@@ -20,6 +20,8 @@ use tokio::sync::oneshot;
 use tonic::transport::Channel;
 use tonic_health::pb::health_client::HealthClient;
 
+pub mod fuzz;
+
 /// The shipped model's name.
 pub const SHIPPED: &str = "fetch-the-key";
 /// Observation length of the shipped model.

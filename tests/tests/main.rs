@@ -5,6 +5,7 @@ mod cli;
 mod correctness;
 mod determinism;
 mod errors;
+mod fuzz;
 mod grpcurl;
 mod jobs;
 mod models;

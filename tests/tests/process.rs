@@ -88,7 +88,25 @@ impl Prrd {
         }
     }
 
-    fn rss_mb(&self) -> f64 {
+    /// Whether the process is still running (not exited, not killed).
+    pub(crate) fn is_alive(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+
+    /// The process id.
+    pub(crate) fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// The log lines read so far.
+    pub(crate) fn log(&mut self) -> &[String] {
+        while let Ok(line) = self.lines.try_recv() {
+            self.log.push(line);
+        }
+        &self.log
+    }
+
+    pub(crate) fn rss_mb(&self) -> f64 {
         let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).expect("/proc status");
         let line = status.lines().find(|l| l.starts_with("VmRSS:")).expect("VmRSS");
         let kb: f64 = line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).expect("a number");

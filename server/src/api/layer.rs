@@ -85,6 +85,51 @@ fn oversize_to_resource_exhausted(headers: &mut http::HeaderMap) {
     }
 }
 
+/// Longest `grpc-message` the layer lets out, percent-encoded. The daemon's own statuses are
+/// short already (`api::status`), but tonic's and reflection's repeat what the caller sent (a
+/// 5,000-character symbol); a header past the client's limit (16 KiB in hyper) would reach the
+/// caller as an HTTP/2 protocol error instead of its status.
+pub const MAX_GRPC_MESSAGE: usize = 4096;
+
+/// Cuts a `grpc-message` over [`MAX_GRPC_MESSAGE`] bytes (outside any escape and character)
+/// and marks the cut with an ellipsis.
+fn cap_grpc_message(headers: &mut http::HeaderMap) {
+    let Some(value) = headers.get("grpc-message") else { return };
+    let b = value.as_bytes();
+    if b.len() <= MAX_GRPC_MESSAGE {
+        return;
+    }
+    let mut cut = b[..percent_encoded_prefix(b, MAX_GRPC_MESSAGE)].to_vec();
+    cut.extend_from_slice(b"%E2%80%A6");
+    if let Ok(v) = http::HeaderValue::from_bytes(&cut) {
+        headers.insert("grpc-message", v);
+    }
+}
+
+/// The length of the longest prefix of the percent-encoded `b`, at most `limit` bytes long,
+/// that ends neither inside an escape nor inside an encoded UTF-8 character.
+fn percent_encoded_prefix(b: &[u8], limit: usize) -> usize {
+    let mut i = 0;
+    let mut boundary = 0;
+    while i < b.len() {
+        let escaped = (b[i] == b'%')
+            .then(|| b.get(i + 1..i + 3))
+            .flatten()
+            .and_then(|h| std::str::from_utf8(h).ok())
+            .and_then(|h| u8::from_str_radix(h, 16).ok());
+        let (step, byte) = escaped.map_or((1, b[i]), |x| (3, x));
+        // A character starts at every byte that is not a continuation byte (0b10xx_xxxx).
+        if byte & 0xC0 != 0x80 {
+            boundary = i;
+        }
+        if i + step > limit {
+            return boundary;
+        }
+        i += step;
+    }
+    i
+}
+
 fn code_name(headers: &http::HeaderMap) -> Option<&'static str> {
     let n: usize = headers.get("grpc-status")?.to_str().ok()?.parse().ok()?;
     Some(CODE_NAMES.get(n).copied().unwrap_or("UNKNOWN"))
@@ -241,6 +286,7 @@ where
             let mut response = inner.call(req).await?;
             // A trailers-only answer (every error) carries its status in the headers.
             oversize_to_resource_exhausted(response.headers_mut());
+            cap_grpc_message(response.headers_mut());
             recorder.code = code_name(response.headers());
             let (parts, body) = response.into_parts();
             Ok(http::Response::from_parts(parts, ObservedBody { inner: body, recorder: Some(recorder) }))
@@ -266,6 +312,7 @@ impl Body for ObservedBody {
                 Some(Ok(f)) => {
                     if let Some(trailers) = f.trailers_mut() {
                         oversize_to_resource_exhausted(trailers);
+                        cap_grpc_message(trailers);
                         if let Some(r) = this.recorder.as_mut() {
                             r.code = code_name(trailers).or(r.code);
                         }
@@ -290,5 +337,32 @@ impl Body for ObservedBody {
 
     fn size_hint(&self) -> SizeHint {
         self.inner.size_hint()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn capped(message: &str) -> String {
+        let mut h = http::HeaderMap::new();
+        h.insert("grpc-message", http::HeaderValue::from_str(message).unwrap());
+        cap_grpc_message(&mut h);
+        h["grpc-message"].to_str().unwrap().to_string()
+    }
+
+    #[test]
+    fn long_grpc_messages_are_cut_outside_escapes_and_characters() {
+        let short = "symbol%20%27x%27%20not%20found";
+        assert_eq!(capped(short), short);
+        // 'é' is %C3%A9: six bytes, two decoded; a cut never splits an escape or a character.
+        let long = format!("symbol%20%27{}%27", "%C3%A9".repeat(5000));
+        let cut = capped(&long);
+        assert!(cut.len() <= MAX_GRPC_MESSAGE + 9, "{}", cut.len());
+        let body = cut.strip_suffix("%E2%80%A6").expect("an ellipsis");
+        assert!(body.starts_with("symbol%20%27") && body.ends_with("%C3%A9"), "{}", &body[body.len() - 20..]);
+        assert_eq!((body.len() - "symbol%20%27".len()) % 6, 0);
+        let ascii = "a".repeat(10_000);
+        assert_eq!(capped(&ascii), format!("{}%E2%80%A6", "a".repeat(MAX_GRPC_MESSAGE)));
     }
 }

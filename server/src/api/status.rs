@@ -57,8 +57,25 @@ impl From<ApiError> for Status {
             e @ ApiError::ShuttingDown { .. } => Status::unavailable(e.to_string()),
             ApiError::Internal(detail) => internal(&detail, "internal error; see the prrd log"),
         };
-        Status::new(s.code(), shorten_quoted(s.message()))
+        Status::new(s.code(), capped(shorten_quoted(s.message())))
     }
+}
+
+/// Longest status message, in bytes (and an ellipsis): the backstop for echoed names that
+/// [`shorten_quoted`] cannot find, such as a name that itself holds backquotes.
+pub const MAX_MESSAGE_BYTES: usize = 1024;
+
+/// `message` cut to [`MAX_MESSAGE_BYTES`] at a character boundary.
+fn capped(mut message: String) -> String {
+    if message.len() > MAX_MESSAGE_BYTES {
+        let mut end = MAX_MESSAGE_BYTES;
+        while !message.is_char_boundary(end) {
+            end -= 1;
+        }
+        message.truncate(end);
+        message.push('…');
+    }
+    message
 }
 
 /// Longest name, in characters, that an error message repeats back to the caller.
@@ -199,5 +216,12 @@ mod tests {
         assert!(s.message().len() < 200, "{}", s.message());
         let short = Status::from(ServeError::UnknownModel("x".repeat(MAX_ECHOED_CHARS)));
         assert!(!short.message().contains('…'), "{}", short.message());
+        // A name holding backquotes hides from the quote rule; the whole message is still cut
+        // (found by the fuzz test: 5 kB messages, 30 kB once percent-encoded in a header).
+        for name in [format!("`{}`", "b".repeat(5000)), "`".repeat(3000), format!("`{}", "é".repeat(5000))] {
+            let s = Status::from(ServeError::UnknownModel(name));
+            assert!(s.message().len() <= MAX_MESSAGE_BYTES + '…'.len_utf8(), "{} bytes", s.message().len());
+            assert!(s.message().starts_with("model `") && s.message().ends_with('…'), "{}", s.message());
+        }
     }
 }

@@ -1,6 +1,7 @@
 //! Integration tests of prrd: one test binary (link time), one module per area. Each test starts
 //! its own daemon on an ephemeral port and talks to it with real clients.
 mod auth;
+mod campaign;
 mod cli;
 mod correctness;
 mod determinism;

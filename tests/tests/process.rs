@@ -93,6 +93,11 @@ impl Prrd {
         matches!(self.child.try_wait(), Ok(None))
     }
 
+    /// Sends SIGKILL at once (no `kill` process in between: a save lasts milliseconds).
+    pub(crate) fn kill_9(&mut self) {
+        self.child.kill().expect("SIGKILL is sent");
+    }
+
     /// The process id.
     pub(crate) fn pid(&self) -> u32 {
         self.child.id()

@@ -6,7 +6,7 @@
 //! and served, and no version is written that no job claims or that a job wrote twice. At the
 //! end every job has ended. The suite runs 5 kills; `scripts/kill-campaign.sh` runs 20 (the
 //! ignored test) and prints the figures.
-use std::collections::{BTreeMap, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashSet};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -37,8 +37,8 @@ struct Figures {
     failed: BTreeMap<String, String>,
     succeeded: usize,
     versions_written: usize,
-    /// Everything that must not happen; must stay empty.
-    losses: Vec<String>,
+    /// Everything that must not happen (each once); must stay empty.
+    losses: BTreeSet<String>,
 }
 
 /// A small PPO: 4 environments, 32 steps, one 16-wide layer.
@@ -158,7 +158,7 @@ impl Campaign {
 
     fn loss(&mut self, what: String) {
         eprintln!("LOSS: {what}");
-        self.figures.losses.push(what);
+        self.figures.losses.insert(what);
     }
 
     async fn start(&mut self) -> Round {
@@ -378,7 +378,7 @@ async fn campaign(kills: usize, seed: u64) {
     for (id, why) in &f.failed {
         println!("  job {id} failed: {why}");
     }
-    assert!(f.losses.is_empty(), "losses:\n{}", f.losses.join("\n"));
+    assert!(f.losses.is_empty(), "losses:\n{}", f.losses.iter().cloned().collect::<Vec<_>>().join("\n"));
     assert_eq!(f.succeeded + f.failed.len(), c.submitted.len(), "every job succeeded or failed (none was cancelled)");
     assert!(f.succeeded > 0 && f.versions_written > 0, "the campaign wrote no model: it tested nothing");
 }
@@ -394,4 +394,18 @@ async fn kill_9_at_random_moments_loses_nothing() {
 async fn kill_9_campaign_of_20_kills() {
     let number = |name: &str, default: u64| std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default);
     campaign(number("PRR_KILLS", 20) as usize, number("PRR_KILL_SEED", 20)).await;
+}
+
+/// The bug the campaign found: a new model's first save (ACQUIRE), cut short by a kill, left
+/// its `.tmp-*` folder for good, since only folders holding a version were cleaned at start.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_interrupted_first_save_of_a_new_model_is_removed_at_start() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let dead = root.path().join("acquired").join(format!("{}1-4194303-1", artifact::TMP_PREFIX));
+    std::fs::create_dir_all(&dead).unwrap();
+    std::fs::write(dead.join("prr.json"), "{").unwrap();
+    let mut prrd = Prrd::start(root.path(), data.path());
+    prrd.wait_for("prrd serving", "listen");
+    assert!(!dead.exists(), "{} is still there", dead.display());
 }

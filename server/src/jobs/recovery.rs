@@ -34,8 +34,12 @@ pub(super) fn job_note(id: u64, spec: &JobSpec) -> String {
 /// Removes the `.tmp-<version>-<pid>-<nanos>` folders that a save interrupted by a crash left
 /// under `<models>/<name>/`: those whose writing process is gone. Never a version folder.
 pub(super) fn remove_stale_tmp(models_root: &Path) {
-    let Ok(names) = artifact::names(models_root) else { return };
-    for name in names {
+    // Every model folder, not only those with a version (`artifact::names`): the first save of
+    // a new model (ACQUIRE) leaves its `.tmp-*` in a folder that has none (found by the kill -9
+    // campaign, tests/tests/campaign.rs).
+    let Ok(folders) = std::fs::read_dir(models_root) else { return };
+    let names = folders.flatten().filter(|e| e.path().is_dir()).filter_map(|e| e.file_name().into_string().ok());
+    for name in names.filter(|n| artifact::validate_name(n).is_ok()) {
         let Ok(entries) = std::fs::read_dir(models_root.join(&name)) else { continue };
         for entry in entries.flatten() {
             let file_name = entry.file_name().to_string_lossy().into_owned();

@@ -254,23 +254,31 @@ fn templates() -> HashMap<&'static str, Vec<Vec<u8>>> {
     let env = |keys: &str| {
         Some(pb::Environment { id: "fetch-the-key".into(), params: [("keys".into(), keys.into())].into() })
     };
-    let transfer = pb::SubmitJobRequest {
+    // Short and long jobs: some end by themselves, some are still queued or running at the end.
+    let transfer = |task: &str, episodes| pb::SubmitJobRequest {
         kind: pb::JobKind::TransferResidual as i32,
         base_model: SHIPPED.into(),
         environment: env("3"),
-        task: "key3".into(),
-        episodes: 40,
+        task: task.into(),
+        episodes,
         hyperparameters: Some(tiny_hyperparameters()),
         ..Default::default()
     };
-    let acquire = pb::SubmitJobRequest {
+    let acquire = |model: &str, episodes| pb::SubmitJobRequest {
         kind: pb::JobKind::Acquire as i32,
-        model: "new-model".into(),
+        model: model.into(),
         tasks: vec![pb::TaskSpec { name: "key1".into(), environment: env("1") }],
-        masks: vec![pb::MaskSpec { level: 0, tasks: vec!["key1".into()], episodes: 20 }],
+        masks: vec![pb::MaskSpec { level: 0, tasks: vec!["key1".into()], episodes }],
         hyperparameters: Some(tiny_hyperparameters()),
         ..Default::default()
     };
+    let jobs = vec![
+        transfer("key3", 40).encode_to_vec(),
+        transfer("key4", 100_000).encode_to_vec(),
+        transfer("key5", 100_000).encode_to_vec(),
+        acquire("new-model", 20).encode_to_vec(),
+        acquire("new-model-2", 100_000).encode_to_vec(),
+    ];
     let id = |id: &str| pb::GetJobRequest { id: id.into() }.encode_to_vec();
     let health = tonic_health::pb::HealthCheckRequest { service: "prr.v1.Policy".into() }.encode_to_vec();
     let list = tonic_reflection::pb::v1::ServerReflectionRequest {
@@ -291,7 +299,7 @@ fn templates() -> HashMap<&'static str, Vec<Vec<u8>>> {
         ("prr.v1.Models.LoadModel", vec![model.clone()]),
         ("prr.v1.Models.UnloadModel", vec![model.clone()]),
         ("prr.v1.Models.ReloadModel", vec![pb::ReloadModelRequest { name: SHIPPED.into() }.encode_to_vec()]),
-        ("prr.v1.Training.SubmitJob", vec![transfer.encode_to_vec(), acquire.encode_to_vec()]),
+        ("prr.v1.Training.SubmitJob", jobs),
         ("prr.v1.Training.GetJob", vec![id("1")]),
         ("prr.v1.Training.CancelJob", vec![id("2")]),
         ("prr.v1.Training.WatchJob", vec![id("1")]),
@@ -532,6 +540,7 @@ async fn every_method_survives_random_requests() {
         println!("  {m} {code}: {n}");
     }
     assert!(failures.is_empty(), "{} of {calls} calls failed:\n{}", failures.len(), failures.join("\n"));
+    assert!(!jobs.is_empty(), "no job was accepted: the end of the test would check nothing");
     still_serves(&mut t).await;
     every_job_ends(&t, &jobs).await;
 }

@@ -1,0 +1,364 @@
+"""`attach`: a Gymnasium environment as the remote environment of a job (prr.v1.Environments)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import random
+import time
+from collections import deque
+from collections.abc import Callable, Collection
+from dataclasses import dataclass, field
+from typing import Any
+
+import grpc
+import numpy as np
+
+from . import __version__
+from ._grpc import BidiStream, StreamEnded, StreamTimeout, TlsOption, metadata, open_channel, read_token
+from ._proto.prr.v1 import common_pb2, environments_pb2, environments_pb2_grpc
+from .envs import ContinuousActions, DiscreteActions, Stepper, Steps
+from .errors import InputError, PrrError, ProtocolError, StatusError
+
+PROTOCOL_VERSION = 1
+"""The protocol version this client speaks (environments.proto)."""
+
+log = logging.getLogger("prr_client.remote")
+
+_Stream = BidiStream[environments_pb2.GameMessage, environments_pb2.TrainerMessage]
+
+
+@dataclass
+class AttachStats:
+    """What one `attach` did, over all its connections."""
+
+    steps: int = 0
+    """Instance steps answered (one per instance per batch)."""
+    batches: int = 0
+    """ActionBatches answered."""
+    episodes: int = 0
+    """Episodes that ended (terminated or truncated) and were reported."""
+    env_seconds: float = 0.0
+    """Seconds inside the environment's step and reset calls."""
+    wait_seconds: float = 0.0
+    """Seconds waiting for the daemon (from sending Reset/StepBatch to its next message)."""
+    total_seconds: float = 0.0
+    """Wall time of the whole attach."""
+    connections: int = 0
+    """Streams that were attached (1 plus the reconnects that succeeded)."""
+    reconnects: int = 0
+    """Attempts made after a lost connection or an UNAVAILABLE."""
+    detached_reason: str = ""
+    """The daemon's `Detached.reason`, when it ended the stream."""
+    policy_version: int = 0
+    """The policy version of the last ActionBatch."""
+    recent_returns: deque[float] = field(default_factory=lambda: deque(maxlen=100))
+    """Returns of the last 100 episodes that ended."""
+
+    @property
+    def mean_return(self) -> float:
+        """Mean of `recent_returns` (NaN before any episode ended)."""
+        return float(np.mean(self.recent_returns)) if self.recent_returns else float("nan")
+
+
+class _Retry(Exception):
+    """The connection was lost; attach again."""
+
+
+def attach(
+    addr: str,
+    env: Any,
+    job: str | None = None,
+    environment: str | None = None,
+    task: str | None = None,
+    token: str | None = None,
+    *,
+    token_file: str | os.PathLike[str] | None = None,
+    tls: TlsOption = False,
+    tls_domain: str | None = None,
+    seed: int | None = None,
+    client_name: str = "prr-client-python",
+    client_version: str = __version__,
+    max_reconnects: int = 5,
+    backoff_initial: float = 0.5,
+    backoff_max: float = 10.0,
+    retry_codes: Collection[grpc.StatusCode] = (grpc.StatusCode.UNAVAILABLE,),
+    handshake_timeout: float = 30.0,
+    action_timeout: float = 600.0,
+    autoreset_mode: str | None = None,
+    clip_actions: bool = True,
+    max_steps: int | None = None,
+    on_episode: Callable[[int, float, int], None] | None = None,
+) -> AttachStats:
+    """Runs `env` as the remote environment of a job until the daemon detaches it.
+
+    `env` is a Gymnasium vector environment (its instances are the stream's instances) or a
+    single `gymnasium.Env` (one instance). Give the job by id (`job`) or the remote environment
+    a job waits for (`environment`, the NAME of `remote:NAME`); `task` when the job has several.
+
+    Follows environments.proto: AttachRequest, Attached, Reset, then ActionBatch/StepBatch in
+    lock-step. Returns when the daemon sends `Detached` (reason in the stats) or after
+    `max_steps` instance steps. A lost connection or a status in `retry_codes` reattaches after
+    an exponential backoff (`backoff_initial` doubling to `backoff_max`, with jitter), at most
+    `max_reconnects` times in a row; episodes cut by it are not counted (the daemon discards
+    them too) and every instance starts a new one. A refusal raises StatusError with the
+    daemon's code and message (NOT_FOUND, FAILED_PRECONDITION, UNAUTHENTICATED, ...).
+    `on_episode(instance, return, episode_id)` is called for every episode that ends.
+    """
+    if (job is None) == (environment is None):
+        raise InputError("give exactly one of job (a job id) and environment (a remote environment's name)")
+    if max_reconnects < 0:
+        raise InputError(f"max_reconnects must be 0 or more, got {max_reconnects}")
+    stepper = env if isinstance(env, Stepper) else Stepper(env, autoreset_mode, clip_actions)
+    session = _Attachment(
+        stepper=stepper,
+        request=_attach_request(stepper, job, environment, task, client_name, client_version),
+        meta=metadata(read_token(token, token_file)),
+        handshake_timeout=handshake_timeout,
+        action_timeout=action_timeout,
+        max_steps=max_steps,
+        on_episode=on_episode,
+        seed=seed,
+        retry_codes=frozenset(retry_codes),
+    )
+    channel = open_channel(addr, tls, tls_domain)
+    start = time.perf_counter()
+    failures = 0
+    try:
+        stub = environments_pb2_grpc.EnvironmentsStub(channel)
+        while True:
+            try:
+                session.run(stub)
+                break
+            except _Retry as e:
+                failures = 1 if session.attached_this_time else failures + 1
+                if failures > max_reconnects:
+                    raise StatusError(
+                        grpc.StatusCode.UNAVAILABLE,
+                        f"{e} (gave up after {max_reconnects} reconnect attempts)",
+                        "Attach",
+                    ) from None
+                delay = min(backoff_max, backoff_initial * 2 ** (failures - 1)) * random.uniform(0.8, 1.2)
+                log.warning("attach: %s; reconnecting in %.2f s (attempt %d of %d)", e, delay, failures, max_reconnects)
+                session.stats.reconnects += 1
+                time.sleep(delay)
+    finally:
+        channel.close()
+        session.stats.env_seconds = stepper.env_seconds
+        session.stats.total_seconds = time.perf_counter() - start
+    return session.stats
+
+
+def _attach_request(
+    stepper: Stepper,
+    job: str | None,
+    environment: str | None,
+    task: str | None,
+    client_name: str,
+    client_version: str,
+) -> environments_pb2.AttachRequest:
+    if isinstance(stepper.actions, DiscreteActions):
+        space = common_pb2.ActionSpace(discrete=common_pb2.DiscreteSpace(n=stepper.actions.n))
+    else:
+        space = common_pb2.ActionSpace(continuous=common_pb2.ContinuousSpace(dim=stepper.actions.dim))
+    return environments_pb2.AttachRequest(
+        protocol_version=PROTOCOL_VERSION,
+        job_id=job or "",
+        environment=environment or "",
+        task=task or "",
+        observation_size=stepper.observation_size,
+        action_space=space,
+        instances=stepper.instances,
+        client_name=client_name,
+        client_version=client_version,
+    )
+
+
+class _Attachment:
+    """The state of one `attach` across its connections."""
+
+    def __init__(
+        self,
+        stepper: Stepper,
+        request: environments_pb2.AttachRequest,
+        meta: tuple[tuple[str, str], ...],
+        handshake_timeout: float,
+        action_timeout: float,
+        max_steps: int | None,
+        on_episode: Callable[[int, float, int], None] | None,
+        seed: int | None,
+        retry_codes: frozenset[grpc.StatusCode],
+    ) -> None:
+        self.retry_codes = retry_codes
+        self.stepper = stepper
+        self.request = request
+        self.meta = meta
+        self.handshake_timeout = handshake_timeout
+        self.action_timeout = action_timeout
+        self.max_steps = max_steps
+        self.on_episode = on_episode
+        self.seed = seed
+        self.stats = AttachStats()
+        self.attached_this_time = False
+        n = stepper.instances
+        self.next_episode_id: int = 0
+        self.episode_ids = np.zeros(n, dtype=np.uint64)
+        self.returns = np.zeros(n, dtype=np.float64)
+        self.max_message_bytes = 0
+
+    def _new_episodes(self, which: np.ndarray[Any, np.dtype[np.intp]]) -> None:
+        for i in which:
+            self.episode_ids[i] = self.next_episode_id
+            self.next_episode_id = self.next_episode_id + 1
+            self.returns[i] = 0.0
+
+    def run(self, stub: environments_pb2_grpc.EnvironmentsStub) -> None:
+        """One connection: returns at Detached or max_steps; _Retry when the connection is lost."""
+        self.attached_this_time = False
+        stream: _Stream = BidiStream(stub.Attach, self.meta)
+        try:
+            self._run(stream)
+        finally:
+            stream.close()
+
+    def _recv(self, stream: _Stream, timeout: float, what: str) -> environments_pb2.TrainerMessage:
+        start = time.perf_counter()
+        try:
+            return stream.recv(timeout)
+        except StatusError as e:
+            if e.code in self.retry_codes:
+                raise _Retry(f"{what}: {e.code.name}: {e.details}") from None
+            raise StatusError(e.code, e.details, "Attach") from None
+        except StreamEnded:
+            raise _Retry(f"{what}: the daemon ended the stream without Detached") from None
+        except StreamTimeout as e:
+            raise StatusError(grpc.StatusCode.DEADLINE_EXCEEDED, f"{what}: {e}", "Attach") from None
+        finally:
+            self.stats.wait_seconds += time.perf_counter() - start
+
+    def _run(self, stream: _Stream) -> None:
+        n = self.stepper.instances
+        stream.send(environments_pb2.GameMessage(attach=self.request))
+        first = self._recv(stream, self.handshake_timeout, "waiting for Attached")
+        kind = first.WhichOneof("kind")
+        if kind == "detached":
+            self.stats.detached_reason = first.detached.reason
+            return
+        if kind != "attached":
+            raise ProtocolError(f"Attach: expected `attached` first, the daemon sent `{kind}`")
+        attached = first.attached
+        if attached.instances != n:
+            raise ProtocolError(f"Attach: {n} instances asked, the daemon accepted {attached.instances}")
+        if attached.protocol_version != PROTOCOL_VERSION:
+            raise ProtocolError(
+                f"Attach: this client speaks protocol {PROTOCOL_VERSION}, the daemon answered {attached.protocol_version}"
+            )
+        self.attached_this_time = True
+        self.stats.connections += 1
+        self.max_message_bytes = int(attached.max_message_bytes)
+        log.info(
+            "attached to job %s task %s as %s (%d instances)",
+            attached.job_id, attached.task, attached.connection_id, n,
+        )
+        # Every connection starts fresh episodes: the daemon discarded any cut by a reconnect.
+        observations = self.stepper.reset(self.seed if self.stats.connections == 1 else None)
+        self._new_episodes(np.arange(n))
+        _check_observations(observations, "reset observation")
+        self._send(stream, environments_pb2.GameMessage(
+            reset=environments_pb2.Reset(
+                observations=observations.ravel().tolist(), episode_ids=self.episode_ids.tolist()
+            )
+        ))
+        expected = 1
+        while True:
+            message = self._recv(stream, self.action_timeout, f"waiting for ActionBatch {expected}")
+            kind = message.WhichOneof("kind")
+            if kind == "detached":
+                self.stats.detached_reason = message.detached.reason
+                log.info("detached: %s", message.detached.reason)
+                return
+            if kind != "actions":
+                raise ProtocolError(f"Attach: expected `actions` or `detached`, the daemon sent `{kind}`")
+            batch = message.actions
+            if batch.batch != expected:
+                raise ProtocolError(f"Attach: ActionBatch {batch.batch} arrived, {expected} was next")
+            if len(batch.actions) != n:
+                raise ProtocolError(f"Attach: ActionBatch {batch.batch} has {len(batch.actions)} actions for {n} instances")
+            self.stats.policy_version = int(batch.policy_version)
+            steps = self.stepper.step(_actions(self.stepper, batch))
+            self._send(stream, environments_pb2.GameMessage(step=self._step_batch(batch.batch, steps)))
+            self.stats.batches += 1
+            self.stats.steps += n
+            expected += 1
+            if self.max_steps is not None and self.stats.steps >= self.max_steps:
+                return
+
+    def _send(self, stream: _Stream, message: environments_pb2.GameMessage) -> None:
+        if self.max_message_bytes and message.ByteSize() > self.max_message_bytes:
+            raise InputError(
+                f"a {message.WhichOneof('kind')} message of {message.ByteSize()} bytes exceeds the daemon's "
+                f"limit of {self.max_message_bytes} bytes: attach fewer instances per connection"
+            )
+        stream.send(message)
+
+    def _step_batch(self, batch: int, steps: Steps) -> environments_pb2.StepBatch:
+        _check_observations(steps.observations, "observation")
+        ended = steps.terminated | steps.truncated
+        if steps.truncated.any():
+            finals = np.where(steps.truncated[:, None], steps.final_observations, np.float32(0))
+            _check_observations(finals, "final observation")
+        if not np.isfinite(steps.rewards).all():
+            i = int(np.flatnonzero(~np.isfinite(steps.rewards))[0])
+            raise InputError(f"instance {i}'s reward is {steps.rewards[i]}, not a finite number")
+        self.returns += steps.rewards
+        out = environments_pb2.StepBatch(batch=batch)
+        rows = steps.observations.tolist()
+        rewards = steps.rewards.tolist()
+        for i in range(self.stepper.instances):
+            step = out.steps.add()
+            step.observation.extend(rows[i])
+            step.reward = rewards[i]
+            step.episode_id = int(self.episode_ids[i])
+            if ended[i]:
+                step.terminated = bool(steps.terminated[i])
+                step.truncated = bool(steps.truncated[i])
+                if steps.truncated[i]:
+                    step.final_observation.extend(steps.final_observations[i].tolist())
+        if ended.any():
+            which = np.flatnonzero(ended)
+            for k in which.tolist():
+                self.stats.episodes += 1
+                self.stats.recent_returns.append(float(self.returns[k]))
+                if self.on_episode is not None:
+                    self.on_episode(k, float(self.returns[k]), int(self.episode_ids[k]))
+            self._new_episodes(which)
+        return out
+
+
+def _actions(stepper: Stepper, batch: environments_pb2.ActionBatch) -> list[int] | np.ndarray[Any, np.dtype[np.float32]]:
+    spec = stepper.actions
+    if isinstance(spec, DiscreteActions):
+        out: list[int] = []
+        for i, action in enumerate(batch.actions):
+            if action.WhichOneof("kind") != "discrete":
+                raise ProtocolError(f"ActionBatch {batch.batch}: action {i} is not discrete")
+            if action.discrete >= spec.n:
+                raise ProtocolError(f"ActionBatch {batch.batch}: action {i} is {action.discrete}, the space has {spec.n}")
+            out.append(int(action.discrete))
+        return out
+    assert isinstance(spec, ContinuousActions)
+    values = np.empty((stepper.instances, spec.dim), dtype=np.float32)
+    for i, action in enumerate(batch.actions):
+        if action.WhichOneof("kind") != "continuous" or len(action.continuous.values) != spec.dim:
+            raise ProtocolError(f"ActionBatch {batch.batch}: action {i} is not a continuous vector of {spec.dim}")
+        values[i] = action.continuous.values
+    return values
+
+
+def _check_observations(rows: np.ndarray[Any, np.dtype[np.float32]], what: str) -> None:
+    if not np.isfinite(rows).all():
+        i, j = (int(k) for k in np.argwhere(~np.isfinite(rows))[0])
+        raise InputError(f"instance {i}'s {what}[{j}] is {rows[i, j]}, not a finite number")
+
+
+__all__ = ["AttachStats", "PROTOCOL_VERSION", "PrrError", "attach"]

@@ -92,19 +92,26 @@ def _action_spec(space: Any) -> ActionSpec:
     )
 
 
-def _autoreset_mode(env: Any, given: str | None) -> str:
+def _mode_name(mode: Any) -> str | None:
+    """`same-step`, `next-step` or `disabled` for an AutoresetMode or its spellings, else None."""
+    key = "".join(c for c in str(getattr(mode, "value", mode)).lower() if c.isalpha())
+    return {"samestep": SAME_STEP, "nextstep": NEXT_STEP, "disabled": DISABLED}.get(key)
+
+
+def _autoreset_mode(env: Any, given: Any) -> str:
     if given is not None:
-        if given not in (SAME_STEP, NEXT_STEP, DISABLED):
+        name = _mode_name(given)
+        if name is None:
             raise InputError(f"autoreset_mode must be one of {SAME_STEP}, {NEXT_STEP}, {DISABLED}; got {given!r}")
-        return given
+        return name
     mode = getattr(env, "metadata", {}).get("autoreset_mode")
     if mode is None:
         # Gymnasium 1.x vector environments state it; NEXT_STEP is their default.
         return NEXT_STEP
-    value = str(getattr(mode, "value", mode)).lower().replace("_", "-")
-    if value not in (SAME_STEP, NEXT_STEP, DISABLED):
+    name = _mode_name(mode)
+    if name is None:
         raise InputError(f"unknown autoreset mode {mode!r} of {type(env).__name__}")
-    return value
+    return name
 
 
 class Stepper:
@@ -113,7 +120,7 @@ class Stepper:
     Times its own calls into the environment (`env_seconds`, resets included).
     """
 
-    def __init__(self, env: Any, autoreset_mode: str | None = None, clip_actions: bool = True) -> None:
+    def __init__(self, env: Any, autoreset_mode: Any = None, clip_actions: bool = True) -> None:
         self.env = env
         self.vector = hasattr(env, "num_envs") and hasattr(env, "single_observation_space")
         if self.vector:

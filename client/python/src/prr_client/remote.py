@@ -85,7 +85,7 @@ def attach(
     retry_codes: Collection[grpc.StatusCode] = (grpc.StatusCode.UNAVAILABLE,),
     handshake_timeout: float = 30.0,
     action_timeout: float = 600.0,
-    autoreset_mode: str | None = None,
+    autoreset_mode: Any = None,
     clip_actions: bool = True,
     max_steps: int | None = None,
     on_episode: Callable[[int, float, int], None] | None = None,

@@ -88,6 +88,7 @@ def attach(
     autoreset_mode: Any = None,
     clip_actions: bool = True,
     max_steps: int | None = None,
+    max_seconds: float | None = None,
     on_episode: Callable[[int, float, int], None] | None = None,
 ) -> AttachStats:
     """Runs `env` as the remote environment of a job until the daemon detaches it.
@@ -98,7 +99,7 @@ def attach(
 
     Follows environments.proto: AttachRequest, Attached, Reset, then ActionBatch/StepBatch in
     lock-step. Returns when the daemon sends `Detached` (reason in the stats) or after
-    `max_steps` instance steps. A lost connection or a status in `retry_codes` reattaches after
+    `max_steps` instance steps or `max_seconds` (checked after each batch). A lost connection or a status in `retry_codes` reattaches after
     an exponential backoff (`backoff_initial` doubling to `backoff_max`, with jitter), at most
     `max_reconnects` times in a row; episodes cut by it are not counted (the daemon discards
     them too) and every instance starts a new one. A refusal raises StatusError with the
@@ -117,6 +118,7 @@ def attach(
         handshake_timeout=handshake_timeout,
         action_timeout=action_timeout,
         max_steps=max_steps,
+        deadline=None if max_seconds is None else time.monotonic() + max_seconds,
         on_episode=on_episode,
         seed=seed,
         retry_codes=frozenset(retry_codes),
@@ -185,6 +187,7 @@ class _Attachment:
         handshake_timeout: float,
         action_timeout: float,
         max_steps: int | None,
+        deadline: float | None,
         on_episode: Callable[[int, float, int], None] | None,
         seed: int | None,
         retry_codes: frozenset[grpc.StatusCode],
@@ -196,6 +199,7 @@ class _Attachment:
         self.handshake_timeout = handshake_timeout
         self.action_timeout = action_timeout
         self.max_steps = max_steps
+        self.deadline = deadline
         self.on_episode = on_episode
         self.seed = seed
         self.stats = AttachStats()
@@ -291,6 +295,8 @@ class _Attachment:
             self.stats.steps += n
             expected += 1
             if self.max_steps is not None and self.stats.steps >= self.max_steps:
+                return
+            if self.deadline is not None and time.monotonic() >= self.deadline:
                 return
 
     def _send(self, stream: _Stream, message: environments_pb2.GameMessage) -> None:

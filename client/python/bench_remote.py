@@ -1,0 +1,232 @@
+#!/usr/bin/env python3
+"""Benchmark of remote environments: Gymnasium CartPole-v1 feeding a prrd job from Python.
+
+Shapes (default `1x8,4x8`): C connections of N instances each, every connection in its own
+process, all feeding one PPO_SCRATCH job on `remote:NAME` that this script submits (and cancels
+after the shape) unless `--job` names one. Prints, per shape, the whole-loop environment steps/s
+(instance steps over the measured wall time, summed over connections) and where a Python game's
+time goes: inside `env.step` (its own stepping), waiting for the daemon, and the rest (the
+client's conversion and protobuf work). Needs a prrd with prr.v1.Environments:
+
+    python bench_remote.py --prrd target/debug/prrd            # starts its own daemon
+    python bench_remote.py --addr 127.0.0.1:50051 --token-file ~/.local/state/prrd/admin.token
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def worker(addr: str, job: str, token: str | None, instances: int, seconds: float, out: Any) -> None:
+    """One game process: CartPole-v1 x `instances` attached for `seconds`; its stats to `out`."""
+    import gymnasium
+
+    from prr_client import attach
+
+    env = gymnasium.make_vec(
+        "CartPole-v1",
+        num_envs=instances,
+        vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.SAME_STEP},
+    )
+    try:
+        stats = attach(addr, env, job=job, token=token, max_seconds=seconds, client_name="bench_remote", max_reconnects=2)
+        out.put(
+            {
+                "steps": stats.steps,
+                "batches": stats.batches,
+                "episodes": stats.episodes,
+                "env_seconds": stats.env_seconds,
+                "wait_seconds": stats.wait_seconds,
+                "total_seconds": stats.total_seconds,
+                "detached": stats.detached_reason,
+            }
+        )
+    except Exception as e:  # noqa: BLE001 - reported by the parent
+        out.put({"error": repr(e)})
+    finally:
+        env.close()
+
+
+def run_shape(addr: str, job: str, token: str | None, connections: int, instances: int, seconds: float) -> dict[str, Any]:
+    """Runs one shape; the aggregated figures."""
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    started = time.perf_counter()
+    procs = [ctx.Process(target=worker, args=(addr, job, token, instances, seconds, out)) for _ in range(connections)]
+    for p in procs:
+        p.start()
+    results = [out.get(timeout=seconds + 120) for _ in procs]
+    for p in procs:
+        p.join(30)
+    wall = time.perf_counter() - started
+    errors = [r["error"] for r in results if "error" in r]
+    if errors:
+        raise SystemExit(f"shape {connections}x{instances}: {errors}")
+    steps = sum(r["steps"] for r in results)
+    env_s = sum(r["env_seconds"] for r in results)
+    wait_s = sum(r["wait_seconds"] for r in results)
+    total_s = sum(r["total_seconds"] for r in results)
+    batches = sum(r["batches"] for r in results)
+    # Steps/s over each connection's own attach time, summed: the processes run side by side.
+    rate = sum(r["steps"] / r["total_seconds"] for r in results if r["total_seconds"] > 0)
+    return {
+        "shape": f"{connections}x{instances}",
+        "steps": steps,
+        "batches": batches,
+        "episodes": sum(r["episodes"] for r in results),
+        "steps_per_second": rate,
+        "wall_seconds": wall,
+        "env_share": env_s / total_s if total_s else 0.0,
+        "wait_share": wait_s / total_s if total_s else 0.0,
+        "other_share": max(0.0, 1 - (env_s + wait_s) / total_s) if total_s else 0.0,
+        "env_us_per_step": 1e6 * env_s / steps if steps else 0.0,
+        "env_step_only_steps_per_second": steps / env_s if env_s else 0.0,
+        "wait_us_per_batch": 1e6 * wait_s / batches if batches else 0.0,
+        "detached": sorted({r["detached"] for r in results}),
+    }
+
+
+class Daemon:
+    """A `prrd serve` of its own: ephemeral port, temporary data folder and models copy."""
+
+    def __init__(self, prrd: str) -> None:
+        self.tmp = Path(tempfile.mkdtemp(prefix="prr-bench-remote-"))
+        shutil.copytree(REPO / "models", self.tmp / "models")
+        self.process = subprocess.Popen(
+            [prrd, "serve", "--models", str(self.tmp / "models"), "--listen", "127.0.0.1:0", "--metrics-listen", "off",
+             "--data-dir", str(self.tmp / "data"), "--log-format", "json", "--log", "warn,prr_server::cli=info"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )
+        self.addr = ""
+        ready = threading.Event()
+
+        def read() -> None:
+            assert self.process.stdout is not None
+            for line in self.process.stdout:
+                try:
+                    fields = json.loads(line).get("fields", {})
+                except ValueError:
+                    continue
+                if fields.get("message") == "prrd serving":
+                    self.addr = fields["listen"]
+                    ready.set()
+            ready.set()
+
+        threading.Thread(target=read, daemon=True).start()
+        if not ready.wait(60) or not self.addr:
+            self.stop()
+            raise SystemExit(f"{prrd} did not report its address within 60 s")
+        self.token = (self.tmp / "data" / "admin.token").read_text().strip()
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(20)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def submit(addr: str, token: str | None, name: str, instances: int) -> str:
+    """A PPO_SCRATCH job on remote:NAME (CartPole's spaces) with the largest episode budget."""
+    import grpc
+    from google.protobuf import struct_pb2
+
+    from prr_client._proto.prr.v1 import models_pb2, training_pb2, training_pb2_grpc
+
+    hp = struct_pb2.Struct()
+    hp.update({"num_envs": instances})
+    with grpc.insecure_channel(addr) as channel:
+        response = training_pb2_grpc.TrainingStub(channel).SubmitJob(
+            training_pb2.SubmitJobRequest(
+                kind=training_pb2.PPO_SCRATCH,
+                environment=models_pb2.Environment(
+                    id="remote", params={"name": name, "observation_size": "4", "actions": "2"}
+                ),
+                task=name,
+                episodes=1_000_000,
+                seed=1,
+                hyperparameters=hp,
+            ),
+            metadata=(("authorization", f"Bearer {token}"),) if token else (),
+            timeout=30,
+        )
+    return str(response.id)
+
+
+def cancel(addr: str, token: str | None, job: str) -> None:
+    """Cancels the job (it would otherwise wait for games)."""
+    import grpc
+
+    from prr_client._proto.prr.v1 import training_pb2, training_pb2_grpc
+
+    with grpc.insecure_channel(addr) as channel:
+        training_pb2_grpc.TrainingStub(channel).CancelJob(
+            training_pb2.CancelJobRequest(id=job),
+            metadata=(("authorization", f"Bearer {token}"),) if token else (),
+            timeout=30,
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    target = parser.add_mutually_exclusive_group(required=True)
+    target.add_argument("--addr", help="a running daemon")
+    target.add_argument("--prrd", help="start this prrd binary on a temporary data folder")
+    parser.add_argument("--token-file", help="the admin (or environment) token; --prrd uses its own")
+    parser.add_argument("--job", help="attach to this job instead of submitting one per shape")
+    parser.add_argument("--shapes", default="1x8,4x8", help="CONNECTIONSxINSTANCES, comma-separated (default 1x8,4x8)")
+    parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per shape (default 20)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object per shape")
+    args = parser.parse_args(argv)
+    shapes = []
+    for shape in args.shapes.split(","):
+        c, _, n = shape.partition("x")
+        if not (c.isdigit() and n.isdigit() and int(c) > 0 and int(n) > 0):
+            parser.error(f"--shapes: {shape!r} is not CONNECTIONSxINSTANCES")
+        shapes.append((int(c), int(n)))
+    daemon = Daemon(args.prrd) if args.prrd else None
+    try:
+        addr = daemon.addr if daemon else args.addr
+        token = daemon.token if daemon else (Path(args.token_file).read_text().strip() if args.token_file else None)
+        if not args.json:
+            print(f"{'shape':>6} {'env steps/s':>12} {'env.step':>9} {'waiting':>8} {'other':>6} {'us/step in env':>15} {'wait us/batch':>14}")
+        for k, (connections, instances) in enumerate(shapes):
+            job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}", connections * instances)
+            try:
+                figures = run_shape(addr, job, token, connections, instances, args.seconds)
+            finally:
+                if not args.job:
+                    cancel(addr, token, job)
+            if args.json:
+                print(json.dumps(figures), flush=True)
+            else:
+                print(
+                    f"{figures['shape']:>6} {figures['steps_per_second']:>12,.0f} {figures['env_share']:>8.1%} "
+                    f"{figures['wait_share']:>8.1%} {figures['other_share']:>6.1%} {figures['env_us_per_step']:>15.1f} "
+                    f"{figures['wait_us_per_batch']:>14.0f}",
+                    flush=True,
+                )
+    finally:
+        if daemon:
+            daemon.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""bench_remote.py's loop against the fake Environments server (the real one is the lead's run)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from fake_environments import Conn, Server, actions, attached
+
+HERE = Path(__file__).resolve().parents[1]
+
+
+def endless(conn: Conn) -> None:
+    """CartPole's spaces expected; actions until the game leaves."""
+    request = conn.recv().attach
+    assert request.observation_size == 4 and request.action_space.discrete.n == 2
+    assert request.instances == 2 and request.job_id == "bench-job"
+    conn.send(attached(request))
+    reset = conn.recv()
+    assert len(reset.reset.observations) == 4 * 2
+    batch = 1
+    while True:
+        conn.send(actions(batch, [batch % 2, 1 - batch % 2]))
+        try:
+            step = conn.recv(timeout=10).step
+        except AssertionError:
+            return  # the game's time was up and it left
+        assert step.batch == batch and len(step.steps) == 2
+        batch += 1
+
+
+def test_bench_loop_runs_each_shape() -> None:
+    server = Server([endless] * 3)
+    try:
+        result = subprocess.run(
+            [sys.executable, str(HERE / "bench_remote.py"), "--addr", server.addr, "--job", "bench-job",
+             "--shapes", "1x2,2x2", "--seconds", "1", "--json"],
+            capture_output=True, text=True, timeout=90,
+        )
+    finally:
+        server.stop()
+    assert result.returncode == 0, result.stderr
+    lines = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [f["shape"] for f in lines] == ["1x2", "2x2"]
+    for figures in lines:
+        assert figures["steps"] > 0 and figures["steps_per_second"] > 0
+        assert 0 < figures["env_share"] < 1 and 0 < figures["wait_share"] < 1
+        assert figures["episodes"] >= 0
+    assert len(server.fake.connections) == 3
+    assert not server.fake.failures, server.fake.failures

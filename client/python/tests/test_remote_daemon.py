@@ -1,0 +1,131 @@
+"""`attach` against the real daemon's prr.v1.Environments: Gymnasium CartPole-v1 trains a job.
+
+Needs a prrd with the Environments service ($PRR_PRRD_REMOTE, else $PRR_PRRD); skips, saying
+so, when the daemon answers UNIMPLEMENTED for Attach.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import gymnasium
+import grpc
+import pytest
+from google.protobuf import struct_pb2
+
+from daemon import Daemon
+from prr_client import AttachStats, StatusError, attach
+from prr_client._proto.prr.v1 import models_pb2, training_pb2, training_pb2_grpc
+
+TARGET_RETURN = 475.0
+STEP_BUDGET = 300_000
+INSTANCES = 8
+
+
+@pytest.fixture(scope="module")
+def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
+    remote = os.environ.get("PRR_PRRD_REMOTE")
+    if remote:
+        os.environ["PRR_PRRD"] = remote
+    d = Daemon(tmp_path_factory.mktemp("prrd-remote"), "--max-concurrent-jobs", "1", copy_models=True)
+    try:
+        probe = gymnasium.make("CartPole-v1")
+        try:
+            attach(d.addr, probe, job="no-such-job", token=d.admin_token, max_reconnects=0, handshake_timeout=10)
+        except StatusError as e:
+            if e.code == grpc.StatusCode.UNIMPLEMENTED:
+                pytest.skip(
+                    f"the daemon at PRR_PRRD={os.environ['PRR_PRRD']} has no prr.v1.Environments.Attach "
+                    "(UNIMPLEMENTED): set PRR_PRRD_REMOTE to a prrd built from the remote-environments branch"
+                )
+            assert e.code == grpc.StatusCode.NOT_FOUND, f"an unknown job must be NOT_FOUND, got {e}"
+        else:
+            raise AssertionError("attaching to an unknown job was accepted")
+        finally:
+            probe.close()
+        yield d
+    finally:
+        d.stop()
+
+
+def _submit(d: Daemon, stub: training_pb2_grpc.TrainingStub, meta: tuple[tuple[str, str], ...]) -> str:
+    hp = struct_pb2.Struct()
+    hp.update({"num_envs": INSTANCES})
+    extra = os.environ.get("PRR_REMOTE_HP")  # e.g. learning_rate=0.0005,num_steps=128
+    if extra:
+        for pair in extra.split(","):
+            name, value = pair.split("=")
+            hp.update({name: float(value)})
+    request = training_pb2.SubmitJobRequest(
+        kind=training_pb2.PPO_SCRATCH,
+        environment=models_pb2.Environment(
+            id="remote", params={"name": "cartpole", "observation_size": "4", "actions": "2"}
+        ),
+        task="cartpole",
+        episodes=4000,
+        seed=1,
+        hyperparameters=hp,
+    )
+    return str(stub.SubmitJob(request, metadata=meta, timeout=30).id)
+
+
+def test_remote_cartpole_learns(remote_daemon: Daemon, tmp_path: Path) -> None:
+    d = remote_daemon
+    meta = (("authorization", f"Bearer {d.admin_token}"),)
+    channel = grpc.insecure_channel(d.addr)
+    stub = training_pb2_grpc.TrainingStub(channel)
+    job = _submit(d, stub, meta)
+    env = gymnasium.make_vec("CartPole-v1", num_envs=INSTANCES, vectorization_mode="sync")
+    result: list[AttachStats | BaseException] = []
+
+    def game() -> None:
+        try:
+            result.append(attach(d.addr, env, job=job, token=d.admin_token, seed=1, max_reconnects=3))
+        except BaseException as e:  # noqa: BLE001 - reported below
+            result.append(e)
+
+    thread = threading.Thread(target=game, daemon=True)
+    thread.start()
+    reached_at = None
+    last = None
+    deadline = time.monotonic() + float(os.environ.get("PRR_REMOTE_TIMEOUT_SECS", "1500"))
+    try:
+        while time.monotonic() < deadline:
+            last = stub.GetJob(training_pb2.GetJobRequest(id=job), metadata=meta, timeout=30)
+            progress = last.progress
+            if last.state in (training_pb2.FAILED, training_pb2.CANCELLED):
+                raise AssertionError(f"job {job} ended {training_pb2.JobState.Name(last.state)}: {last.error}")
+            if progress.episodes >= 100 and progress.recent_return >= TARGET_RETURN:
+                reached_at = int(progress.steps)
+                break
+            if progress.steps > STEP_BUDGET:
+                break
+            if result and isinstance(result[0], BaseException):
+                raise AssertionError(f"attach failed: {result[0]!r}")
+            time.sleep(0.5)
+    finally:
+        stub.CancelJob(training_pb2.CancelJobRequest(id=job), metadata=meta, timeout=30)
+        thread.join(60)
+        env.close()
+        channel.close()
+    assert last is not None
+    assert not thread.is_alive(), "attach did not end after the job was cancelled"
+    stats = result[0]
+    assert isinstance(stats, AttachStats), f"attach raised {stats!r}"
+    print(
+        f"job {job}: 100-episode mean {last.progress.recent_return:.1f} at {last.progress.steps} steps; "
+        f"client: {stats.steps} steps, {stats.episodes} episodes, env {stats.env_seconds:.1f} s, "
+        f"waiting {stats.wait_seconds:.1f} s of {stats.total_seconds:.1f} s; detached: {stats.detached_reason!r}"
+    )
+    assert reached_at is not None, (
+        f"the 100-episode mean was {last.progress.recent_return:.1f} after {last.progress.steps} steps "
+        f"(target {TARGET_RETURN} within {STEP_BUDGET})"
+    )
+    assert reached_at <= STEP_BUDGET
+    assert stats.connections >= 1 and stats.steps >= reached_at * 0.9
+    assert stats.detached_reason, "the daemon ended the stream without a Detached reason"
+

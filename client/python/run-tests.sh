@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Sets up and runs prr-client's checks: a venv at ${PRR_CACHE:-~/.cache/prr}/venv (created once,
+# reused), prr-client[gym] with pytest and mypy from PyPI, then `mypy --strict` on the package and
+# pytest on tests/. PRR_PRRD (default ${CARGO_TARGET_DIR:-target}/debug/prrd of the repository)
+# is the daemon the Policy and remote tests start; they skip, saying why, without it.
+# PRR_PRRD_REMOTE names a prrd with prr.v1.Environments for the remote CartPole test.
+# Extra arguments go to pytest (e.g. ./run-tests.sh -k attach).
+set -euo pipefail
+
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+repo=$(cd "$here/../.." && pwd)
+cache=${PRR_CACHE:-$HOME/.cache/prr}
+venv=$cache/venv
+python=${PYTHON:-python3}
+
+command -v "$python" >/dev/null || { echo "run-tests.sh: $python not found (apt-get install python3)" >&2; exit 1; }
+if [ ! -x "$venv/bin/python" ] && ! "$python" -c 'import ensurepip, venv' 2>/dev/null; then
+    # Debian ships venv's pip bootstrap separately.
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "run-tests.sh: installing python3-venv" >&2
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv >/dev/null
+    else
+        echo "run-tests.sh: $python has no venv/ensurepip: install python3-venv (as root: apt-get install python3-venv)" >&2
+        exit 1
+    fi
+fi
+if [ ! -x "$venv/bin/python" ]; then
+    mkdir -p "$cache"
+    "$python" -m venv "$venv"
+fi
+pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
+# The build needs setuptools and grpcio-tools; installing them into the venv once lets every
+# later run build without an isolated build environment (the users' `pip install
+# ./client/python` builds in one).
+"${pip[@]}" install "setuptools>=64" "grpcio-tools>=1.60" wheel pytest mypy grpc-stubs types-protobuf
+# pip rebuilds a local folder on every install: the stubs always match proto/.
+"${pip[@]}" install --no-build-isolation "$here[gym]"
+
+# mypy on the installed package (its generated stubs exist only there), from outside the source.
+(cd "$venv" && "$venv/bin/python" -m mypy --config-file "$here/pyproject.toml" -p prr_client)
+
+target=${CARGO_TARGET_DIR:-target}
+case "$target" in /*) ;; *) target=$repo/$target ;; esac
+export PRR_PRRD=${PRR_PRRD:-$target/debug/prrd}
+cd "$here"
+exec "$venv/bin/python" -m pytest -q -rs -p no:cacheprovider tests "$@"

@@ -50,3 +50,36 @@ def test_bench_loop_runs_each_shape() -> None:
         assert figures["episodes"] >= 0
     assert len(server.fake.connections) == 3
     assert not server.fake.failures, server.fake.failures
+
+
+def test_cli_attach_prints_the_run(tmp_path: Path) -> None:
+    from fake_environments import detached
+
+    def script(conn: Conn) -> None:
+        request = conn.recv().attach
+        assert request.instances == 3 and request.job_id == "12" and request.task == "cartpole"
+        assert request.observation_size == 4 and request.action_space.discrete.n == 2
+        assert "CartPole-v1" in request.client_name
+        assert conn.metadata.get("authorization") == "Bearer from-a-file"
+        conn.send(attached(request))
+        conn.recv()
+        for b in range(1, 31):
+            conn.send(actions(b, [0, 1, 1]))
+            assert conn.recv().step.batch == b
+        conn.send(detached("job 12 succeeded"))
+
+    server = Server([script])
+    token = tmp_path / "token"
+    try:
+        token.write_text("from-a-file\n")
+        result = subprocess.run(
+            [sys.executable, "-m", "prr_client", "attach", "--gym", "CartPole-v1", "--envs", "3", "--job", "12",
+             "--task", "cartpole", "--addr", server.addr, "--token-file", str(token), "--seed", "1"],
+            capture_output=True, text=True, timeout=60,
+        )
+    finally:
+        server.stop()
+    assert result.returncode == 0, result.stderr
+    assert not server.fake.failures, server.fake.failures
+    out = json.loads(result.stdout.strip().splitlines()[-1])
+    assert out["detached"] == "job 12 succeeded" and out["steps"] == 90 and out["connections"] == 1

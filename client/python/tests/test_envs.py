@@ -68,8 +68,9 @@ def test_next_step_env_never_sees_the_dead_step() -> None:
         assert (got.rewards != 0).all(), f"step {s}: a zero reward means a dead autoreset step"
 
 
-def test_async_vector_env_next_step() -> None:
-    env = AsyncVectorEnv(make_fns(2), context="fork")
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_async_vector_env(mode: AutoresetMode) -> None:
+    env = AsyncVectorEnv(make_fns(2), context="fork", autoreset_mode=mode)
     try:
         _run_and_compare(Stepper(env), 2)
     finally:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import queue
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Generic, TypeVar, Union
@@ -90,15 +91,23 @@ class StreamEnded(PrrError):
 class BidiStream(Generic[M, R]):
     """One bidirectional call: `send` queues a request, `recv(timeout)` waits for a response.
 
-    grpc's response iterator has no timeout of its own, so a thread reads it into a queue.
+    grpc's response iterator has no timeout of its own: a watchdog thread cancels the call when
+    a `recv` waits past its timeout (checked every 50 ms), so the hot path reads the iterator
+    directly, without a hand-off between threads.
     """
+
+    _WATCH_INTERVAL = 0.05
 
     def __init__(self, method: grpc.StreamStreamMultiCallable[M, R], meta: tuple[tuple[str, str], ...]) -> None:
         self._requests: queue.Queue[M | _End] = queue.Queue()
-        self._responses: queue.Queue[R | _End | grpc.RpcError] = queue.Queue()
         self._call = method(self._request_iter(), metadata=meta)
-        self._reader = threading.Thread(target=self._read, name="prr-client-stream", daemon=True)
-        self._reader.start()
+        self._responses = iter(self._call)
+        self._deadline: float | None = None
+        self._timed_out = threading.Event()
+        self._stopped = threading.Event()
+        self._ended = False
+        self._watchdog = threading.Thread(target=self._watch, name="prr-client-watchdog", daemon=True)
+        self._watchdog.start()
         self._closed = False
 
     def _request_iter(self) -> Iterator[M]:
@@ -108,14 +117,13 @@ class BidiStream(Generic[M, R]):
                 return
             yield item
 
-    def _read(self) -> None:
-        try:
-            for response in self._call:
-                self._responses.put(response)
-        except grpc.RpcError as e:
-            self._responses.put(e)
-            return
-        self._responses.put(_END)
+    def _watch(self) -> None:
+        while not self._stopped.wait(self._WATCH_INTERVAL):
+            deadline = self._deadline
+            if deadline is not None and time.monotonic() > deadline:
+                self._timed_out.set()
+                self._call.cancel()  # type: ignore[no-untyped-call]  # grpc-stubs leaves it untyped
+                return
 
     def send(self, message: M) -> None:
         """Queues one request."""
@@ -123,23 +131,29 @@ class BidiStream(Generic[M, R]):
 
     def recv(self, timeout: float | None) -> R:
         """The next response; StreamEnded at an OK end, StatusError for a status, StreamTimeout."""
-        try:
-            item = self._responses.get(timeout=timeout)
-        except queue.Empty:
-            raise StreamTimeout(f"no message from the daemon within {timeout} s") from None
-        if isinstance(item, _End):
-            self._responses.put(item)  # later calls see the end too
+        if self._timed_out.is_set():
+            raise StreamTimeout("the stream was cancelled after an earlier timeout")
+        if self._ended:
             raise StreamEnded("the daemon ended the stream")
-        if isinstance(item, grpc.RpcError):
-            self._responses.put(item)
-            raise StatusError.from_rpc(item)
-        return item
+        self._deadline = None if timeout is None else time.monotonic() + timeout
+        try:
+            return next(self._responses)
+        except StopIteration:
+            self._ended = True
+            raise StreamEnded("the daemon ended the stream") from None
+        except grpc.RpcError as e:
+            if self._timed_out.is_set():
+                raise StreamTimeout(f"no message from the daemon within {timeout} s") from None
+            raise StatusError.from_rpc(e) from None
+        finally:
+            self._deadline = None
 
     def close(self) -> None:
         """Half-closes the request side and cancels the call; idempotent."""
         if self._closed:
             return
         self._closed = True
+        self._stopped.set()
         self._requests.put(_END)
         self._call.cancel()  # type: ignore[no-untyped-call]  # grpc-stubs leaves it untyped
-        self._reader.join(timeout=5.0)
+        self._watchdog.join(timeout=5.0)

@@ -151,6 +151,7 @@ def submit(addr: str, token: str | None, name: str, instances: int) -> str:
 
     hp = struct_pb2.Struct()
     hp.update({"num_envs": instances})
+    meta = (("authorization", f"Bearer {token}"),) if token else ()
     with grpc.insecure_channel(addr) as channel:
         response = training_pb2_grpc.TrainingStub(channel).SubmitJob(
             training_pb2.SubmitJobRequest(
@@ -163,10 +164,18 @@ def submit(addr: str, token: str | None, name: str, instances: int) -> str:
                 seed=1,
                 hyperparameters=hp,
             ),
-            metadata=(("authorization", f"Bearer {token}"),) if token else (),
+            metadata=meta,
             timeout=30,
         )
-    return str(response.id)
+        job = str(response.id)
+        # A queued job refuses games: wait until the pool runs it.
+        stub = training_pb2_grpc.TrainingStub(channel)
+        deadline = time.monotonic() + 60
+        while stub.GetJob(training_pb2.GetJobRequest(id=job), metadata=meta, timeout=30).state == training_pb2.QUEUED:
+            if time.monotonic() > deadline:
+                raise SystemExit(f"job {job} still QUEUED after 60 s")
+            time.sleep(0.1)
+    return job
 
 
 def cancel(addr: str, token: str | None, job: str) -> None:

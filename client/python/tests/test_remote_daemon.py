@@ -79,6 +79,11 @@ def test_remote_cartpole_learns(remote_daemon: Daemon, tmp_path: Path) -> None:
     channel = grpc.insecure_channel(d.addr)
     stub = training_pb2_grpc.TrainingStub(channel)
     job = _submit(d, stub, meta)
+    # A queued job refuses games (FAILED_PRECONDITION): attach once the pool runs it.
+    deadline = time.monotonic() + 60
+    while stub.GetJob(training_pb2.GetJobRequest(id=job), metadata=meta, timeout=30).state == training_pb2.QUEUED:
+        assert time.monotonic() < deadline, f"job {job} still QUEUED after 60 s"
+        time.sleep(0.1)
     env = gymnasium.make_vec("CartPole-v1", num_envs=INSTANCES, vectorization_mode="sync")
     result: list[AttachStats | BaseException] = []
 

@@ -209,6 +209,8 @@ class _Attachment:
         self.episode_ids = np.zeros(n, dtype=np.uint64)
         self.returns = np.zeros(n, dtype=np.float64)
         self.max_message_bytes = 0
+        self.step_timeout = 0.0
+        self.warned_slow = False
 
     def _new_episodes(self, which: np.ndarray[Any, np.dtype[np.intp]]) -> None:
         for i in which:
@@ -260,6 +262,7 @@ class _Attachment:
         self.attached_this_time = True
         self.stats.connections += 1
         self.max_message_bytes = int(attached.max_message_bytes)
+        self.step_timeout = attached.step_timeout_ms / 1000.0
         log.info(
             "attached to job %s task %s as %s (%d instances)",
             attached.job_id, attached.task, attached.connection_id, n,
@@ -289,7 +292,15 @@ class _Attachment:
             if len(batch.actions) != n:
                 raise ProtocolError(f"Attach: ActionBatch {batch.batch} has {len(batch.actions)} actions for {n} instances")
             self.stats.policy_version = int(batch.policy_version)
+            before = time.perf_counter()
             steps = self.stepper.step(_actions(self.stepper, batch))
+            took = time.perf_counter() - before
+            if self.step_timeout and took > 0.5 * self.step_timeout and not self.warned_slow:
+                self.warned_slow = True
+                log.warning(
+                    "stepping %d instances took %.3f s, more than half the daemon's step timeout of %.3f s",
+                    n, took, self.step_timeout,
+                )
             self._send(stream, environments_pb2.GameMessage(step=self._step_batch(batch.batch, steps)))
             self.stats.batches += 1
             self.stats.steps += n

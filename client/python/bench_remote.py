@@ -142,15 +142,14 @@ class Daemon:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 
-def submit(addr: str, token: str | None, name: str, instances: int) -> str:
+def submit(addr: str, token: str | None, name: str) -> str:
     """A PPO_SCRATCH job on remote:NAME (CartPole's spaces) with the largest episode budget."""
     import grpc
     from google.protobuf import struct_pb2
 
     from prr_client._proto.prr.v1 import models_pb2, training_pb2, training_pb2_grpc
 
-    hp = struct_pb2.Struct()
-    hp.update({"num_envs": instances})
+    hp = struct_pb2.Struct()  # the engine's PPO defaults; the batch is the instances attached
     meta = (("authorization", f"Bearer {token}"),) if token else ()
     with grpc.insecure_channel(addr) as channel:
         response = training_pb2_grpc.TrainingStub(channel).SubmitJob(
@@ -216,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.json:
             print(f"{'shape':>6} {'env steps/s':>12} {'env.step':>9} {'waiting':>8} {'other':>6} {'us/step in env':>15} {'wait us/batch':>14}")
         for k, (connections, instances) in enumerate(shapes):
-            job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}", connections * instances)
+            job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}")
             try:
                 figures = run_shape(addr, job, token, connections, instances, args.seconds)
             finally:

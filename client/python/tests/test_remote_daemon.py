@@ -53,8 +53,8 @@ def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
 
 
 def _submit(d: Daemon, stub: training_pb2_grpc.TrainingStub, meta: tuple[tuple[str, str], ...]) -> str:
+    # The engine's PPO defaults; a remote job's batch is the instances attached.
     hp = struct_pb2.Struct()
-    hp.update({"num_envs": INSTANCES})
     extra = os.environ.get("PRR_REMOTE_HP")  # e.g. learning_rate=0.0005,num_steps=128
     if extra:
         for pair in extra.split(","):

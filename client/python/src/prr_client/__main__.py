@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     target.add_argument("--environment", help="the remote environment NAME (remote:NAME) a job waits for")
     a.add_argument("--task", help="the task, for a job of several tasks")
     a.add_argument("--seed", type=int, help="seed of the first reset")
-    a.add_argument("--max-reconnects", type=int, default=5, help="reconnect attempts in a row (default 5)")
+    a.add_argument("--max-reconnects", type=int, default=10, help="reconnect attempts in a row (default 10)")
     a.add_argument("--max-steps", type=int, help="stop after this many instance steps")
 
     act = commands.add_parser("act", help="one action from a served model")

@@ -79,7 +79,7 @@ def attach(
     seed: int | None = None,
     client_name: str = "prr-client-python",
     client_version: str = __version__,
-    max_reconnects: int = 5,
+    max_reconnects: int = 10,
     backoff_initial: float = 0.5,
     backoff_max: float = 10.0,
     retry_codes: Collection[grpc.StatusCode] = (grpc.StatusCode.UNAVAILABLE,),
@@ -99,7 +99,8 @@ def attach(
 
     Follows environments.proto: AttachRequest, Attached, Reset, then ActionBatch/StepBatch in
     lock-step. Returns when the daemon sends `Detached` (reason in the stats) or after
-    `max_steps` instance steps or `max_seconds` (checked after each batch). A lost connection or a status in `retry_codes` reattaches after
+    `max_steps` instance steps or `max_seconds` (checked after each batch). A lost connection
+    or a status in `retry_codes` (UNAVAILABLE: also a daemon shutting down) reattaches after
     an exponential backoff (`backoff_initial` doubling to `backoff_max`, with jitter), at most
     `max_reconnects` times in a row; episodes cut by it are not counted (the daemon discards
     them too) and every instance starts a new one. A refusal raises StatusError with the

@@ -35,7 +35,7 @@ def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
     try:
         probe = gymnasium.make("CartPole-v1")
         try:
-            attach(d.addr, probe, job="no-such-job", token=d.admin_token, max_reconnects=0, handshake_timeout=10)
+            attach(d.addr, probe, job="999999", token=d.admin_token, max_reconnects=0, handshake_timeout=10)
         except StatusError as e:
             if e.code == grpc.StatusCode.UNIMPLEMENTED:
                 pytest.skip(
@@ -53,8 +53,11 @@ def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
 
 
 def _submit(d: Daemon, stub: training_pb2_grpc.TrainingStub, meta: tuple[tuple[str, str], ...]) -> str:
-    # The engine's PPO defaults; a remote job's batch is the instances attached.
+    # The engine's PPO defaults but rollouts of 64 steps: 8 instances x 64 = 512 rows per update,
+    # the batch of the engine's own CartPole figure (CleanRL's 4 envs x 128). With the default
+    # 128 steps (1024 rows, half the updates) seed 1 was at 420 after 300k steps.
     hp = struct_pb2.Struct()
+    hp.update({"num_steps": 64})
     extra = os.environ.get("PRR_REMOTE_HP")  # e.g. learning_rate=0.0005,num_steps=128
     if extra:
         for pair in extra.split(","):
@@ -66,8 +69,8 @@ def _submit(d: Daemon, stub: training_pb2_grpc.TrainingStub, meta: tuple[tuple[s
             id="remote", params={"name": "cartpole", "observation_size": "4", "actions": "2"}
         ),
         task="cartpole",
-        episodes=4000,
-        seed=1,
+        episodes=int(os.environ.get("PRR_REMOTE_EPISODES", "2000")),
+        seed=int(os.environ.get("PRR_REMOTE_SEED", "1")),
         hyperparameters=hp,
     )
     return str(stub.SubmitJob(request, metadata=meta, timeout=30).id)
@@ -97,11 +100,14 @@ def test_remote_cartpole_learns(remote_daemon: Daemon, tmp_path: Path) -> None:
     thread.start()
     reached_at = None
     last = None
+    trajectory: list[tuple[int, float]] = []  # (steps, 100-episode mean), for the failure message
     deadline = time.monotonic() + float(os.environ.get("PRR_REMOTE_TIMEOUT_SECS", "1500"))
     try:
         while time.monotonic() < deadline:
             last = stub.GetJob(training_pb2.GetJobRequest(id=job), metadata=meta, timeout=30)
             progress = last.progress
+            if not trajectory or progress.steps >= trajectory[-1][0] + 20_000:
+                trajectory.append((int(progress.steps), round(float(progress.recent_return), 1)))
             if last.state in (training_pb2.FAILED, training_pb2.CANCELLED):
                 raise AssertionError(f"job {job} ended {training_pb2.JobState.Name(last.state)}: {last.error}")
             if progress.episodes >= 100 and progress.recent_return >= TARGET_RETURN:
@@ -128,7 +134,7 @@ def test_remote_cartpole_learns(remote_daemon: Daemon, tmp_path: Path) -> None:
     )
     assert reached_at is not None, (
         f"the 100-episode mean was {last.progress.recent_return:.1f} after {last.progress.steps} steps "
-        f"(target {TARGET_RETURN} within {STEP_BUDGET})"
+        f"(target {TARGET_RETURN} within {STEP_BUDGET}); (steps, mean) on the way: {trajectory}"
     )
     assert reached_at <= STEP_BUDGET
     assert stats.connections >= 1 and stats.steps >= reached_at * 0.9

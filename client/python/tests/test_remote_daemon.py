@@ -28,10 +28,9 @@ INSTANCES = 8
 
 @pytest.fixture(scope="module")
 def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    remote = os.environ.get("PRR_PRRD_REMOTE")
-    if remote:
-        os.environ["PRR_PRRD"] = remote
-    d = Daemon(tmp_path_factory.mktemp("prrd-remote"), "--max-concurrent-jobs", "1", copy_models=True)
+    d = Daemon(
+        tmp_path_factory.mktemp("prrd-remote"), "--max-concurrent-jobs", "1", copy_models=True, variable="PRR_PRRD_REMOTE"
+    )
     try:
         probe = gymnasium.make("CartPole-v1")
         try:
@@ -39,7 +38,7 @@ def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
         except StatusError as e:
             if e.code == grpc.StatusCode.UNIMPLEMENTED:
                 pytest.skip(
-                    f"the daemon at PRR_PRRD={os.environ['PRR_PRRD']} has no prr.v1.Environments.Attach "
+                    f"the daemon {d.binary} has no prr.v1.Environments.Attach "
                     "(UNIMPLEMENTED): set PRR_PRRD_REMOTE to a prrd built from the remote-environments branch"
                 )
             assert e.code == grpc.StatusCode.NOT_FOUND, f"an unknown job must be NOT_FOUND, got {e}"
@@ -140,3 +139,79 @@ def test_remote_cartpole_learns(remote_daemon: Daemon, tmp_path: Path) -> None:
     assert stats.connections >= 1 and stats.steps >= reached_at * 0.9
     assert stats.detached_reason, "the daemon ended the stream without a Detached reason"
 
+
+
+def test_daemon_refusals(remote_daemon: Daemon) -> None:
+    d = remote_daemon
+    meta = (("authorization", f"Bearer {d.admin_token}"),)
+    with grpc.insecure_channel(d.addr) as channel:
+        stub = training_pb2_grpc.TrainingStub(channel)
+        job = _submit(d, stub, meta)
+        try:
+            cartpole = gymnasium.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync")
+            with pytest.raises(StatusError) as caught:
+                attach(d.addr, cartpole, job=job, max_reconnects=0)
+            assert caught.value.code == grpc.StatusCode.UNAUTHENTICATED
+            with pytest.raises(StatusError) as caught:
+                attach(d.addr, cartpole, job=job, token="not-the-token", max_reconnects=0)
+            assert caught.value.code == grpc.StatusCode.UNAUTHENTICATED
+            cartpole.close()
+            pendulum = gymnasium.make("Pendulum-v1")  # 3 numbers, a continuous action
+            with pytest.raises(StatusError) as caught:
+                attach(d.addr, pendulum, job=job, token=d.admin_token, max_reconnects=0)
+            pendulum.close()
+            assert caught.value.code == grpc.StatusCode.FAILED_PRECONDITION
+            assert "4" in caught.value.details and "3" in caught.value.details, caught.value.details
+            with pytest.raises(StatusError) as caught:
+                attach(d.addr, gymnasium.make("CartPole-v1"), environment="no-such-env", token=d.admin_token)
+            assert caught.value.code == grpc.StatusCode.NOT_FOUND
+        finally:
+            stub.CancelJob(training_pb2.CancelJobRequest(id=job), metadata=meta, timeout=30)
+
+
+def test_continuous_actions_and_truncations_reach_the_job(remote_daemon: Daemon) -> None:
+    # Pendulum-v1: 3 numbers, a Box(-2, 2) action; every episode is truncated at 200 steps.
+    d = remote_daemon
+    meta = (("authorization", f"Bearer {d.admin_token}"),)
+    with grpc.insecure_channel(d.addr) as channel:
+        stub = training_pb2_grpc.TrainingStub(channel)
+        job = str(
+            stub.SubmitJob(
+                training_pb2.SubmitJobRequest(
+                    kind=training_pb2.PPO_SCRATCH,
+                    environment=models_pb2.Environment(
+                        id="remote", params={"name": "pendulum", "observation_size": "3", "action_dim": "1"}
+                    ),
+                    task="pendulum",
+                    episodes=1000,
+                    seed=1,
+                ),
+                metadata=meta,
+                timeout=30,
+            ).id
+        )
+        env = gymnasium.make_vec("Pendulum-v1", num_envs=4, vectorization_mode="sync")
+        try:
+            deadline = time.monotonic() + 60
+            while stub.GetJob(training_pb2.GetJobRequest(id=job), metadata=meta, timeout=30).state == training_pb2.QUEUED:
+                assert time.monotonic() < deadline, f"job {job} still QUEUED after 60 s"
+                time.sleep(0.1)
+            returns: list[float] = []
+            stats = attach(
+                d.addr, env, job=job, token=d.admin_token, seed=2, max_steps=4 * 450,
+                on_episode=lambda i, r, e: returns.append(r),
+            )
+            assert stats.steps == 4 * 450 and stats.episodes == 4 * 2  # 2 truncations per instance
+            assert all(-200 * 16.3 <= r <= 0 for r in returns), returns  # Pendulum's reward range
+            # The job counted them: its progress reports at least those episodes, soon.
+            deadline = time.monotonic() + 30
+            while True:
+                progress = stub.GetJob(training_pb2.GetJobRequest(id=job), metadata=meta, timeout=30).progress
+                if progress.episodes >= 8 or time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
+            assert progress.episodes >= 8, f"the job counted {progress.episodes} episodes of the 8 truncated"
+            assert progress.recent_return < 0
+        finally:
+            env.close()
+            stub.CancelJob(training_pb2.CancelJobRequest(id=job), metadata=meta, timeout=30)

@@ -146,8 +146,7 @@ class Policy:
         if self._check_input:
             rows = _convert.observation_rows(observations, self._size(model, version))
         else:
-            rows = np.asarray(observations, dtype=np.float32)
-            rows = rows.reshape(len(rows), -1) if rows.ndim >= 1 and len(rows) else rows.reshape(0, 0)
+            rows = np.atleast_2d(np.asarray(observations, dtype=np.float32))
         request = policy_pb2.GetActionsRequest(
             model=model,
             version=version,

@@ -54,7 +54,9 @@ def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
 def _submit(d: Daemon, stub: training_pb2_grpc.TrainingStub, meta: tuple[tuple[str, str], ...]) -> str:
     # The engine's PPO defaults but rollouts of 64 steps: 8 instances x 64 = 512 rows per update,
     # the batch of the engine's own CartPole figure (CleanRL's 4 envs x 128). With the default
-    # 128 steps (1024 rows, half the updates) seed 1 was at 420 after 300k steps.
+    # 128 steps (1024 rows, half the updates) seed 1 was at 420 after 300k steps. Measured with
+    # these settings (the learning rate anneals over the 2000 episodes): seeds 1, 2, 4 reached
+    # 475 at 236k, 244k, 269k steps; seed 3 peaked at 462 (259k) and was at 320 at 300k.
     hp = struct_pb2.Struct()
     hp.update({"num_steps": 64})
     extra = os.environ.get("PRR_REMOTE_HP")  # e.g. learning_rate=0.0005,num_steps=128

@@ -13,17 +13,24 @@ cache=${PRR_CACHE:-$HOME/.cache/prr}
 venv=$cache/venv
 python=${PYTHON:-python3}
 
-command -v "$python" >/dev/null || { echo "run-tests.sh: $python not found (apt-get install python3)" >&2; exit 1; }
-if [ ! -x "$venv/bin/python" ] && ! "$python" -c 'import ensurepip, venv' 2>/dev/null; then
-    # Debian ships venv's pip bootstrap separately.
+apt_install() {
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-        echo "run-tests.sh: installing python3-venv" >&2
+        echo "run-tests.sh: installing $* with apt-get" >&2
         apt-get update -qq
-        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv >/dev/null
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
     else
-        echo "run-tests.sh: $python has no venv/ensurepip: install python3-venv (as root: apt-get install python3-venv)" >&2
+        echo "run-tests.sh: $python needs $* (as root: apt-get install $*)" >&2
         exit 1
     fi
+}
+if [ -x "$venv/bin/python" ] && ! "$venv/bin/python" -m pip --version >/dev/null 2>&1; then
+    echo "run-tests.sh: $venv is incomplete (no pip); creating it again" >&2
+    rm -rf "$venv"
+fi
+if [ ! -x "$venv/bin/python" ]; then
+    command -v "$python" >/dev/null || apt_install python3 python3-venv
+    # Debian ships venv's pip bootstrap (ensurepip) separately, in python3-venv.
+    "$python" -c 'import ensurepip, venv' 2>/dev/null || apt_install python3-venv
 fi
 if [ ! -x "$venv/bin/python" ]; then
     mkdir -p "$cache"

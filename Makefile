@@ -25,6 +25,7 @@ test: setup
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
 	$(CARGO) test --workspace --locked
+	bash client/python/run-tests.sh
 
 bench: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd bench train --convergence

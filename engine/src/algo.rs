@@ -85,16 +85,16 @@ fn check_spaces(stack: &Stack, tasks: &[TaskEnv]) -> Result<()> {
         return Err(Error::param("tasks", "the mask selects no task"));
     }
     for t in tasks {
-        let env = t.env.make()?;
+        let (observation_size, action_space) = t.env.spaces()?;
         if !stack.modules.is_empty()
-            && (env.observation_size() != stack.observation_size || env.action_space() != stack.action_space)
+            && (observation_size != stack.observation_size || action_space != stack.action_space)
         {
             return Err(Error::FailedPrecondition(format!(
                 "task {}: environment {} has observation size {} and action space {:?}; the stack has {} and {:?}",
                 t.name,
                 t.env.id,
-                env.observation_size(),
-                env.action_space(),
+                observation_size,
+                action_space,
                 stack.observation_size,
                 stack.action_space
             )));
@@ -158,9 +158,9 @@ pub fn module_setup(
     cfg: &PpoConfig,
 ) -> Result<(Stack, Setup)> {
     check_spaces(stack, tasks)?;
-    let probe = tasks[0].env.make()?;
+    let (observation_size, action_space) = tasks[0].env.spaces()?;
     let stack = if stack.modules.is_empty() {
-        Stack::new(probe.observation_size(), probe.action_space())
+        Stack::new(observation_size, action_space)
     } else {
         stack.clone()
     };

@@ -9,6 +9,7 @@ use crate::space::{Action, ActionSpace};
 
 pub mod cartpole;
 pub mod fetch_the_key;
+pub mod remote;
 
 pub use crate::rng::Rng;
 
@@ -90,8 +91,30 @@ impl EnvSpec {
                 Ok(Box::new(fetch_the_key::FetchTheKey::new(fetch_the_key::Config::from_params(&self.params)?)))
             }
             cartpole::ID => Ok(Box::new(cartpole::CartPole::new(cartpole::Config::from_params(&self.params)?))),
+            remote::ID => {
+                let r = remote::RemoteSpec::from_params(&self.params)?;
+                Err(Error::FailedPrecondition(format!(
+                    "remote environment `{}` is stepped by the games that attach to prrd, not built here",
+                    r.name
+                )))
+            }
             other => Err(Error::UnknownEnvironment(other.to_string())),
         }
+    }
+
+    /// Whether games outside the process step this environment ([`remote`]).
+    pub fn is_remote(&self) -> bool {
+        self.id == remote::ID
+    }
+
+    /// The observation size and action space, checking every parameter: a built-in
+    /// environment's, or those a remote spec names (refused when it does not name both).
+    pub fn spaces(&self) -> Result<(usize, ActionSpace)> {
+        if self.is_remote() {
+            return remote::RemoteSpec::from_params(&self.params)?.spaces();
+        }
+        let env = self.make()?;
+        Ok((env.observation_size(), env.action_space()))
     }
 }
 

@@ -176,7 +176,7 @@ pub(super) struct Fingerprint {
     pub(super) theta: usize,
     /// Whether `w` is learned.
     pub(super) learn_w: bool,
-    /// [`PpoConfig::num_envs`].
+    /// [`PpoConfig::num_envs`]: the environment slots checkpointed (0 for remote games).
     pub(super) num_envs: usize,
     /// [`PpoConfig::num_steps`].
     pub(super) num_steps: usize,
@@ -198,7 +198,16 @@ pub(super) struct Fingerprint {
 }
 
 impl Fingerprint {
-    pub(super) fn of(setup: &Setup, theta: usize, learn_w: bool, observation_size: usize, action_size: usize) -> Self {
+    /// `slots`: the environment slots a checkpoint holds (`num_envs`, or 0 for a batch that
+    /// checkpoints none).
+    pub(super) fn of(
+        setup: &Setup,
+        slots: usize,
+        theta: usize,
+        learn_w: bool,
+        observation_size: usize,
+        action_size: usize,
+    ) -> Self {
         let initial =
             (&setup.frozen, &setup.trainable, &setup.weights, &setup.log_std, setup.train_weights, &setup.tasks);
         Fingerprint {
@@ -207,7 +216,7 @@ impl Fingerprint {
             trainable: setup.trainable.is_some(),
             theta,
             learn_w,
-            num_envs: setup.config.num_envs,
+            num_envs: slots,
             num_steps: setup.config.num_steps,
             tasks: setup.tasks.len(),
             observation_size,

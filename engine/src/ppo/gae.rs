@@ -1,7 +1,10 @@
 //! Generalised advantage estimation (Schulman et al. 2016).
 use super::rollout::Buffer;
 
-/// Generalised advantage estimation over a step-major buffer; `last_values` are V(s_T).
+/// Generalised advantage estimation over a step-major buffer; `last_values` are V(s_T). Rows
+/// that are not valid (a remote game that detached) get advantage 0 and cut the trace: the
+/// valid step before them bootstraps from the value of the observation it led to, as a
+/// truncated episode does.
 pub(super) fn gae(
     buf: &Buffer,
     last_values: &[f32],
@@ -15,6 +18,10 @@ pub(super) fn gae(
         let mut last = 0.0f32;
         for t in (0..t_len).rev() {
             let row = t * n + e;
+            if !buf.valid[row] {
+                last = 0.0;
+                continue;
+            }
             let next_v = if t + 1 == t_len { bootstrap } else { buf.values[row + n] };
             let live = 1.0 - buf.dones[row];
             let delta = buf.rewards[row] + gamma * next_v * live - buf.values[row];
@@ -46,5 +53,11 @@ mod tests {
         buf.dones = vec![0.0, 0.0];
         let (adv, _) = gae(&buf, &[7.0], 1, 2, 0.9, 0.5);
         assert!((adv[1] - (2.0 + 0.9 * 7.0 - 1.0)).abs() < 1e-5, "{adv:?}");
+        // A game that detached before the second step: the first is cut off there and
+        // bootstraps from the value of the observation it led to (1), the second counts nothing.
+        buf.valid = vec![true, false];
+        let (adv, _) = gae(&buf, &[7.0], 1, 2, 0.9, 0.5);
+        assert_eq!(adv[1], 0.0);
+        assert!((adv[0] - (1.0 + 0.9 * 1.0 - 0.5)).abs() < 1e-6, "{adv:?}");
     }
 }

@@ -35,6 +35,8 @@ pub mod rollout;
 mod update;
 
 #[cfg(test)]
+mod batch_tests;
+#[cfg(test)]
 mod stop_tests;
 #[cfg(test)]
 mod tests;
@@ -156,6 +158,9 @@ pub struct Hooks<'a> {
     /// Continue from this checkpoint instead of starting fresh (it must come from a run with the
     /// same [`Setup`]; another is refused with [`Error::InvalidInput`]).
     pub resume: Option<Checkpoint>,
+    /// Step these environments instead of [`LocalEnvs`] of the setup's tasks (remote games:
+    /// their episode's task is an index into [`Setup::tasks`]). Taken by [`train`].
+    pub envs: Option<Box<dyn EnvBatch>>,
 }
 
 /// The trainable numbers as `tch` variables, and where each part sits in the flat vector.
@@ -238,7 +243,9 @@ impl Trainer {
         let log_std_at = matches!(space, ActionSpace::Continuous { .. }).then(|| flat.push_vec(&log_std_init));
         // A single module needs no weight vector: w_hat = [1] whatever w is.
         let learn_w = setup.train_weights && setup.frozen.len() + usize::from(module.is_some()) > 1;
-        let fingerprint = Fingerprint::of(&setup, flat.values.len(), learn_w, obs_size, width);
+        // A batch of changing size checkpoints no environment state (see `EnvBatch::fixed_size`).
+        let slots = if envs.fixed_size() { cfg.num_envs } else { 0 };
+        let fingerprint = Fingerprint::of(&setup, slots, flat.values.len(), learn_w, obs_size, width);
         let theta = Tensor::from_slice(&flat.values).set_requires_grad(true);
         let w_var = learn_w.then(|| Tensor::from_slice(&setup.weights).set_requires_grad(true));
         let mut opt_vars = vec![(&theta, 1.0)];
@@ -248,7 +255,7 @@ impl Trainer {
         let policy = Policy { module: setup.trainable.clone(), critic: critic_init, log_std };
         let w = setup.weights.clone();
         let params = Params { theta, theta_host: flat.values, critic, module, log_std_at, w_var, w };
-        let rows = cfg.num_envs * cfg.num_steps;
+        let rows = envs.num_envs() * cfg.num_steps;
         let buf = Buffer::new(rows, obs_size, setup.frozen.len(), width, log_std_at.is_some());
         let policy_rng = Stream::Policy.rng(setup.seed);
         Ok(Trainer {
@@ -300,7 +307,7 @@ impl Trainer {
             adam: self.opt.state(),
             policy_rng: self.policy_rng.clone(),
             slots: self.envs.snapshot(),
-            obs: self.envs.observations().to_vec(),
+            obs: if self.envs.fixed_size() { self.envs.observations().to_vec() } else { Vec::new() },
             episodes: self.episodes.clone(),
             weight_history: self.weight_history.clone(),
             steps: self.steps,
@@ -313,6 +320,9 @@ impl Trainer {
     pub fn run(mut self, mut hooks: Hooks<'_>) -> Result<Outcome> {
         if hooks.resume.is_some() {
             return Err(Error::param("resume", "a Trainer resumes through Trainer::restore"));
+        }
+        if hooks.envs.is_some() {
+            return Err(Error::param("envs", "a Trainer's environments are given to Trainer::with_envs"));
         }
         self.started = Instant::now();
         let mut last_checkpoint = self.started;
@@ -472,7 +482,7 @@ fn check_setup(setup: &Setup) -> Result<()> {
 
 /// The modules and the environments must agree on the spaces.
 fn check_spaces(setup: &Setup, envs: &dyn EnvBatch) -> Result<()> {
-    if envs.num_envs() != setup.config.num_envs {
+    if envs.fixed_size() && envs.num_envs() != setup.config.num_envs {
         let reason =
             format!("{} environments where the hyperparameters say {}", envs.num_envs(), setup.config.num_envs);
         return Err(Error::param("num_envs", reason));
@@ -509,9 +519,13 @@ fn stop_if(cancelled: &dyn Fn() -> bool) -> Result<()> {
 pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
     // Building the environments is work too: a run cancelled before it starts does none.
     stop_if(&|| hooks.cancel.is_some_and(|c| c.load(Ordering::Relaxed)))?;
-    let trainer = match hooks.resume.take() {
-        Some(ck) => Trainer::restore(setup, ck)?,
+    let trainer = match hooks.envs.take() {
+        Some(envs) => Trainer::with_envs(setup, envs)?,
         None => Trainer::new(setup)?,
+    };
+    let trainer = match hooks.resume.take() {
+        Some(ck) => trainer.resumed(ck)?,
+        None => trainer,
     };
     trainer.run(hooks)
 }

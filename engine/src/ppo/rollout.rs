@@ -26,6 +26,10 @@ pub struct StepBatch {
     pub final_observations: Vec<f32>,
     /// The episodes that ended with this step.
     pub finished: Vec<Episode>,
+    /// Whether each environment's step happened: a remote environment whose game detached
+    /// steps no more in this rollout, and its rows from then on are left out of the update (its
+    /// last valid step is bootstrapped as truncated). Always true for local environments.
+    pub valid: Vec<bool>,
 }
 
 impl StepBatch {
@@ -37,6 +41,7 @@ impl StepBatch {
             truncated: vec![false; n],
             final_observations: vec![0.0; n * observation_size],
             finished: Vec::new(),
+            valid: vec![true; n],
         }
     }
 }
@@ -45,16 +50,30 @@ impl StepBatch {
 /// An environment whose episode ends starts the next one within the same [`step`](Self::step)
 /// (its observation is then the new episode's first), choosing the episode's task itself.
 pub trait EnvBatch: Send {
-    /// How many environments step together.
+    /// How many environments step together (fixed between two [`begin_rollout`](Self::begin_rollout)s).
     fn num_envs(&self) -> usize;
+    /// Called before each rollout, `updates` PPO updates into the run: a batch whose size
+    /// changes (remote games attaching and leaving) settles it here, waiting if it must and
+    /// stopping with [`Error::Cancelled`] within 100 ms once `cancelled` says so. Local
+    /// environments have nothing to do.
+    fn begin_rollout(&mut self, updates: u64, cancelled: &dyn Fn() -> bool) -> Result<()> {
+        let _ = (updates, cancelled);
+        Ok(())
+    }
+    /// Whether the batch always has `PpoConfig::num_envs` environments and checkpoints their
+    /// state. A batch that is not (remote games) checkpoints nothing: episodes in flight are
+    /// discarded at a resume.
+    fn fixed_size(&self) -> bool {
+        true
+    }
     /// Length of one observation.
     fn observation_size(&self) -> usize;
     /// The action space every environment shares.
     fn action_space(&self) -> ActionSpace;
     /// The current observation of every environment, `num_envs * observation_size` numbers.
     fn observations(&self) -> &[f32];
-    /// Applies one action per environment.
-    fn step(&mut self, actions: &[Action]) -> &StepBatch;
+    /// Applies one action per environment; an error stops the run.
+    fn step(&mut self, actions: &[Action]) -> Result<&StepBatch>;
     /// The batch's state for a [`Checkpoint`](super::Checkpoint), one record per environment
     /// (the observations are [`observations`](Self::observations)).
     fn snapshot(&self) -> Vec<SlotState>;
@@ -129,7 +148,7 @@ impl EnvBatch for LocalEnvs {
         &self.obs
     }
 
-    fn step(&mut self, actions: &[Action]) -> &StepBatch {
+    fn step(&mut self, actions: &[Action]) -> Result<&StepBatch> {
         let size = self.observation_size;
         let out = &mut self.out;
         out.finished.clear();
@@ -155,7 +174,7 @@ impl EnvBatch for LocalEnvs {
                 slot.envs[slot.task].reset(&mut slot.rng, o);
             }
         }
-        &self.out
+        Ok(&self.out)
     }
 
     fn snapshot(&self) -> Vec<SlotState> {
@@ -205,6 +224,8 @@ pub(super) struct Buffer {
     pub(super) values: Vec<f32>,
     pub(super) rewards: Vec<f32>,
     pub(super) dones: Vec<f32>,
+    /// Whether the row's step happened ([`StepBatch::valid`]).
+    pub(super) valid: Vec<bool>,
 }
 
 impl Buffer {
@@ -219,6 +240,7 @@ impl Buffer {
             values: vec![0.0; rows],
             rewards: vec![0.0; rows],
             dones: vec![0.0; rows],
+            valid: vec![true; rows],
         }
     }
 }
@@ -247,18 +269,31 @@ impl Trainer {
     /// [`Error::Cancelled`] (the buffer then half written) once `cancelled` says so.
     pub(super) fn collect_rollout(&mut self, w_hat: &[f32], cancelled: &dyn Fn() -> bool) -> Result<Collected> {
         let t_len = self.setup.config.num_steps;
+        self.envs.begin_rollout(self.weight_history.len() as u64, cancelled)?;
+        self.fit_buffer();
         for t in 0..t_len {
             super::stop_if(cancelled)?;
             self.act(t, w_hat);
-            let step = self.envs.step(&self.work.actions);
+            let step = self.envs.step(&self.work.actions)?;
             record_step(&mut self.buf, t, step, &self.policy.critic, self.setup.config.gamma as f32);
             self.episodes.extend_from_slice(&step.finished);
-            self.steps += self.envs.num_envs() as u64;
+            self.steps += step.valid.iter().filter(|v| **v).count() as u64;
             if self.setup.budget.reached(self.episodes.len() as u64, self.steps) {
                 return Ok(Collected { filled: t + 1, budget_reached: true });
             }
         }
         Ok(Collected { filled: t_len, budget_reached: false })
+    }
+
+    /// A buffer of `num_envs * num_steps` rows for the rollout starting (the batch's size may
+    /// have changed since the last one; local batches keep theirs).
+    fn fit_buffer(&mut self) {
+        let rows = self.envs.num_envs() * self.setup.config.num_steps;
+        if self.buf.valid.len() != rows {
+            let continuous = matches!(self.space, ActionSpace::Continuous { .. });
+            let (obs_size, kf) = (self.envs.observation_size(), self.setup.frozen.len());
+            self.buf = Buffer::new(rows, obs_size, kf, self.width(), continuous);
+        }
     }
 
     /// Step `t`'s observations, frozen outputs, values and sampled actions (into `work.actions`).
@@ -315,5 +350,6 @@ fn record_step(buf: &mut Buffer, t: usize, step: &StepBatch, critic: &crate::mlp
         }
         buf.rewards[row] = reward;
         buf.dones[row] = if step.terminated[e] || step.truncated[e] { 1.0 } else { 0.0 };
+        buf.valid[row] = step.valid[e];
     }
 }

@@ -45,8 +45,8 @@ impl EnvBatch for Probe {
     fn observations(&self) -> &[f32] {
         self.inner.observations()
     }
-    fn step(&mut self, actions: &[Action]) -> &StepBatch {
-        self.out = self.inner.step(actions).clone();
+    fn step(&mut self, actions: &[Action]) -> crate::error::Result<&StepBatch> {
+        self.out = self.inner.step(actions)?.clone();
         let done = self.steps.fetch_add(1, Ordering::Relaxed) + 1;
         if done >= self.spoil_from {
             self.out.rewards.iter_mut().for_each(|r| *r = self.reward);
@@ -54,7 +54,7 @@ impl EnvBatch for Probe {
         if done >= self.stop_after {
             self.stop.store(true, Ordering::Relaxed);
         }
-        &self.out
+        Ok(&self.out)
     }
     fn snapshot(&self) -> Vec<SlotState> {
         self.inner.snapshot()

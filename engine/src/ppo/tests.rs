@@ -408,7 +408,7 @@ fn local_envs_report_steps_and_episodes() {
     let (mut finished, mut steps) = (Vec::new(), 0u32);
     while finished.len() < 5 {
         let before = envs.observations().to_vec();
-        let step = envs.step(&[Action::Discrete(0), Action::Discrete(1), Action::Discrete(0)]).clone();
+        let step = envs.step(&[Action::Discrete(0), Action::Discrete(1), Action::Discrete(0)]).unwrap().clone();
         steps += 1;
         assert_eq!(step.rewards.len(), 3);
         for e in 0..3 {

@@ -38,14 +38,19 @@ impl Trainer {
         let fixed_w_hat = Tensor::from_slice(&normalise(&self.params.w));
         let log_std = self.params.log_std_at.map(|(o, l)| self.params.theta.narrow(0, o as i64, l as i64));
         let cfg = &self.setup.config;
-        let mb = rows / cfg.minibatches;
-        let mut idx: Vec<i64> = (0..rows as i64).collect();
+        // Only the rows whose step happened (all of them for local environments).
+        let mut idx: Vec<i64> = (0..rows).filter(|&r| self.buf.valid[r]).map(|r| r as i64).collect();
+        if idx.is_empty() {
+            return Ok(Losses::default());
+        }
+        let minibatches = cfg.minibatches.min(idx.len());
+        let mb = idx.len() / minibatches;
         let mut last = None;
         for _ in 0..cfg.epochs {
             super::stop_if(cancelled)?;
             idx.shuffle(&mut self.policy_rng);
             let shuffled = table.index_select(0, &Tensor::from_slice(&idx));
-            for k in 0..cfg.minibatches {
+            for k in 0..minibatches {
                 super::stop_if(cancelled)?;
                 let m = shuffled.narrow(0, (k * mb) as i64, mb as i64);
                 let (pg_loss, v_loss, entropy) = self.minibatch_losses(&m, cols, &fixed_w_hat, log_std.as_ref())?;

@@ -8,6 +8,7 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
+use prr_proto::v1::environments_server::EnvironmentsServer;
 use prr_proto::v1::models_server::ModelsServer;
 use prr_proto::v1::policy_server::PolicyServer;
 use prr_proto::v1::training_server::TrainingServer;
@@ -18,6 +19,7 @@ use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use crate::api::auth::Auth;
+use crate::api::environments::EnvironmentsApi;
 use crate::api::layer::{Calls, RpcLayer};
 use crate::api::models::ModelsApi;
 use crate::api::policy::PolicyApi;
@@ -25,6 +27,7 @@ use crate::api::training::TrainingApi;
 use crate::config::{ConfigError, ServeConfig};
 use crate::datadir::DataDirLock;
 use crate::jobs::Jobs;
+use crate::remote::Hub;
 use crate::serving::registry::Registry;
 use crate::telemetry::metrics::{self, Metrics};
 
@@ -60,7 +63,7 @@ pub enum StartError {
 }
 
 /// Names of the services whose health is reported (besides the overall `""`).
-const SERVICES: [&str; 3] = ["prr.v1.Policy", "prr.v1.Models", "prr.v1.Training"];
+const SERVICES: [&str; 4] = ["prr.v1.Policy", "prr.v1.Models", "prr.v1.Training", "prr.v1.Environments"];
 
 /// A daemon with its listeners bound and its models loaded, ready to run.
 pub struct Daemon {
@@ -106,7 +109,8 @@ impl Daemon {
             None => None,
         };
         // Last: the pool's threads start here, and nothing after this may fail.
-        let jobs = Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs)
+        let hub = Hub::new(config.remote);
+        let jobs = Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs, hub)
             .map_err(|e| anyhow::anyhow!("the job store in {}: {e:#}", config.data_dir.display()))?;
         let state = Arc::new(AppState {
             config,
@@ -146,6 +150,10 @@ impl Daemon {
         set_health(&health, ServingStatus::Serving).await;
         let (reflection, reflection_alpha) = reflection()?;
         let (policy, models, training) = services(&state);
+        let limit = state.config.max_message_bytes;
+        let environments = EnvironmentsServer::new(EnvironmentsApi { hub: state.jobs.hub().clone(), jobs: state.jobs.clone() })
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
         let calls = state.calls.clone();
         let stop = CancellationToken::new();
         let mut builder = tonic::transport::Server::builder();
@@ -160,6 +168,7 @@ impl Daemon {
             .add_service(policy)
             .add_service(models)
             .add_service(training)
+            .add_service(environments)
             .serve_with_incoming_shutdown(
                 // TCP_NODELAY: without it Nagle's algorithm and delayed ACKs stall replies by 40 ms.
                 TcpIncoming::from(listener).with_nodelay(Some(true)),

@@ -17,5 +17,6 @@ pub mod config;
 pub mod daemon;
 pub mod datadir;
 pub mod jobs;
+pub mod remote;
 pub mod serving;
 pub mod telemetry;

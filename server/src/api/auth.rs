@@ -27,6 +27,8 @@ pub struct AuthConfig {
     pub admin_token_file: PathBuf,
     /// The policy token file, if Policy calls need a token.
     pub policy_token_file: Option<PathBuf>,
+    /// The environment token file: games may attach with this token instead of the admin token.
+    pub env_token_file: Option<PathBuf>,
 }
 
 /// Why a call was refused.
@@ -56,6 +58,8 @@ pub enum Access {
     Policy,
     /// The admin token.
     Admin,
+    /// The environment token, if one is configured, or the admin token: games attaching.
+    Environment,
 }
 
 /// What the call at `path` (`/package.Service/Method`, the leading `/` optional) needs.
@@ -67,6 +71,7 @@ pub fn access(path: &str) -> Access {
     let Some((service, method)) = path.split_once('/') else { return Access::Open };
     match service {
         "prr.v1.Policy" => Access::Policy,
+        "prr.v1.Environments" => Access::Environment,
         "prr.v1.Models" if matches!(method, "ListModels" | "GetModel") => Access::Open,
         s if s.starts_with("prr.") => Access::Admin,
         _ => Access::Open,
@@ -93,6 +98,7 @@ fn same(a: &Digest, b: &Digest) -> bool {
 pub struct Auth {
     admin: Digest,
     policy: Option<Digest>,
+    env: Option<Digest>,
     admin_token_file: PathBuf,
 }
 
@@ -111,8 +117,14 @@ impl Auth {
         Auth {
             admin: digest(admin_token.as_bytes()),
             policy: policy_token.map(|t| digest(t.as_bytes())),
+            env: None,
             admin_token_file,
         }
+    }
+
+    /// These tokens, and `env_token` for games attaching.
+    pub fn with_env_token(self, env_token: &str) -> Auth {
+        Auth { env: Some(digest(env_token.as_bytes())), ..self }
     }
 
     /// Reads the admin token file (writing a new token first if there is none) and the policy
@@ -130,7 +142,11 @@ impl Auth {
             Some(p) => Some(read_token(p, "policy")?),
             None => None,
         };
-        Ok(Auth::new(&admin, policy.as_deref(), path.clone()))
+        let auth = Auth::new(&admin, policy.as_deref(), path.clone());
+        Ok(match &config.env_token_file {
+            Some(p) => auth.with_env_token(&read_token(p, "environment")?),
+            None => auth,
+        })
     }
 
     /// Where the admin token is.
@@ -155,17 +171,19 @@ impl Auth {
 
     /// Checks the value of an `authorization` header against what `access` needs.
     pub fn check(&self, access: Access, authorization: Option<&[u8]>) -> Result<(), AuthError> {
-        let policy = match access {
+        let other = match access {
             Access::Open => return Ok(()),
             Access::Policy => match &self.policy {
                 None => return Ok(()),
                 Some(p) => Some(p),
             },
+            Access::Environment => self.env.as_ref(),
             Access::Admin => None,
         };
         let Some(value) = authorization else {
             let needs = match access {
                 Access::Policy => "the policy token or the admin token (the operator of prrd has them)",
+                Access::Environment => "an environment token or the admin token (the operator of prrd has them)",
                 _ => "the admin token (prrd writes it into its data folder; the operator has it)",
             };
             return Err(AuthError::Missing { needs });
@@ -174,8 +192,8 @@ impl Auth {
         let presented = digest(token);
         // Both comparisons run, whichever matches.
         let admin_ok = same(&presented, &self.admin);
-        let policy_ok = policy.is_some_and(|p| same(&presented, p));
-        if admin_ok | policy_ok { Ok(()) } else { Err(AuthError::Invalid) }
+        let other_ok = other.is_some_and(|p| same(&presented, p));
+        if admin_ok | other_ok { Ok(()) } else { Err(AuthError::Invalid) }
     }
 }
 
@@ -316,6 +334,15 @@ mod tests {
         assert_eq!(code(closed.check(Access::Policy, Some(b"Bearer admin-secret"))), Ok(()));
         assert_eq!(code(closed.check(Access::Policy, Some(b"Bearer nope"))), unauth);
         assert_eq!(code(closed.check(Access::Open, None)), Ok(()));
+        // Games: the environment token or the admin token, never the policy token.
+        assert_eq!(access("/prr.v1.Environments/Attach"), Access::Environment);
+        let games = Auth::new("admin-secret", Some("policy-secret"), PathBuf::new()).with_env_token("env-secret");
+        assert_eq!(code(games.check(Access::Environment, Some(b"Bearer env-secret"))), Ok(()));
+        assert_eq!(code(games.check(Access::Environment, Some(b"Bearer admin-secret"))), Ok(()));
+        assert_eq!(code(games.check(Access::Environment, Some(b"Bearer policy-secret"))), unauth);
+        assert_eq!(code(games.check(Access::Environment, None)), unauth);
+        assert_eq!(code(games.check(Access::Admin, Some(b"Bearer env-secret"))), unauth);
+        assert_eq!(code(open.check(Access::Environment, Some(b"Bearer env-secret"))), unauth);
         assert!(same(&digest(b"a"), &digest(b"a")) && !same(&digest(b"a"), &digest(b"b")));
     }
 

@@ -20,6 +20,9 @@ use crate::telemetry::metrics::{Metrics, STREAM_ACTIONS};
 
 /// The job-watching stream.
 const WATCH_JOB: &str = "prr.v1.Training/WatchJob";
+/// A game's stream: it lasts as long as its job runs, and ends when the job stops (a shutdown
+/// stops it after the drain), so draining does not wait for it.
+const ATTACH: &str = "prr.v1.Environments/Attach";
 
 /// Every method the daemon serves, as metric labels.
 const METHODS: &[&str] = &[
@@ -36,6 +39,7 @@ const METHODS: &[&str] = &[
     "prr.v1.Training/ListJobs",
     "prr.v1.Training/CancelJob",
     WATCH_JOB,
+    ATTACH,
     "grpc.health.v1.Health/Check",
     "grpc.health.v1.Health/Watch",
     "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
@@ -46,6 +50,7 @@ const METHODS: &[&str] = &[
 const STREAMING: &[&str] = &[
     STREAM_ACTIONS,
     WATCH_JOB,
+    ATTACH,
     "grpc.health.v1.Health/Watch",
     "grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
     "grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
@@ -230,7 +235,7 @@ where
             let body = ObservedBody { inner: body, recorder: Some(recorder) };
             return Box::pin(std::future::ready(Ok(http::Response::from_parts(parts, body))));
         }
-        if application {
+        if application && method != ATTACH {
             self.calls.in_flight.fetch_add(1, Ordering::SeqCst);
             recorder._in_flight = Some(InFlight(self.calls.clone()));
         }

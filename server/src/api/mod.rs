@@ -1,9 +1,11 @@
-//! The gRPC surface: thin service handlers ([`policy`], [`models`], [`training`]), the message
+//! The gRPC surface: thin service handlers ([`policy`], [`models`], [`training`],
+//! [`environments`]), the message
 //! conversions ([`convert`]), the one mapping of errors to statuses ([`status`]), the call
 //! [`layer`] with the token check ([`auth`]), deadlines and TLS.
 pub mod auth;
 pub mod convert;
 pub mod deadline;
+pub mod environments;
 pub mod layer;
 pub mod models;
 pub mod policy;

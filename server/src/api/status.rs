@@ -7,6 +7,7 @@ use tonic::{Code, Status};
 
 use crate::api::auth::AuthError;
 use crate::jobs;
+use crate::remote;
 use crate::serving;
 
 /// Everything a call can fail with.
@@ -21,6 +22,9 @@ pub enum ApiError {
     /// A refused token (the call layer).
     #[error(transparent)]
     Auth(#[from] AuthError),
+    /// Remote environments: a refused or detached game.
+    #[error(transparent)]
+    Remote(#[from] remote::Error),
     /// A request field that the conversions refuse.
     #[error("invalid `{field}`: {reason}")]
     InvalidArgument {
@@ -53,6 +57,7 @@ impl From<ApiError> for Status {
             ApiError::Serving(e) => serving_status(e),
             ApiError::Jobs(e) => jobs_status(e),
             ApiError::Auth(e) => Status::unauthenticated(e.to_string()),
+            ApiError::Remote(e) => remote_status(e),
             e @ ApiError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
             e @ ApiError::ShuttingDown { .. } => Status::unavailable(e.to_string()),
             ApiError::Internal(detail) => internal(&detail, "internal error; see the prrd log"),
@@ -94,7 +99,7 @@ macro_rules! status_from {
         }
     )*};
 }
-status_from!(serving::Error, jobs::Error, AuthError);
+status_from!(serving::Error, jobs::Error, AuthError, remote::Error);
 
 /// Logs an internal error's detail and answers with `message`.
 fn internal(detail: &str, message: &str) -> Status {
@@ -139,6 +144,19 @@ fn jobs_status(e: jobs::Error) -> Status {
         E::Store(detail) => internal(&format!("{detail:#}"), "the job store failed; see the prrd log"),
         e => Status::new(code, e.to_string()),
     }
+}
+
+fn remote_status(e: remote::Error) -> Status {
+    use remote::Error as E;
+    let code = match &e {
+        E::InvalidArgument { .. } => Code::InvalidArgument,
+        E::NotFound(_) => Code::NotFound,
+        E::FailedPrecondition(_) => Code::FailedPrecondition,
+        E::ResourceExhausted(_) => Code::ResourceExhausted,
+        E::DeadlineExceeded(_) => Code::DeadlineExceeded,
+        E::ShuttingDown => Code::Unavailable,
+    };
+    Status::new(code, e.to_string())
 }
 
 /// The status code of an engine error: chosen per variant, on purpose.

@@ -36,6 +36,25 @@ pub struct ServeArgs {
     /// A token that Policy calls then need (the admin token works too); without it Policy is open.
     #[arg(long, env = "PRRD_POLICY_TOKEN_FILE", value_name = "FILE")]
     pub policy_token_file: Option<PathBuf>,
+    /// A token that games attaching to jobs (`Environments.Attach`) may present instead of the
+    /// admin token.
+    #[arg(long, env = "PRRD_ENV_TOKEN_FILE", value_name = "FILE")]
+    pub env_token_file: Option<PathBuf>,
+    /// Milliseconds a game has to answer an ActionBatch (or to send its Reset) before it is
+    /// detached with DEADLINE_EXCEEDED [default: 10000].
+    #[arg(long, env = "PRRD_REMOTE_STEP_TIMEOUT_MS", value_name = "MS")]
+    pub remote_step_timeout_ms: Option<u64>,
+    /// Seconds a job on a remote environment waits for games (at its start, or once all left)
+    /// before it fails [default: 600].
+    #[arg(long, env = "PRRD_REMOTE_WAIT_SECS", value_name = "SECS")]
+    pub remote_wait_secs: Option<f64>,
+    /// Most environment instances one attached game may step [default: 256].
+    #[arg(long, env = "PRRD_MAX_REMOTE_INSTANCES_PER_CONNECTION", value_name = "N")]
+    pub max_remote_instances_per_connection: Option<u32>,
+    /// Most environment instances attached to one job, at most 1024; the memory estimate of a
+    /// remote job counts this many [default: 1024].
+    #[arg(long, env = "PRRD_MAX_REMOTE_INSTANCES_PER_JOB", value_name = "N")]
+    pub max_remote_instances_per_job: Option<u32>,
     /// PEM certificate chain: the gRPC listener serves TLS (needs --tls-key). Metrics stay plain.
     #[arg(long, env = "PRRD_TLS_CERT", value_name = "FILE")]
     pub tls_cert: Option<PathBuf>,
@@ -119,6 +138,11 @@ pub(super) struct FileConfig {
     pub(super) metrics_listen: Option<String>,
     pub(super) admin_token_file: Option<PathBuf>,
     pub(super) policy_token_file: Option<PathBuf>,
+    pub(super) env_token_file: Option<PathBuf>,
+    pub(super) remote_step_timeout_ms: Option<u64>,
+    pub(super) remote_wait_secs: Option<f64>,
+    pub(super) max_remote_instances_per_connection: Option<u32>,
+    pub(super) max_remote_instances_per_job: Option<u32>,
     pub(super) tls_cert: Option<PathBuf>,
     pub(super) tls_key: Option<PathBuf>,
     pub(super) max_batch_rows: Option<usize>,

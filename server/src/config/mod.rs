@@ -17,6 +17,7 @@ pub use check::ConfigError;
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
 use crate::jobs::config::{JobsConfig, JobsOptions};
+use crate::remote::{RemoteConfig, RemoteOptions};
 use crate::serving::batcher::BatchConfig;
 use crate::telemetry::logging::{DEFAULT_LOG, LogFormat};
 use check::positive;
@@ -59,6 +60,8 @@ pub struct ServeConfig {
     pub log_format: LogFormat,
     /// Training jobs.
     pub jobs: JobsConfig,
+    /// Remote environments.
+    pub remote: RemoteConfig,
 }
 
 impl ServeConfig {
@@ -70,7 +73,11 @@ impl ServeConfig {
             models: models.to_path_buf(),
             data_dir: data_dir.to_path_buf(),
             metrics_listen: None,
-            auth: AuthConfig { admin_token_file: data_dir.join(ADMIN_TOKEN_FILE), policy_token_file: None },
+            auth: AuthConfig {
+                admin_token_file: data_dir.join(ADMIN_TOKEN_FILE),
+                policy_token_file: None,
+                env_token_file: None,
+            },
             tls: None,
             batch: BatchConfig::default(),
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
@@ -78,6 +85,7 @@ impl ServeConfig {
             log: DEFAULT_LOG.to_string(),
             log_format: LogFormat::Plain,
             jobs: JobsConfig { checkpoint_every: Duration::from_millis(200), ..Default::default() },
+            remote: RemoteConfig::default(),
         }
     }
 }
@@ -125,7 +133,17 @@ impl ServeArgs {
                 .or(file.admin_token_file)
                 .unwrap_or_else(|| data_dir.join(ADMIN_TOKEN_FILE)),
             policy_token_file: self.policy_token_file.or(file.policy_token_file),
+            env_token_file: self.env_token_file.or(file.env_token_file),
         };
+        let remote = RemoteConfig::new(
+            RemoteOptions {
+                step_timeout_ms: self.remote_step_timeout_ms.or(file.remote_step_timeout_ms),
+                wait_secs: self.remote_wait_secs.or(file.remote_wait_secs),
+                per_connection: self.max_remote_instances_per_connection.or(file.max_remote_instances_per_connection),
+                per_job: self.max_remote_instances_per_job.or(file.max_remote_instances_per_job),
+            },
+            max_message_bytes,
+        )?;
         let tls = TlsFiles::from_options(self.tls_cert.or(file.tls_cert), self.tls_key.or(file.tls_key))?;
         let jobs = JobsConfig::new(JobsOptions {
             concurrent: self.max_concurrent_jobs.or(file.max_concurrent_jobs),
@@ -150,6 +168,7 @@ impl ServeArgs {
             log: self.log.or(file.log).unwrap_or_else(|| DEFAULT_LOG.to_string()),
             log_format: self.log_format.or(file.log_format).unwrap_or_default(),
             jobs,
+            remote,
         })
     }
 }

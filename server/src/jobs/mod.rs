@@ -16,7 +16,7 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, Weak};
 use std::time::{Duration, Instant};
 
 use prr_engine::stack::Stack;
@@ -27,6 +27,7 @@ pub mod error;
 mod finite;
 pub mod progress;
 pub mod recovery;
+mod remote;
 pub mod spec;
 pub mod store;
 mod train;
@@ -36,6 +37,7 @@ pub use error::{Error, Result};
 use spec::{JobSpec, Limits, Submission};
 use store::{JobRecord, State, Store, now_ms};
 
+use crate::remote::{self as games, Hub};
 use crate::serving::registry::Registry;
 use crate::telemetry::metrics::{JobStateLabels, Metrics};
 
@@ -59,6 +61,8 @@ struct Inner {
 
 /// The jobs of the daemon.
 pub struct Jobs {
+    /// This pool, for callbacks that outlive a borrow (a remote batch's status reports).
+    me: Weak<Jobs>,
     inner: Mutex<Inner>,
     wake: Condvar,
     store: Mutex<Store>,
@@ -71,6 +75,8 @@ pub struct Jobs {
     /// Serialises the choice and the writing of new model versions.
     writing: Mutex<()>,
     metrics: Arc<Metrics>,
+    /// The remote environments: games attach to the jobs registered there.
+    hub: Arc<Hub>,
 }
 
 /// Why a job's training stopped early.
@@ -102,12 +108,14 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 impl Jobs {
     /// Opens the job store in `data_dir`, recovers the jobs that were running, and starts the
-    /// pool. Must be called inside a tokio runtime (new versions are registered through it).
+    /// pool; jobs on remote environments wait for games at `hub`. Must be called inside a tokio
+    /// runtime (new versions are registered through it).
     pub fn open(
         data_dir: &Path,
         registry: Arc<Registry>,
         metrics: Arc<Metrics>,
         config: JobsConfig,
+        hub: Arc<Hub>,
     ) -> anyhow::Result<Arc<Jobs>> {
         let mut store = Store::open(&data_dir.join(STORE_FILE))?;
         let models_root = registry.root().to_path_buf();
@@ -124,7 +132,13 @@ impl Jobs {
             inner.jobs.insert(record.id, Entry { record, watch, stop: Arc::default(), cancel_requested: false });
         }
         let queued = inner.queue.len();
-        let jobs = Arc::new(Jobs {
+        for e in inner.jobs.values().filter(|e| !e.record.state.is_final()) {
+            if let Some(envs) = e.record.spec.remote_envs() {
+                hub.register(e.record.id, envs);
+            }
+        }
+        let jobs = Arc::new_cyclic(|me| Jobs {
+            me: me.clone(),
             inner: Mutex::new(inner),
             wake: Condvar::new(),
             store: Mutex::new(store),
@@ -136,6 +150,7 @@ impl Jobs {
             workers: Mutex::new(Vec::new()),
             writing: Mutex::new(()),
             metrics,
+            hub,
         });
         jobs.count_states(&lock(&jobs.inner));
         for i in 0..config.max_concurrent.max(1) {
@@ -163,8 +178,11 @@ impl Jobs {
     /// Validates a submission into a job spec, against the served models and the daemon's
     /// limits.
     pub fn validate(&self, submission: &Submission) -> Result<JobSpec> {
-        let limits =
-            Limits { max_episodes: self.config.max_episodes, max_memory_bytes: self.config.max_memory_mb << 20 };
+        let limits = Limits {
+            max_episodes: self.config.max_episodes,
+            max_memory_bytes: self.config.max_memory_mb << 20,
+            max_remote_instances: self.hub.config().max_instances_per_job as usize,
+        };
         spec::validate(submission, &RegistryModels(&self.registry), limits)
     }
 
@@ -214,6 +232,7 @@ impl Jobs {
         let (watch, _) = watch::channel(record.clone());
         inner.jobs.insert(id, Entry { record: record.clone(), watch, stop: Arc::default(), cancel_requested: false });
         inner.queue.push_back(id);
+        self.register_remote(id, &record.spec);
         self.count_states(&inner);
         drop(inner);
         self.wake.notify_one();
@@ -265,6 +284,7 @@ impl Jobs {
                     inner.queue.remove(i);
                 }
                 self.count_states(&inner);
+                self.close_remote(id, Ok(format!("job {id} was cancelled")));
                 tracing::info!(job = id, "job cancelled while queued");
                 Ok(record)
             }
@@ -382,6 +402,7 @@ impl Jobs {
                 if let Err(e) = self.change(id, event, |r| r.restarts = 0) {
                     tracing::error!(job = id, error = %e, "cannot record the job's interruption");
                 }
+                self.close_remote(id, Err(games::Error::ShuttingDown));
                 tracing::info!(job = id, "job interrupted by shutdown; it resumes at the next start");
                 return;
             }
@@ -398,6 +419,8 @@ impl Jobs {
                 })
             }
         };
+        let state = result.as_ref().map_or("ended", |r| r.state.as_str());
+        self.close_remote(id, Ok(format!("job {id} {state}")));
         match result {
             Ok(r) => {
                 tracing::info!(job = id, state = r.state.as_str(), model = %r.result_model, version = r.result_version, "job ended")

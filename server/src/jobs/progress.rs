@@ -4,7 +4,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use prr_engine::ppo::{self, Hooks};
+use prr_engine::ppo::{self, EnvBatch, Hooks};
 use prr_engine::stack::Stack;
 use serde::{Deserialize, Serialize};
 
@@ -53,6 +53,12 @@ pub struct JobProgress {
     /// Estimated seconds to the end of the job.
     #[serde(with = "super::finite::f64")]
     pub eta_seconds: f64,
+    /// Remote environments: the game instances attached now.
+    #[serde(default)]
+    pub attached_instances: u32,
+    /// Remote environments: the job waits for games to attach.
+    #[serde(default)]
+    pub waiting_for_environment: bool,
 }
 
 impl JobProgress {
@@ -80,6 +86,8 @@ impl JobProgress {
             entropy: p.entropy,
             steps_per_second: p.steps_per_sec,
             eta_seconds,
+            attached_instances: 0,
+            waiting_for_environment: false,
         }
     }
 
@@ -124,10 +132,12 @@ pub(super) struct PhaseReporter<'a> {
 
 impl PhaseReporter<'_> {
     /// Runs the phase's training `f` with progress, checkpoint and cancel hooks, continuing from
-    /// `resume` (a stored `ppo::Checkpoint`) when given.
+    /// `resume` (a stored `ppo::Checkpoint`) when given, stepping `envs` (remote games) instead
+    /// of the tasks' built-in environments when given.
     pub(super) fn run<T>(
         &self,
         resume: Option<Vec<u8>>,
+        envs: Option<Box<dyn EnvBatch>>,
         f: impl FnOnce(Hooks<'_>) -> prr_engine::Result<T>,
     ) -> Result<T, Stop> {
         let resume = resume.map(|b| ppo::Checkpoint::from_bytes(&b)).transpose()?;
@@ -145,6 +155,7 @@ impl PhaseReporter<'_> {
             checkpoint_every: self.job.jobs.config.checkpoint_every,
             checkpoint_now: Some(&self.job.jobs.shutting_down),
             resume,
+            envs,
         };
         Ok(f(hooks)?)
     }
@@ -179,6 +190,12 @@ impl<'a> Reports<'a> {
         }
         let mut inner = lock(&jobs.inner);
         if let Some(entry) = inner.jobs.get_mut(&id) {
+            // The games attached are the remote batch's to report.
+            let mut progress = progress;
+            if let Some(old) = &entry.record.progress {
+                (progress.attached_instances, progress.waiting_for_environment) =
+                    (old.attached_instances, old.waiting_for_environment);
+            }
             entry.record.progress = Some(progress);
             if self.last_watch.elapsed() >= WATCH_INTERVAL || p.fraction >= 1.0 {
                 self.last_watch = Instant::now();

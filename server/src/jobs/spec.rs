@@ -6,6 +6,7 @@ use std::collections::BTreeSet;
 use prr_engine::algo::{self, MaskPhase, TransferKind};
 use prr_engine::artifact;
 use prr_engine::env::EnvSpec;
+use prr_engine::env::remote::{self, RemoteSpec};
 use prr_engine::ppo::{Budget, PpoConfig, TaskEnv};
 use prr_engine::stack::Stack;
 use serde::{Deserialize, Serialize};
@@ -161,6 +162,8 @@ pub struct Limits {
     pub max_episodes: u64,
     /// Largest memory a job may need by the engine's estimate, in bytes.
     pub max_memory_bytes: u64,
+    /// Most game instances attached to one job (a remote job's rollouts are this wide at most).
+    pub max_remote_instances: usize,
 }
 
 /// What validation needs to know about served models: the stack of `name` at `version`
@@ -172,13 +175,25 @@ pub trait Models {
 
 /// The known environments, for messages.
 fn known_environments() -> String {
-    format!("{}, {}", prr_engine::env::fetch_the_key::ID, prr_engine::env::cartpole::ID)
+    format!("{}, {}, {}", prr_engine::env::fetch_the_key::ID, prr_engine::env::cartpole::ID, remote::ID)
+}
+
+/// An engine parameter error as a field of `field`'s parameters.
+fn env_param(field: &str, e: prr_engine::Error) -> Error {
+    match e {
+        prr_engine::Error::InvalidParameter { name, reason } => Error::invalid(format!("{field}.params.{name}"), reason),
+        other => Error::invalid(field, other),
+    }
 }
 
 fn env_spec(field: &str, e: Option<&EnvSpec>) -> Result<EnvSpec> {
     let spec = e.ok_or_else(|| Error::invalid(field, "is required"))?;
     if spec.id.is_empty() {
         return Err(Error::invalid(format!("{field}.id"), "is required"));
+    }
+    if spec.is_remote() {
+        RemoteSpec::from_params(&spec.params).map_err(|e| env_param(field, e))?;
+        return Ok(spec.clone());
     }
     match spec.make() {
         Ok(_) => Ok(spec.clone()),
@@ -190,6 +205,33 @@ fn env_spec(field: &str, e: Option<&EnvSpec>) -> Result<EnvSpec> {
         }
         Err(other) => Err(Error::invalid(field, other)),
     }
+}
+
+/// A remote environment with its spaces written into its parameters: the base model's (a size
+/// given must be the same), or, for a job that builds its network from nothing, those it names.
+/// Other environments are returned as they are.
+fn remote_spaces(field: &str, env: EnvSpec, base: Option<&Stack>) -> Result<EnvSpec> {
+    if !env.is_remote() {
+        return Ok(env);
+    }
+    let r = RemoteSpec::from_params(&env.params).map_err(|e| env_param(field, e))?;
+    let (o, a) = match base.filter(|s| !s.modules.is_empty()) {
+        Some(stack) => {
+            let (o, a) = (stack.observation_size, stack.action_space);
+            if r.observation_size.is_some_and(|x| x != o) || r.action_space.is_some_and(|x| x != a) {
+                return Err(Error::FailedPrecondition(format!(
+                    "`{field}`: remote environment `{}` names observation_size {} and {:?}; the base model has \
+                     observation_size {o} and {a:?}",
+                    r.name,
+                    r.observation_size.map_or("(none)".to_string(), |x| x.to_string()),
+                    r.action_space,
+                )));
+            }
+            (o, a)
+        }
+        None => r.spaces().map_err(|e| env_param(field, e))?,
+    };
+    Ok(r.with_spaces(o, a))
 }
 
 fn budget(field: &str, episodes: u64, limits: Limits) -> Result<u64> {
@@ -252,9 +294,13 @@ pub fn validate(r: &Submission, models: &dyn Models, limits: Limits) -> Result<J
 /// the daemon's `--max-job-memory-mb`: the job shares the machine with serving.
 fn fits_in_memory(spec: &JobSpec, modules: usize, limits: Limits) -> Result<()> {
     let Some(first) = spec.task.as_ref().or(spec.tasks.first()) else { return Ok(()) };
-    let env = first.env.make().map_err(precondition)?;
-    let cfg = spec.ppo_config().map_err(|e| Error::invalid("hyperparameters", e))?;
-    let bytes = cfg.memory_estimate_bytes(env.observation_size(), env.action_space().output_size(), modules);
+    let (observation_size, action_space) = first.env.spaces().map_err(precondition)?;
+    let mut cfg = spec.ppo_config().map_err(|e| Error::invalid("hyperparameters", e))?;
+    if first.env.is_remote() {
+        // As many instances as may attach step in one rollout.
+        cfg.num_envs = limits.max_remote_instances;
+    }
+    let bytes = cfg.memory_estimate_bytes(observation_size, action_space.output_size(), modules);
     if bytes > limits.max_memory_bytes {
         return Err(Error::ResourceExhausted(format!(
             "the job needs about {} MiB by the engine's estimate (num_envs x num_steps rows, hidden sizes, \
@@ -290,10 +336,10 @@ fn replaces_nothing(models: &dyn Models, spec: &JobSpec) -> Result<()> {
     // Not served (or not loadable): nothing to lose.
     let Ok((latest, version)) = models.stack(&spec.model, 0) else { return Ok(()) };
     let Some(first) = spec.task.as_ref().or(spec.tasks.first()) else { return Ok(()) };
-    let env = first.env.make().map_err(precondition)?;
+    let (observation_size, action_space) = first.env.spaces().map_err(precondition)?;
     let theirs: BTreeSet<&str> = latest.tasks.iter().map(|t| t.name.as_str()).collect();
     let ours: BTreeSet<&str> = spec.new_tasks().collect();
-    let spaces = env.observation_size() == latest.observation_size && env.action_space() == latest.action_space;
+    let spaces = observation_size == latest.observation_size && action_space == latest.action_space;
     if spaces && theirs == ours {
         return Ok(());
     }
@@ -323,8 +369,16 @@ fn acquisition_tasks(tasks: &[TaskRequest]) -> Result<Vec<TaskEnv>> {
         if !names.insert(t.name.clone()) {
             return Err(Error::invalid(format!("tasks[{i}].name"), format!("`{}` is given twice", t.name)));
         }
-        let env = env_spec(&format!("tasks[{i}].environment"), t.environment.as_ref())?;
+        let field = format!("tasks[{i}].environment");
+        let env = remote_spaces(&field, env_spec(&field, t.environment.as_ref())?, None)?;
         out.push(TaskEnv { name: t.name.clone(), env });
+    }
+    // One batch steps a phase: games, or built-in environments, not both.
+    if let Some(i) = out.iter().position(|t| t.env.is_remote() != out[0].env.is_remote()) {
+        return Err(Error::invalid(
+            format!("tasks[{i}].environment"),
+            "an acquisition's tasks are all on remote environments or none is",
+        ));
     }
     Ok(out)
 }
@@ -361,11 +415,10 @@ fn acquisition_masks(masks: &[Mask], tasks: &[TaskEnv], limits: Limits) -> Resul
 
 /// Every task must have the first one's spaces: one stack serves them all.
 fn same_spaces(tasks: &[TaskEnv]) -> Result<()> {
-    let first = tasks[0].env.make().map_err(precondition)?;
-    let probe = Stack::new(first.observation_size(), first.action_space());
+    let (observation_size, action_space) = tasks[0].env.spaces().map_err(precondition)?;
     for t in &tasks[1..] {
-        let e = t.env.make().map_err(precondition)?;
-        if e.observation_size() != probe.observation_size || e.action_space() != probe.action_space {
+        let (o, a) = t.env.spaces().map_err(precondition)?;
+        if o != observation_size || a != action_space {
             return Err(Error::FailedPrecondition(format!(
                 "task `{}` has other observation or action spaces than task `{}`",
                 t.name, tasks[0].name
@@ -392,17 +445,19 @@ fn validate_transfer(
         return Err(Error::invalid("task", "the new task's name is required"));
     }
     let env = env_spec("environment", r.environment.as_ref())?;
-    let task = TaskEnv { name: r.task.clone(), env };
+    let mut task = TaskEnv { name: r.task.clone(), env };
     spec.episodes = budget("episodes", r.episodes, limits)?;
     let mut modules = 1;
     if r.base_model.is_empty() {
         if t != TransferKind::Scratch {
             return Err(Error::invalid("base_model", "is required for this kind"));
         }
+        task.env = remote_spaces("environment", task.env, None)?;
     } else {
         let (stack, version) = models.stack(&r.base_model, r.base_version)?;
         spec.base_model = r.base_model.clone();
         spec.base_version = version;
+        task.env = remote_spaces("environment", task.env, Some(&stack))?;
         check_base_fits(&stack, t, &task, spec)?;
         modules = match t {
             TransferKind::Residual => stack.modules.len() + 1,

@@ -30,8 +30,10 @@ impl Jobs {
                 let task = spec.task.as_ref().ok_or_else(|| Stop::Failed("the job has no task".into()))?;
                 let resume = checkpoint.and_then(|c| c.ppo);
                 let budget = Budget::Episodes(spec.episodes);
-                let (s, o) =
-                    job.phase(0, None).run(resume, |hooks| kind.run(&base, task, budget, spec.seed, &cfg, hooks))?;
+                let envs = self.remote_batch(id, spec, vec![task.name.clone()]);
+                let (s, o) = job
+                    .phase(0, None)
+                    .run(resume, envs, |hooks| kind.run(&base, task, budget, spec.seed, &cfg, hooks))?;
                 self.phase_done(id, &o);
                 (s, ppo::recent_mean(&o.episodes, 100))
             }
@@ -61,7 +63,7 @@ impl Jobs {
             ),
             None => (AcquireStart::default(), None),
         };
-        let mut observer = JobAcquisition { job, resume, final_return: 0.0 };
+        let mut observer = JobAcquisition { job, spec, resume, final_return: 0.0 };
         let (stack, _) = algo::acquire(&spec.phases(), spec.seed, cfg, start, &mut observer)?;
         Ok((stack, observer.final_return))
     }
@@ -195,6 +197,7 @@ fn merge_onto(latest: &Stack, base: &Stack, trained: &Stack) -> Result<Stack, St
 /// finished phase is reported and checkpointed.
 struct JobAcquisition<'a> {
     job: &'a RunningJob<'a>,
+    spec: &'a JobSpec,
     /// The stored PPO checkpoint of the phase the acquisition resumes in, if it had started.
     resume: Option<Vec<u8>>,
     /// Mean return of the last 100 episodes of the last phase.
@@ -212,7 +215,9 @@ impl AcquireObserver for JobAcquisition<'_> {
     ) -> Result<(Stack, ppo::Outcome), Stop> {
         // Only the first phase run is the checkpoint's.
         let resume = self.resume.take();
-        self.job.phase(phase, Some(stack)).run(resume, train)
+        let tasks = self.spec.masks.get(phase).map(|m| m.tasks.clone()).unwrap_or_default();
+        let envs = self.job.jobs.remote_batch(self.job.id, self.spec, tasks);
+        self.job.phase(phase, Some(stack)).run(resume, envs, train)
     }
 
     fn phase_done(&mut self, phase: usize, stack: &Stack, outcome: &ppo::Outcome) -> Result<(), Stop> {

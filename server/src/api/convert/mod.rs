@@ -1,6 +1,7 @@
 //! Conversions between `prr.v1` messages and domain types, one file per service: `TryFrom` for
 //! requests (checking what needs no model or job), `From` for answers. Engine and proto types
 //! are both foreign here, so conversions between them are functions.
+pub mod environments;
 pub mod models;
 pub mod policy;
 pub mod training;

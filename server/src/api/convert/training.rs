@@ -141,9 +141,8 @@ impl From<&JobProgress> for pb::JobProgress {
             entropy: p.entropy,
             steps_per_second: p.steps_per_second,
             eta_seconds: p.eta_seconds,
-            // Remote environments (issue 10) fill these in; built-in ones have no games.
-            attached_instances: 0,
-            waiting_for_environment: false,
+            attached_instances: p.attached_instances,
+            waiting_for_environment: p.waiting_for_environment,
         }
     }
 }

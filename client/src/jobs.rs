@@ -80,7 +80,9 @@ pub struct TransferArgs {
     /// Its version; 0 means latest.
     #[arg(long, default_value_t = 0)]
     pub base_version: u32,
-    /// The new task's environment (`fetch-the-key` or `cartpole`).
+    /// The new task's environment (`fetch-the-key`, `cartpole`, or `remote:NAME` for games that
+    /// attach: give its spaces with `--param observation_size=4 --param actions=2` or
+    /// `action_dim=N` when no base model has them).
     #[arg(long)]
     pub env: String,
     /// An environment parameter `name=value` (e.g. `keys=4`); repeatable.
@@ -105,7 +107,8 @@ pub struct AcquireArgs {
     /// The model to write.
     #[arg(long)]
     pub model: String,
-    /// A task, `name:env[:param=value,...]` (e.g. `key1:fetch-the-key:keys=1`); repeatable.
+    /// A task, `name:env[:param=value,...]` (e.g. `key1:fetch-the-key:keys=1`, or
+    /// `hx:remote:duel,observation_size=4,actions=2` for games that attach); repeatable.
     #[arg(long = "task", value_name = "TASK", required = true)]
     pub tasks: Vec<String>,
     /// A mask, `level:task,task,...:episodes` (e.g. `0:key1,key2:3000`), in training order;
@@ -140,8 +143,17 @@ fn hyperparameters(items: &[String]) -> anyhow::Result<Option<prost_types::Struc
     Ok(Some(prost_types::Struct { fields }))
 }
 
+/// An environment: `id` with `params`; `remote:NAME` is the remote environment `NAME`.
 fn environment(id: &str, params: &[(String, String)]) -> pb::Environment {
-    pb::Environment { id: id.to_string(), params: params.iter().cloned().collect::<HashMap<_, _>>() }
+    let mut params = params.iter().cloned().collect::<HashMap<_, _>>();
+    let id = match id.split_once(':') {
+        Some(("remote", name)) => {
+            params.insert("name".into(), name.to_string());
+            "remote"
+        }
+        _ => id,
+    };
+    pb::Environment { id: id.to_string(), params }
 }
 
 fn request(cmd: SubmitCommand) -> anyhow::Result<(pb::SubmitJobRequest, bool)> {
@@ -175,8 +187,12 @@ fn request(cmd: SubmitCommand) -> anyhow::Result<(pb::SubmitJobRequest, bool)> {
                     (Some(n), Some(e)) if !n.is_empty() && !e.is_empty() => (n, e),
                     _ => anyhow::bail!("--task `{t}` is not `name:env[:param=value,...]`"),
                 };
-                let params: Vec<String> =
+                let mut params: Vec<String> =
                     parts.next().map(|p| p.split(',').map(str::to_string).collect()).unwrap_or_default();
+                // `name:remote:NAME,param=value,...`: the remote environment's name comes first.
+                if env == "remote" && params.first().is_some_and(|p| !p.contains('=')) {
+                    params[0] = format!("name={}", params[0]);
+                }
                 tasks.push(pb::TaskSpec {
                     name: name.to_string(),
                     environment: Some(environment(env, &key_values("--task parameter", &params)?)),
@@ -256,6 +272,7 @@ pub fn job_json(j: &pb::Job) -> serde_json::Value {
             "steps": p.steps, "recent_return": p.recent_return, "weights": p.weights,
             "policy_loss": p.policy_loss, "value_loss": p.value_loss, "entropy": p.entropy,
             "steps_per_second": p.steps_per_second, "eta_seconds": p.eta_seconds,
+            "attached_instances": p.attached_instances, "waiting_for_environment": p.waiting_for_environment,
         },
     })
 }
@@ -290,6 +307,9 @@ fn show(out: &mut dyn Write, j: &pb::Job) -> anyhow::Result<()> {
             weights_text(&p.weights),
             p.steps_per_second
         )?;
+        if let Some(games) = games_text(p) {
+            writeln!(out, "  {games}")?;
+        }
     }
     if j.resumes > 0 {
         writeln!(out, "  resumed {} time(s) from a checkpoint", j.resumes)?;
@@ -305,6 +325,15 @@ fn show(out: &mut dyn Write, j: &pb::Job) -> anyhow::Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// Remote environments: the games attached and whether the job waits for them.
+fn games_text(p: &pb::JobProgress) -> Option<String> {
+    match (p.attached_instances, p.waiting_for_environment) {
+        (0, false) => None,
+        (n, true) => Some(format!("waiting for games ({n} instances attached)")),
+        (n, false) => Some(format!("{n} game instances attached")),
+    }
 }
 
 /// Follows a job to its end; returns the exit code (0 when it succeeded).
@@ -332,13 +361,14 @@ async fn watch(
             bar.set_length(p.total_episodes.max(1));
             bar.set_position(p.episodes);
             bar.set_message(format!(
-                "phase {}/{}  mean return {:.2}  w {}  {:.0} steps/s  eta {:.0}s",
+                "phase {}/{}  mean return {:.2}  w {}  {:.0} steps/s  eta {:.0}s{}",
                 p.phase + 1,
                 p.phases,
                 p.recent_return,
                 weights_text(&p.weights),
                 p.steps_per_second,
-                p.eta_seconds
+                p.eta_seconds,
+                games_text(p).map(|g| format!("  {g}")).unwrap_or_default()
             ));
         }
         if j.state != last_state && !as_json {

@@ -8,7 +8,9 @@ use clap::{Args, Parser, Subcommand};
 use tonic::transport::Channel;
 
 pub mod act;
+pub mod attach;
 pub mod bench;
+pub mod game;
 pub mod jobs;
 pub mod json;
 pub mod models;
@@ -70,6 +72,8 @@ pub enum Command {
     /// Training jobs: submit, ls, show, watch, cancel.
     #[command(subcommand)]
     Jobs(jobs::JobsCommand),
+    /// Runs one of the engine's environments as a game attached to a job (remote environments).
+    Attach(game::AttachArgs),
 }
 
 /// `prrctl models ...`.
@@ -141,6 +145,7 @@ pub async fn run(cli: Cli, out: &mut dyn Write) -> anyhow::Result<i32> {
         }
         Command::Bench(args) => bench::run(&remote, cli.json, args, out).await,
         Command::Jobs(cmd) => jobs::run(&remote, cli.json, cmd, out).await,
+        Command::Attach(args) => game::run(&remote, cli.json, args, out).await,
     }
 }
 

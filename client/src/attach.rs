@@ -4,7 +4,6 @@
 //! (a daemon restart) with backoff, until the daemon detaches the game (the job ended).
 use std::time::Duration;
 
-use anyhow::Context as _;
 use prr_proto::v1 as pb;
 use prr_proto::v1::environments_client::EnvironmentsClient;
 use tokio_stream::StreamExt;
@@ -104,10 +103,11 @@ pub struct AttachReport {
     pub attachments: u32,
 }
 
-/// A broken stream is worth another attempt; a refusal is not.
+/// A broken stream is worth another attempt, and so is a game that was too slow once
+/// (DEADLINE_EXCEEDED); a refusal is not.
 fn retryable(s: &tonic::Status) -> bool {
     use tonic::Code::*;
-    matches!(s.code(), Unavailable | Unknown | Cancelled | Internal | Aborted)
+    matches!(s.code(), Unavailable | Unknown | Cancelled | Internal | Aborted | DeadlineExceeded)
 }
 
 /// Runs `env` as the remote environment of the job `opts` names until the daemon detaches it
@@ -180,27 +180,28 @@ async fn session(
     let channel = remote.connect().await.map_err(Failure::Broken)?;
     let mut client = EnvironmentsClient::new(channel).max_decoding_message_size(64 << 20);
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    let send = |m: pb::GameMessage| {
-        let tx = tx.clone();
-        async move { tx.send(m).await.context("the stream to prrd closed").map_err(Failure::Broken) }
-    };
-    send(attach_request(env, opts)).await?;
+    tx.send(attach_request(env, opts)).await.map_err(|_| Failure::Broken(anyhow::anyhow!("the stream closed")))?;
     let mut incoming = client.attach(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
     while let Some(m) = incoming.next().await {
-        match m?.kind {
+        let answer = match m?.kind {
             Some(pb::trainer_message::Kind::Attached(_)) => {
                 report.attachments += 1;
-                let observations = env.reset();
-                send(pb::GameMessage { kind: Some(pb::game_message::Kind::Reset(pb::Reset { observations, episode_ids: vec![] })) }).await?;
+                pb::game_message::Kind::Reset(pb::Reset { observations: env.reset(), episode_ids: vec![] })
             }
             Some(pb::trainer_message::Kind::Actions(batch)) => {
-                let steps = env.step(&actions(&batch.actions));
+                let steps = env.step(&actions(&batch.actions)).into_iter().map(instance_step).collect();
                 report.batches += 1;
-                let steps = steps.into_iter().map(instance_step).collect();
-                send(pb::GameMessage { kind: Some(pb::game_message::Kind::Step(pb::StepBatch { batch: batch.batch, steps })) }).await?;
+                pb::game_message::Kind::Step(pb::StepBatch { batch: batch.batch, steps })
             }
             Some(pb::trainer_message::Kind::Detached(d)) => return Ok(Some(d.reason)),
-            None => {}
+            None => continue,
+        };
+        if tx.send(pb::GameMessage { kind: Some(answer) }).await.is_err() {
+            // The daemon ended the stream (e.g. this game was too slow): its status says why.
+            return match incoming.next().await {
+                Some(Err(s)) => Err(s.into()),
+                _ => Err(Failure::Broken(anyhow::anyhow!("the stream to prrd closed"))),
+            };
         }
     }
     Ok(None)

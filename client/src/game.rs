@@ -96,7 +96,12 @@ impl VectorEnv for BuiltinEnvs {
                 };
                 let mut obs = vec![0.0; size];
                 let s = env.step(&action, rng, &mut obs);
-                let mut out = InstanceStep { reward: s.reward, terminated: s.terminated, truncated: s.truncated, ..Default::default() };
+                let mut out = InstanceStep {
+                    reward: s.reward,
+                    terminated: s.terminated,
+                    truncated: s.truncated,
+                    ..Default::default()
+                };
                 if s.terminated || s.truncated {
                     if s.truncated {
                         out.final_observation = obs.clone();

@@ -91,12 +91,7 @@ fn check_spaces(stack: &Stack, tasks: &[TaskEnv]) -> Result<()> {
         {
             return Err(Error::FailedPrecondition(format!(
                 "task {}: environment {} has observation size {} and action space {:?}; the stack has {} and {:?}",
-                t.name,
-                t.env.id,
-                observation_size,
-                action_space,
-                stack.observation_size,
-                stack.action_space
+                t.name, t.env.id, observation_size, action_space, stack.observation_size, stack.action_space
             )));
         }
     }
@@ -159,11 +154,7 @@ pub fn module_setup(
 ) -> Result<(Stack, Setup)> {
     check_spaces(stack, tasks)?;
     let (observation_size, action_space) = tasks[0].env.spaces()?;
-    let stack = if stack.modules.is_empty() {
-        Stack::new(observation_size, action_space)
-    } else {
-        stack.clone()
-    };
+    let stack = if stack.modules.is_empty() { Stack::new(observation_size, action_space) } else { stack.clone() };
     let mut weights = latest_weights(&stack);
     weights.push(if stack.modules.is_empty() { 1.0 } else { 0.0 });
     let setup = Setup {

@@ -151,9 +151,10 @@ impl Daemon {
         let (reflection, reflection_alpha) = reflection()?;
         let (policy, models, training) = services(&state);
         let limit = state.config.max_message_bytes;
-        let environments = EnvironmentsServer::new(EnvironmentsApi { hub: state.jobs.hub().clone(), jobs: state.jobs.clone() })
-            .max_decoding_message_size(limit)
-            .max_encoding_message_size(limit);
+        let environments =
+            EnvironmentsServer::new(EnvironmentsApi { hub: state.jobs.hub().clone(), jobs: state.jobs.clone() })
+                .max_decoding_message_size(limit)
+                .max_encoding_message_size(limit);
         let calls = state.calls.clone();
         let stop = CancellationToken::new();
         let mut builder = tonic::transport::Server::builder();

@@ -11,5 +11,6 @@ mod models;
 mod policy;
 mod process;
 mod reload;
+mod remote;
 mod shutdown;
 mod tls;

@@ -69,7 +69,10 @@ impl RemoteSpec {
             Error::param("observation_size", "a remote environment trained from nothing needs its observation size")
         })?;
         let a = self.action_space.ok_or_else(|| {
-            Error::param("actions", "a remote environment trained from nothing needs `actions` (discrete) or `action_dim`")
+            Error::param(
+                "actions",
+                "a remote environment trained from nothing needs `actions` (discrete) or `action_dim`",
+            )
         })?;
         Ok((o, a))
     }

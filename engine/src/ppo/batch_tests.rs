@@ -72,7 +72,8 @@ impl EnvBatch for Varying {
 
 #[test]
 fn a_batch_may_change_size_and_lose_environments_mid_rollout() {
-    let cfg = PpoConfig { num_envs: 3, num_steps: 16, epochs: 2, minibatches: 4, hidden: vec![8], ..PpoConfig::default() };
+    let cfg =
+        PpoConfig { num_envs: 3, num_steps: 16, epochs: 2, minibatches: 4, hidden: vec![8], ..PpoConfig::default() };
     let setup = Setup {
         frozen: vec![],
         trainable: Some(Mlp::orthogonal(&[4, 8, 2], 0.01, cfg.activation, &mut Stream::ModuleInit.rng(1))),

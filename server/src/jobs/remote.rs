@@ -16,7 +16,10 @@ impl JobSpec {
         let tasks: Vec<RemoteTask> = all
             .iter()
             .filter(|t| t.env.is_remote())
-            .map(|t| RemoteTask { task: t.name.clone(), environment: t.env.params.get("name").cloned().unwrap_or_default() })
+            .map(|t| RemoteTask {
+                task: t.name.clone(),
+                environment: t.env.params.get("name").cloned().unwrap_or_default(),
+            })
             .collect();
         let (observation_size, action_space) = all.first()?.env.spaces().ok()?;
         (!tasks.is_empty()).then_some(JobEnvs { tasks, observation_size, action_space })

@@ -181,7 +181,9 @@ fn known_environments() -> String {
 /// An engine parameter error as a field of `field`'s parameters.
 fn env_param(field: &str, e: prr_engine::Error) -> Error {
     match e {
-        prr_engine::Error::InvalidParameter { name, reason } => Error::invalid(format!("{field}.params.{name}"), reason),
+        prr_engine::Error::InvalidParameter { name, reason } => {
+            Error::invalid(format!("{field}.params.{name}"), reason)
+        }
         other => Error::invalid(field, other),
     }
 }

@@ -59,7 +59,8 @@ async fn a_panicking_job_fails_with_the_message_and_the_next_job_still_runs() {
     std::fs::create_dir_all(&data).unwrap();
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
-    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default())).unwrap();
+    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()))
+        .unwrap();
     // Chosen before the submission: job ids start at 1 in a new store.
     PANICKING_JOB.store(1, Ordering::SeqCst);
     let first = jobs.submit(jobs.validate(&scratch("first")).unwrap()).unwrap();
@@ -88,8 +89,12 @@ fn non_finite_progress_round_trips_and_old_null_rows_and_columns_still_open() {
     let dir = std::env::temp_dir().join(format!("prrd-store-nan-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join(STORE_FILE);
-    let spec =
-        spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10, max_memory_bytes: 1 << 30, max_remote_instances: 1024 }).unwrap();
+    let spec = spec::validate(
+        &scratch("t"),
+        &NoModels,
+        Limits { max_episodes: 10, max_memory_bytes: 1 << 30, max_remote_instances: 1024 },
+    )
+    .unwrap();
     let progress = JobProgress {
         recent_return: f32::NAN,
         weights: vec![1.0, f32::INFINITY, f32::NEG_INFINITY],

@@ -77,7 +77,10 @@ mod tests {
         let msg = field(step_reply(&bad, 3, 2, 4).unwrap_err());
         assert_eq!(msg, "steps[1].observation: 5 numbers where the job's observation_size is 4");
         bad.steps[1].observation = vec![0.0, f32::NAN, 0.0, 0.0];
-        assert_eq!(field(step_reply(&bad, 3, 2, 4).unwrap_err()), "steps[1].observation[1]: NaN is not a finite number");
+        assert_eq!(
+            field(step_reply(&bad, 3, 2, 4).unwrap_err()),
+            "steps[1].observation[1]: NaN is not a finite number"
+        );
         let mut bad = ok.clone();
         bad.steps[0].reward = f32::INFINITY;
         assert!(field(step_reply(&bad, 3, 2, 4).unwrap_err()).starts_with("steps[0].reward"));
@@ -87,6 +90,8 @@ mod tests {
         bad.steps[0].final_observation = vec![0.0; 4];
         assert_eq!(step_reply(&bad, 3, 2, 4), Ok(()));
         assert_eq!(reset(&Reset { observations: vec![0.0; 8] }, 2, 4), Ok(()));
-        assert!(field(reset(&Reset { observations: vec![0.0; 7] }, 2, 4).unwrap_err()).starts_with("reset.observations"));
+        assert!(
+            field(reset(&Reset { observations: vec![0.0; 7] }, 2, 4).unwrap_err()).starts_with("reset.observations")
+        );
     }
 }

@@ -7,7 +7,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use prr_engine::ppo::{Episode, EnvBatch, SlotState, StepBatch};
+use prr_engine::ppo::{EnvBatch, Episode, SlotState, StepBatch};
 use prr_engine::space::{Action, ActionSpace};
 
 use super::hub::Hub;
@@ -55,7 +55,18 @@ impl RemoteEnvs {
         status: StatusReport,
     ) -> Self {
         let out = StepBatch::new(0, observation_size);
-        RemoteEnvs { hub, job, tasks, observation_size, action_space, held: vec![], obs: vec![], out, updates: 0, status }
+        RemoteEnvs {
+            hub,
+            job,
+            tasks,
+            observation_size,
+            action_space,
+            held: vec![],
+            obs: vec![],
+            out,
+            updates: 0,
+            status,
+        }
     }
 
     fn report(&self, waiting: bool) {
@@ -120,7 +131,11 @@ impl RemoteEnvs {
         let (offset, n, updates) = (self.held[k].offset, self.held[k].instances, self.updates);
         let Some(conn) = self.held[k].conn.as_mut() else { return };
         conn.batch += 1;
-        let m = ToGame::Actions { batch: conn.batch, actions: actions[offset..offset + n].to_vec(), policy_version: updates };
+        let m = ToGame::Actions {
+            batch: conn.batch,
+            actions: actions[offset..offset + n].to_vec(),
+            policy_version: updates,
+        };
         if !conn.send(m) {
             self.detach(k, None);
         }

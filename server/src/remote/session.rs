@@ -126,8 +126,16 @@ pub async fn run(
     let task = ticket.task.clone();
     tracing::info!(job = ticket.job, connection = ticket.connection_id, client = %ticket.client, instances, %task, "game attached");
     let episodes = vec![(0.0, 0, true); instances];
-    let conn =
-        Connection { ticket, task, to_game: out, from_game, obs: reset.observations, batch: 0, episodes, _alive: alive };
+    let conn = Connection {
+        ticket,
+        task,
+        to_game: out,
+        from_game,
+        obs: reset.observations,
+        batch: 0,
+        episodes,
+        _alive: alive,
+    };
     hub.join(conn);
     loop {
         tokio::select! {

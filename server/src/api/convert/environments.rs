@@ -42,9 +42,12 @@ pub fn attach_request(m: pb::GameMessage) -> remote::Result<AttachRequest> {
         ),
         (true, false) => Target::Environment(r.environment),
         (false, false) => return Err(Error::invalid("attach.environment", "give `job_id` or `environment`, not both")),
-        (true, true) => return Err(Error::invalid("attach.job_id", "give the job's id or its remote environment's name")),
+        (true, true) => {
+            return Err(Error::invalid("attach.job_id", "give the job's id or its remote environment's name"));
+        }
     };
-    let client = if r.client_version.is_empty() { r.client_name } else { format!("{} {}", r.client_name, r.client_version) };
+    let client =
+        if r.client_version.is_empty() { r.client_name } else { format!("{} {}", r.client_name, r.client_version) };
     Ok(AttachRequest {
         protocol_version: r.protocol_version,
         target,

@@ -400,3 +400,47 @@ async fn after_a_restart_the_games_attach_again_and_the_job_finishes() {
     assert_eq!(report.reason, format!("job {id} succeeded"));
     assert!(attempts >= 2, "the game attached again after the restart: {attempts}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_acquisition_is_fed_by_one_game_per_task() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), tweak(10_000, 30.0)).await;
+    let task =
+        |name: &str| pb::TaskSpec { name: name.into(), environment: Some(remote_env(&format!("pole-{name}"), true)) };
+    let mask = |level: u32, tasks: &[&str], episodes: u64| pb::MaskSpec {
+        level,
+        tasks: tasks.iter().map(|t| t.to_string()).collect(),
+        episodes,
+    };
+    let r = pb::SubmitJobRequest {
+        kind: pb::JobKind::Acquire as i32,
+        model: "poles".into(),
+        tasks: vec![task("a"), task("b")],
+        masks: vec![mask(0, &["a", "b"], 40), mask(1, &["b"], 30)],
+        hyperparameters: Some(hp(QUICK)),
+        ..Default::default()
+    };
+    let id = submit(&d, r).await;
+    let game = |name: &'static str, seed: u64| {
+        let remote = game_remote(&d, Some(&d.admin_token));
+        let opts = AttachOptions { environment: format!("pole-{name}"), ..options("") };
+        tokio::spawn(async move {
+            let mut envs = BuiltinEnvs::new(&EnvSpec::new("cartpole"), 4, seed)?;
+            attach(&remote, &mut envs, &opts).await
+        })
+    };
+    let b = game("b", 2);
+    // The first mask needs both tasks: it waits for game a.
+    let j = wait_until(&d, &id, 30, |j| attached(j) == 4).await;
+    assert!(j.progress.as_ref().is_some_and(|p| p.waiting_for_environment && p.steps == 0), "{j:?}");
+    let a = game("a", 1);
+    let j = wait_until(&d, &id, 120, ended).await;
+    succeeded(&j);
+    let (a, b) = (a.await.unwrap().unwrap(), b.await.unwrap().unwrap());
+    assert!(a.reason.contains("succeeded") && b.reason.contains("succeeded"), "{a:?} {b:?}");
+    // Game b fed both masks, game a only the first.
+    assert!(b.batches > a.batches && a.batches > 0, "{a:?} {b:?}");
+    let served = d.state.registry.resolve("poles", 0).unwrap();
+    let tasks: Vec<&str> = served.model.stack.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(tasks, ["a", "b"]);
+}

@@ -13,6 +13,9 @@ use prr_engine::runner;
 pub enum BenchCommand {
     /// PPO training throughput on CartPole (CleanRL's batch shape and a wide one) and FetchTheKey key=3.
     Train(BenchTrainArgs),
+    /// PPO training throughput on CartPole stepped by remote games (1 x 8 and 4 x 8 instances)
+    /// next to in-process environments of the same shape.
+    Remote(super::bench_remote::BenchRemoteArgs),
 }
 
 /// Arguments of `prrd bench train`.

@@ -6,6 +6,7 @@ use clap::Subcommand;
 use prr_engine::env::EnvSpec;
 
 pub mod bench;
+pub mod bench_remote;
 pub mod env;
 pub mod eval;
 pub mod experiment;
@@ -20,7 +21,8 @@ pub enum EngineCommand {
     /// Environment tools: `prrd env render fetch-the-key --keys 3 --seed 1`.
     #[command(subcommand)]
     Env(env::EnvCommand),
-    /// Benchmarks: `prrd bench train` prints PPO training throughput.
+    /// Benchmarks: `prrd bench train` prints PPO training throughput, `prrd bench remote` the
+    /// same with remote games.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Plays episodes of an environment with a served task's actions (GetAction over gRPC) and
@@ -34,6 +36,7 @@ pub fn run(cmd: EngineCommand) -> anyhow::Result<i32> {
         EngineCommand::Experiment(a) => experiment::run(a),
         EngineCommand::Env(cmd) => env::run(cmd),
         EngineCommand::Bench(BenchCommand::Train(a)) => bench::train(a),
+        EngineCommand::Bench(BenchCommand::Remote(a)) => bench_remote::remote(a),
         EngineCommand::Eval(a) => eval::run(a),
     }
 }

@@ -175,7 +175,7 @@ async fn try_attach(d: &TestDaemon, token: Option<&str>, request: pb::AttachRequ
     tx.send(first).await.unwrap();
     let result = client.attach(tokio_stream::wrappers::ReceiverStream::new(rx)).await;
     drop(tx);
-    result.err().expect("refused")
+    result.expect_err("refused")
 }
 
 fn cartpole_request(job: &str) -> pb::AttachRequest {

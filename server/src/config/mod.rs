@@ -12,7 +12,7 @@ pub mod check;
 
 use args::FileConfig;
 pub use args::ServeArgs;
-pub use check::ConfigError;
+pub use check::{ConfigError, DEFAULT_MAX_MESSAGE_BYTES};
 
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
@@ -28,8 +28,6 @@ pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
 pub const DEFAULT_MODELS: &str = "models";
 /// Default Prometheus metrics address.
 pub const DEFAULT_METRICS_LISTEN: &str = "127.0.0.1:9090";
-/// Default largest gRPC message, in bytes, that the daemon decodes or sends (16 MiB).
-pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 16 << 20;
 /// Default grace period for calls in flight at shutdown, in seconds.
 pub const DEFAULT_GRACE_PERIOD_SECS: f64 = 10.0;
 

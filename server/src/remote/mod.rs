@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use prr_engine::space::{Action, ActionSpace};
 
-use crate::config::check::ConfigError;
+use crate::config::check::{ConfigError, DEFAULT_MAX_MESSAGE_BYTES};
 
 mod check;
 pub mod envs;
@@ -96,7 +96,7 @@ impl Default for RemoteConfig {
             wait: Duration::from_secs_f64(DEFAULT_WAIT_SECS),
             max_instances_per_connection: DEFAULT_MAX_INSTANCES_PER_CONNECTION,
             max_instances_per_job: DEFAULT_MAX_INSTANCES_PER_JOB,
-            max_message_bytes: crate::config::DEFAULT_MAX_MESSAGE_BYTES,
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
         }
     }
 }

@@ -363,7 +363,9 @@ async fn after_a_restart_the_games_attach_again_and_the_job_finishes() {
         }
     };
     let d = TestDaemon::start(root.path(), config(data.path())).await;
-    let id = submit(&d, scratch("cartpole", 300, QUICK)).await;
+    // A policy that hardly learns keeps episodes short: 2000 of them take a few seconds.
+    let slow = [("num_steps", 64.0), ("epochs", 1.0), ("minibatches", 1.0), ("learning_rate", 1e-6)];
+    let id = submit(&d, scratch("cartpole", 2000, &slow)).await;
     // A game that reconnects: the daemon comes back on another port, so the test points it
     // there through a shared address.
     let addr = Arc::new(std::sync::Mutex::new(d.addr.to_string()));
@@ -443,4 +445,31 @@ async fn an_acquisition_is_fed_by_one_game_per_task() {
     let served = d.state.registry.resolve("poles", 0).unwrap();
     let tasks: Vec<&str> = served.model.stack.tasks.iter().map(|t| t.name.as_str()).collect();
     assert_eq!(tasks, ["a", "b"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_shutdown_stops_a_job_that_waits_for_games_and_it_waits_again_after_the_restart() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let config = |data: &Path| {
+        let data = data.to_path_buf();
+        move |c: &mut ServeConfig| {
+            c.auth.admin_token_file = data.join(prr_server::api::auth::ADMIN_TOKEN_FILE);
+            c.data_dir = data;
+            c.remote.wait = Duration::from_secs(60);
+        }
+    };
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let id = submit(&d, scratch("later", 20, QUICK)).await;
+    wait_until(&d, &id, 30, |j| j.progress.as_ref().is_some_and(|p| p.waiting_for_environment)).await;
+    let stopping = Instant::now();
+    d.stop().await.unwrap();
+    // The job thread stopped waiting at once (not after the 10 s grace period nor the 60 s
+    // wait), and the job is not failed.
+    assert!(stopping.elapsed() < Duration::from_secs(5), "{:?}", stopping.elapsed());
+    let d = TestDaemon::start(root.path(), config(data.path())).await;
+    let j = wait_until(&d, &id, 30, |j| j.progress.as_ref().is_some_and(|p| p.waiting_for_environment)).await;
+    assert_eq!(j.state, pb::JobState::Running as i32, "{j:?}");
+    let report = cartpole_game(&d, &id, 4, 1).await.unwrap().unwrap();
+    assert_eq!(report.reason, format!("job {id} succeeded"));
 }

@@ -1,6 +1,7 @@
 //! Jobs on remote environments: what the hub must know of a job ([`JobSpec::remote_envs`]), the
 //! batch a phase steps ([`RemoteEnvs`]), and the attached instances in the job's progress.
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use prr_engine::ppo::EnvBatch;
 
@@ -53,8 +54,10 @@ impl Jobs {
                 jobs.set_remote_status(id, attached, waiting);
             }
         });
-        let batch = RemoteEnvs::new(self.hub.clone(), id, tasks, envs.observation_size, envs.action_space, status);
-        Some(Box::new(batch))
+        let me = self.me.clone();
+        let shutting_down = Box::new(move || me.upgrade().is_none_or(|jobs| jobs.shutting_down.load(Ordering::SeqCst)));
+        let spaces = (envs.observation_size, envs.action_space);
+        Some(Box::new(RemoteEnvs::new(self.hub.clone(), (id, tasks), spaces, status, shutting_down)))
     }
 
     /// Records the instances attached to job `id` and whether it waits for games, and tells

@@ -42,31 +42,24 @@ pub struct RemoteEnvs {
     out: StepBatch,
     updates: u64,
     status: StatusReport,
+    /// Whether the daemon shuts down: a rollout waiting for games stops then (the job resumes
+    /// from its last checkpoint at the next start).
+    shutting_down: Box<dyn Fn() -> bool + Send>,
 }
 
 impl RemoteEnvs {
-    /// The batch of job `job`'s phase over `tasks`.
+    /// The batch of job `job`'s phase over `tasks`; `status` hears of the games attached,
+    /// `shutting_down` says when to stop waiting for them.
     pub fn new(
         hub: Arc<Hub>,
-        job: u64,
-        tasks: Vec<String>,
-        observation_size: usize,
-        action_space: ActionSpace,
+        (job, tasks): (u64, Vec<String>),
+        (observation_size, action_space): (usize, ActionSpace),
         status: StatusReport,
+        shutting_down: Box<dyn Fn() -> bool + Send>,
     ) -> Self {
         let out = StepBatch::new(0, observation_size);
-        RemoteEnvs {
-            hub,
-            job,
-            tasks,
-            observation_size,
-            action_space,
-            held: vec![],
-            obs: vec![],
-            out,
-            updates: 0,
-            status,
-        }
+        let (held, obs, updates) = (Vec::new(), Vec::new(), 0);
+        RemoteEnvs { hub, job, tasks, observation_size, action_space, held, obs, out, updates, status, shutting_down }
     }
 
     fn report(&self, waiting: bool) {
@@ -217,7 +210,7 @@ impl EnvBatch for RemoteEnvs {
         let started = Instant::now();
         while let Some(missing) = self.missing_task().map(str::to_string) {
             self.report(true);
-            if cancelled() {
+            if cancelled() || (self.shutting_down)() {
                 return Err(prr_engine::Error::Cancelled);
             }
             let wait = self.hub.config().wait;

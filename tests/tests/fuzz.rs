@@ -303,7 +303,10 @@ fn templates() -> HashMap<&'static str, Vec<Vec<u8>>> {
         ("prr.v1.Training.GetJob", vec![id("1")]),
         ("prr.v1.Training.CancelJob", vec![id("2")]),
         ("prr.v1.Training.WatchJob", vec![id("1")]),
-        ("prr.v1.Training.ListJobs", vec![pb::ListJobsRequest { states: vec![2] }.encode_to_vec()]),
+        (
+            "prr.v1.Training.ListJobs",
+            vec![pb::ListJobsRequest { states: vec![2], page_size: 10, ..Default::default() }.encode_to_vec()],
+        ),
         ("grpc.health.v1.Health.Check", vec![health.clone()]),
         ("grpc.health.v1.Health.Watch", vec![health]),
         ("grpc.reflection.v1.ServerReflection.ServerReflectionInfo", vec![list.clone()]),

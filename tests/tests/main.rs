@@ -13,5 +13,6 @@ mod models;
 mod policy;
 mod process;
 mod reload;
+mod remote;
 mod shutdown;
 mod tls;

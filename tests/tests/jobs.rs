@@ -728,6 +728,10 @@ async fn list_jobs_pages_and_prrctl_follows_the_pages() {
         training(&d).cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap();
         ids.push(id.parse::<u64>().unwrap());
     }
+    // A job the pool had started ends when its thread sees the cancel: wait for every one.
+    for id in &ids {
+        wait_until(&d, &id.to_string(), ended).await;
+    }
     let list = |size: u32, token: &str, states: Vec<i32>| {
         let r = pb::ListJobsRequest { states, page_size: size, page_token: token.into() };
         let mut t = training(&d);

@@ -7,10 +7,17 @@
 //! always complete; an interrupted save leaves at most a `.tmp-*` folder, which [`versions`] and
 //! [`names`] ignore.
 //!
-//! [`load`] checks everything: the manifest's format version, name and version against the
-//! folder, every module file's path, SHA-256 and ONNX structure, the shapes against the manifest,
-//! and finally [`Stack::validate`]. Every refusal is an [`Error::Artifact`] naming the offending
-//! file.
+//! [`read`] (and [`load`], which keeps only the model) checks everything: the manifest's format
+//! version, name and version against the folder, every module file's path, SHA-256 and ONNX
+//! structure, the shapes against the manifest, and finally [`Stack::validate`]. Every refusal is
+//! an [`Error::Artifact`] naming the offending file.
+//!
+//! Each file is read once, carefully ([`ReadLimits`]): what is not a regular file (a FIFO, a
+//! socket, a device) is refused from its metadata before it is opened, and opened without
+//! blocking, so it cannot hang the reader; so is a file over the size limit, and, given a models
+//! root, a path whose symlinks resolve outside it. The bytes hashed and parsed are the bytes
+//! [`read`] returns ([`Folder::modules`]), which ONNX Runtime sessions are built from
+//! (`runtime::StackSession::from_folder`): nothing is read twice.
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::path::{Component, Path, PathBuf};
@@ -35,6 +42,144 @@ pub const MANIFEST: &str = "prr.json";
 pub const MAX_NAME_LEN: usize = 64;
 /// Prefix of the temporary folders [`save`] writes into.
 pub const TMP_PREFIX: &str = ".tmp-";
+/// Default largest file [`read`] accepts: 256 MiB.
+pub const DEFAULT_MAX_FILE_BYTES: u64 = 256 << 20;
+
+/// How carefully [`read`] reads a model folder.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ReadLimits {
+    /// Largest file, in bytes, that is read (the manifest and each module file).
+    pub max_file_bytes: u64,
+    /// When set, every file read (and the version folder itself) must resolve, symlinks
+    /// followed, to a path inside this folder.
+    pub root: Option<PathBuf>,
+}
+
+impl Default for ReadLimits {
+    fn default() -> Self {
+        ReadLimits { max_file_bytes: DEFAULT_MAX_FILE_BYTES, root: None }
+    }
+}
+
+impl ReadLimits {
+    /// The default limits, confined to `root`.
+    pub fn within(root: &Path) -> Self {
+        ReadLimits { root: Some(root.to_path_buf()), ..ReadLimits::default() }
+    }
+}
+
+/// A model folder read into memory by [`read`]: the model, and the bytes of its module files that
+/// were checked.
+#[derive(Clone, Debug)]
+pub struct Folder {
+    /// The model.
+    pub model: Model,
+    /// One per module, in stack order.
+    pub modules: Vec<ModuleFile>,
+}
+
+/// One module file as read and checked.
+#[derive(Clone, Debug)]
+pub struct ModuleFile {
+    /// The file (for error messages).
+    pub path: PathBuf,
+    /// Its bytes: the ones whose SHA-256 matched the manifest and that parsed as the module.
+    pub bytes: Vec<u8>,
+}
+
+/// What a file that is not a regular file is, for the refusal.
+fn file_kind(t: fs::FileType) -> &'static str {
+    use std::os::unix::fs::FileTypeExt as _;
+    if t.is_dir() {
+        "a folder"
+    } else if t.is_fifo() {
+        "a FIFO"
+    } else if t.is_socket() {
+        "a socket"
+    } else if t.is_char_device() {
+        "a character device"
+    } else if t.is_block_device() {
+        "a block device"
+    } else if t.is_symlink() {
+        "a symlink"
+    } else {
+        "not a regular file"
+    }
+}
+
+/// `path` resolved (every symlink followed), refused (naming it) when it leaves `limits.root`.
+/// `Ok(None)`: it does not exist.
+fn confined(path: &Path, limits: &ReadLimits) -> Result<Option<PathBuf>> {
+    let resolved = match fs::canonicalize(path) {
+        Ok(p) => p,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    if let Some(root) = &limits.root {
+        let root = fs::canonicalize(root).map_err(|e| Error::io(root, e))?;
+        if !resolved.starts_with(&root) {
+            return Err(Error::artifact(
+                path,
+                format!("resolves to {}, outside the models root {}", resolved.display(), root.display()),
+            ));
+        }
+    }
+    Ok(Some(resolved))
+}
+
+/// Reads one file of a model folder, carefully (see the module docs). `Ok(None)`: it does not
+/// exist.
+fn read_file(path: &Path, limits: &ReadLimits) -> Result<Option<Vec<u8>>> {
+    use std::io::Read as _;
+    use std::os::unix::fs::{MetadataExt as _, OpenOptionsExt as _};
+    let Some(resolved) = confined(path, limits)? else { return Ok(None) };
+    let check = |meta: &fs::Metadata| -> Result<()> {
+        if !meta.file_type().is_file() {
+            return Err(Error::artifact(path, format!("is {}, not a regular file", file_kind(meta.file_type()))));
+        }
+        if meta.len() > limits.max_file_bytes {
+            return Err(Error::artifact(
+                path,
+                format!(
+                    "is {} bytes, over the limit of {} bytes (--max-model-file-mb)",
+                    meta.len(),
+                    limits.max_file_bytes
+                ),
+            ));
+        }
+        Ok(())
+    };
+    // Metadata first: a FIFO or a device is refused without being opened.
+    let before = match fs::metadata(&resolved) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    check(&before)?;
+    // Non-blocking, so that a file swapped for a FIFO meanwhile cannot hang the open or the
+    // read; not following a symlink swapped in meanwhile; never a controlling terminal.
+    let flags = rustix::fs::OFlags::NONBLOCK | rustix::fs::OFlags::NOFOLLOW | rustix::fs::OFlags::NOCTTY;
+    let mut file = match fs::OpenOptions::new().read(true).custom_flags(flags.bits() as i32).open(&resolved) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    let opened = file.metadata().map_err(|e| Error::io(path, e))?;
+    check(&opened)?;
+    if (opened.dev(), opened.ino()) != (before.dev(), before.ino()) {
+        return Err(Error::artifact(path, "changed while it was being opened"));
+    }
+    // At most one byte past the limit: a file that grew after the check is refused too.
+    let mut bytes = Vec::with_capacity(opened.len() as usize);
+    (&mut file).take(limits.max_file_bytes + 1).read_to_end(&mut bytes).map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > limits.max_file_bytes {
+        return Err(Error::artifact(
+            path,
+            format!("grew past the limit of {} bytes (--max-model-file-mb) while it was read", limits.max_file_bytes),
+        ));
+    }
+    Ok(Some(bytes))
+}
 
 /// Where a model came from: enough to reproduce or audit it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
@@ -269,35 +414,40 @@ pub fn save(model: &Model, models_root: &Path) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// Reads and parses `dir/prr.json`, checking its format version first. Does not look at the
-/// module files (see [`load`]).
+/// Reads and parses `dir/prr.json` with the default [`ReadLimits`], checking its format version
+/// first. Does not look at the module files (see [`load`]).
 pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+    read_manifest_with(dir, &ReadLimits::default())
+}
+
+/// [`read_manifest`] with the given limits.
+pub fn read_manifest_with(dir: &Path, limits: &ReadLimits) -> Result<Manifest> {
     let path = dir.join(MANIFEST);
-    let text = match fs::read_to_string(&path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::artifact(&path, format!("missing manifest {MANIFEST}")));
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::InvalidData => {
-            return Err(Error::artifact(&path, format!("unparsable manifest: not UTF-8 ({e})")));
-        }
-        Err(e) => return Err(Error::io(&path, e)),
+    let Some(bytes) = read_file(&path, limits)? else {
+        return Err(Error::artifact(&path, format!("missing manifest {MANIFEST}")));
     };
+    parse_manifest(&path, &bytes)
+}
+
+/// Parses the bytes of the manifest `path`, checking its format version first.
+pub fn parse_manifest(path: &Path, bytes: &[u8]) -> Result<Manifest> {
+    let text = std::str::from_utf8(bytes)
+        .map_err(|e| Error::artifact(path, format!("unparsable manifest: not UTF-8 ({e})")))?;
     let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| Error::artifact(&path, format!("unparsable manifest: {e}")))?;
+        serde_json::from_str(text).map_err(|e| Error::artifact(path, format!("unparsable manifest: {e}")))?;
     match value.get("format_version").and_then(serde_json::Value::as_u64) {
         Some(v) if v == u64::from(FORMAT_VERSION) => {}
         Some(v) => {
             return Err(Error::artifact(
-                &path,
+                path,
                 format!("unknown format version {v} (this build reads version {FORMAT_VERSION})"),
             ));
         }
         None => {
-            return Err(Error::artifact(&path, "unparsable manifest: no numeric `format_version` field"));
+            return Err(Error::artifact(path, "unparsable manifest: no numeric `format_version` field"));
         }
     }
-    serde_json::from_value(value).map_err(|e| Error::artifact(&path, format!("unparsable manifest: {e}")))
+    serde_json::from_value(value).map_err(|e| Error::artifact(path, format!("unparsable manifest: {e}")))
 }
 
 /// Checks that a manifest file entry is one plain file name inside the folder.
@@ -317,14 +467,11 @@ pub fn module_path(dir: &Path, entry: &ModuleEntry) -> Result<PathBuf> {
     Ok(dir.join(file))
 }
 
-/// Reads a module file and checks it against the manifest entry's SHA-256.
-pub fn read_module_file(path: &Path, entry: &ModuleEntry) -> Result<Vec<u8>> {
-    let bytes = match fs::read(path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::artifact(path, format!("module file of `{}` is missing", entry.id)));
-        }
-        Err(e) => return Err(Error::io(path, e)),
+/// Reads a module file (carefully, with `limits`) and checks it against the manifest entry's
+/// SHA-256.
+pub fn read_module_file(path: &Path, entry: &ModuleEntry, limits: &ReadLimits) -> Result<Vec<u8>> {
+    let Some(bytes) = read_file(path, limits)? else {
+        return Err(Error::artifact(path, format!("module file of `{}` is missing", entry.id)));
     };
     let digest = sha256_hex(&bytes);
     if !digest.eq_ignore_ascii_case(&entry.sha256) {
@@ -347,10 +494,20 @@ fn folder_names(dir: &Path) -> Option<(String, String)> {
     }
 }
 
-/// Loads and validates the model in `dir` (a `models_root/<name>/<version>` folder).
+/// Loads and validates the model in `dir` (a `models_root/<name>/<version>` folder), with the
+/// default [`ReadLimits`]; see [`read`].
 pub fn load(dir: &Path) -> Result<Model> {
-    let manifest = read_manifest(dir)?;
+    read(dir, &ReadLimits::default()).map(|f| f.model)
+}
+
+/// Reads the model folder `dir` (a `models_root/<name>/<version>` folder) once, with `limits`,
+/// and validates it: the model, and the module files' bytes that were checked.
+pub fn read(dir: &Path, limits: &ReadLimits) -> Result<Folder> {
     let manifest_path = dir.join(MANIFEST);
+    if confined(dir, limits)?.is_none() {
+        return Err(Error::artifact(&manifest_path, format!("missing manifest {MANIFEST}")));
+    }
+    let manifest = read_manifest_with(dir, limits)?;
     let bad = |reason: String| Error::artifact(&manifest_path, reason);
 
     // The manifest must describe the folder it is in.
@@ -369,6 +526,7 @@ pub fn load(dir: &Path) -> Result<Model> {
     }
 
     let mut modules = Vec::with_capacity(manifest.modules.len());
+    let mut module_files = Vec::with_capacity(manifest.modules.len());
     let (mut ids, mut files) = (BTreeSet::new(), BTreeSet::new());
     for entry in &manifest.modules {
         if !ids.insert(entry.id.as_str()) {
@@ -377,7 +535,9 @@ pub fn load(dir: &Path) -> Result<Model> {
         if !files.insert(entry.file.as_str()) || entry.file == MANIFEST {
             return Err(bad(format!("module file `{}` is used twice", entry.file)));
         }
-        modules.push(load_module(dir, &manifest, entry)?);
+        let (module, file) = load_module(dir, &manifest, entry, limits)?;
+        modules.push(module);
+        module_files.push(file);
     }
 
     let mut task_names = BTreeSet::new();
@@ -397,15 +557,21 @@ pub fn load(dir: &Path) -> Result<Model> {
             .collect(),
     };
     stack.validate().map_err(|r| bad(format!("invalid stack: {r}")))?;
-    Ok(Model { name: manifest.name, version: manifest.version, stack, provenance: manifest.provenance })
+    let model = Model { name: manifest.name, version: manifest.version, stack, provenance: manifest.provenance };
+    Ok(Folder { model, modules: module_files })
 }
 
 /// Module `entry` of the folder `dir`: its file read, checked against its SHA-256 and parsed,
 /// and its shapes checked against the manifest.
-fn load_module(dir: &Path, manifest: &Manifest, entry: &ModuleEntry) -> Result<Module> {
+fn load_module(
+    dir: &Path,
+    manifest: &Manifest,
+    entry: &ModuleEntry,
+    limits: &ReadLimits,
+) -> Result<(Module, ModuleFile)> {
     let width = manifest.action_space.output_size();
     let path = module_path(dir, entry)?;
-    let bytes = read_module_file(&path, entry)?;
+    let bytes = read_module_file(&path, entry, limits)?;
     let mlp =
         module_from_onnx(&bytes).map_err(|r| Error::artifact(&path, format!("not a valid prr ONNX module: {r}")))?;
     let shape_err = |what: String| Error::artifact(&path, format!("shape mismatch with the manifest: {what}"));
@@ -429,7 +595,8 @@ fn load_module(dir: &Path, manifest: &Manifest, entry: &ModuleEntry) -> Result<M
     if mlp.activation != entry.activation {
         return Err(shape_err(format!("activation is {:?}, the manifest says {:?}", mlp.activation, entry.activation)));
     }
-    Ok(Module { level: entry.level, id: entry.id.clone(), mask: entry.mask.clone(), mlp })
+    let module = Module { level: entry.level, id: entry.id.clone(), mask: entry.mask.clone(), mlp };
+    Ok((module, ModuleFile { path, bytes }))
 }
 
 /// The versions of model `name` under `models_root`, ascending: only folders whose name is a
@@ -497,6 +664,11 @@ pub fn git_revision() -> String {
         .or_else(|| try_in(Some(Path::new(env!("CARGO_MANIFEST_DIR")))))
         .unwrap_or_else(|| "unknown".to_string())
 }
+
+#[cfg(test)]
+mod proptests;
+#[cfg(test)]
+mod reading_tests;
 
 #[cfg(test)]
 pub(crate) mod tests {
@@ -637,13 +809,13 @@ pub(crate) mod tests {
     }
 
     /// Saves the sample model and returns (tempdir guard, version folder).
-    fn saved(continuous: bool) -> (tempfile::TempDir, PathBuf) {
+    pub(super) fn saved(continuous: bool) -> (tempfile::TempDir, PathBuf) {
         let root = tempfile::tempdir().unwrap();
         let dir = save(&sample_model("corrupt", 1, continuous), root.path()).unwrap();
         (root, dir)
     }
 
-    fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    pub(super) fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
         let path = dir.join(MANIFEST);
         let mut v: serde_json::Value = serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
         f(&mut v);

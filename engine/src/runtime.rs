@@ -13,7 +13,7 @@ use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 
-use crate::artifact::{self, Model};
+use crate::artifact;
 use crate::error::{Error, Result};
 
 /// The process's `ort` environment, or why it could not be created.
@@ -152,40 +152,30 @@ pub struct StackSession {
 }
 
 impl StackSession {
-    /// Builds sessions from the module files of the model folder `dir`, which `model` was loaded
-    /// from (see [`artifact::load`]). The files are checked against the manifest's SHA-256 again
-    /// and the sessions' shapes against `model`.
-    pub fn load(dir: &Path, model: &Model, intra_threads: usize) -> Result<Self> {
-        let manifest = artifact::read_manifest(dir)?;
-        let manifest_path = dir.join(artifact::MANIFEST);
-        if manifest.name != model.name || manifest.version != model.version {
-            return Err(Error::artifact(
-                &manifest_path,
-                format!(
-                    "the manifest is for model `{}` version {}, not `{}` version {}",
-                    manifest.name, manifest.version, model.name, model.version
-                ),
-            ));
+    /// Builds sessions from a model folder read by [`artifact::read`]: from the very bytes that
+    /// were hashed and checked there (nothing is read again), with the sessions' shapes checked
+    /// against the model.
+    pub fn from_folder(folder: &artifact::Folder, intra_threads: usize) -> Result<Self> {
+        let model = &folder.model;
+        if folder.modules.len() != model.stack.modules.len() {
+            return Err(Error::Runtime(format!(
+                "{} module files for the {} modules of `{}` version {}",
+                folder.modules.len(),
+                model.stack.modules.len(),
+                model.name,
+                model.version
+            )));
         }
-        let ids: Vec<&str> = manifest.modules.iter().map(|m| m.id.as_str()).collect();
-        let want: Vec<&str> = model.stack.modules.iter().map(|m| m.id.as_str()).collect();
-        if ids != want {
-            return Err(Error::artifact(
-                &manifest_path,
-                format!("the manifest lists modules {ids:?}, the model has {want:?}"),
-            ));
-        }
-        let mut modules = Vec::with_capacity(ids.len());
-        for (entry, module) in manifest.modules.iter().zip(&model.stack.modules) {
-            let path = artifact::module_path(dir, entry)?;
-            let bytes = artifact::read_module_file(&path, entry)?;
-            let session = ModuleSession::from_bytes(&bytes, intra_threads).map_err(|e| match e {
-                Error::Runtime(r) => Error::artifact(&path, format!("ONNX Runtime cannot load it: {r}")),
+        let mut modules = Vec::with_capacity(folder.modules.len());
+        for (file, module) in folder.modules.iter().zip(&model.stack.modules) {
+            let path = &file.path;
+            let session = ModuleSession::from_bytes(&file.bytes, intra_threads).map_err(|e| match e {
+                Error::Runtime(r) => Error::artifact(path, format!("ONNX Runtime cannot load it: {r}")),
                 e => e,
             })?;
             if session.input != model.stack.observation_size || session.output != module.mlp.output_size() {
                 return Err(Error::artifact(
-                    &path,
+                    path,
                     format!(
                         "the session maps {} inputs to {} outputs, the model's module {} maps {} to {}",
                         session.input,
@@ -199,6 +189,12 @@ impl StackSession {
             modules.push(session);
         }
         Ok(StackSession { modules })
+    }
+
+    /// Reads the model folder `dir` once ([`artifact::read`], default limits) and builds its
+    /// sessions from the bytes read.
+    pub fn load(dir: &Path, intra_threads: usize) -> Result<Self> {
+        Self::from_folder(&artifact::read(dir, &artifact::ReadLimits::default())?, intra_threads)
     }
 
     /// Every module's output for `batch` observations (row-major), in module order.
@@ -257,11 +253,19 @@ mod tests {
         for continuous in [false, true] {
             let model = artifact::tests::sample_model(if continuous { "c" } else { "d" }, 1, continuous);
             let dir = artifact::save(&model, root.path()).unwrap();
-            let model = artifact::load(&dir).unwrap();
-            let mut sessions = StackSession::load(&dir, &model, 1).unwrap();
+            let folder = artifact::read(&dir, &artifact::ReadLimits::default()).unwrap();
+            let model = folder.model.clone();
+            let mut sessions = StackSession::from_folder(&folder, 1).unwrap();
             assert_eq!(sessions.modules.len(), 3);
-            let other = Model { version: 2, ..model.clone() };
-            assert!(matches!(StackSession::load(&dir, &other, 1), Err(Error::Artifact { .. })));
+            assert_eq!(StackSession::load(&dir, 1).unwrap().modules.len(), 3);
+            // The sessions are built from the bytes read, not from the files again.
+            let mut wrong = folder.clone();
+            wrong.modules[0].bytes = b"not onnx".to_vec();
+            assert!(
+                matches!(StackSession::from_folder(&wrong, 1), Err(Error::Artifact { path, .. }) if path == dir.join("L0.onnx"))
+            );
+            wrong.modules.pop();
+            assert!(StackSession::from_folder(&wrong, 1).is_err());
             let from_file = ModuleSession::from_file(&dir.join("L1.2.onnx"), 1).unwrap();
             assert_eq!(from_file.input_size(), 27);
             for batch in [1, 37] {

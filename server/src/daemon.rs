@@ -13,7 +13,6 @@ use prr_proto::v1::policy_server::PolicyServer;
 use prr_proto::v1::training_server::TrainingServer;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
@@ -22,6 +21,7 @@ use crate::api::layer::{Calls, RpcLayer};
 use crate::api::models::ModelsApi;
 use crate::api::policy::PolicyApi;
 use crate::api::training::TrainingApi;
+use crate::api::transport::{self, ActionStreams};
 use crate::config::{ConfigError, ServeConfig};
 use crate::datadir::DataDirLock;
 use crate::jobs::Jobs;
@@ -46,6 +46,8 @@ pub struct AppState {
     pub auth: Arc<Auth>,
     /// The data folder's lock, held for the daemon's life.
     pub data_lock: DataDirLock,
+    /// The open `StreamActions` streams, per connection and in total.
+    pub action_streams: Arc<ActionStreams>,
 }
 
 /// Why the daemon could not start.
@@ -85,7 +87,8 @@ impl Daemon {
         let tls = config.tls.as_ref().map(|t| t.load()).transpose()?;
         prr_engine::runtime::init().map_err(|e| anyhow::anyhow!("{e}"))?;
         let metrics = Metrics::new();
-        let registry = Arc::new(Registry::new(&config.models, config.batch, metrics.clone()));
+        let registry =
+            Arc::new(Registry::new(&config.models, config.batch, metrics.clone()).with_loading(config.loading));
         let statuses =
             registry.rescan(None).await.map_err(|e| anyhow::anyhow!("scanning {}: {e}", config.models.display()))?;
         let served = registry.snapshot().version_count();
@@ -108,7 +111,9 @@ impl Daemon {
         // Last: the pool's threads start here, and nothing after this may fail.
         let jobs = Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs)
             .map_err(|e| anyhow::anyhow!("the job store in {}: {e:#}", config.data_dir.display()))?;
+        let action_streams = ActionStreams::new(&config.transport);
         let state = Arc::new(AppState {
+            action_streams,
             config,
             registry,
             metrics,
@@ -148,7 +153,11 @@ impl Daemon {
         let (policy, models, training) = services(&state);
         let calls = state.calls.clone();
         let stop = CancellationToken::new();
-        let mut builder = tonic::transport::Server::builder();
+        let limits = &config.transport;
+        let mut builder = tonic::transport::Server::builder()
+            .max_concurrent_streams(limits.http2_max_concurrent_streams)
+            .http2_keepalive_interval(limits.http2_keepalive_interval)
+            .http2_keepalive_timeout(Some(limits.http2_keepalive_timeout));
         if let Some(tls) = tls {
             builder = builder.tls_config(tls)?;
         }
@@ -160,11 +169,7 @@ impl Daemon {
             .add_service(policy)
             .add_service(models)
             .add_service(training)
-            .serve_with_incoming_shutdown(
-                // TCP_NODELAY: without it Nagle's algorithm and delayed ACKs stall replies by 40 ms.
-                TcpIncoming::from(listener).with_nodelay(Some(true)),
-                stop.clone().cancelled_owned(),
-            );
+            .serve_with_incoming_shutdown(transport::incoming(listener, limits), stop.clone().cancelled_owned());
         let mut server = tokio::spawn(server);
         let metrics_task = metrics_listener.map(|l| {
             tracing::info!(endpoint = %metrics::describe(l.local_addr().ok()), "metrics");
@@ -235,6 +240,7 @@ fn services(state: &AppState) -> (PolicyServer<PolicyApi>, ModelsServer<ModelsAp
         registry: state.registry.clone(),
         metrics: state.metrics.clone(),
         shutdown: state.shutdown.clone(),
+        streams: state.action_streams.clone(),
     };
     let models = ModelsApi { registry: state.registry.clone() };
     let training = TrainingApi { jobs: state.jobs.clone(), shutdown: state.shutdown.clone() };

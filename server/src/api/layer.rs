@@ -1,7 +1,8 @@
 //! A tower layer around every gRPC call: counts calls by method and status code (also those
 //! tonic answers itself, like oversize messages), times unary calls, tracks the calls in flight
 //! for draining, refuses new application calls while the daemon shuts down, and refuses calls
-//! without the token they need (`api::auth`) with UNAUTHENTICATED. Refusals are answered
+//! without the token they need (`api::auth`) with UNAUTHENTICATED. It also counts each call on
+//! its connection (`api::transport`), which is not idle while a call lasts. Refusals are answered
 //! through `api::status`, like every other error.
 use std::future::Future;
 use std::pin::Pin;
@@ -16,6 +17,7 @@ use tonic::codegen::Bytes;
 
 use crate::api::auth::Auth;
 use crate::api::status::ApiError;
+use crate::api::transport::{CallGuard, ConnInfo};
 use crate::telemetry::metrics::{Metrics, STREAM_ACTIONS};
 
 /// The job-watching stream.
@@ -141,6 +143,8 @@ struct Recorder {
     started: Option<Instant>,
     code: Option<&'static str>,
     _in_flight: Option<InFlight>,
+    /// The call on its connection, which is not idle while it lasts.
+    _on_connection: Option<CallGuard>,
 }
 
 impl Drop for Recorder {
@@ -214,6 +218,7 @@ where
             started: timed.then(Instant::now),
             code: None,
             _in_flight: None,
+            _on_connection: ConnInfo::of(req.extensions()).map(|c| c.call()),
         };
         let refusal = match &self.auth {
             Some(auth) => auth.check_http(path, req.headers()).err().map(ApiError::from),

@@ -1,6 +1,6 @@
 //! The gRPC surface: thin service handlers ([`policy`], [`models`], [`training`]), the message
 //! conversions ([`convert`]), the one mapping of errors to statuses ([`status`]), the call
-//! [`layer`] with the token check ([`auth`]), deadlines and TLS.
+//! [`layer`] with the token check ([`auth`]), deadlines, TLS and the [`transport`] limits.
 pub mod auth;
 pub mod convert;
 pub mod deadline;
@@ -10,3 +10,4 @@ pub mod policy;
 pub mod status;
 pub mod tls;
 pub mod training;
+pub mod transport;

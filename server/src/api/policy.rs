@@ -10,6 +10,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::api::deadline;
+use crate::api::transport::{ActionStreams, ConnInfo, StreamSlot};
 use crate::serving::actions::{self, ActionQuery, Pending};
 use crate::serving::error::Error as ServeError;
 use crate::serving::registry::Registry;
@@ -28,6 +29,8 @@ pub struct PolicyApi {
     pub metrics: Arc<Metrics>,
     /// Cancelled when shutdown starts: streams end on it.
     pub shutdown: CancellationToken,
+    /// The open action streams and their caps.
+    pub streams: Arc<ActionStreams>,
 }
 
 #[tonic::async_trait]
@@ -52,12 +55,14 @@ impl Policy for PolicyApi {
         &self,
         request: Request<Streaming<GetActionRequest>>,
     ) -> Result<Response<Self::StreamActionsStream>, Status> {
+        // Its place among the open streams, held until both halves below have ended.
+        let slot = Arc::new(self.streams.open_stream(ConnInfo::of(request.extensions()))?);
         let deadline = deadline::of(request.metadata());
         let inbound = request.into_inner();
         let (queued_tx, queued_rx) = mpsc::channel(STREAM_WINDOW);
         let (out_tx, out_rx) = mpsc::channel(STREAM_WINDOW);
-        tokio::spawn(read_stream(self.clone(), inbound, queued_tx, deadline));
-        tokio::spawn(answer_stream(self.metrics.clone(), queued_rx, out_tx));
+        tokio::spawn(read_stream(self.clone(), inbound, queued_tx, deadline, slot.clone()));
+        tokio::spawn(answer_stream(self.metrics.clone(), queued_rx, out_tx, slot));
         Ok(Response::new(ReceiverStream::new(out_rx)))
     }
 }
@@ -75,6 +80,7 @@ async fn read_stream(
     mut inbound: Streaming<GetActionRequest>,
     queued: mpsc::Sender<Entry>,
     deadline: Option<Instant>,
+    _slot: Arc<StreamSlot>,
 ) {
     let expired = async {
         match deadline {
@@ -117,6 +123,7 @@ async fn answer_stream(
     metrics: Arc<Metrics>,
     mut queued: mpsc::Receiver<Entry>,
     out: mpsc::Sender<Result<GetActionResponse, Status>>,
+    _slot: Arc<StreamSlot>,
 ) {
     while let Some(entry) = queued.recv().await {
         let answer = match entry {

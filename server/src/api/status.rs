@@ -6,6 +6,7 @@ use prr_engine::Error as EngineError;
 use tonic::{Code, Status};
 
 use crate::api::auth::AuthError;
+use crate::api::transport::StreamRefused;
 use crate::jobs;
 use crate::serving;
 
@@ -35,6 +36,9 @@ pub enum ApiError {
         /// What the caller may do about it (empty, or starting with `; `).
         hint: &'static str,
     },
+    /// A transport limit reached (the open action streams).
+    #[error(transparent)]
+    Streams(#[from] StreamRefused),
     /// A server bug or an unexpected runtime state; the detail is logged, not sent.
     #[error("internal error: {0}")]
     Internal(String),
@@ -55,6 +59,7 @@ impl From<ApiError> for Status {
             ApiError::Auth(e) => Status::unauthenticated(e.to_string()),
             e @ ApiError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
             e @ ApiError::ShuttingDown { .. } => Status::unavailable(e.to_string()),
+            ApiError::Streams(e) => Status::resource_exhausted(e.to_string()),
             ApiError::Internal(detail) => internal(&detail, "internal error; see the prrd log"),
         };
         Status::new(s.code(), shorten_quoted(s.message()))
@@ -94,7 +99,7 @@ macro_rules! status_from {
         }
     )*};
 }
-status_from!(serving::Error, jobs::Error, AuthError);
+status_from!(serving::Error, jobs::Error, AuthError, StreamRefused);
 
 /// Logs an internal error's detail and answers with `message`.
 fn internal(detail: &str, message: &str) -> Status {
@@ -107,7 +112,7 @@ fn serving_status(e: serving::Error) -> Status {
     let code = match &e {
         E::Engine(engine) => engine_code(engine),
         E::InvalidArgument { .. } => Code::InvalidArgument,
-        E::UnknownModel(_) | E::UnknownVersion { .. } | E::UnknownTask { .. } => Code::NotFound,
+        E::UnknownModel(_) | E::UnknownVersion { .. } | E::NotLoaded { .. } | E::UnknownTask { .. } => Code::NotFound,
         E::NothingLoaded { .. } | E::LoadFailed { .. } => Code::FailedPrecondition,
         E::QueueFull { .. } => Code::ResourceExhausted,
         E::DeadlineExceeded(_) => Code::DeadlineExceeded,

@@ -107,6 +107,43 @@ pub struct ServeArgs {
     /// with RESOURCE_EXHAUSTED [default: 4096].
     #[arg(long, env = "PRRD_MAX_JOB_MEMORY_MB", value_name = "MIB")]
     pub max_job_memory_mb: Option<u64>,
+
+    // Transport limits and model loading.
+    /// HTTP/2 streams (calls) that one connection may have open at once; a client's further
+    /// calls wait for a free one [default: 256].
+    #[arg(long, env = "PRRD_HTTP2_MAX_CONCURRENT_STREAMS", value_name = "N")]
+    pub http2_max_concurrent_streams: Option<u32>,
+    /// Seconds between HTTP/2 keepalive pings on each connection; 0 sends none [default: 60].
+    #[arg(long, env = "PRRD_HTTP2_KEEPALIVE_SECS", value_name = "SECS")]
+    pub http2_keepalive_secs: Option<f64>,
+    /// Seconds a keepalive ping may go unanswered before the connection is closed [default: 20].
+    #[arg(long, env = "PRRD_HTTP2_KEEPALIVE_TIMEOUT_SECS", value_name = "SECS")]
+    pub http2_keepalive_timeout_secs: Option<f64>,
+    /// Seconds a connection is idle before the kernel's TCP keepalive probes start; 0 turns
+    /// them off [default: 60].
+    #[arg(long, env = "PRRD_TCP_KEEPALIVE_SECS", value_name = "SECS")]
+    pub tcp_keepalive_secs: Option<u64>,
+    /// Seconds a connection with no call in flight stays open (an open stream is a call); 0
+    /// keeps idle connections for ever [default: 300].
+    #[arg(long, env = "PRRD_IDLE_TIMEOUT_SECS", value_name = "SECS")]
+    pub idle_timeout_secs: Option<f64>,
+    /// StreamActions streams that one connection may have open; beyond, RESOURCE_EXHAUSTED.
+    /// At most --http2-max-concurrent-streams [default: 64].
+    #[arg(long, env = "PRRD_MAX_ACTION_STREAMS_PER_CONNECTION", value_name = "N")]
+    pub max_action_streams_per_connection: Option<usize>,
+    /// StreamActions streams open in total; beyond, RESOURCE_EXHAUSTED [default: 1024].
+    #[arg(long, env = "PRRD_MAX_ACTION_STREAMS", value_name = "N")]
+    pub max_action_streams: Option<usize>,
+    /// Largest file, in MiB, read from a model folder (the manifest and each ONNX file); a
+    /// bigger one is refused, as are FIFOs, devices and symlinks leading out of the models root
+    /// [default: 256].
+    #[arg(long, env = "PRRD_MAX_MODEL_FILE_MB", value_name = "MIB")]
+    pub max_model_file_mb: Option<u64>,
+    /// Versions of each model that stay loaded: when a newer version is loaded (LoadModel,
+    /// ReloadModel, SIGHUP, a job's save), all but the newest N are unloaded from memory (never
+    /// deleted from disk); 0 keeps every version [default: 0].
+    #[arg(long, env = "PRRD_KEEP_VERSIONS", value_name = "N")]
+    pub keep_versions: Option<usize>,
 }
 
 /// The optional TOML file: the same options as the flags.
@@ -138,4 +175,14 @@ pub(super) struct FileConfig {
     pub(super) job_duty_while_serving: Option<f64>,
     pub(super) job_max_restarts: Option<u32>,
     pub(super) max_job_memory_mb: Option<u64>,
+    // Transport limits and model loading.
+    pub(super) http2_max_concurrent_streams: Option<u32>,
+    pub(super) http2_keepalive_secs: Option<f64>,
+    pub(super) http2_keepalive_timeout_secs: Option<f64>,
+    pub(super) tcp_keepalive_secs: Option<u64>,
+    pub(super) idle_timeout_secs: Option<f64>,
+    pub(super) max_action_streams_per_connection: Option<usize>,
+    pub(super) max_action_streams: Option<usize>,
+    pub(super) max_model_file_mb: Option<u64>,
+    pub(super) keep_versions: Option<usize>,
 }

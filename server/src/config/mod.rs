@@ -16,8 +16,10 @@ pub use check::ConfigError;
 
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
+use crate::api::transport::{TransportConfig, TransportOptions};
 use crate::jobs::config::{JobsConfig, JobsOptions};
 use crate::serving::batcher::BatchConfig;
+use crate::serving::registry::LoadingConfig;
 use crate::telemetry::logging::{DEFAULT_LOG, LogFormat};
 use check::positive;
 
@@ -59,6 +61,10 @@ pub struct ServeConfig {
     pub log_format: LogFormat,
     /// Training jobs.
     pub jobs: JobsConfig,
+    /// Transport limits of the gRPC listener.
+    pub transport: TransportConfig,
+    /// How model folders are read and how many versions stay loaded.
+    pub loading: LoadingConfig,
 }
 
 impl ServeConfig {
@@ -78,6 +84,8 @@ impl ServeConfig {
             log: DEFAULT_LOG.to_string(),
             log_format: LogFormat::Plain,
             jobs: JobsConfig { checkpoint_every: Duration::from_millis(200), ..Default::default() },
+            transport: TransportConfig::default(),
+            loading: LoadingConfig::default(),
         }
     }
 }
@@ -137,6 +145,21 @@ impl ServeArgs {
             max_restarts: self.job_max_restarts.or(file.job_max_restarts),
             max_memory_mb: self.max_job_memory_mb.or(file.max_job_memory_mb),
         })?;
+        let transport = TransportConfig::new(TransportOptions {
+            http2_max_concurrent_streams: self.http2_max_concurrent_streams.or(file.http2_max_concurrent_streams),
+            http2_keepalive_secs: self.http2_keepalive_secs.or(file.http2_keepalive_secs),
+            http2_keepalive_timeout_secs: self.http2_keepalive_timeout_secs.or(file.http2_keepalive_timeout_secs),
+            tcp_keepalive_secs: self.tcp_keepalive_secs.or(file.tcp_keepalive_secs),
+            idle_timeout_secs: self.idle_timeout_secs.or(file.idle_timeout_secs),
+            max_action_streams_per_connection: self
+                .max_action_streams_per_connection
+                .or(file.max_action_streams_per_connection),
+            max_action_streams: self.max_action_streams.or(file.max_action_streams),
+        })?;
+        let loading = LoadingConfig::new(
+            self.max_model_file_mb.or(file.max_model_file_mb),
+            self.keep_versions.or(file.keep_versions),
+        )?;
         Ok(ServeConfig {
             listen,
             models: self.models.or(file.models).unwrap_or_else(|| PathBuf::from(DEFAULT_MODELS)),
@@ -150,6 +173,8 @@ impl ServeArgs {
             log: self.log.or(file.log).unwrap_or_else(|| DEFAULT_LOG.to_string()),
             log_format: self.log_format.or(file.log_format).unwrap_or_default(),
             jobs,
+            transport,
+            loading,
         })
     }
 }

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use prr_engine::space::ActionSpace;
 
-use crate::serving::batcher::{InferenceRequest, Rows, Sampling};
+use crate::serving::batcher::{InferenceRequest, Pieces, Rows, Sampling};
 use crate::serving::error::{Error, Result};
 use crate::serving::registry::{Registry, ServedModel};
 
@@ -81,6 +81,8 @@ pub struct Pending {
     rx: tokio::sync::oneshot::Receiver<Result<Rows>>,
     /// Whether it is small and found the model lightly loaded: its answer comes in microseconds.
     quick: bool,
+    /// The rest of a query larger than a batch: queued piece by piece as `rx` answers.
+    pieces: Option<Pieces>,
     /// When it was queued.
     pub queued: Instant,
 }
@@ -110,12 +112,13 @@ pub fn submit(registry: &Registry, q: ActionQuery, deadline: Option<Instant>) ->
         }
     };
     let (request, rx) = InferenceRequest::new(q.observations, rows, task, q.sampling, q.include_distribution, deadline);
-    let idle = model.batcher.submit(request)?;
-    Ok(Pending { model, task, deadline, rx, quick: idle && rows <= QUICK_ROWS, queued: Instant::now() })
+    let (idle, pieces) = model.batcher.submit(request)?;
+    Ok(Pending { model, task, deadline, rx, quick: idle && rows <= QUICK_ROWS, pieces, queued: Instant::now() })
 }
 
 impl Pending {
-    /// Waits for the answer, up to the deadline.
+    /// Waits for the answer, up to the deadline; a query larger than a batch is queued piece by
+    /// piece meanwhile, each after the previous one's answer.
     pub async fn wait(mut self) -> Result<Acted> {
         if self.quick {
             // A lone small request under light load is answered in microseconds. Polling for it
@@ -131,13 +134,28 @@ impl Pending {
                 }
             }
         }
+        loop {
+            let answer = self.answer().await?;
+            let Some(pieces) = self.pieces.as_mut() else { return self.acted(answer) };
+            match self.model.batcher.next_piece(pieces, answer?)? {
+                Some(rx) => self.rx = rx,
+                None => {
+                    let rows = self.pieces.take().map(Pieces::rows);
+                    return self.acted(rows.ok_or_else(|| Error::Internal("pieces vanished".into())));
+                }
+            }
+        }
+    }
+
+    /// The answer of the request (or piece) last queued, up to the deadline.
+    async fn answer(&mut self) -> Result<Result<Rows>> {
         let answer = match self.deadline {
             Some(d) => tokio::time::timeout_at(d.into(), &mut self.rx)
                 .await
                 .map_err(|_| Error::DeadlineExceeded("waiting for inference"))?,
             None => (&mut self.rx).await,
         };
-        self.acted(answer.map_err(|_| Error::Internal("an inference thread dropped a request".into()))?)
+        answer.map_err(|_| Error::Internal("an inference thread dropped a request".into()))
     }
 
     fn acted(&self, answer: Result<Rows>) -> Result<Acted> {

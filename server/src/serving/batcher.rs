@@ -5,6 +5,12 @@
 //! in `max_batch_rows`, runs every module once on the whole batch, and applies each request's
 //! task weight vector to its own rows (so requests for different tasks share a batch).
 //!
+//! A request with more rows than `max_batch_rows` is queued in pieces of at most that many rows,
+//! one after another: the next piece only once the previous one is answered ([`Batcher::submit`]
+//! and [`Batcher::next_piece`]), so that one huge request cannot hold an inference thread while
+//! small ones wait; they are served between its pieces. A seeded request's generator carries
+//! over from piece to piece, so its actions are those of the request served whole.
+//!
 //! Batches form by themselves under load: whatever queued while a batch ran goes into the next.
 //! A worker that finds the queue idle runs a request at once, with no added delay. Only when its
 //! last batch held many requests (heavy concurrent load) does it linger, up to `max_queue_delay`
@@ -154,20 +160,22 @@ impl Head {
     }
 
     /// Actions for `rows` rows starting at `first` of a batch's module outputs.
-    fn act(&self, outputs: &[Vec<f32>], first: usize, request: &InferenceRequest, rng: &mut Rng) -> Rows {
+    fn act(&self, outputs: &[Vec<f32>], first: usize, request: &mut InferenceRequest, rng: &mut Rng) -> Rows {
         let width = self.action_space.output_size();
         let task = &self.tasks[request.task];
         let span = first * width..(first + request.rows) * width;
         let parts: Vec<&[f32]> = outputs.iter().map(|o| &o[span.clone()]).collect();
         let mut combined = vec![0.0; request.rows * width];
         combine(&task.w_hat, &parts, &mut combined);
-        let mut seeded;
-        let rng = match request.sampling {
-            Sampling::Seeded(seed) => {
-                seeded = Rng::seed_from_u64(seed);
-                &mut seeded
-            }
-            Sampling::Greedy | Sampling::Entropy => rng,
+        // A seeded request draws from its own generator: fresh from the seed, or where the
+        // previous piece of the same request left it.
+        let mut seeded = match request.sampling {
+            Sampling::Seeded(seed) => Some(request.seeded.take().unwrap_or_else(|| Box::new(Rng::seed_from_u64(seed)))),
+            Sampling::Greedy | Sampling::Entropy => None,
+        };
+        let rng = match seeded.as_deref_mut() {
+            Some(own) => own,
+            None => rng,
         };
         let no_std = Vec::new();
         let log_std = task.log_std.as_ref().unwrap_or(&no_std);
@@ -185,7 +193,7 @@ impl Head {
             log_probs.push(dist.log_prob(&action));
             actions.push(action);
         }
-        Rows { actions, log_probs, combined: request.include_distribution.then_some(combined) }
+        Rows { actions, log_probs, combined: request.include_distribution.then_some(combined), seeded }
     }
 }
 
@@ -198,6 +206,9 @@ pub struct Rows {
     pub log_probs: Vec<f32>,
     /// The combined module outputs (logits or means), `[rows][width]`, when asked for.
     pub combined: Option<Vec<f32>>,
+    /// A seeded request's generator after these rows: the next piece of the request goes on
+    /// from it.
+    pub seeded: Option<Box<Rng>>,
 }
 
 /// One request's rows, waiting for a batch.
@@ -214,6 +225,8 @@ pub struct InferenceRequest {
     pub include_distribution: bool,
     /// After this instant the answer is DEADLINE_EXCEEDED.
     pub deadline: Option<Instant>,
+    /// The generator a seeded request's piece goes on from (`None`: fresh from the seed).
+    seeded: Option<Box<Rng>>,
     enqueued: Instant,
     reply: oneshot::Sender<Result<Rows>>,
 }
@@ -237,6 +250,7 @@ impl InferenceRequest {
                 sampling,
                 include_distribution,
                 deadline,
+                seeded: None,
                 enqueued: Instant::now(),
                 reply,
             },
@@ -272,6 +286,31 @@ impl Shared {
     fn lock(&self) -> MutexGuard<'_, State> {
         // A worker panic poisons nothing we cannot read: the queue stays consistent.
         self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// The rest of a request larger than a batch, queued piece by piece (see [`Batcher::submit`]).
+pub struct Pieces {
+    /// Every row's observations.
+    obs: Vec<f32>,
+    /// Numbers per row.
+    width: usize,
+    /// Rows queued so far.
+    done: usize,
+    /// Rows in all.
+    rows: usize,
+    task: usize,
+    sampling: Sampling,
+    include_distribution: bool,
+    deadline: Option<Instant>,
+    /// The rows answered so far.
+    answered: Rows,
+}
+
+impl Pieces {
+    /// Every row's answer, once [`Batcher::next_piece`] returned `None`.
+    pub fn rows(self) -> Rows {
+        self.answered
     }
 }
 
@@ -329,6 +368,8 @@ impl Batcher {
                     }
                 };
                 drop(ready);
+                // What built the session (a model's file bytes) is not needed any more.
+                drop(make);
                 worker(&mine, &head, engine);
             });
             match spawned {
@@ -352,11 +393,70 @@ impl Batcher {
         Ok(batcher)
     }
 
-    /// Queues a request; RESOURCE_EXHAUSTED when the queue already holds its capacity of rows (a
-    /// request always fits into an empty queue, whatever its size). Returns whether the request found
-    /// the model lightly loaded (an empty queue and a spinning worker): it then runs at once,
-    /// alone, and its answer comes within microseconds.
-    pub fn submit(&self, request: InferenceRequest) -> Result<bool> {
+    /// Queues a request, or the first piece of one with more than `max_batch_rows` rows (then
+    /// with the [`Pieces`] that [`Batcher::next_piece`] queues the rest from; the request's
+    /// receiver gets the first piece's rows). RESOURCE_EXHAUSTED when the queue already holds its
+    /// capacity of rows (a request always fits into an empty queue). Returns whether the request
+    /// found the model lightly loaded (an empty queue and a spinning worker): it then runs at
+    /// once, alone, and its answer comes within microseconds.
+    pub fn submit(&self, mut request: InferenceRequest) -> Result<(bool, Option<Pieces>)> {
+        let max = self.shared.config.max_batch_rows;
+        if request.rows <= max {
+            return Ok((self.queue(request)?, None));
+        }
+        let width = request.obs.len() / request.rows;
+        let obs = std::mem::take(&mut request.obs);
+        request.obs = obs[..max * width].to_vec();
+        let pieces = Pieces {
+            obs,
+            width,
+            done: max,
+            rows: request.rows,
+            task: request.task,
+            sampling: request.sampling,
+            include_distribution: request.include_distribution,
+            deadline: request.deadline,
+            answered: Rows { actions: Vec::new(), log_probs: Vec::new(), combined: None, seeded: None },
+        };
+        request.rows = max;
+        Ok((self.queue(request)?, Some(pieces)))
+    }
+
+    /// Takes the answer to the last piece queued of `pieces`; queues the next piece (its
+    /// receiver returned), or returns `None` when every row is answered ([`Pieces::rows`]).
+    pub fn next_piece(&self, pieces: &mut Pieces, answer: Rows) -> Result<Option<oneshot::Receiver<Result<Rows>>>> {
+        let got = &mut pieces.answered;
+        got.actions.extend(answer.actions);
+        got.log_probs.extend(answer.log_probs);
+        if let Some(c) = answer.combined {
+            got.combined.get_or_insert_with(Vec::new).extend(c);
+        }
+        got.seeded = answer.seeded;
+        if pieces.done == pieces.rows {
+            return Ok(None);
+        }
+        let rows = (pieces.rows - pieces.done).min(self.shared.config.max_batch_rows);
+        let span = pieces.done * pieces.width..(pieces.done + rows) * pieces.width;
+        let (mut request, rx) = InferenceRequest::new(
+            pieces.obs[span].to_vec(),
+            rows,
+            pieces.task,
+            pieces.sampling,
+            pieces.include_distribution,
+            pieces.deadline,
+        );
+        request.seeded = pieces.answered.seeded.take();
+        pieces.done += rows;
+        self.queue(request)?;
+        Ok(Some(rx))
+    }
+
+    /// The largest number of rows in one batch.
+    pub fn max_batch_rows(&self) -> usize {
+        self.shared.config.max_batch_rows
+    }
+
+    fn queue(&self, request: InferenceRequest) -> Result<bool> {
         let s = &self.shared;
         let mut st = s.lock();
         if st.closed {
@@ -523,8 +623,8 @@ fn run_batch<I: Inference>(
     match outputs {
         Ok(outputs) => {
             let mut first = 0;
-            for request in batch.drain(..) {
-                let answer = head.act(&outputs, first, &request, rng);
+            for mut request in batch.drain(..) {
+                let answer = head.act(&outputs, first, &mut request, rng);
                 first += request.rows;
                 let _ = request.reply.send(Ok(answer));
             }
@@ -654,6 +754,109 @@ mod tests {
         for rx in queued {
             assert_eq!(rx.blocking_recv().unwrap().unwrap().actions.len(), 1);
         }
+    }
+
+    /// Queues `request` and waits for all of its rows, piece after piece.
+    fn answer_whole(b: &Batcher, request: InferenceRequest, rx: oneshot::Receiver<Result<Rows>>) -> Rows {
+        let (_, mut pieces) = b.submit(request).unwrap();
+        let mut rx = rx;
+        loop {
+            let answer = rx.blocking_recv().unwrap().unwrap();
+            let Some(p) = pieces.as_mut() else { return answer };
+            match b.next_piece(p, answer).unwrap() {
+                Some(next) => rx = next,
+                None => return pieces.take().unwrap().rows(),
+            }
+        }
+    }
+
+    #[test]
+    fn a_split_request_answers_as_the_whole_request() {
+        let (whole, _) = batcher(BatchConfig::default());
+        let (split, _) = batcher(BatchConfig { max_batch_rows: 7, ..BatchConfig::default() });
+        let rows = 45;
+        let obs: Vec<f32> = (0..rows * 3).map(|i| (i as f32 * 0.61).cos()).collect();
+        for sampling in [Sampling::Seeded(3), Sampling::Greedy, Sampling::Seeded(4)] {
+            let ask = |b: &Batcher| {
+                let (request, rx) = InferenceRequest::new(obs.clone(), rows, 1, sampling, true, None);
+                answer_whole(b, request, rx)
+            };
+            let (a, b) = (ask(&whole), ask(&split));
+            assert_eq!(a.actions.len(), rows);
+            assert_eq!(a.combined.as_ref().map(Vec::len), Some(rows * 4));
+            // Actions, log-probabilities, distributions, and the generator's state after them.
+            assert_eq!(a, b, "{sampling:?}");
+        }
+        // Seeded rows asked for in pieces by the caller restart the generator each time: not
+        // the same draws (this is what the split must not do).
+        let (first, rx) = InferenceRequest::new(obs[..21].to_vec(), 7, 1, Sampling::Seeded(3), false, None);
+        let first = answer_whole(&whole, first, rx);
+        let (second, rx) = InferenceRequest::new(obs[21..42].to_vec(), 7, 1, Sampling::Seeded(3), false, None);
+        let second = answer_whole(&whole, second, rx);
+        let (all, rx) = InferenceRequest::new(obs.clone(), rows, 1, Sampling::Seeded(3), false, None);
+        let all = answer_whole(&split, all, rx);
+        assert_eq!(all.actions[..7], first.actions[..]);
+        assert_eq!(first.log_probs.len() + second.log_probs.len(), 14);
+    }
+
+    /// Inference that records each batch's rows and waits for permission to finish.
+    struct Recording {
+        batches: Arc<Mutex<Vec<usize>>>,
+        entered: std::sync::mpsc::Sender<()>,
+        release: Arc<Mutex<std::sync::mpsc::Receiver<()>>>,
+    }
+
+    impl Inference for Recording {
+        fn run(&mut self, _obs: &[f32], batch: usize) -> prr_engine::Result<Vec<Vec<f32>>> {
+            self.batches.lock().unwrap().push(batch);
+            let _ = self.entered.send(());
+            let _ = self.release.lock().unwrap().recv();
+            Ok(vec![vec![0.0; batch * 4]; 2])
+        }
+    }
+
+    #[test]
+    fn small_requests_are_served_between_the_pieces_of_a_big_one() {
+        let (entered_tx, entered) = std::sync::mpsc::channel();
+        let (release, release_rx) = std::sync::mpsc::channel();
+        let (release_rx, batches) = (Arc::new(Mutex::new(release_rx)), Arc::new(Mutex::new(Vec::new())));
+        let config = BatchConfig { max_batch_rows: 10, spin: Duration::ZERO, ..BatchConfig::default() };
+        let recorded = batches.clone();
+        let b = Arc::new(
+            Batcher::start("test".into(), Head::new(&stack()), config, Metrics::new(), move || {
+                Ok(Recording { batches: recorded.clone(), entered: entered_tx.clone(), release: release_rx.clone() })
+            })
+            .unwrap(),
+        );
+        // A request of 35 rows: pieces of 10, 10, 10 and 5.
+        let big = {
+            let b = b.clone();
+            std::thread::spawn(move || {
+                let (request, rx) = InferenceRequest::new(vec![0.5; 35 * 3], 35, 0, Sampling::Greedy, false, None);
+                answer_whole(&b, request, rx)
+            })
+        };
+        entered.recv().unwrap();
+        // While its first piece runs, two small requests arrive.
+        let mut small = Vec::new();
+        for _ in 0..2 {
+            let (request, rx) = InferenceRequest::new(vec![0.1; 3], 1, 1, Sampling::Greedy, false, None);
+            b.submit(request).unwrap();
+            small.push(rx);
+        }
+        release.send(()).unwrap();
+        // The small ones come next, in one batch, before the big request's second piece.
+        entered.recv().unwrap();
+        release.send(()).unwrap();
+        for rx in small {
+            assert_eq!(rx.blocking_recv().unwrap().unwrap().actions.len(), 1);
+        }
+        for _ in 0..3 {
+            entered.recv().unwrap();
+            release.send(()).unwrap();
+        }
+        assert_eq!(big.join().unwrap().actions.len(), 35);
+        assert_eq!(*batches.lock().unwrap(), vec![10, 2, 10, 10, 5]);
     }
 
     /// The plain forward pass, counting its runs.

@@ -16,6 +16,10 @@ pub enum Error {
     /// A version of a served model that is not loaded.
     #[error("model `{model}` has no version {version} loaded (loaded: {loaded})")]
     UnknownVersion { model: String, version: u32, loaded: String },
+    /// A version on disk that is not loaded on purpose: unloaded, or older than the versions
+    /// `--keep-versions` keeps.
+    #[error("model `{model}` version {version} is not loaded: {why} (loaded: {loaded})")]
+    NotLoaded { model: String, version: u32, why: String, loaded: String },
     /// A task the model version does not have.
     #[error("model `{model}` version {version} has no task `{task}` (tasks: {known})")]
     UnknownTask { model: String, version: u32, task: String, known: String },

@@ -184,6 +184,15 @@ fn configuration_errors_exit_64() {
         vec!["serve".into(), "--models".into(), models.clone(), "--policy-token-file".into(), "/nonexistent/t".into()],
         vec!["serve".into(), "--models".into(), models.clone(), "--tls-cert".into(), cert.clone()],
         ["serve", "--models", &models, "--tls-cert", &cert, "--tls-key", &cert].map(String::from).to_vec(),
+        // Transport limits and model loading.
+        ["serve", "--models", &models, "--http2-keepalive-secs=-1"].map(String::from).to_vec(),
+        ["serve", "--models", &models, "--http2-keepalive-timeout-secs", "0"].map(String::from).to_vec(),
+        ["serve", "--models", &models, "--idle-timeout-secs", "NaN"].map(String::from).to_vec(),
+        ["serve", "--models", &models, "--tcp-keepalive-secs", "99999"].map(String::from).to_vec(),
+        ["serve", "--models", &models, "--http2-max-concurrent-streams", "0"].map(String::from).to_vec(),
+        ["serve", "--models", &models, "--max-action-streams", "0"].map(String::from).to_vec(),
+        ["serve", "--models", &models, "--max-action-streams-per-connection", "300"].map(String::from).to_vec(),
+        ["serve", "--models", &models, "--max-model-file-mb", "0"].map(String::from).to_vec(),
     ];
     for args in cases {
         let out = prrd()

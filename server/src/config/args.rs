@@ -42,8 +42,9 @@ pub struct ServeArgs {
     /// PEM private key of --tls-cert.
     #[arg(long, env = "PRRD_TLS_KEY", value_name = "FILE")]
     pub tls_key: Option<PathBuf>,
-    /// Largest number of observation rows in one inference batch [default: 1024]. A single
-    /// request with more rows runs as a batch of its own.
+    /// Largest number of observation rows in one inference batch [default: 1024]. A request
+    /// with more rows is split into batches of at most this many, each queued once the previous
+    /// one is answered, so that small requests are served between them.
     #[arg(long, env = "PRRD_MAX_BATCH_ROWS", value_name = "ROWS")]
     pub max_batch_rows: Option<usize>,
     /// Longest time in microseconds a queued request waits for its batch to fill [default: 200].

@@ -228,6 +228,39 @@ mod tests {
     }
 
     #[test]
+    fn transport_and_loading_options_from_flags_and_file() {
+        let dir = std::env::temp_dir().join(format!("prrd-config-transport-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("prrd.toml");
+        std::fs::write(
+            &file,
+            "keep_versions = 3\nidle_timeout_secs = 0\nhttp2_keepalive_secs = 5\nmax_model_file_mb = 8\n",
+        )
+        .unwrap();
+        let args = ServeArgs {
+            config: Some(file.clone()),
+            data_dir: Some(dir.clone()),
+            max_action_streams: Some(10),
+            max_action_streams_per_connection: Some(4),
+            tcp_keepalive_secs: Some(0),
+            ..ServeArgs::default()
+        };
+        let c = args.resolve().unwrap();
+        assert_eq!((c.loading.keep_versions, c.loading.max_file_bytes), (3, 8 << 20));
+        assert_eq!(c.transport.idle_timeout, None);
+        assert_eq!(c.transport.tcp_keepalive, None);
+        assert_eq!(c.transport.http2_keepalive_interval, Some(Duration::from_secs(5)));
+        assert_eq!((c.transport.max_action_streams_per_connection, c.transport.max_action_streams), (4, 10));
+        let defaults = ServeArgs { data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve().unwrap();
+        assert_eq!(defaults.transport, crate::api::transport::TransportConfig::default());
+        assert_eq!(defaults.loading, crate::serving::registry::LoadingConfig::default());
+        let err =
+            ServeArgs { data_dir: Some(dir.clone()), max_model_file_mb: Some(0), ..ServeArgs::default() }.resolve();
+        assert!(err.unwrap_err().0.contains("max_model_file_mb"));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
     fn token_files_default_to_the_data_dir_and_tls_needs_both_files() {
         let dir = PathBuf::from("/nonexistent/prrd-data");
         let c = ServeArgs { data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve().unwrap();

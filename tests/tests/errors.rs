@@ -114,9 +114,12 @@ async fn a_deadline_that_passes_in_the_queue_is_deadline_exceeded() {
     let root = root_with_test_model();
     // The queue holds the big batch and the short call even while the big one still waits in it
     // (else the short call could find the queue full: RESOURCE_EXHAUSTED).
+    // The big call runs as one batch: split into batches (the default), the short call would be
+    // served between two of them, in time.
     let d = TestDaemon::start(root.path(), |c| {
         c.max_message_bytes = 64 << 20;
         c.batch.queue_capacity_rows = 1 << 20;
+        c.batch.max_batch_rows = 1 << 20;
     })
     .await;
     // Occupy the inference thread with a large batch, then queue a call with a short deadline.

@@ -151,9 +151,13 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     assert_eq!(v2.provenance.episodes.get("key3"), Some(&60));
     // The module bits of the base modules did not move.
     assert_eq!(module_bits(root.path(), 1)[..], module_bits(root.path(), 2)[..3]);
-    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Succeeded as i32] }).await;
+    let list = training(&d)
+        .list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Succeeded as i32], ..Default::default() })
+        .await;
     assert_eq!(list.unwrap().into_inner().jobs.len(), 1);
-    let list = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32] }).await;
+    let list = training(&d)
+        .list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Running as i32], ..Default::default() })
+        .await;
     assert!(list.unwrap().into_inner().jobs.is_empty());
     let metrics = d.state.metrics.encode();
     for want in ["prrd_jobs{state=\"succeeded\"} 1", "prrd_jobs{state=\"running\"} 0", "prrd_job_checkpoints_total"] {
@@ -210,16 +214,22 @@ async fn a_restart_resumes_the_job_from_its_checkpoint_exactly() {
     let events: Vec<String> = d.state.jobs.events(n).unwrap().into_iter().map(|e| e.2).collect();
     assert!(events.iter().any(|e| e.contains("interrupted by shutdown")), "{events:?}");
     assert!(events.iter().any(|e| e.contains("resumes from its checkpoint")), "{events:?}");
-    // The same job without interruption writes the very same model.
+    // The same job without interruption trains the very same residual and weights. (Its base,
+    // version 1, is behind latest, so its version 3 is version 2 with this residual added and
+    // key3 replaced: version 2's residual then has weight 0.)
     let again = submit(&d, transfer(400, 5)).await.unwrap();
     let j = wait_until(&d, &again, ended).await;
     assert_eq!((state(&j), j.result_version), (pb::JobState::Succeeded, 3));
-    assert_eq!(module_bits(root.path(), 2), module_bits(root.path(), 3), "resumption is exact");
+    let (v2, v3) = (module_bits(root.path(), 2), module_bits(root.path(), 3));
+    assert_eq!((v2.len(), v3.len()), (4, 5));
+    assert_eq!(v2[..], v3[..4]);
+    assert_eq!(v2[3], v3[4], "resumption is exact");
     let w = |v: u32| {
         let m = artifact::load(&artifact::version_dir(root.path(), SHIPPED, v)).unwrap();
         m.stack.task("key3").unwrap().weights.clone()
     };
-    assert_eq!(w(2), w(3));
+    let (w2, w3) = (w(2), w(3));
+    assert_eq!(w3, [&w2[..3], &[0.0, w2[3]]].concat());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -337,6 +347,24 @@ async fn two_transfers_on_one_base_both_reach_latest() {
     assert!(w[4] > 0.0, "{w:?}");
     assert_eq!(greedy_action(&d, "key3", 3).await.unwrap().version, 3);
     assert_eq!(greedy_action(&d, "key3b", 3).await.unwrap().version, 3);
+    // key3 trained again on version 1, two versions behind latest: merged onto latest too, so
+    // key3b (added since version 1) stays; key3 is the new training, on version 1's modules
+    // and its own residual.
+    let c = submit(&d, transfer(20, 3)).await.unwrap();
+    let j = wait_until(&d, &c, ended).await;
+    assert_eq!((state(&j), j.result_version), (pb::JobState::Succeeded, 4), "{j:?}");
+    let v4 = load(4);
+    let tasks: Vec<&str> = v4.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(tasks, ["key1", "key2", "key3", "key3b"], "no task added since the base is lost");
+    assert_eq!(v4.modules.len(), 6);
+    assert_eq!(v4.modules[..5], v3.modules[..], "version 3's modules, untouched");
+    let mut w = v3.task("key3b").unwrap().weights.clone();
+    w.push(0.0);
+    assert_eq!(v4.task("key3b").unwrap().weights, w);
+    let w = &v4.task("key3").unwrap().weights;
+    assert_eq!((w[3], w[4]), (0.0, 0.0), "the new key3 knows neither residual added since: {w:?}");
+    assert!(w[5] > 0.0, "{w:?}");
+    assert_eq!(greedy_action(&d, "key3b", 4).await.unwrap().version, 4);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -678,4 +706,140 @@ async fn an_acquisition_resumes_in_its_phase_after_a_restart() {
     assert_eq!(state(&wait_until(&d, &again, ended).await), pb::JobState::Succeeded);
     let load = |name: &str| artifact::load(&artifact::version_dir(root.path(), name, 1)).unwrap().stack;
     assert_eq!(load("resumed"), load("uninterrupted"), "the resumed acquisition is the uninterrupted one");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn list_jobs_pages_and_prrctl_follows_the_pages() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |c| c.jobs.max_queued = 200).await;
+    // 101 jobs (one more than a default page), cancelled at once: PPO from scratch on
+    // CartPole, each its own task.
+    let mut ids = Vec::new();
+    for i in 0..101 {
+        let r = pb::SubmitJobRequest {
+            kind: pb::JobKind::PpoScratch as i32,
+            base_model: String::new(),
+            base_version: 0,
+            environment: Some(pb::Environment { id: "cartpole".into(), params: Default::default() }),
+            task: format!("t{i}"),
+            ..transfer(100_000, 1)
+        };
+        let id = submit(&d, r).await.unwrap();
+        training(&d).cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap();
+        ids.push(id.parse::<u64>().unwrap());
+    }
+    let list = |size: u32, token: &str, states: Vec<i32>| {
+        let r = pb::ListJobsRequest { states, page_size: size, page_token: token.into() };
+        let mut t = training(&d);
+        async move { t.list_jobs(r).await.map(|r| r.into_inner()) }
+    };
+    // Pages of 40, newest first, without gaps or overlaps; the last has no next token.
+    let (mut seen, mut token, mut pages) = (Vec::new(), String::new(), 0);
+    loop {
+        let page = list(40, &token, vec![]).await.unwrap();
+        assert!(page.jobs.len() <= 40);
+        seen.extend(page.jobs.iter().map(|j| j.id.parse::<u64>().unwrap()));
+        pages += 1;
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    ids.reverse();
+    assert_eq!((seen, pages), (ids.clone(), 3));
+    // The default page is 100 jobs; a state filter pages the same way.
+    let first = list(0, "", vec![]).await.unwrap();
+    assert_eq!((first.jobs.len(), first.jobs[0].id.clone()), (100, ids[0].to_string()));
+    let rest = list(0, &first.next_page_token, vec![pb::JobState::Cancelled as i32]).await.unwrap();
+    assert_eq!(rest.jobs.iter().map(|j| j.id.parse::<u64>().unwrap()).collect::<Vec<_>>(), [ids[100]]);
+    assert!(rest.next_page_token.is_empty());
+    // Pages too large and tokens that ListJobs did not give are refused, naming the field.
+    let err = list(1001, "", vec![]).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("page_size") && err.message().contains("1000"), "{err:?}");
+    for bad in ["garbage", "jobs-before-0", "jobs-before--3"] {
+        let err = list(10, bad, vec![]).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{bad}");
+        assert!(err.message().contains("page_token"), "{err:?}");
+    }
+    // `prrctl jobs ls` shows every job, over two pages.
+    let (code, ls) = prrctl(&d, &["jobs", "ls"]).await;
+    assert_eq!((code, ls.lines().count()), (0, 1 + 101), "{ls}");
+    let (_, json) = prrctl(&d, &["--json", "jobs", "ls", "--state", "cancelled"]).await;
+    assert_eq!(serde_json::from_str::<serde_json::Value>(&json).unwrap().as_array().map(Vec::len), Some(101));
+}
+
+/// PPO hyperparameters with a long update: 8 environments of 512 steps, then 64 epochs (the most) of 8
+/// minibatches through 256-256 networks (8-17 s here), after a rollout of a fraction of that.
+fn long_update() -> prost_types::Struct {
+    let v = |x: f64| prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(x)) };
+    let list = prost_types::Value {
+        kind: Some(prost_types::value::Kind::ListValue(prost_types::ListValue { values: vec![v(256.0), v(256.0)] })),
+    };
+    let fields = [("num_envs", v(8.0)), ("num_steps", v(512.0)), ("epochs", v(64.0)), ("minibatches", v(8.0))];
+    let mut s = prost_types::Struct { fields: fields.into_iter().map(|(k, v)| (k.to_string(), v)).collect() };
+    s.fields.insert("hidden".into(), list);
+    s
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_during_a_long_update_checkpoints_within_the_grace_period_and_the_job_resumes() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    // No periodic checkpoint: the only one is the shutdown's.
+    let env = [("PRRD_GRACE_PERIOD_SECS", "2"), ("PRRD_JOB_CHECKPOINT_SECS", "3600")];
+    let mut p = crate::process::Prrd::start_with(root.path(), data.path(), &env);
+    let addr = p.wait_for("prrd serving", "listen");
+    let mut t = process_training(&addr, data.path()).await;
+    let r = pb::SubmitJobRequest { hyperparameters: Some(long_update()), ..transfer(100_000, 5) };
+    let id = t.submit_job(r).await.unwrap().into_inner().id;
+    // After the first update's report, the second rollout (a fraction of a second) and then
+    // the second update run: SIGTERM lands in that update.
+    let until = Instant::now() + Duration::from_secs(120);
+    let first_update = loop {
+        let j = t.get_job(pb::GetJobRequest { id: id.clone() }).await.unwrap().into_inner();
+        if let Some(progress) = j.progress.as_ref().filter(|p| p.steps > 0) {
+            break Instant::now() - Duration::from_secs_f64(progress.steps as f64 / progress.steps_per_second);
+        }
+        assert!(!ended(&j) && Instant::now() < until, "{j:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let update = first_update.elapsed();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let signalled = Instant::now();
+    p.signal("TERM");
+    assert_eq!(p.wait_exit(Duration::from_secs(10)), 0);
+    let took = signalled.elapsed();
+    assert!(took < Duration::from_secs(3), "exited {took:?} after SIGTERM (grace 2 s, an update {update:?})");
+    p.wait_for("job interrupted by shutdown", "job");
+    assert!(!p.log_contains("did not stop in time"));
+    // RUNNING in the store, with a clean shutdown's restart count and the checkpoint of the
+    // last update boundary (after one update, 8 x 512 steps, or more).
+    let steps = {
+        let db = rusqlite::Connection::open(data.path().join(prr_server::jobs::STORE_FILE)).unwrap();
+        let (state, restarts, ppo): (String, u32, Vec<u8>) = db
+            .query_row(
+                "SELECT state, restarts, ppo FROM jobs JOIN checkpoints ON job_id = id WHERE id = ?1",
+                [id.parse::<i64>().unwrap()],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+            )
+            .expect("the job and its checkpoint");
+        assert_eq!((state.as_str(), restarts), (job_state::name(pb::JobState::Running), 0));
+        prr_engine::ppo::Checkpoint::from_bytes(&ppo).expect("a valid checkpoint").steps()
+    };
+    assert!(steps >= 4096 && steps % 4096 == 0, "{steps} steps");
+    // The next start resumes it from there; a cancel then stops it within a second, mid-update.
+    let mut p = crate::process::Prrd::start_with(root.path(), data.path(), &env);
+    let addr = p.wait_for("prrd serving", "listen");
+    assert_eq!(p.wait_for("resuming from the checkpoint", "steps"), steps.to_string());
+    let mut t = process_training(&addr, data.path()).await;
+    let j = t.get_job(pb::GetJobRequest { id: id.clone() }).await.unwrap().into_inner();
+    assert_eq!((state(&j), j.resumes), (pb::JobState::Running, 1), "{j:?}");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let cancelled = Instant::now();
+    let j = t.cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap().into_inner();
+    assert_eq!(state(&j), pb::JobState::Cancelled, "{j:?}");
+    assert!(cancelled.elapsed() < Duration::from_secs(1), "cancelled after {:?}", cancelled.elapsed());
+    p.signal("TERM");
+    assert_eq!(p.wait_exit(Duration::from_secs(10)), 0);
 }

@@ -31,6 +31,8 @@ mod adam;
 pub mod checkpoint;
 mod config;
 mod gae;
+mod packed;
+pub mod record;
 pub mod rollout;
 mod update;
 
@@ -46,6 +48,7 @@ pub use config::{
     Budget, MAX_EPOCHS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE, MAX_MINIBATCHES, MAX_NUM_ENVS, MAX_NUM_STEPS,
     MAX_ROLLOUT_ROWS, MAX_RUN_BYTES, PpoConfig,
 };
+pub use record::{Curve, CurvePoint, EpisodeRecord, MAX_CURVE_POINTS, RECENT_EPISODES};
 use rollout::{Buffer, Work};
 pub use rollout::{EnvBatch, LocalEnvs, StepBatch};
 use update::Losses;
@@ -125,30 +128,48 @@ pub struct Outcome {
     pub weights: Vec<f32>,
     /// The final log-std (continuous action spaces).
     pub log_std: Option<Vec<f32>>,
-    /// Every finished episode, in order of completion (exactly the budget for episode budgets).
-    pub episodes: Vec<Episode>,
-    /// (episodes finished, normalised weights) after every update.
-    pub weight_history: Vec<(u64, Vec<f32>)>,
+    /// The finished episodes (exactly the budget for episode budgets): how many, the last 100
+    /// and the learning curve. [`Hooks::episodes`] hands out every one of them.
+    pub episodes: EpisodeRecord,
+    /// The normalised weight vector after every update (x: episodes finished), downsampled;
+    /// its [`samples`](Curve::samples) are the updates. [`Hooks::progress`] has every one.
+    pub weight_curve: Curve,
     /// Environment steps taken.
     pub steps: u64,
     /// The trained critic.
     pub critic: Mlp,
 }
 
+/// What [`Hooks::episodes`] calls with a rollout's finished episodes.
+pub type EpisodesHook<'a> = dyn FnMut(&[Episode]) + 'a;
+
 /// Callbacks into a running training, and where it starts from.
 #[derive(Default)]
 pub struct Hooks<'a> {
     /// Called after every update.
     pub progress: Option<&'a mut dyn FnMut(&Progress)>,
+    /// Called after every rollout with the episodes it finished within the budget, in order:
+    /// for a caller that wants every episode (the outcome and the checkpoints keep only the
+    /// last 100 and a downsampled curve). A resumed run hands out the episodes after its
+    /// checkpoint.
+    pub episodes: Option<&'a mut EpisodesHook<'a>>,
     /// Checked before every rollout step, epoch and minibatch: set it to stop with
     /// [`Error::Cancelled`] within one environment step or one minibatch.
     pub cancel: Option<&'a AtomicBool>,
     /// Called after an update once `checkpoint_every` has passed since the run started or since
     /// the last call, or when `checkpoint_now` is set (never after the last update: the run is
-    /// then finished). The [`Checkpoint`] is only built for a call.
+    /// then finished), and once more when `interrupt` stops the run. Without `interrupt`, the
+    /// [`Checkpoint`] is only built for a call.
     pub checkpoint: Option<&'a mut dyn FnMut(&Checkpoint)>,
     /// How often `checkpoint` is called (`Duration::ZERO` = after every update).
     pub checkpoint_every: Duration,
+    /// Set it to stop as `cancel` does (within one environment step or one minibatch, with
+    /// [`Error::Cancelled`]), but with `checkpoint` called first with the state of the last
+    /// update boundary (the start of the rollout or update in progress), which a resumed run
+    /// continues from exactly: for a shutdown that cannot wait for a long update. While it is
+    /// given, the run keeps that state (theta, `w` and the Adam moments copied, and the bounded
+    /// rest of a [`Checkpoint`]) at every boundary where it took no checkpoint.
+    pub interrupt: Option<&'a AtomicBool>,
     /// Set it to have `checkpoint` called after the next update, however long ago the last call
     /// was (e.g. to checkpoint and stop at a shutdown). The run only reads it: while it stays
     /// set, `checkpoint` is called after every update.
@@ -156,6 +177,14 @@ pub struct Hooks<'a> {
     /// Continue from this checkpoint instead of starting fresh (it must come from a run with the
     /// same [`Setup`]; another is refused with [`Error::InvalidInput`]).
     pub resume: Option<Checkpoint>,
+}
+
+/// What follows an iteration of [`Trainer::run`].
+enum Next {
+    /// Another rollout, from the checkpoint taken after the update if one was.
+    Rollout(Option<Box<Checkpoint>>),
+    /// Nothing: the budget is used up.
+    Done,
 }
 
 /// The trainable numbers as `tch` variables, and where each part sits in the flat vector.
@@ -197,8 +226,10 @@ pub struct Trainer {
     policy_rng: Rng,
     buf: Buffer,
     work: Work,
-    episodes: Vec<Episode>,
-    weight_history: Vec<(u64, Vec<f32>)>,
+    episodes: EpisodeRecord,
+    /// The episodes of the current rollout, for [`Hooks::episodes`].
+    finished: Vec<Episode>,
+    weight_curve: Curve,
     steps: u64,
     /// Training time of the parts before the last resume.
     elapsed_before: Duration,
@@ -251,6 +282,7 @@ impl Trainer {
         let rows = cfg.num_envs * cfg.num_steps;
         let buf = Buffer::new(rows, obs_size, setup.frozen.len(), width, log_std_at.is_some());
         let policy_rng = Stream::Policy.rng(setup.seed);
+        let weight_curve = Curve::new(setup.weights.len());
         Ok(Trainer {
             setup,
             fingerprint,
@@ -262,8 +294,9 @@ impl Trainer {
             policy_rng,
             buf,
             work: Work::default(),
-            episodes: Vec::new(),
-            weight_history: Vec::new(),
+            episodes: EpisodeRecord::default(),
+            finished: Vec::new(),
+            weight_curve,
             steps: 0,
             elapsed_before: Duration::ZERO,
             started: Instant::now(),
@@ -285,7 +318,7 @@ impl Trainer {
         self.opt.restore(&ck.adam);
         self.refresh_policy();
         self.policy_rng = ck.policy_rng;
-        (self.episodes, self.weight_history) = (ck.episodes, ck.weight_history);
+        (self.episodes, self.weight_curve) = (ck.episodes, ck.weight_curve);
         (self.steps, self.elapsed_before) = (ck.steps, ck.elapsed);
         Ok(self)
     }
@@ -302,7 +335,7 @@ impl Trainer {
             slots: self.envs.snapshot(),
             obs: self.envs.observations().to_vec(),
             episodes: self.episodes.clone(),
-            weight_history: self.weight_history.clone(),
+            weight_curve: self.weight_curve.clone(),
             steps: self.steps,
             elapsed: self.elapsed_before + self.started.elapsed(),
         }
@@ -316,43 +349,73 @@ impl Trainer {
         }
         self.started = Instant::now();
         let mut last_checkpoint = self.started;
-        let cancel = hooks.cancel;
-        let cancelled = || cancel.is_some_and(|c| c.load(Ordering::Relaxed));
+        let (cancel, interrupt) = (hooks.cancel, hooks.interrupt);
+        let is_set = |f: Option<&AtomicBool>| f.is_some_and(|c| c.load(Ordering::Relaxed));
+        let cancelled = || is_set(cancel) || is_set(interrupt);
+        // With an interrupt hook: the state at the last update boundary, which it hands out.
+        let mut boundary = None;
         loop {
-            stop_if(&cancelled)?;
-            let lr = self.learning_rate();
-            let w_hat = normalise(&self.params.w);
-            let rollout = self.collect_rollout(&w_hat, &cancelled)?;
-            if let Budget::Episodes(b) = self.setup.budget {
-                self.episodes.truncate(b as usize);
+            if interrupt.is_some() && boundary.is_none() {
+                boundary = Some(self.checkpoint());
             }
-            if rollout.filled < self.setup.config.num_steps {
-                // The budget ran out mid-rollout: the partial rollout is not used for an update.
-                break;
-            }
-            let (adv, ret) = self.advantages();
-            let losses = self.update(&adv, &ret, lr, &cancelled)?;
-            self.check_finite(losses)?;
-            self.project_weights(&w_hat);
-            self.pull_parameters();
-            let progress = self.progress(losses);
-            if let Some(cb) = hooks.progress.as_mut() {
-                cb(&progress);
-            }
-            if rollout.budget_reached {
-                break;
-            }
-            // The next rollout is the resume point; a finished run has none.
-            let due = last_checkpoint.elapsed() >= hooks.checkpoint_every
-                || hooks.checkpoint_now.is_some_and(|f| f.load(Ordering::Relaxed));
-            if let Some(cb) = hooks.checkpoint.as_mut()
-                && due
-            {
-                cb(&self.checkpoint());
-                last_checkpoint = Instant::now();
+            match self.iteration(&mut hooks, &cancelled, &mut last_checkpoint) {
+                Ok(Next::Rollout(taken)) => boundary = taken.map(|ck| *ck),
+                Ok(Next::Done) => return Ok(self.outcome()),
+                Err(Error::Cancelled) if is_set(interrupt) && !is_set(cancel) => {
+                    if let (Some(cb), Some(b)) = (hooks.checkpoint.as_mut(), &boundary) {
+                        cb(b);
+                    }
+                    return Err(Error::Cancelled);
+                }
+                Err(e) => return Err(e),
             }
         }
-        Ok(self.outcome())
+    }
+
+    /// One rollout and the update on it, with the hooks' reports and, when due, a checkpoint
+    /// (which the answer carries).
+    fn iteration(
+        &mut self,
+        hooks: &mut Hooks<'_>,
+        cancelled: &dyn Fn() -> bool,
+        last_checkpoint: &mut Instant,
+    ) -> Result<Next> {
+        stop_if(cancelled)?;
+        let lr = self.learning_rate();
+        let w_hat = normalise(&self.params.w);
+        let rollout = self.collect_rollout(&w_hat, cancelled)?;
+        if let Some(cb) = hooks.episodes.as_mut() {
+            cb(&self.finished);
+        }
+        self.finished.clear();
+        if rollout.filled < self.setup.config.num_steps {
+            // The budget ran out mid-rollout: the partial rollout is not used for an update.
+            return Ok(Next::Done);
+        }
+        let (adv, ret) = self.advantages();
+        let losses = self.update(&adv, &ret, lr, cancelled)?;
+        self.check_finite(losses)?;
+        self.project_weights(&w_hat);
+        self.pull_parameters();
+        let progress = self.progress(losses);
+        if let Some(cb) = hooks.progress.as_mut() {
+            cb(&progress);
+        }
+        if rollout.budget_reached {
+            return Ok(Next::Done);
+        }
+        // The next rollout is the resume point; a finished run has none.
+        let due = last_checkpoint.elapsed() >= hooks.checkpoint_every
+            || hooks.checkpoint_now.is_some_and(|f| f.load(Ordering::Relaxed));
+        match hooks.checkpoint.as_mut() {
+            Some(cb) if due => {
+                let ck = self.checkpoint();
+                cb(&ck);
+                *last_checkpoint = Instant::now();
+                Ok(Next::Rollout(Some(Box::new(ck))))
+            }
+            _ => Ok(Next::Rollout(None)),
+        }
     }
 
     /// Refuses to go on once the last update's losses or the parameters it left (`theta`: the
@@ -366,9 +429,9 @@ impl Trainer {
         if losses_finite && params_finite {
             Ok(())
         } else {
-            // Counted from 1 over the whole run: the weight history has one entry per update
+            // Counted from 1 over the whole run: the weight curve has one sample per update
             // before this one, resumed runs included (it is in the checkpoint).
-            Err(Error::diverged(self.weight_history.len() as u64 + 1))
+            Err(Error::diverged(self.weight_curve.samples() + 1))
         }
     }
 
@@ -380,7 +443,7 @@ impl Trainer {
     /// The learning rate of the next update, annealed over the budget when asked.
     fn learning_rate(&self) -> f64 {
         let cfg = &self.setup.config;
-        let fraction = self.setup.budget.fraction(self.episodes.len() as u64, self.steps);
+        let fraction = self.setup.budget.fraction(self.episodes.count(), self.steps);
         if cfg.anneal_lr { cfg.learning_rate * (1.0 - fraction).max(0.0) } else { cfg.learning_rate }
     }
 
@@ -425,14 +488,14 @@ impl Trainer {
     /// Records the weights after an update and reports on it.
     fn progress(&mut self, losses: Losses) -> Progress {
         let w_hat = normalise(&self.params.w);
-        let episodes = self.episodes.len() as u64;
-        self.weight_history.push((episodes, w_hat.clone()));
+        let episodes = self.episodes.count();
+        self.weight_curve.push(episodes, &w_hat);
         let elapsed = (self.elapsed_before + self.started.elapsed()).as_secs_f64();
         Progress {
             episodes,
             steps: self.steps,
             fraction: self.setup.budget.fraction(episodes, self.steps),
-            recent_return: recent_mean(&self.episodes, 100),
+            recent_return: self.episodes.recent_return(),
             weights: w_hat,
             policy_loss: losses.policy,
             value_loss: losses.value,
@@ -447,7 +510,7 @@ impl Trainer {
             weights: self.params.w,
             log_std: self.params.log_std_at.map(|_| self.policy.log_std),
             episodes: self.episodes,
-            weight_history: self.weight_history,
+            weight_curve: self.weight_curve,
             steps: self.steps,
             critic: self.policy.critic,
         }

@@ -108,6 +108,11 @@ pub struct ServeArgs {
     /// with RESOURCE_EXHAUSTED [default: 4096].
     #[arg(long, env = "PRRD_MAX_JOB_MEMORY_MB", value_name = "MIB")]
     pub max_job_memory_mb: Option<u64>,
+    /// How long finished jobs (SUCCEEDED, FAILED, CANCELLED) are kept, e.g. `30d`, `12h`, `90m`;
+    /// then they are deleted with their history (at the start and hourly); 0 keeps them for
+    /// ever [default: 30d].
+    #[arg(long, env = "PRRD_JOB_RETENTION", value_name = "DURATION")]
+    pub job_retention: Option<String>,
 
     // Transport limits and model loading.
     /// HTTP/2 streams (calls) that one connection may have open at once; a client's further
@@ -176,6 +181,7 @@ pub(super) struct FileConfig {
     pub(super) job_duty_while_serving: Option<f64>,
     pub(super) job_max_restarts: Option<u32>,
     pub(super) max_job_memory_mb: Option<u64>,
+    pub(super) job_retention: Option<String>,
     // Transport limits and model loading.
     pub(super) http2_max_concurrent_streams: Option<u32>,
     pub(super) http2_keepalive_secs: Option<f64>,

@@ -1,7 +1,7 @@
 //! Job progress: [`JobProgress`], built from the engine's PPO reports, and the
 //! [`PhaseReporter`] that turns one phase's PPO hooks into progress reports (for watchers and
 //! the store's history), checkpoints and the pause that lets serving go first.
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use prr_engine::ppo::{self, Hooks};
@@ -13,7 +13,8 @@ use super::{Jobs, Stop, lock};
 
 /// Progress reports closer together than this reach watchers as one.
 const WATCH_INTERVAL: Duration = Duration::from_millis(100);
-/// Progress history rows closer together than this are not stored.
+/// Progress history rows closer together than this are not stored (at first: the interval
+/// doubles whenever the store thins a long job's history).
 const HISTORY_INTERVAL: Duration = Duration::from_secs(1);
 
 /// A progress report of a job: the engine's [`ppo::Progress`] of the phase running, with the
@@ -86,9 +87,9 @@ impl JobProgress {
     /// The last report of a phase, from its outcome: PPO reports after each update, and the last
     /// episodes of the budget finish in a rollout that no update follows.
     pub fn finish_phase(&mut self, o: &ppo::Outcome) {
-        self.episodes = o.episodes.len() as u64;
+        self.episodes = o.episodes.count();
         self.steps = o.steps;
-        self.recent_return = ppo::recent_mean(&o.episodes, 100);
+        self.recent_return = o.episodes.recent_return();
         self.weights = prr_engine::stack::normalise(&o.weights);
         self.eta_seconds = 0.0;
     }
@@ -140,10 +141,14 @@ impl PhaseReporter<'_> {
         let mut on_checkpoint = |c: &ppo::Checkpoint| self.save_checkpoint(c);
         let hooks = Hooks {
             progress: Some(&mut on_progress),
+            episodes: None,
             cancel: Some(self.job.stop),
             checkpoint: Some(&mut on_checkpoint),
             checkpoint_every: self.job.jobs.config.checkpoint_every,
-            checkpoint_now: Some(&self.job.jobs.shutting_down),
+            // A shutdown stops the run within a step or a minibatch, with the checkpoint of
+            // the last update boundary: a long update does not hold it past the grace period.
+            interrupt: Some(&self.job.jobs.shutting_down),
+            checkpoint_now: None,
             resume,
         };
         Ok(f(hooks)?)
@@ -156,6 +161,8 @@ struct Reports<'a> {
     reporter: &'a PhaseReporter<'a>,
     last_watch: Instant,
     last_history: Instant,
+    /// The least time between two rows of the progress history.
+    history_interval: Duration,
     last_update: Instant,
     last_batches: u64,
 }
@@ -164,17 +171,22 @@ impl<'a> Reports<'a> {
     fn new(reporter: &'a PhaseReporter<'a>) -> Self {
         let now = Instant::now();
         let last_batches = reporter.job.jobs.metrics.inference_batches.get();
-        Reports { reporter, last_watch: now - WATCH_INTERVAL, last_history: now, last_update: now, last_batches }
+        let last_watch = now - WATCH_INTERVAL;
+        let history_interval = HISTORY_INTERVAL;
+        Reports { reporter, last_watch, last_history: now, history_interval, last_update: now, last_batches }
     }
 
     fn report(&mut self, p: &ppo::Progress) {
         let (jobs, id) = (self.reporter.job.jobs, self.reporter.job.id);
         self.yield_to_serving();
         let progress = JobProgress::of_phase(p, self.reporter.phase, &self.reporter.job.budgets);
-        if self.last_history.elapsed() >= HISTORY_INTERVAL {
+        if self.last_history.elapsed() >= self.history_interval {
             self.last_history = Instant::now();
-            if let Err(e) = lock(&jobs.store).add_progress(id, &progress) {
-                tracing::warn!(job = id, error = %e, "cannot store the job's progress");
+            match lock(&jobs.store).add_progress(id, &progress) {
+                // The history was thinned to every other report: report half as often.
+                Ok(true) => self.history_interval *= 2,
+                Ok(false) => {}
+                Err(e) => tracing::warn!(job = id, error = %e, "cannot store the job's progress"),
             }
         }
         let mut inner = lock(&jobs.inner);
@@ -202,12 +214,11 @@ impl<'a> Reports<'a> {
 }
 
 impl PhaseReporter<'_> {
-    /// Stores a checkpoint of the phase. The engine takes one every `checkpoint_every`, and after
-    /// the next update once the daemon shuts down (the hooks' `checkpoint_now` is the pool's
-    /// `shutting_down`): that one then stops the phase; it resumes at the next start.
+    /// Stores a checkpoint of the phase. The engine takes one every `checkpoint_every`, and one
+    /// of the last update boundary when the daemon shuts down (the hooks' `interrupt` is the
+    /// pool's `shutting_down`), after which it stops; the phase resumes from it at the next start.
     fn save_checkpoint(&self, c: &ppo::Checkpoint) {
         let job = self.job;
-        let shutting_down = job.jobs.shutting_down.load(Ordering::SeqCst);
         let checkpoint = Checkpoint { phase: self.phase as u32, stack: self.stack.cloned(), ppo: Some(c.to_bytes()) };
         match lock(&job.jobs.store).save_checkpoint(job.id, &checkpoint) {
             Ok(()) => {
@@ -215,9 +226,6 @@ impl PhaseReporter<'_> {
                 tracing::debug!(job = job.id, phase = self.phase, episodes = c.episodes(), "checkpoint");
             }
             Err(e) => tracing::warn!(job = job.id, error = %e, "cannot store the job's checkpoint"),
-        }
-        if shutting_down {
-            job.stop.store(true, Ordering::SeqCst);
         }
     }
 }

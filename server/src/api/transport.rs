@@ -35,7 +35,7 @@ pub const DEFAULT_TCP_KEEPALIVE_SECS: u64 = 60;
 /// Default time a connection with no call in flight stays open, in seconds.
 pub const DEFAULT_IDLE_TIMEOUT_SECS: f64 = 300.0;
 /// Default largest number of open `StreamActions` streams on one connection.
-pub const DEFAULT_MAX_ACTION_STREAMS_PER_CONNECTION: usize = 64;
+pub const DEFAULT_MAX_ACTION_STREAMS_PER_CONNECTION: usize = 128;
 /// Default largest number of open `StreamActions` streams in total.
 pub const DEFAULT_MAX_ACTION_STREAMS: usize = 1024;
 /// Longest time option accepted, in seconds (one week).

@@ -134,7 +134,7 @@ pub struct ServeArgs {
     #[arg(long, env = "PRRD_IDLE_TIMEOUT_SECS", value_name = "SECS")]
     pub idle_timeout_secs: Option<f64>,
     /// StreamActions streams that one connection may have open; beyond, RESOURCE_EXHAUSTED.
-    /// At most --http2-max-concurrent-streams [default: 64].
+    /// At most --http2-max-concurrent-streams [default: 128].
     #[arg(long, env = "PRRD_MAX_ACTION_STREAMS_PER_CONNECTION", value_name = "N")]
     pub max_action_streams_per_connection: Option<usize>,
     /// StreamActions streams open in total; beyond, RESOURCE_EXHAUSTED [default: 1024].

@@ -409,12 +409,20 @@ impl Registry {
     /// nothing of it is served afterwards, or when the one version asked for fails.
     pub async fn load(&self, name: &str, version: u32) -> Result<ModelStatus> {
         artifact::validate_name(name).map_err(|r| Error::invalid("name", r))?;
+        // Checked before the model lock is taken, so that names with nothing on disk create none.
+        let on_disk = artifact::versions(&self.root, name)?;
+        if on_disk.is_empty() && !self.snapshot().models.contains_key(name) {
+            return Err(Error::UnknownModel(name.to_string()));
+        }
+        if version != 0 && !on_disk.contains(&version) && self.resolve(name, version).is_err() {
+            return Err(Error::UnknownVersion {
+                model: name.to_string(),
+                version,
+                loaded: "none on disk with that number".into(),
+            });
+        }
         let lock = self.model_lock(name).lock_owned().await;
         if version == 0 {
-            let on_disk = artifact::versions(&self.root, name)?;
-            if on_disk.is_empty() && !self.snapshot().models.contains_key(name) {
-                return Err(Error::UnknownModel(name.to_string()));
-            }
             self.publish(|s| {
                 s.unloaded.names.remove(name);
                 s.unloaded.versions.retain(|(n, _)| n != name);
@@ -435,13 +443,6 @@ impl Registry {
         });
         if self.resolve(name, version).is_ok() {
             return Ok(self.status(name, Vec::new(), Vec::new()));
-        }
-        if !artifact::versions(&self.root, name)?.contains(&version) {
-            return Err(Error::UnknownVersion {
-                model: name.to_string(),
-                version,
-                loaded: "none on disk with that number".into(),
-            });
         }
         // The one version asked for is loaded whatever the keep policy would say of it.
         let (loaded, mut failures) = match self.load_version(name, version).await {

@@ -8,6 +8,7 @@ use tonic::{Code, Status};
 use crate::api::auth::AuthError;
 use crate::api::transport::StreamRefused;
 use crate::jobs;
+use crate::remote;
 use crate::serving;
 
 /// Everything a call can fail with.
@@ -22,6 +23,9 @@ pub enum ApiError {
     /// A refused token (the call layer).
     #[error(transparent)]
     Auth(#[from] AuthError),
+    /// Remote environments: a refused or detached game.
+    #[error(transparent)]
+    Remote(#[from] remote::Error),
     /// A request field that the conversions refuse.
     #[error("invalid `{field}`: {reason}")]
     InvalidArgument {
@@ -57,13 +61,31 @@ impl From<ApiError> for Status {
             ApiError::Serving(e) => serving_status(e),
             ApiError::Jobs(e) => jobs_status(e),
             ApiError::Auth(e) => Status::unauthenticated(e.to_string()),
+            ApiError::Remote(e) => remote_status(e),
             e @ ApiError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
             e @ ApiError::ShuttingDown { .. } => Status::unavailable(e.to_string()),
             ApiError::Streams(e) => Status::resource_exhausted(e.to_string()),
             ApiError::Internal(detail) => internal(&detail, "internal error; see the prrd log"),
         };
-        Status::new(s.code(), shorten_quoted(s.message()))
+        Status::new(s.code(), capped(shorten_quoted(s.message())))
     }
+}
+
+/// Longest status message, in bytes (and an ellipsis): the backstop for echoed names that
+/// [`shorten_quoted`] cannot find, such as a name that itself holds backquotes.
+pub const MAX_MESSAGE_BYTES: usize = 1024;
+
+/// `message` cut to [`MAX_MESSAGE_BYTES`] at a character boundary.
+fn capped(mut message: String) -> String {
+    if message.len() > MAX_MESSAGE_BYTES {
+        let mut end = MAX_MESSAGE_BYTES;
+        while !message.is_char_boundary(end) {
+            end -= 1;
+        }
+        message.truncate(end);
+        message.push('…');
+    }
+    message
 }
 
 /// Longest name, in characters, that an error message repeats back to the caller.
@@ -99,7 +121,7 @@ macro_rules! status_from {
         }
     )*};
 }
-status_from!(serving::Error, jobs::Error, AuthError, StreamRefused);
+status_from!(serving::Error, jobs::Error, AuthError, remote::Error, StreamRefused);
 
 /// Logs an internal error's detail and answers with `message`.
 fn internal(detail: &str, message: &str) -> Status {
@@ -144,6 +166,19 @@ fn jobs_status(e: jobs::Error) -> Status {
         E::Store(detail) => internal(&format!("{detail:#}"), "the job store failed; see the prrd log"),
         e => Status::new(code, e.to_string()),
     }
+}
+
+fn remote_status(e: remote::Error) -> Status {
+    use remote::Error as E;
+    let code = match &e {
+        E::InvalidArgument { .. } => Code::InvalidArgument,
+        E::NotFound(_) => Code::NotFound,
+        E::FailedPrecondition(_) => Code::FailedPrecondition,
+        E::ResourceExhausted(_) => Code::ResourceExhausted,
+        E::DeadlineExceeded(_) => Code::DeadlineExceeded,
+        E::ShuttingDown => Code::Unavailable,
+    };
+    Status::new(code, e.to_string())
 }
 
 /// The status code of an engine error: chosen per variant, on purpose.
@@ -204,5 +239,12 @@ mod tests {
         assert!(s.message().len() < 200, "{}", s.message());
         let short = Status::from(ServeError::UnknownModel("x".repeat(MAX_ECHOED_CHARS)));
         assert!(!short.message().contains('…'), "{}", short.message());
+        // A name holding backquotes hides from the quote rule; the whole message is still cut
+        // (found by the fuzz test: 5 kB messages, 30 kB once percent-encoded in a header).
+        for name in [format!("`{}`", "b".repeat(5000)), "`".repeat(3000), format!("`{}", "é".repeat(5000))] {
+            let s = Status::from(ServeError::UnknownModel(name));
+            assert!(s.message().len() <= MAX_MESSAGE_BYTES + '…'.len_utf8(), "{} bytes", s.message().len());
+            assert!(s.message().starts_with("model `") && s.message().ends_with('…'), "{}", s.message());
+        }
     }
 }

@@ -12,12 +12,13 @@ pub mod check;
 
 use args::FileConfig;
 pub use args::ServeArgs;
-pub use check::ConfigError;
+pub use check::{ConfigError, DEFAULT_MAX_MESSAGE_BYTES};
 
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
 use crate::api::transport::{TransportConfig, TransportOptions};
 use crate::jobs::config::{JobsConfig, JobsOptions};
+use crate::remote::{RemoteConfig, RemoteOptions};
 use crate::serving::batcher::BatchConfig;
 use crate::serving::registry::LoadingConfig;
 use crate::telemetry::logging::{DEFAULT_LOG, LogFormat};
@@ -29,8 +30,6 @@ pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
 pub const DEFAULT_MODELS: &str = "models";
 /// Default Prometheus metrics address.
 pub const DEFAULT_METRICS_LISTEN: &str = "127.0.0.1:9090";
-/// Default largest gRPC message, in bytes, that the daemon decodes or sends (16 MiB).
-pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 16 << 20;
 /// Default grace period for calls in flight at shutdown, in seconds.
 pub const DEFAULT_GRACE_PERIOD_SECS: f64 = 10.0;
 
@@ -61,6 +60,8 @@ pub struct ServeConfig {
     pub log_format: LogFormat,
     /// Training jobs.
     pub jobs: JobsConfig,
+    /// Remote environments.
+    pub remote: RemoteConfig,
     /// Transport limits of the gRPC listener.
     pub transport: TransportConfig,
     /// How model folders are read and how many versions stay loaded.
@@ -76,7 +77,11 @@ impl ServeConfig {
             models: models.to_path_buf(),
             data_dir: data_dir.to_path_buf(),
             metrics_listen: None,
-            auth: AuthConfig { admin_token_file: data_dir.join(ADMIN_TOKEN_FILE), policy_token_file: None },
+            auth: AuthConfig {
+                admin_token_file: data_dir.join(ADMIN_TOKEN_FILE),
+                policy_token_file: None,
+                env_token_file: None,
+            },
             tls: None,
             batch: BatchConfig::default(),
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
@@ -84,6 +89,7 @@ impl ServeConfig {
             log: DEFAULT_LOG.to_string(),
             log_format: LogFormat::Plain,
             jobs: JobsConfig { checkpoint_every: Duration::from_millis(200), ..Default::default() },
+            remote: RemoteConfig::default(),
             transport: TransportConfig::default(),
             loading: LoadingConfig::default(),
         }
@@ -133,7 +139,17 @@ impl ServeArgs {
                 .or(file.admin_token_file)
                 .unwrap_or_else(|| data_dir.join(ADMIN_TOKEN_FILE)),
             policy_token_file: self.policy_token_file.or(file.policy_token_file),
+            env_token_file: self.env_token_file.or(file.env_token_file),
         };
+        let remote = RemoteConfig::new(
+            RemoteOptions {
+                step_timeout_ms: self.remote_step_timeout_ms.or(file.remote_step_timeout_ms),
+                wait_secs: self.remote_wait_secs.or(file.remote_wait_secs),
+                per_connection: self.max_remote_instances_per_connection.or(file.max_remote_instances_per_connection),
+                per_job: self.max_remote_instances_per_job.or(file.max_remote_instances_per_job),
+            },
+            max_message_bytes,
+        )?;
         let tls = TlsFiles::from_options(self.tls_cert.or(file.tls_cert), self.tls_key.or(file.tls_key))?;
         let retention = self.job_retention.or(file.job_retention);
         let retention = retention.map(|r| duration_or_never("job_retention", &r)).transpose()?;
@@ -176,6 +192,7 @@ impl ServeArgs {
             log: self.log.or(file.log).unwrap_or_else(|| DEFAULT_LOG.to_string()),
             log_format: self.log_format.or(file.log_format).unwrap_or_default(),
             jobs,
+            remote,
             transport,
             loading,
         })

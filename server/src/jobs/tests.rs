@@ -59,7 +59,8 @@ async fn a_panicking_job_fails_with_the_message_and_the_next_job_still_runs() {
     std::fs::create_dir_all(&data).unwrap();
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
-    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default()).unwrap();
+    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()))
+        .unwrap();
     // Chosen before the submission: job ids start at 1 in a new store.
     PANICKING_JOB.store(1, Ordering::SeqCst);
     let first = jobs.submit(jobs.validate(&scratch("first")).unwrap()).unwrap();
@@ -88,8 +89,12 @@ fn non_finite_progress_round_trips_and_old_null_rows_and_columns_still_open() {
     let dir = std::env::temp_dir().join(format!("prrd-store-nan-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join(STORE_FILE);
-    let spec =
-        spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10, max_memory_bytes: 1 << 30 }).unwrap();
+    let spec = spec::validate(
+        &scratch("t"),
+        &NoModels,
+        Limits { max_episodes: 10, max_memory_bytes: 1 << 30, max_remote_instances: 1024 },
+    )
+    .unwrap();
     let progress = JobProgress {
         recent_return: f32::NAN,
         weights: vec![1.0, f32::INFINITY, f32::NEG_INFINITY],
@@ -148,8 +153,12 @@ fn a_duty_whose_pause_overflows_is_refused() {
 fn the_progress_history_of_a_long_job_stays_bounded_and_keeps_the_latest() {
     let dir = scratch_dir("history");
     let mut store = Store::open(&dir.join(STORE_FILE)).unwrap();
-    let spec =
-        spec::validate(&scratch("t"), &NoModels, Limits { max_episodes: 10, max_memory_bytes: 1 << 30 }).unwrap();
+    let spec = spec::validate(
+        &scratch("t"),
+        &NoModels,
+        Limits { max_episodes: 10, max_memory_bytes: 1 << 30, max_remote_instances: 1024 },
+    )
+    .unwrap();
     let (long, short) = (store.insert(&spec, now_ms()).unwrap(), store.insert(&spec, now_ms()).unwrap());
     let mut thinned = 0;
     for i in 0..2500u64 {
@@ -188,7 +197,7 @@ async fn finished_jobs_are_deleted_with_their_history_after_the_retention() {
         let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
         let every = Duration::from_millis(50);
         let config = JobsConfig { retention, retention_check_every: every, ..JobsConfig::default() };
-        Jobs::open(&data, registry, metrics, config).unwrap()
+        Jobs::open(&data, registry, metrics, config, crate::remote::Hub::new(Default::default())).unwrap()
     };
     // Kept for ever (0): a finished job stays, also across a restart.
     let jobs = open(None);

@@ -1,7 +1,7 @@
 //! The gRPC surface: thin service handlers ([`policy`], [`models`], [`training`],
 //! [`environments`]), the message
 //! conversions ([`convert`]), the one mapping of errors to statuses ([`status`]), the call
-//! [`layer`] with the token check ([`auth`]), deadlines and TLS.
+//! [`layer`] with the token check ([`auth`]), deadlines, TLS and the [`transport`] limits.
 pub mod auth;
 pub mod convert;
 pub mod deadline;
@@ -12,3 +12,4 @@ pub mod policy;
 pub mod status;
 pub mod tls;
 pub mod training;
+pub mod transport;

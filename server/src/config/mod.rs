@@ -16,9 +16,11 @@ pub use check::{ConfigError, DEFAULT_MAX_MESSAGE_BYTES};
 
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
+use crate::api::transport::{TransportConfig, TransportOptions};
 use crate::jobs::config::{JobsConfig, JobsOptions};
 use crate::remote::{RemoteConfig, RemoteOptions};
 use crate::serving::batcher::BatchConfig;
+use crate::serving::registry::LoadingConfig;
 use crate::telemetry::logging::{DEFAULT_LOG, LogFormat};
 use check::{duration_or_never, positive};
 
@@ -60,6 +62,10 @@ pub struct ServeConfig {
     pub jobs: JobsConfig,
     /// Remote environments.
     pub remote: RemoteConfig,
+    /// Transport limits of the gRPC listener.
+    pub transport: TransportConfig,
+    /// How model folders are read and how many versions stay loaded.
+    pub loading: LoadingConfig,
 }
 
 impl ServeConfig {
@@ -84,6 +90,8 @@ impl ServeConfig {
             log_format: LogFormat::Plain,
             jobs: JobsConfig { checkpoint_every: Duration::from_millis(200), ..Default::default() },
             remote: RemoteConfig::default(),
+            transport: TransportConfig::default(),
+            loading: LoadingConfig::default(),
         }
     }
 }
@@ -156,6 +164,21 @@ impl ServeArgs {
             max_memory_mb: self.max_job_memory_mb.or(file.max_job_memory_mb),
             retention,
         })?;
+        let transport = TransportConfig::new(TransportOptions {
+            http2_max_concurrent_streams: self.http2_max_concurrent_streams.or(file.http2_max_concurrent_streams),
+            http2_keepalive_secs: self.http2_keepalive_secs.or(file.http2_keepalive_secs),
+            http2_keepalive_timeout_secs: self.http2_keepalive_timeout_secs.or(file.http2_keepalive_timeout_secs),
+            tcp_keepalive_secs: self.tcp_keepalive_secs.or(file.tcp_keepalive_secs),
+            idle_timeout_secs: self.idle_timeout_secs.or(file.idle_timeout_secs),
+            max_action_streams_per_connection: self
+                .max_action_streams_per_connection
+                .or(file.max_action_streams_per_connection),
+            max_action_streams: self.max_action_streams.or(file.max_action_streams),
+        })?;
+        let loading = LoadingConfig::new(
+            self.max_model_file_mb.or(file.max_model_file_mb),
+            self.keep_versions.or(file.keep_versions),
+        )?;
         Ok(ServeConfig {
             listen,
             models: self.models.or(file.models).unwrap_or_else(|| PathBuf::from(DEFAULT_MODELS)),
@@ -170,6 +193,8 @@ impl ServeArgs {
             log_format: self.log_format.or(file.log_format).unwrap_or_default(),
             jobs,
             remote,
+            transport,
+            loading,
         })
     }
 }
@@ -219,6 +244,39 @@ mod tests {
         assert!(err.unwrap_err().0.contains("max_batch"));
         let err = ServeArgs { max_batch_rows: Some(0), data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve();
         assert!(err.unwrap_err().0.contains("at least 1"));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn transport_and_loading_options_from_flags_and_file() {
+        let dir = std::env::temp_dir().join(format!("prrd-config-transport-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("prrd.toml");
+        std::fs::write(
+            &file,
+            "keep_versions = 3\nidle_timeout_secs = 0\nhttp2_keepalive_secs = 5\nmax_model_file_mb = 8\n",
+        )
+        .unwrap();
+        let args = ServeArgs {
+            config: Some(file.clone()),
+            data_dir: Some(dir.clone()),
+            max_action_streams: Some(10),
+            max_action_streams_per_connection: Some(4),
+            tcp_keepalive_secs: Some(0),
+            ..ServeArgs::default()
+        };
+        let c = args.resolve().unwrap();
+        assert_eq!((c.loading.keep_versions, c.loading.max_file_bytes), (3, 8 << 20));
+        assert_eq!(c.transport.idle_timeout, None);
+        assert_eq!(c.transport.tcp_keepalive, None);
+        assert_eq!(c.transport.http2_keepalive_interval, Some(Duration::from_secs(5)));
+        assert_eq!((c.transport.max_action_streams_per_connection, c.transport.max_action_streams), (4, 10));
+        let defaults = ServeArgs { data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve().unwrap();
+        assert_eq!(defaults.transport, crate::api::transport::TransportConfig::default());
+        assert_eq!(defaults.loading, crate::serving::registry::LoadingConfig::default());
+        let err =
+            ServeArgs { data_dir: Some(dir.clone()), max_model_file_mb: Some(0), ..ServeArgs::default() }.resolve();
+        assert!(err.unwrap_err().0.contains("max_model_file_mb"));
         std::fs::remove_dir_all(dir).unwrap();
     }
 

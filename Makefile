@@ -25,7 +25,8 @@ test: setup
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
 	$(CARGO) test --workspace --locked
-	bash client/python/run-tests.sh
+	$(CARGO) build --locked -p prr-server --bin prrd
+	PRR_REQUIRE_DAEMON=1 bash client/python/run-tests.sh
 
 bench: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd bench train --convergence

@@ -4,6 +4,7 @@
 # pytest on tests/. PRR_PRRD (default ${CARGO_TARGET_DIR:-target}/debug/prrd of the repository)
 # is the daemon the Policy and remote tests start; they skip, saying why, without it.
 # PRR_PRRD_REMOTE names a prrd with prr.v1.Environments for the remote CartPole test.
+# PRR_REQUIRE_DAEMON=1 (as `make test` sets it) fails instead of skipping when PRR_PRRD is missing.
 # Extra arguments go to pytest (e.g. ./run-tests.sh -k attach).
 set -euo pipefail
 
@@ -50,5 +51,10 @@ pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
 target=${CARGO_TARGET_DIR:-target}
 case "$target" in /*) ;; *) target=$repo/$target ;; esac
 export PRR_PRRD=${PRR_PRRD:-$target/debug/prrd}
+# `make test` sets PRR_REQUIRE_DAEMON=1: there the daemon tests must run, not skip.
+if [ "${PRR_REQUIRE_DAEMON:-0}" = 1 ] && [ ! -x "$PRR_PRRD" ]; then
+    echo "run-tests.sh: PRR_PRRD=$PRR_PRRD is not an executable file (cargo build -p prr-server --bin prrd)" >&2
+    exit 1
+fi
 cd "$here"
 exec "$venv/bin/python" -m pytest -q -rs -p no:cacheprovider tests "$@"

@@ -1,4 +1,4 @@
-//! rpath for libtorch (prr-engine links it), so that `prrd` runs without `LD_LIBRARY_PATH`.
+//! rpath for libtorch (prr-engine links it), so that `prrd` (and `prrctl`, whose Cargo.toml names this script) run without `LD_LIBRARY_PATH`.
 use std::path::PathBuf;
 
 fn main() {

@@ -1,0 +1,73 @@
+// `render` and `bench`: the modes that need no daemon.
+#include <chrono>
+#include <cstdio>
+#include <vector>
+
+#include "duel/observation.h"
+#include "duel/render.h"
+#include "duel/scripted.h"
+#include "modes.h"
+
+namespace duel {
+
+int run_render(int argc, char** argv) {
+  const Options o(argc, argv, 2, {"seed", "frames", "me", "opponent"}, {});
+  Role me = Role::HX, opp = Role::TY;
+  if (!parse_role(o.str("me", "HX"), &me)) throw UsageError("--me must be HX, TY or SM");
+  if (!parse_role(o.str("opponent", "TY"), &opp)) throw UsageError("--opponent must be HX, TY or SM");
+  const auto seed = static_cast<uint64_t>(o.integer("seed", 1, 0, 1LL << 62));
+  const int frames = static_cast<int>(o.integer("frames", 240, 0, 100000));
+  Rng rng(seed);
+  State s = initial_state(me, opp, 20.0f, rng);
+  // Both fighters played by the scripted AI at the hard level.
+  for (int f = 0; f < frames && !s.over(); ++f) {
+    static std::array<int, 2> actions{kIdle, kIdle};
+    if (s.frame % 4 == 0) actions = {scripted_action(s, 0, 0.9f, rng), scripted_action(s, 1, 0.9f, rng)};
+    advance_frame(s, actions);
+  }
+  std::fputs(render(s).c_str(), stdout);
+  return 0;
+}
+
+// Environment steps (4 frames, the scripted opponent and the 101-number observation each) per
+// second on one thread, with uniformly random agent actions.
+int run_bench(int argc, char** argv) {
+  const Options o(argc, argv, 2, {"seconds", "instances", "me", "opponent"}, {});
+  Role me = Role::HX, opp = Role::TY;
+  if (!parse_role(o.str("me", "HX"), &me)) throw UsageError("--me must be HX, TY or SM");
+  if (!parse_role(o.str("opponent", "TY"), &opp)) throw UsageError("--opponent must be HX, TY or SM");
+  const double seconds = o.real("seconds", 3.0, 0.1, 3600.0);
+  const int n = static_cast<int>(o.integer("instances", 64, 1, 4096));
+  MatchConfig config;
+  config.me = me;
+  config.opponent = opp;
+  std::vector<Match> matches;
+  for (int i = 0; i < n; ++i) matches.emplace_back(config, static_cast<uint64_t>(i));
+  std::vector<float> obs(static_cast<size_t>(n) * kObservationSize);
+  Rng rng(12345);
+  long long steps = 0, episodes = 0, frames = 0;
+  const auto start = std::chrono::steady_clock::now();
+  double elapsed = 0;
+  while (elapsed < seconds) {
+    for (int i = 0; i < n; ++i) {
+      Match& m = matches[static_cast<size_t>(i)];
+      const int before = m.state().frame;
+      const StepResult r = m.step(rng.below(kActions));
+      frames += m.state().frame - before;
+      if (r.terminated || r.truncated) {
+        m.reset(static_cast<uint64_t>(n + episodes++));
+      }
+      m.observe(&obs[static_cast<size_t>(i) * kObservationSize]);
+    }
+    steps += n;
+    elapsed = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  }
+  std::printf("duel bench: %s vs %s, %d instances, one thread, %.1f s\n", role_name(me),
+              role_name(opp), n, elapsed);
+  std::printf("%.0f env steps/s (%d frames each), %.0f frames/s, %lld episodes\n",
+              static_cast<double>(steps) / elapsed, config.frames_per_step,
+              static_cast<double>(frames) / elapsed, episodes);
+  return 0;
+}
+
+}  // namespace duel

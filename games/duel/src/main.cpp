@@ -17,9 +17,10 @@ const char* kUsage =
     "         [--max-reconnects K]\n"
     "  play   --addr HOST:PORT --model M --task T [--token-file F] [--version V] [--greedy]\n"
     "         [--matches K] [--seconds S] [--decision-hz H] [--opponent TY] [--seed S]\n"
-    "         [--difficulty D] [--episode-seconds S]\n"
+    "         [--difficulty D] [--episode-seconds S] [--matches-per-connection C] [--json]\n"
     "  render [--seed S] [--frames F] [--me HX] [--opponent TY]\n"
-    "  bench  [--seconds S] [--instances N] [--me HX] [--opponent TY]\n";
+    "  bench  [--seconds S] [--instances N] [--me HX] [--opponent TY] [--agent random|idle|scripted]\n"
+    "         [--difficulty D]\n";
 
 }  // namespace
 

@@ -32,6 +32,7 @@ struct PlaySettings {
   uint32_t version = 0;
   bool greedy = false, json = false;
   int matches = 1;
+  int per_connection = 64;
   double seconds = 10;
   int decision_hz = 15;
   uint64_t seed = 0;
@@ -206,7 +207,7 @@ void report(const PlaySettings& s, const Totals& t, double wall) {
 PlaySettings settings_of(int argc, char** argv) {
   const Options o(argc, argv, 2,
                   {"addr", "token-file", "model", "task", "version", "matches", "seconds", "decision-hz",
-                   "me", "opponent", "seed", "difficulty", "episode-seconds"},
+                   "me", "opponent", "seed", "difficulty", "episode-seconds", "matches-per-connection"},
                   {"greedy", "json"});
   PlaySettings s;
   s.addr = o.required("addr");
@@ -217,6 +218,7 @@ PlaySettings settings_of(int argc, char** argv) {
   s.greedy = o.has("greedy");
   s.json = o.has("json");
   s.matches = static_cast<int>(o.integer("matches", 1, 1, 4096));
+  s.per_connection = static_cast<int>(o.integer("matches-per-connection", 64, 1, 128));
   s.seconds = o.real("seconds", 10.0, 0.1, 86400.0);
   s.decision_hz = static_cast<int>(o.integer("decision-hz", 15, 1, 60));
   if (60 % s.decision_hz != 0) throw UsageError("--decision-hz must divide 60 (1, 2, 3, 4, 5, 6, 10, 12, 15, 20, 30, 60)");
@@ -232,15 +234,24 @@ PlaySettings settings_of(int argc, char** argv) {
 
 int run_play(int argc, char** argv) {
   const PlaySettings s = settings_of(argc, argv);
-  auto channel = grpc::CreateChannel(s.addr, grpc::InsecureChannelCredentials());
-  if (!channel->WaitForConnected(std::chrono::system_clock::now() + std::chrono::seconds(10))) {
-    throw std::runtime_error("cannot connect to " + s.addr + " within 10 s");
+  // prrd caps StreamActions streams per connection (--max-action-streams-per-connection, 128):
+  // every `per_connection` matches get a connection of their own (a local subchannel pool keeps
+  // gRPC from sharing one).
+  std::vector<std::unique_ptr<prr::v1::Policy::Stub>> stubs;
+  for (int i = 0; i < s.matches; i += s.per_connection) {
+    grpc::ChannelArguments args;
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    auto channel = grpc::CreateCustomChannel(s.addr, grpc::InsecureChannelCredentials(), args);
+    if (!channel->WaitForConnected(std::chrono::system_clock::now() + std::chrono::seconds(10))) {
+      throw std::runtime_error("cannot connect to " + s.addr + " within 10 s");
+    }
+    stubs.push_back(prr::v1::Policy::NewStub(channel));
   }
-  auto stub = prr::v1::Policy::NewStub(channel);
   std::vector<MatchSlot> slots(static_cast<size_t>(s.matches));
   for (int i = 0; i < s.matches; ++i) {
-    slots[static_cast<size_t>(i)].match = std::make_unique<Match>(s.match, s.seed * 1000003ULL + static_cast<uint64_t>(i) * 7919ULL);
-    slots[static_cast<size_t>(i)].stream = std::make_unique<ActionStream>(stub.get(), s.token);
+    MatchSlot& slot = slots[static_cast<size_t>(i)];
+    slot.match = std::make_unique<Match>(s.match, s.seed * 1000003ULL + static_cast<uint64_t>(i) * 7919ULL);
+    slot.stream = std::make_unique<ActionStream>(stubs[static_cast<size_t>(i / s.per_connection)].get(), s.token);
   }
   GetActionRequest request;
   request.set_model(s.model);

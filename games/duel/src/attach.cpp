@@ -27,7 +27,7 @@ using Stream = grpc::ClientReaderWriter<GameMessage, TrainerMessage>;
 constexpr uint32_t kProtocolVersion = 1;
 
 struct AttachSettings {
-  std::string addr, token, job, environment, task;
+  std::string addr, token, job, environment, task, returns_csv;
   MatchConfig match;
   int instances = 1;
   uint64_t seed = 0;
@@ -40,6 +40,8 @@ struct Stats {
   double env_seconds = 0;
   std::deque<float> recent;  // returns of the last 100 episodes
   std::string detached;
+  std::FILE* csv = nullptr;  // --returns-csv: one line per episode that ended
+  uint64_t policy_version = 0;
 };
 
 enum class Outcome { kDetached, kRetry };
@@ -102,6 +104,13 @@ void Instances::step(const prr::v1::ActionBatch& batch, prr::v1::StepBatch* out,
       if (r.truncated) append(i, step->mutable_final_observation());
       ++stats->episodes;
       stats->recent.push_back(matches_[i].episode_return());
+      if (stats->csv) {
+        const State& st = matches_[i].state();
+        std::fprintf(stats->csv, "%lld,%zu,%llu,%llu,%.6f,%d,%d\n", stats->episodes, i,
+                     static_cast<unsigned long long>(episode_ids_[i]),
+                     static_cast<unsigned long long>(stats->policy_version),
+                     matches_[i].episode_return(), st.winner() == 0 ? 1 : 0, st.frame);
+      }
       if (stats->recent.size() > 100) stats->recent.pop_front();
       new_episode(i);
     }
@@ -187,6 +196,7 @@ Outcome attach_once(prr::v1::Environments::Stub& stub, const AttachSettings& s, 
       throw std::runtime_error("expected ActionBatch " + std::to_string(expected));
     }
     out.Clear();
+    stats->policy_version = in.actions().policy_version();
     games.step(in.actions(), out.mutable_step(), stats);
     ++stats->batches;
     stats->steps += games.size();
@@ -196,7 +206,7 @@ Outcome attach_once(prr::v1::Environments::Stub& stub, const AttachSettings& s, 
 AttachSettings settings_of(int argc, char** argv) {
   const Options o(argc, argv, 2,
                   {"addr", "token-file", "job", "env", "task", "me", "opponent", "instances", "seed",
-                   "difficulty", "episode-seconds", "max-reconnects"},
+                   "difficulty", "episode-seconds", "max-reconnects", "returns-csv"},
                   {});
   AttachSettings s;
   s.addr = o.required("addr");
@@ -214,6 +224,7 @@ AttachSettings settings_of(int argc, char** argv) {
   s.match.opponent_difficulty = static_cast<float>(o.real("difficulty", 0.6, 0.0, 1.0));
   s.match.time_limit_seconds = static_cast<float>(o.real("episode-seconds", 20.0, 0.1, 3600.0));
   s.max_reconnects = static_cast<int>(o.integer("max-reconnects", 10, 0, 1000000));
+  s.returns_csv = o.str("returns-csv", "");
   return s;
 }
 
@@ -225,6 +236,11 @@ int run_attach(int argc, char** argv) {
   auto stub = prr::v1::Environments::NewStub(channel);
   Instances games(s);
   Stats stats;
+  if (!s.returns_csv.empty()) {
+    stats.csv = std::fopen(s.returns_csv.c_str(), "w");
+    if (!stats.csv) throw UsageError("--returns-csv " + s.returns_csv + ": cannot be written");
+    std::fputs("episode,instance,episode_id,policy_version,return,win,frames\n", stats.csv);
+  }
   const auto start = std::chrono::steady_clock::now();
   for (int failures = 0;;) {
     bool attached = false;
@@ -240,6 +256,7 @@ int run_attach(int argc, char** argv) {
     ++stats.reconnects;
     std::this_thread::sleep_for(std::chrono::duration<double>(delay));
   }
+  if (stats.csv) std::fclose(stats.csv);
   const double total = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
   const double mean = stats.recent.empty() ? 0.0
                                            : std::accumulate(stats.recent.begin(), stats.recent.end(), 0.0) /

@@ -14,7 +14,7 @@ const char* kUsage =
     "usage: duel-game MODE [options]\n"
     "  attach --addr HOST:PORT --token-file F (--job ID | --env NAME) [--task T] --me HX\n"
     "         --opponent TY [--instances N] [--seed S] [--difficulty D] [--episode-seconds S]\n"
-    "         [--max-reconnects K]\n"
+    "         [--max-reconnects K] [--returns-csv FILE]\n"
     "  play   --addr HOST:PORT --model M --task T [--token-file F] [--version V] [--greedy]\n"
     "         [--matches K] [--seconds S] [--decision-hz H] [--opponent TY] [--seed S]\n"
     "         [--difficulty D] [--episode-seconds S] [--matches-per-connection C] [--json]\n"

@@ -26,9 +26,6 @@ sys.path.insert(0, str(REPO / "client" / "python" / "tests"))
 from daemon import Daemon  # noqa: E402
 from prr_client._proto.prr.v1 import models_pb2, models_pb2_grpc, training_pb2, training_pb2_grpc  # noqa: E402
 
-ROLES = {"hx-vs-ty": "TY", "hx-vs-sm": "SM", "hx-vs-hx": "HX"}
-
-
 def remote(name: str) -> models_pb2.Environment:
     return models_pb2.Environment(id="remote", params={"name": name, "observation_size": "101", "actions": "19"})
 
@@ -47,11 +44,11 @@ class Run:
         self.training = training_pb2_grpc.TrainingStub(channel)
         self.models = models_pb2_grpc.ModelsStub(channel)
 
-    def game(self, env: str, task: str, csv_name: str) -> subprocess.Popen[bytes]:
+    def game(self, env: str, task: str, csv_name: str, opponent: str) -> subprocess.Popen[bytes]:
         a = self.args
         command = [
             a.game, "attach", "--addr", self.daemon.addr, "--token-file", str(self.daemon.data_dir / "admin.token"),
-            "--env", env, "--task", task, "--me", "HX", "--opponent", ROLES[task], "--instances", str(a.instances),
+            "--env", env, "--task", task, "--me", "HX", "--opponent", opponent, "--instances", str(a.instances),
             "--seed", str(a.seed), "--returns-csv", str(self.out / csv_name),
         ]
         log = open(self.out / (csv_name + ".log"), "w")
@@ -96,20 +93,23 @@ class Run:
         )
         job = self.training.SubmitJob(request, metadata=self.meta, timeout=30).id
         print(f"ACQUIRE job {job}: L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12} episodes", flush=True)
-        games = [self.game("duel-hx-ty", "hx-vs-ty", "acquire-hx-vs-ty.csv"),
-                 self.game("duel-hx-sm", "hx-vs-sm", "acquire-hx-vs-sm.csv")]
+        games = [self.game("duel-hx-ty", "hx-vs-ty", "acquire-hx-vs-ty.csv", "TY"),
+                 self.game("duel-hx-sm", "hx-vs-sm", "acquire-hx-vs-sm.csv", "SM")]
         return self.wait(job, games)
 
-    def transfer(self, method: str, kind: int) -> training_pb2.Job:
+    def transfer(self, method: str, kind: int, task: str, base_version: int) -> training_pb2.Job:
+        """A job on HX vs HX; the transfers build on the acquired version (`base_version`), each
+        under its own task name, since a model holds a task once."""
         a = self.args
         env = f"duel-hx-hx-{method}"
-        request = training_pb2.SubmitJobRequest(kind=kind, environment=remote(env), task="hx-vs-hx",
+        request = training_pb2.SubmitJobRequest(kind=kind, environment=remote(env), task=task,
                                                 episodes=a.transfer, seed=a.seed)
         if kind != training_pb2.PPO_SCRATCH:
             request.base_model = "duel"
+            request.base_version = base_version
         job = self.training.SubmitJob(request, metadata=self.meta, timeout=30).id
-        print(f"{method} job {job}: {a.transfer} episodes of hx-vs-hx", flush=True)
-        return self.wait(job, [self.game(env, "hx-vs-hx", f"{method}-hx-vs-hx.csv")])
+        print(f"{method} job {job}: {a.transfer} episodes of HX vs HX (task {task})", flush=True)
+        return self.wait(job, [self.game(env, task, f"{method}-hx-vs-hx.csv", "HX")])
 
 
 def returns(path: Path) -> list[tuple[float, int]]:
@@ -169,9 +169,10 @@ def main() -> None:
     run = Run(args)
     try:
         jobs = {"acquire": run.acquire()}
-        jobs["prr"] = run.transfer("prr", training_pb2.TRANSFER_RESIDUAL)
-        jobs["weights"] = run.transfer("weights", training_pb2.TRANSFER_WEIGHTS)
-        jobs["scratch"] = run.transfer("scratch", training_pb2.PPO_SCRATCH)
+        base = jobs["acquire"].result_version
+        jobs["prr"] = run.transfer("prr", training_pb2.TRANSFER_RESIDUAL, "hx-vs-hx", base)
+        jobs["weights"] = run.transfer("weights", training_pb2.TRANSFER_WEIGHTS, "hx-vs-hx-weights-only", base)
+        jobs["scratch"] = run.transfer("scratch", training_pb2.PPO_SCRATCH, "hx-vs-hx", base)
         summary(run, jobs)
     finally:
         run.daemon.stop()

@@ -98,7 +98,6 @@ static void test_knockout_and_reward() {
   MatchConfig config;
   config.opponent_difficulty = 0.0f;
   float best = -100.0f;
-  int knockouts = 0;
   for (uint64_t seed = 0; seed < 40; ++seed) {
     Match m(config, seed);
     Rng rng(seed + 100);
@@ -117,7 +116,6 @@ static void test_knockout_and_reward() {
     CHECK(sum <= 10.0f + 1e-4f);
     CHECK(r.terminated == s.knockout());
     best = std::max(best, sum);
-    knockouts += r.terminated ? 1 : 0;
     const State before = s;
     const StepResult after = m.step(kLight);  // a finished match does not move
     CHECK(after.reward == 0.0f && m.state().frame == before.frame);
@@ -129,7 +127,6 @@ static void test_knockout_and_reward() {
   run(s, kLight, kIdle, 10);
   CHECK(s.knockout() && s.over() && s.winner() == 0);
   CHECK(s.fighters[1].health == 0.0f && std::fabs(s.damage_dealt[0] - 4.0f) < 1e-4f);
-  (void)knockouts;
 }
 
 static void test_determinism() {
@@ -185,7 +182,7 @@ static void test_observation_range() {
       }
     }
   }
-  // Every field but the facing of... each one varies somewhere over these matches.
+  // Each of the 101 numbers varies somewhere over these matches (none is dead).
   int constant = 0;
   for (int i = 0; i < kObservationSize; ++i) {
     if (lo[i] == hi[i]) {

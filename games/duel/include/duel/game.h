@@ -83,7 +83,7 @@ const char* role_name(Role role);
 // Parses "HX", "TY" or "SM" (any case); false for anything else.
 bool parse_role(const std::string& text, Role* out);
 
-// Which move a fighter is in: kNone, or the action that started it.
+// `Fighter::move` when no move runs (otherwise the action that started the move).
 constexpr int kNoMove = -1;
 
 struct Fighter {

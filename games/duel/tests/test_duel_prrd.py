@@ -186,3 +186,20 @@ def test_play_names_an_unknown_model(daemon: Daemon) -> None:
     game = _play(daemon, "no-such-model", "--matches", "1", "--seconds", "0.5")
     _, err = game.communicate(timeout=60)
     assert game.returncode == 1 and "NOT_FOUND" in err, err
+
+
+def test_attach_refusals_name_the_status(daemon: Daemon, tmp_path: Path) -> None:
+    unknown = _game(daemon, "--job", "999999", "--me", "HX", "--opponent", "TY", "--instances", "2")
+    out, _ = unknown.communicate(timeout=60)
+    assert unknown.returncode == 1 and "NOT_FOUND" in out, out
+    wrong = tmp_path / "wrong.token"
+    wrong.write_text("not-the-token\n")
+    wrong.chmod(0o600)
+    game = subprocess.run(
+        [GAME, "attach", "--addr", daemon.addr, "--token-file", str(wrong), "--env", "duel-nobody", "--me", "HX",
+         "--opponent", "TY"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert game.returncode == 1 and "UNAUTHENTICATED" in game.stderr, game.stderr
+    usage = subprocess.run([GAME, "attach", "--addr", daemon.addr, "--me", "HX"], capture_output=True, text=True)
+    assert usage.returncode == 64 and "--token-file is required" in usage.stderr, usage.stderr

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import statistics
 import subprocess
 import sys
@@ -35,8 +36,6 @@ class Run:
         self.args = args
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
-        import os
-
         os.environ["PRR_PRRD"] = args.prrd
         self.daemon = Daemon(self.out / "daemon", "--max-concurrent-jobs", "1", copy_models=True)
         self.meta = (("authorization", f"Bearer {self.daemon.admin_token}"),)

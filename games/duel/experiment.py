@@ -48,7 +48,7 @@ class Run:
         command = [
             a.game, "attach", "--addr", self.daemon.addr, "--token-file", str(self.daemon.data_dir / "admin.token"),
             "--env", env, "--task", task, "--me", "HX", "--opponent", opponent, "--instances", str(a.instances),
-            "--seed", str(a.seed), "--returns-csv", str(self.out / csv_name),
+            "--seed", str(a.seed), "--difficulty", str(a.difficulty), "--returns-csv", str(self.out / csv_name),
         ]
         log = open(self.out / (csv_name + ".log"), "w")
         return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
@@ -133,7 +133,7 @@ def summary(run: Run, jobs: dict[str, training_pb2.Job]) -> None:
             rows.append((method, task, len(rs), statistics.mean(r for r, _ in first),
                          statistics.mean(r for r, _ in last), statistics.mean(x for _, x in last)))
     lines = [
-        f"# Duel: one seed ({a.seed}), budgets L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12}, hx-vs-hx {a.transfer} episodes",
+        f"# Duel: one seed ({a.seed}), opponents' difficulty {a.difficulty}, budgets L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12}, hx-vs-hx {a.transfer} episodes",
         "",
         f"Episodes as the games counted them (all instances, in the order they ended); first and last {n}.",
         "",
@@ -164,6 +164,7 @@ def main() -> None:
     p.add_argument("--l12", type=int, default=1000)
     p.add_argument("--transfer", type=int, default=2000)
     p.add_argument("--window", type=int, default=200)
+    p.add_argument("--difficulty", type=float, default=0.6, help="the scripted opponents' difficulty")
     args = p.parse_args()
     run = Run(args)
     try:

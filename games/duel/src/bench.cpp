@@ -20,8 +20,8 @@ int run_render(int argc, char** argv) {
   Rng rng(seed);
   State s = initial_state(me, opp, 20.0f, rng);
   // Both fighters played by the scripted AI at the hard level.
+  std::array<int, 2> actions{kIdle, kIdle};
   for (int f = 0; f < frames && !s.over(); ++f) {
-    static std::array<int, 2> actions{kIdle, kIdle};
     if (s.frame % 4 == 0) actions = {scripted_action(s, 0, 0.9f, rng), scripted_action(s, 1, 0.9f, rng)};
     advance_frame(s, actions);
   }

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import grpc
+from google.protobuf import struct_pb2
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
@@ -106,6 +107,12 @@ class Run:
         if kind != training_pb2.PPO_SCRATCH:
             request.base_model = "duel"
             request.base_version = base_version
+            if a.transfer_hp:  # e.g. weight_lr_scale=10: PPO overrides for the PRR transfers only
+                hp = struct_pb2.Struct()
+                for pair in a.transfer_hp:
+                    name, value = pair.split("=", 1)
+                    hp.update({name: float(value)})
+                request.hyperparameters.CopyFrom(hp)
         job = self.training.SubmitJob(request, metadata=self.meta, timeout=30).id
         print(f"{method} job {job}: {a.transfer} episodes of HX vs HX (task {task})", flush=True)
         return self.wait(job, [self.game(env, task, f"{method}-hx-vs-hx.csv", "HX")])
@@ -133,7 +140,7 @@ def summary(run: Run, jobs: dict[str, training_pb2.Job]) -> None:
             rows.append((method, task, len(rs), statistics.mean(r for r, _ in first),
                          statistics.mean(r for r, _ in last), statistics.mean(x for _, x in last)))
     lines = [
-        f"# Duel: one seed ({a.seed}), opponents' difficulty {a.difficulty}, budgets L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12}, hx-vs-hx {a.transfer} episodes",
+        f"# Duel: one seed ({a.seed}), opponents' difficulty {a.difficulty}, transfer overrides {a.transfer_hp}, budgets L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12}, hx-vs-hx {a.transfer} episodes",
         "",
         f"Episodes as the games counted them (all instances, in the order they ended); first and last {n}.",
         "",
@@ -165,6 +172,8 @@ def main() -> None:
     p.add_argument("--transfer", type=int, default=2000)
     p.add_argument("--window", type=int, default=200)
     p.add_argument("--difficulty", type=float, default=0.6, help="the scripted opponents' difficulty")
+    p.add_argument("--transfer-hp", action="append", default=[], metavar="NAME=VALUE",
+                   help="a PPO hyperparameter of the two transfers (not of PPO from scratch)")
     args = p.parse_args()
     run = Run(args)
     try:

@@ -1,16 +1,18 @@
-"""Channels, tokens and the background reader that gives bidirectional streams a timeout."""
+"""Channels, tokens, and bidirectional streams with a timeout (sync, and on grpc.aio)."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import queue
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
-from typing import Generic, TypeVar, Union
+from typing import Any, Generic, TypeVar, Union
 
 import grpc
+import grpc.aio
 
 from .errors import PrrError, StatusError
 
@@ -26,6 +28,24 @@ R = TypeVar("R")
 
 def open_channel(addr: str, tls: TlsOption = False, tls_domain: str | None = None) -> grpc.Channel:
     """A channel to `addr` (`host:port`, `http://host:port` or `https://host:port`)."""
+    target, options, credentials = _channel_args(addr, tls, tls_domain)
+    if credentials is None:
+        return grpc.insecure_channel(target, options=options)
+    return grpc.secure_channel(target, credentials, options=options)
+
+
+def open_aio_channel(addr: str, tls: TlsOption = False, tls_domain: str | None = None) -> grpc.aio.Channel:
+    """`open_channel` on grpc.aio (call it inside the event loop that uses the channel)."""
+    target, options, credentials = _channel_args(addr, tls, tls_domain)
+    if credentials is None:
+        return grpc.aio.insecure_channel(target, options=options)
+    return grpc.aio.secure_channel(target, credentials, options=options)
+
+
+def _channel_args(
+    addr: str, tls: TlsOption, tls_domain: str | None
+) -> tuple[str, list[tuple[str, int | str]], grpc.ChannelCredentials | None]:
+    """The target, channel options and credentials (None: plaintext) of `open_channel`."""
     target = addr
     if target.startswith("https://"):
         target = target[len("https://") :]
@@ -43,14 +63,14 @@ def open_channel(addr: str, tls: TlsOption = False, tls_domain: str | None = Non
     if tls_domain:
         options.append(("grpc.ssl_target_name_override", tls_domain))
     if tls is False:
-        return grpc.insecure_channel(target, options=options)
+        return target, options, None
     root: bytes | None = None
     if tls is not True:
         try:
             root = Path(tls).read_bytes()
         except OSError as e:
             raise PrrError(f"cannot read the TLS CA file {os.fspath(tls)}: {e}") from e
-    return grpc.secure_channel(target, grpc.ssl_channel_credentials(root), options=options)
+    return target, options, grpc.ssl_channel_credentials(root)
 
 
 def read_token(token: str | None, token_file: str | os.PathLike[str] | None) -> str | None:
@@ -157,3 +177,63 @@ class BidiStream(Generic[M, R]):
         self._requests.put(_END)
         self._call.cancel()  # type: ignore[no-untyped-call]  # grpc-stubs leaves it untyped
         self._watchdog.join(timeout=5.0)
+
+
+class AioBidiStream(Generic[M, R]):
+    """One bidirectional call on grpc.aio, all on the caller's event loop: `send` writes a
+    request, `recv(timeout)` reads a response.
+
+    Unlike `BidiStream` there is no request-iterator thread and no watchdog thread: a round trip
+    hands nothing between Python threads (measured with a game of 8 instances against prrd: about
+    40% less CPU per batch and 9-10 context switches instead of 13-17; README, "Remote
+    environments"). A timeout is a timer on the loop that cancels the call.
+    """
+
+    def __init__(self, method: Any, meta: tuple[tuple[str, str], ...]) -> None:
+        self._requests: asyncio.Queue[M | _End] = asyncio.Queue()
+        self._call: Any = method(self._request_iter(), metadata=meta)
+        self._timed_out = False
+        self._ended = False
+
+    async def _request_iter(self) -> AsyncIterator[M]:
+        while True:
+            item = await self._requests.get()
+            if isinstance(item, _End):
+                return
+            yield item
+
+    async def send(self, message: M) -> None:
+        """Queues one request: grpc.aio writes it while `recv` waits for the answer."""
+        self._requests.put_nowait(message)
+
+    def _expire(self) -> None:
+        self._timed_out = True
+        self._call.cancel()
+
+    async def recv(self, timeout: float | None) -> R:
+        """The next response; StreamEnded at an OK end, StatusError for a status, StreamTimeout."""
+        if self._timed_out:
+            raise StreamTimeout("the stream was cancelled after an earlier timeout")
+        if self._ended:
+            raise StreamEnded("the daemon ended the stream")
+        timer = None if timeout is None else asyncio.get_running_loop().call_later(timeout, self._expire)
+        try:
+            message = await self._call.read()
+        except asyncio.CancelledError:
+            if self._timed_out:
+                raise StreamTimeout(f"no message from the daemon within {timeout} s") from None
+            raise
+        except grpc.aio.AioRpcError as e:
+            raise StatusError.from_rpc(e) from None
+        finally:
+            if timer is not None:
+                timer.cancel()
+        if message is grpc.aio.EOF:  # type: ignore[attr-defined]  # grpc-stubs lacks it
+            self._ended = True
+            raise StreamEnded("the daemon ended the stream")
+        result: R = message
+        return result
+
+    def close(self) -> None:
+        """Cancels the call (a no-op once it ended); idempotent."""
+        self._call.cancel()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import grpc
+import grpc.aio
 
 
 class PrrError(Exception):
@@ -24,10 +25,10 @@ class StatusError(PrrError):
 
     @classmethod
     def from_rpc(cls, error: grpc.RpcError, what: str = "") -> StatusError:
-        """Wraps a grpc.RpcError raised by a call (it is also a grpc.Call)."""
+        """Wraps a grpc.RpcError raised by a call (a grpc.Call, or grpc.aio's AioRpcError)."""
         code = grpc.StatusCode.UNKNOWN
         details = str(error)
-        if isinstance(error, grpc.Call):
+        if isinstance(error, (grpc.Call, grpc.aio.AioRpcError)):
             code = error.code()
             details = error.details() or ""
         return cls(code, details, what)

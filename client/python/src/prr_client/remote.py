@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import logging
 import os
 import random
 import time
 from collections import deque
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Coroutine
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
 
 from . import __version__
-from ._grpc import BidiStream, StreamEnded, StreamTimeout, TlsOption, metadata, open_channel, read_token
+from ._grpc import AioBidiStream, StreamEnded, StreamTimeout, TlsOption, metadata, open_aio_channel, read_token
 from ._proto.prr.v1 import common_pb2, environments_pb2, environments_pb2_grpc
 from .envs import ContinuousActions, DiscreteActions, Stepper, Steps
 from .errors import InputError, PrrError, ProtocolError, StatusError
@@ -25,7 +27,8 @@ PROTOCOL_VERSION = 1
 
 log = logging.getLogger("prr_client.remote")
 
-_Stream = BidiStream[environments_pb2.GameMessage, environments_pb2.TrainerMessage]
+_Stream = AioBidiStream[environments_pb2.GameMessage, environments_pb2.TrainerMessage]
+T = TypeVar("T")
 
 
 @dataclass
@@ -106,6 +109,9 @@ def attach(
     them too) and every instance starts a new one. A refusal raises StatusError with the
     daemon's code and message (NOT_FOUND, FAILED_PRECONDITION, UNAUTHENTICATED, ...).
     `on_episode(instance, return, episode_id)` is called for every episode that ends.
+
+    The stream runs on grpc.aio in an event loop of its own (in a helper thread when the caller's
+    thread already runs one); `env` is stepped on that loop, between two messages.
     """
     if (job is None) == (environment is None):
         raise InputError("give exactly one of job (a job id) and environment (a remote environment's name)")
@@ -124,32 +130,24 @@ def attach(
         seed=seed,
         retry_codes=frozenset(retry_codes),
     )
-    channel = open_channel(addr, tls, tls_domain)
     start = time.perf_counter()
-    failures = 0
     try:
-        stub = environments_pb2_grpc.EnvironmentsStub(channel)
-        while True:
-            try:
-                session.run(stub)
-                break
-            except _Retry as e:
-                failures = 1 if session.attached_this_time else failures + 1
-                if failures > max_reconnects:
-                    raise StatusError(
-                        grpc.StatusCode.UNAVAILABLE,
-                        f"{e} (gave up after {max_reconnects} reconnect attempts)",
-                        "Attach",
-                    ) from None
-                delay = min(backoff_max, backoff_initial * 2 ** (failures - 1)) * random.uniform(0.8, 1.2)
-                log.warning("attach: %s; reconnecting in %.2f s (attempt %d of %d)", e, delay, failures, max_reconnects)
-                session.stats.reconnects += 1
-                time.sleep(delay)
+        _run_on_a_loop(session.attach(addr, tls, tls_domain, max_reconnects, (backoff_initial, backoff_max)))
     finally:
-        channel.close()
         session.stats.env_seconds = stepper.env_seconds
         session.stats.total_seconds = time.perf_counter() - start
     return session.stats
+
+
+def _run_on_a_loop(coroutine: Coroutine[Any, Any, T]) -> T:
+    """Runs `coroutine` to its end on a new event loop (in a helper thread if this one has a loop)."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coroutine)
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="prr-attach") as pool:
+        return pool.submit(asyncio.run, coroutine).result()
+
 
 
 def _attach_request(
@@ -219,19 +217,42 @@ class _Attachment:
             self.next_episode_id = self.next_episode_id + 1
             self.returns[i] = 0.0
 
-    def run(self, stub: environments_pb2_grpc.EnvironmentsStub) -> None:
+    async def attach(
+        self, addr: str, tls: TlsOption, tls_domain: str | None, max_reconnects: int, backoff: tuple[float, float]
+    ) -> None:
+        """Connections until Detached or max_steps, reattaching after a lost one (see `attach`)."""
+        failures = 0
+        async with open_aio_channel(addr, tls, tls_domain) as channel:
+            stub = environments_pb2_grpc.EnvironmentsStub(channel)
+            while True:
+                try:
+                    return await self.run(stub)
+                except _Retry as e:
+                    failures = 1 if self.attached_this_time else failures + 1
+                    if failures > max_reconnects:
+                        raise StatusError(
+                            grpc.StatusCode.UNAVAILABLE,
+                            f"{e} (gave up after {max_reconnects} reconnect attempts)",
+                            "Attach",
+                        ) from None
+                    delay = min(backoff[1], backoff[0] * 2 ** (failures - 1)) * random.uniform(0.8, 1.2)
+                    log.warning("attach: %s; reconnecting in %.2f s (attempt %d of %d)", e, delay, failures, max_reconnects)
+                    self.stats.reconnects += 1
+                    await asyncio.sleep(delay)
+
+    async def run(self, stub: environments_pb2_grpc.EnvironmentsStub) -> None:
         """One connection: returns at Detached or max_steps; _Retry when the connection is lost."""
         self.attached_this_time = False
-        stream: _Stream = BidiStream(stub.Attach, self.meta)
+        stream: _Stream = AioBidiStream(stub.Attach, self.meta)
         try:
-            self._run(stream)
+            await self._run(stream)
         finally:
             stream.close()
 
-    def _recv(self, stream: _Stream, timeout: float, what: str) -> environments_pb2.TrainerMessage:
+    async def _recv(self, stream: _Stream, timeout: float, what: str) -> environments_pb2.TrainerMessage:
         start = time.perf_counter()
         try:
-            return stream.recv(timeout)
+            return await stream.recv(timeout)
         except StatusError as e:
             if e.code in self.retry_codes:
                 raise _Retry(f"{what}: {e.code.name}: {e.details}") from None
@@ -243,10 +264,10 @@ class _Attachment:
         finally:
             self.stats.wait_seconds += time.perf_counter() - start
 
-    def _run(self, stream: _Stream) -> None:
+    async def _run(self, stream: _Stream) -> None:
         n = self.stepper.instances
-        stream.send(environments_pb2.GameMessage(attach=self.request))
-        first = self._recv(stream, self.handshake_timeout, "waiting for Attached")
+        await stream.send(environments_pb2.GameMessage(attach=self.request))
+        first = await self._recv(stream, self.handshake_timeout, "waiting for Attached")
         kind = first.WhichOneof("kind")
         if kind == "detached":
             self.stats.detached_reason = first.detached.reason
@@ -272,14 +293,14 @@ class _Attachment:
         observations = self.stepper.reset(self.seed if self.stats.connections == 1 else None)
         self._new_episodes(np.arange(n))
         _check_observations(observations, "reset observation")
-        self._send(stream, environments_pb2.GameMessage(
+        await self._send(stream, environments_pb2.GameMessage(
             reset=environments_pb2.Reset(
                 observations=observations.ravel().tolist(), episode_ids=self.episode_ids.tolist()
             )
         ))
         expected = 1
         while True:
-            message = self._recv(stream, self.action_timeout, f"waiting for ActionBatch {expected}")
+            message = await self._recv(stream, self.action_timeout, f"waiting for ActionBatch {expected}")
             kind = message.WhichOneof("kind")
             if kind == "detached":
                 self.stats.detached_reason = message.detached.reason
@@ -302,7 +323,7 @@ class _Attachment:
                     "stepping %d instances took %.3f s, more than half the daemon's step timeout of %.3f s",
                     n, took, self.step_timeout,
                 )
-            self._send(stream, environments_pb2.GameMessage(step=self._step_batch(batch.batch, steps)))
+            await self._send(stream, environments_pb2.GameMessage(step=self._step_batch(batch.batch, steps)))
             self.stats.batches += 1
             self.stats.steps += n
             expected += 1
@@ -311,13 +332,13 @@ class _Attachment:
             if self.deadline is not None and time.monotonic() >= self.deadline:
                 return
 
-    def _send(self, stream: _Stream, message: environments_pb2.GameMessage) -> None:
+    async def _send(self, stream: _Stream, message: environments_pb2.GameMessage) -> None:
         if self.max_message_bytes and message.ByteSize() > self.max_message_bytes:
             raise InputError(
                 f"a {message.WhichOneof('kind')} message of {message.ByteSize()} bytes exceeds the daemon's "
                 f"limit of {self.max_message_bytes} bytes: attach fewer instances per connection"
             )
-        stream.send(message)
+        await stream.send(message)
 
     def _step_batch(self, batch: int, steps: Steps) -> environments_pb2.StepBatch:
         _check_observations(steps.observations, "observation")

@@ -1,6 +1,9 @@
 //! `prrd bench remote`: PPO training throughput on CartPole stepped by remote games (the engine's
 //! CartPole attached through `prr_client::attach` over gRPC on loopback, in this process) next to
-//! the same training on local environments, in one run.
+//! the same training on local environments, in one run. The daemon's job thread runs at nice 0,
+//! as the in-process training does (`--job-nice` 10 would compare a niced thread with one that
+//! is not, which on a machine with other load measures the load). `--json` prints one object per
+//! shape (client/python/bench_remote.py reads them to put Python games in the same table).
 use std::time::{Duration, Instant};
 
 use clap::Args;
@@ -25,6 +28,9 @@ pub struct BenchRemoteArgs {
     /// Environment steps of each in-process run.
     #[arg(long, default_value_t = 100_000)]
     pub steps: u64,
+    /// One JSON object per shape instead of a sentence.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// One remote run: whole-loop steps/s and the games' own stepping time.
@@ -48,6 +54,16 @@ pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
         // Per lock-step batch of all instances: what the remote loop costs beyond the local one.
         let extra_us = (1.0 / remote_sps - 1.0 / local_sps) * n as f64 * 1e6;
         let stepping_us = r.stepping / r.batches.max(1) as f64 * connections as f64 * 1e6;
+        if a.json {
+            let figures = serde_json::json!({
+                "connections": connections, "instances": instances,
+                "in_process_steps_per_second": local_sps, "remote_steps_per_second": remote_sps,
+                "remote_steps": r.steps, "remote_seconds": r.seconds,
+                "extra_us_per_batch": extra_us, "stepping_us_per_batch": stepping_us,
+            });
+            println!("{figures}");
+            continue;
+        }
         println!(
             "cartpole ppo {n:>2} envs x 128 steps: in-process {local_sps:>7.0} env steps/s; remote {connections} x {instances} \
              {remote_sps:>7.0} env steps/s ({:.2} of in-process; {} steps in {:.2} s); per batch of {n}: {extra_us:.0} µs \
@@ -66,8 +82,9 @@ async fn remote_run(connections: usize, instances: usize, episodes: u64) -> anyh
     let dir = std::env::temp_dir().join(format!("prrd-bench-remote-{}-{connections}", std::process::id()));
     let models = dir.join("models");
     std::fs::create_dir_all(&models)?;
-    let config =
+    let mut config =
         ServeConfig { remote: crate::remote::RemoteConfig::default(), ..ServeConfig::for_tests(&models, &dir) };
+    config.jobs.nice = 0;
     let daemon = Daemon::bind(config).await?;
     let (addr, state) = (daemon.local_addr(), daemon.state());
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();

@@ -5,11 +5,17 @@ Shapes (default `1x8,4x8`): C connections of N instances each, every connection 
 process, all feeding one PPO_SCRATCH job on `remote:NAME` that this script submits (and cancels
 after the shape) unless `--job` names one. Prints, per shape, the whole-loop environment steps/s
 (instance steps over the measured wall time, summed over connections) and where a Python game's
-time goes: inside `env.step` (its own stepping), waiting for the daemon, and the rest (the
-client's conversion and protobuf work). Needs a prrd with prr.v1.Environments:
+time goes per batch: inside `env.step` (its own stepping), the client's work (conversion,
+protobuf, grpc), waiting for round trips, and waiting for the daemon's PPO updates (the waits
+for ActionBatches whose policy_version grew). Needs a prrd with prr.v1.Environments:
 
-    python bench_remote.py --prrd target/debug/prrd            # starts its own daemon
+    python bench_remote.py --prrd target/debug/prrd            # the whole table (below)
     python bench_remote.py --addr 127.0.0.1:50051 --token-file ~/.local/state/prrd/admin.token
+
+With `--prrd` it first runs `prrd bench remote --json` (the engine's in-process CartPole and
+Rust games of the same shapes), then starts a daemon of its own for the Python games, and prints
+one table: in-process, Rust game and Python game steps/s with their ratios to in-process. Both
+daemons run their job thread at nice 0, as the in-process training runs.
 """
 
 from __future__ import annotations
@@ -51,6 +57,8 @@ def worker(addr: str, job: str, token: str | None, instances: int, seconds: floa
                 "episodes": stats.episodes,
                 "env_seconds": stats.env_seconds,
                 "wait_seconds": stats.wait_seconds,
+                "update_wait_seconds": stats.update_wait_seconds,
+                "updates_waited": stats.updates_waited,
                 "total_seconds": stats.total_seconds,
                 "detached": stats.detached_reason,
             }
@@ -81,6 +89,8 @@ def run_shape(addr: str, job: str, token: str | None, connections: int, instance
     wait_s = sum(r["wait_seconds"] for r in results)
     total_s = sum(r["total_seconds"] for r in results)
     batches = sum(r["batches"] for r in results)
+    update_s = sum(r["update_wait_seconds"] for r in results)
+    updates = sum(r["updates_waited"] for r in results)
     # Steps/s over each connection's own attach time, summed: the processes run side by side.
     rate = sum(r["steps"] / r["total_seconds"] for r in results if r["total_seconds"] > 0)
     return {
@@ -96,6 +106,15 @@ def run_shape(addr: str, job: str, token: str | None, connections: int, instance
         "env_us_per_step": 1e6 * env_s / steps if steps else 0.0,
         "env_step_only_steps_per_second": steps / env_s if env_s else 0.0,
         "wait_us_per_batch": 1e6 * wait_s / batches if batches else 0.0,
+        # Per batch of one connection: where its time goes (the four add up to its loop time).
+        "per_batch_us": {
+            "env_step": 1e6 * env_s / batches if batches else 0.0,
+            "client": 1e6 * max(0.0, total_s - env_s - wait_s) / batches if batches else 0.0,
+            "round_trip_wait": 1e6 * (wait_s - update_s) / batches if batches else 0.0,
+            "update_wait": 1e6 * update_s / batches if batches else 0.0,
+        },
+        "round_trip_us": 1e6 * (wait_s - update_s) / (batches - updates) if batches > updates else 0.0,
+        "update_ms": 1e3 * update_s / updates if updates else 0.0,
         "detached": sorted({r["detached"] for r in results}),
     }
 
@@ -108,7 +127,7 @@ class Daemon:
         shutil.copytree(REPO / "models", self.tmp / "models")
         self.process = subprocess.Popen(
             [prrd, "serve", "--models", str(self.tmp / "models"), "--listen", "127.0.0.1:0", "--metrics-listen", "off",
-             "--data-dir", str(self.tmp / "data"), "--log-format", "json", "--log", "warn,prr_server::cli=info"],
+             "--data-dir", str(self.tmp / "data"), "--job-nice", "0", "--log-format", "json", "--log", "warn,prr_server::cli=info"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )
         self.addr = ""
@@ -191,15 +210,57 @@ def cancel(addr: str, token: str | None, job: str) -> None:
         )
 
 
+def rust_figures(prrd: str, episodes: int, steps: int) -> dict[tuple[int, int], dict[str, Any]]:
+    """`prrd bench remote --json`: in-process and Rust-game figures per (connections, instances)."""
+    done = subprocess.run(
+        [prrd, "bench", "remote", "--json", "--episodes", str(episodes), "--steps", str(steps)],
+        capture_output=True, text=True, check=False,
+    )
+    if done.returncode != 0:
+        raise SystemExit(f"{prrd} bench remote failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+    figures = {}
+    for line in done.stdout.splitlines():
+        if line.startswith("{"):
+            row = json.loads(line)
+            figures[(int(row["connections"]), int(row["instances"]))] = row
+    return figures
+
+
+def print_table(rows: list[dict[str, Any]], rust: dict[tuple[int, int], dict[str, Any]]) -> None:
+    """The issue's table: in-process, Rust and Python games, ratios, and the Python game's time."""
+    print(
+        f"{'shape':>5} {'in-process':>10} {'Rust game':>15} {'Python game':>15} | Python, us per batch: "
+        f"{'env.step':>8} {'client':>6} {'round trip':>10} {'updates':>7} | {'env.step alone':>14}"
+    )
+    for f in rows:
+        key = (f["connections"], f["instances"])
+        local = rust.get(key, {}).get("in_process_steps_per_second", 0.0)
+        remote = rust.get(key, {}).get("remote_steps_per_second", 0.0)
+
+        def rate(x: float) -> str:
+            return f"{x:>7,.0f} ({x / local:.2f})" if local else f"{x:>7,.0f}       "
+
+        b = f["per_batch_us"]
+        print(
+            f"{f['shape']:>5} {local:>10,.0f} {rate(remote) if remote else '-':>15} {rate(f['steps_per_second']):>15} | "
+            f"{'':>21} {b['env_step']:>8.0f} {b['client']:>6.0f} {b['round_trip_wait']:>10.0f} {b['update_wait']:>7.0f} | "
+            f"{f['env_step_only_steps_per_second']:>8,.0f} st/s",
+            flush=True,
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     target = parser.add_mutually_exclusive_group(required=True)
     target.add_argument("--addr", help="a running daemon")
-    target.add_argument("--prrd", help="start this prrd binary on a temporary data folder")
+    target.add_argument("--prrd", help="run `prrd bench remote`, then start this prrd on a temporary data folder")
     parser.add_argument("--token-file", help="the admin (or environment) token; --prrd uses its own")
     parser.add_argument("--job", help="attach to this job instead of submitting one per shape")
     parser.add_argument("--shapes", default="1x8,4x8", help="CONNECTIONSxINSTANCES, comma-separated (default 1x8,4x8)")
     parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per shape (default 20)")
+    parser.add_argument("--rust-episodes", type=int, default=1000, help="--episodes of `prrd bench remote` (1000)")
+    parser.add_argument("--rust-steps", type=int, default=100_000, help="--steps of `prrd bench remote` (100000)")
+    parser.add_argument("--no-rust", action="store_true", help="skip `prrd bench remote` (no in-process figures)")
     parser.add_argument("--json", action="store_true", help="print one JSON object per shape")
     args = parser.parse_args(argv)
     shapes = []
@@ -208,12 +269,12 @@ def main(argv: list[str] | None = None) -> int:
         if not (c.isdigit() and n.isdigit() and int(c) > 0 and int(n) > 0):
             parser.error(f"--shapes: {shape!r} is not CONNECTIONSxINSTANCES")
         shapes.append((int(c), int(n)))
+    rust = {} if args.no_rust or not args.prrd else rust_figures(args.prrd, args.rust_episodes, args.rust_steps)
     daemon = Daemon(args.prrd) if args.prrd else None
+    rows = []
     try:
         addr = daemon.addr if daemon else args.addr
         token = daemon.token if daemon else (Path(args.token_file).read_text().strip() if args.token_file else None)
-        if not args.json:
-            print(f"{'shape':>6} {'env steps/s':>12} {'env.step':>9} {'waiting':>8} {'other':>6} {'us/step in env':>15} {'wait us/batch':>14}")
         for k, (connections, instances) in enumerate(shapes):
             job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}")
             try:
@@ -221,18 +282,16 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 if not args.job:
                     cancel(addr, token, job)
+            figures.update(rust.get((connections, instances), {}))
+            figures.update(connections=connections, instances=instances)
+            rows.append(figures)
             if args.json:
                 print(json.dumps(figures), flush=True)
-            else:
-                print(
-                    f"{figures['shape']:>6} {figures['steps_per_second']:>12,.0f} {figures['env_share']:>8.1%} "
-                    f"{figures['wait_share']:>8.1%} {figures['other_share']:>6.1%} {figures['env_us_per_step']:>15.1f} "
-                    f"{figures['wait_us_per_batch']:>14.0f}",
-                    flush=True,
-                )
     finally:
         if daemon:
             daemon.stop()
+    if not args.json:
+        print_table(rows, rust)
     return 0
 
 

@@ -111,6 +111,9 @@ def test_full_session_ends_on_detached() -> None:
     assert stats.episodes == record["ends"] == len(episodes) and stats.episodes >= 2 * N
     assert record["truncations"] >= 2
     assert stats.policy_version == (BATCHES - 1) // 4
+    # policy_version grows every 4th batch: those waits count as the daemon's updates.
+    assert stats.updates_waited == (BATCHES - 1) // 4
+    assert 0 < stats.update_wait_seconds < stats.wait_seconds
     assert stats.env_seconds > 0 and stats.wait_seconds > 0
     assert stats.total_seconds >= stats.env_seconds + stats.wait_seconds * 0.5
     assert server.fake.connections[0].metadata.get("authorization") == "Bearer t0k"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
+import math
 import os
 import random
 import time
@@ -45,6 +46,11 @@ class AttachStats:
     """Seconds inside the environment's step and reset calls."""
     wait_seconds: float = 0.0
     """Seconds waiting for the daemon (from sending Reset/StepBatch to its next message)."""
+    update_wait_seconds: float = 0.0
+    """The part of `wait_seconds` spent on ActionBatches that came after a PPO update (their
+    `policy_version` grew): the daemon's training time, as opposed to round trips."""
+    updates_waited: int = 0
+    """ActionBatches whose wait held a PPO update."""
     total_seconds: float = 0.0
     """Wall time of the whole attach."""
     connections: int = 0
@@ -300,6 +306,7 @@ class _Attachment:
         ))
         expected = 1
         while True:
+            waited = self.stats.wait_seconds
             message = await self._recv(stream, self.action_timeout, f"waiting for ActionBatch {expected}")
             kind = message.WhichOneof("kind")
             if kind == "detached":
@@ -313,6 +320,9 @@ class _Attachment:
                 raise ProtocolError(f"Attach: ActionBatch {batch.batch} arrived, {expected} was next")
             if len(batch.actions) != n:
                 raise ProtocolError(f"Attach: ActionBatch {batch.batch} has {len(batch.actions)} actions for {n} instances")
+            if expected > 1 and batch.policy_version != self.stats.policy_version:
+                self.stats.update_wait_seconds += self.stats.wait_seconds - waited
+                self.stats.updates_waited += 1
             self.stats.policy_version = int(batch.policy_version)
             before = time.perf_counter()
             steps = self.stepper.step(_actions(self.stepper, batch))
@@ -341,37 +351,44 @@ class _Attachment:
         await stream.send(message)
 
     def _step_batch(self, batch: int, steps: Steps) -> environments_pb2.StepBatch:
-        _check_observations(steps.observations, "observation")
+        # One sum checks every number at once (NaN and infinities carry through it); only a sum
+        # that is not finite (or overflowed) looks for the culprit.
+        if not math.isfinite(float(steps.observations.sum(dtype=np.float64)) + float(steps.rewards.sum(dtype=np.float64))):
+            self._check_finite(steps)
         ended = steps.terminated | steps.truncated
-        if steps.truncated.any():
-            finals = np.where(steps.truncated[:, None], steps.final_observations, np.float32(0))
-            _check_observations(finals, "final observation")
+        self.returns += steps.rewards
+        out = environments_pb2.StepBatch(batch=batch)
+        add = out.steps.add
+        for row, reward, episode_id in zip(steps.observations.tolist(), steps.rewards.tolist(), self.episode_ids.tolist()):
+            step = add()
+            step.observation.extend(row)
+            step.reward = reward
+            step.episode_id = episode_id
+        if not ended.any():
+            return out
+        which = np.flatnonzero(ended)
+        for k in which.tolist():
+            step = out.steps[k]
+            step.terminated = bool(steps.terminated[k])
+            if steps.truncated[k]:
+                step.truncated = True
+                final = steps.final_observations[k]
+                _check_observations(final.reshape(1, -1), "final observation", k)
+                step.final_observation.extend(final.tolist())
+            self.stats.episodes += 1
+            self.stats.recent_returns.append(float(self.returns[k]))
+            if self.on_episode is not None:
+                self.on_episode(k, float(self.returns[k]), int(self.episode_ids[k]))
+        self._new_episodes(which)
+        return out
+
+    @staticmethod
+    def _check_finite(steps: Steps) -> None:
+        """Raises InputError naming the first observation or reward that is not finite."""
+        _check_observations(steps.observations, "observation")
         if not np.isfinite(steps.rewards).all():
             i = int(np.flatnonzero(~np.isfinite(steps.rewards))[0])
             raise InputError(f"instance {i}'s reward is {steps.rewards[i]}, not a finite number")
-        self.returns += steps.rewards
-        out = environments_pb2.StepBatch(batch=batch)
-        rows = steps.observations.tolist()
-        rewards = steps.rewards.tolist()
-        for i in range(self.stepper.instances):
-            step = out.steps.add()
-            step.observation.extend(rows[i])
-            step.reward = rewards[i]
-            step.episode_id = int(self.episode_ids[i])
-            if ended[i]:
-                step.terminated = bool(steps.terminated[i])
-                step.truncated = bool(steps.truncated[i])
-                if steps.truncated[i]:
-                    step.final_observation.extend(steps.final_observations[i].tolist())
-        if ended.any():
-            which = np.flatnonzero(ended)
-            for k in which.tolist():
-                self.stats.episodes += 1
-                self.stats.recent_returns.append(float(self.returns[k]))
-                if self.on_episode is not None:
-                    self.on_episode(k, float(self.returns[k]), int(self.episode_ids[k]))
-            self._new_episodes(which)
-        return out
 
 
 def _actions(stepper: Stepper, batch: environments_pb2.ActionBatch) -> list[int] | np.ndarray[Any, np.dtype[np.float32]]:
@@ -394,10 +411,11 @@ def _actions(stepper: Stepper, batch: environments_pb2.ActionBatch) -> list[int]
     return values
 
 
-def _check_observations(rows: np.ndarray[Any, np.dtype[np.float32]], what: str) -> None:
+def _check_observations(rows: np.ndarray[Any, np.dtype[np.float32]], what: str, first: int = 0) -> None:
+    """Raises InputError naming the first number of `rows` that is not finite (row 0 is `first`)."""
     if not np.isfinite(rows).all():
         i, j = (int(k) for k in np.argwhere(~np.isfinite(rows))[0])
-        raise InputError(f"instance {i}'s {what}[{j}] is {rows[i, j]}, not a finite number")
+        raise InputError(f"instance {first + i}'s {what}[{j}] is {rows[i, j]}, not a finite number")
 
 
 __all__ = ["AttachStats", "PROTOCOL_VERSION", "PrrError", "attach"]

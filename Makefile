@@ -31,8 +31,10 @@ test: setup
 bench: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd bench train --convergence
 
+# In-process CartPole, Rust games and Python (Gymnasium) games of 1 x 8 and 4 x 8 in one table.
 bench-remote: build
-	$(or $(CARGO_TARGET_DIR),target)/release/prrd bench remote
+	bash client/python/run-tests.sh --setup-only
+	$(PRR_CACHE)/venv/bin/python client/python/bench_remote.py --prrd $(or $(CARGO_TARGET_DIR),target)/release/prrd
 
 bench-jobs: build
 	bash scripts/bench-jobs.sh $(or $(CARGO_TARGET_DIR),target)

@@ -24,6 +24,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -49,7 +50,9 @@ def worker(addr: str, job: str, token: str | None, instances: int, seconds: floa
         vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.SAME_STEP},
     )
     try:
+        before = resource.getrusage(resource.RUSAGE_SELF)
         stats = attach(addr, env, job=job, token=token, max_seconds=seconds, client_name="bench_remote", max_reconnects=2)
+        after = resource.getrusage(resource.RUSAGE_SELF)
         out.put(
             {
                 "steps": stats.steps,
@@ -57,10 +60,13 @@ def worker(addr: str, job: str, token: str | None, instances: int, seconds: floa
                 "episodes": stats.episodes,
                 "env_seconds": stats.env_seconds,
                 "wait_seconds": stats.wait_seconds,
-                "update_wait_seconds": stats.update_wait_seconds,
-                "updates_waited": stats.updates_waited,
+                # getattr: the same benchmark measures older clients, which did not count them.
+                "update_wait_seconds": getattr(stats, "update_wait_seconds", 0.0),
+                "updates_waited": getattr(stats, "updates_waited", 0),
                 "total_seconds": stats.total_seconds,
                 "detached": stats.detached_reason,
+                "cpu_seconds": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime,
+                "context_switches": after.ru_nvcsw + after.ru_nivcsw - before.ru_nvcsw - before.ru_nivcsw,
             }
         )
     except Exception as e:  # noqa: BLE001 - reported by the parent
@@ -69,9 +75,23 @@ def worker(addr: str, job: str, token: str | None, instances: int, seconds: floa
         env.close()
 
 
-def run_shape(addr: str, job: str, token: str | None, connections: int, instances: int, seconds: float) -> dict[str, Any]:
-    """Runs one shape; the aggregated figures."""
+def cpu_seconds(pid: int | None) -> float | None:
+    """CPU seconds (user and system) of process `pid` so far (Linux /proc; None elsewhere)."""
+    if pid is None:
+        return None
+    try:
+        rest = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(rest[11]) + int(rest[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_shape(
+    addr: str, job: str, token: str | None, connections: int, instances: int, seconds: float, daemon_pid: int | None
+) -> dict[str, Any]:
+    """Runs one shape; the aggregated figures (the daemon's CPU time too, given its pid)."""
     ctx = mp.get_context("spawn")
+    daemon_cpu = cpu_seconds(daemon_pid)
     out = ctx.Queue()
     started = time.perf_counter()
     procs = [ctx.Process(target=worker, args=(addr, job, token, instances, seconds, out)) for _ in range(connections)]
@@ -81,6 +101,7 @@ def run_shape(addr: str, job: str, token: str | None, connections: int, instance
     for p in procs:
         p.join(30)
     wall = time.perf_counter() - started
+    daemon_cpu_after = cpu_seconds(daemon_pid)
     errors = [r["error"] for r in results if "error" in r]
     if errors:
         raise SystemExit(f"shape {connections}x{instances}: {errors}")
@@ -116,6 +137,15 @@ def run_shape(addr: str, job: str, token: str | None, connections: int, instance
         "round_trip_us": 1e6 * (wait_s - update_s) / (batches - updates) if batches > updates else 0.0,
         "update_ms": 1e3 * update_s / updates if updates else 0.0,
         "detached": sorted({r["detached"] for r in results}),
+        # CPU per instance step: the Python games' (gym, client, grpc's threads) and the daemon's
+        # (which also ran the setup and teardown of the shape, a few ms). Load-independent,
+        # unlike the rates, on a machine whose other work slows wall time.
+        "python_cpu_us_per_step": 1e6 * sum(r["cpu_seconds"] for r in results) / steps if steps else 0.0,
+        "python_context_switches_per_batch": sum(r["context_switches"] for r in results) / batches if batches else 0.0,
+        "daemon_cpu_us_per_step": (
+            1e6 * (daemon_cpu_after - daemon_cpu) / steps
+            if steps and daemon_cpu is not None and daemon_cpu_after is not None else None
+        ),
     }
 
 
@@ -227,24 +257,34 @@ def rust_figures(prrd: str, episodes: int, steps: int) -> dict[tuple[int, int], 
 
 
 def print_table(rows: list[dict[str, Any]], rust: dict[tuple[int, int], dict[str, Any]]) -> None:
-    """The issue's table: in-process, Rust and Python games, ratios, and the Python game's time."""
-    print(
-        f"{'shape':>5} {'in-process':>10} {'Rust game':>15} {'Python game':>15} | Python, us per batch: "
-        f"{'env.step':>8} {'client':>6} {'round trip':>10} {'updates':>7} | {'env.step alone':>14}"
-    )
+    """The issue's table: in-process, Rust and Python games with ratios; then where a Python
+    game's batch goes (wall time) and the CPU each side spends per instance step."""
+    print(f"{'shape':>5} {'in-process':>10} {'Rust game':>16} {'Python game':>16} {'Python env.step alone':>22}")
     for f in rows:
         key = (f["connections"], f["instances"])
         local = rust.get(key, {}).get("in_process_steps_per_second", 0.0)
-        remote = rust.get(key, {}).get("remote_steps_per_second", 0.0)
 
         def rate(x: float) -> str:
-            return f"{x:>7,.0f} ({x / local:.2f})" if local else f"{x:>7,.0f}       "
+            return f"{x:,.0f} ({x / local:.2f})" if local and x else (f"{x:,.0f}" if x else "-")
 
-        b = f["per_batch_us"]
+        remote = rust.get(key, {}).get("remote_steps_per_second", 0.0)
         print(
-            f"{f['shape']:>5} {local:>10,.0f} {rate(remote) if remote else '-':>15} {rate(f['steps_per_second']):>15} | "
-            f"{'':>21} {b['env_step']:>8.0f} {b['client']:>6.0f} {b['round_trip_wait']:>10.0f} {b['update_wait']:>7.0f} | "
-            f"{f['env_step_only_steps_per_second']:>8,.0f} st/s",
+            f"{f['shape']:>5} {local:>10,.0f} {rate(remote):>16} {rate(f['steps_per_second']):>16} "
+            f"{f['env_step_only_steps_per_second']:>16,.0f} st/s",
+            flush=True,
+        )
+    print(
+        f"\n{'shape':>5} | Python game, us per batch: {'env.step':>8} {'client':>6} {'round trips':>11} "
+        f"{'updates':>7} | CPU us per step: {'in-process':>10} {'daemon':>6} {'Python':>6} | ctx switches/batch"
+    )
+    for f in rows:
+        b = f["per_batch_us"]
+        local_cpu = rust.get((f["connections"], f["instances"]), {}).get("in_process_cpu_us_per_step")
+        daemon_cpu = f.get("daemon_cpu_us_per_step")
+        print(
+            f"{f['shape']:>5} | {'':>26} {b['env_step']:>8.0f} {b['client']:>6.0f} {b['round_trip_wait']:>11.0f} "
+            f"{b['update_wait']:>7.0f} | {'':>16} {local_cpu or 0:>10.1f} {daemon_cpu or 0:>6.1f} "
+            f"{f['python_cpu_us_per_step']:>6.1f} | {f['python_context_switches_per_batch']:>6.1f}",
             flush=True,
         )
 
@@ -278,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
         for k, (connections, instances) in enumerate(shapes):
             job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}")
             try:
-                figures = run_shape(addr, job, token, connections, instances, args.seconds)
+                pid = daemon.process.pid if daemon else None
+                figures = run_shape(addr, job, token, connections, instances, args.seconds, pid)
             finally:
                 if not args.job:
                     cancel(addr, token, job)

@@ -5,7 +5,7 @@
 # is the daemon the Policy and remote tests start; they skip, saying why, without it.
 # PRR_PRRD_REMOTE names a prrd with prr.v1.Environments for the remote CartPole test.
 # PRR_REQUIRE_DAEMON=1 (as `make test` sets it) fails instead of skipping when PRR_PRRD is missing.
-# Extra arguments go to pytest (e.g. ./run-tests.sh -k attach).
+# Extra arguments go to pytest (e.g. ./run-tests.sh -k attach); `--setup-only` stops after the install.
 set -euo pipefail
 
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
@@ -45,6 +45,10 @@ pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
 # pip rebuilds a local folder on every install: the stubs always match proto/.
 "${pip[@]}" install --no-build-isolation "$here[gym]"
 
+# `run-tests.sh --setup-only`: the venv and the package, nothing run (make bench-remote).
+if [ "${1:-}" = --setup-only ]; then
+    exit 0
+fi
 # mypy on the installed package (its generated stubs exist only there), from outside the source.
 (cd "$venv" && "$venv/bin/python" -m mypy --config-file "$here/pyproject.toml" -p prr_client)
 

@@ -69,6 +69,17 @@ pub struct BenchArgs {
     /// The job's episode budget (large: it is cancelled when the measurement ends).
     #[arg(long, default_value_t = 1_000_000, requires = "job_task")]
     pub job_episodes: u64,
+    /// With `--job-env remote` (and `--job-param name=NAME`): the engine's environment that this
+    /// process attaches as the job's game (`fetch-the-key`, `cartpole`), over the same address
+    /// and token, so that serving is measured while a remote job trains.
+    #[arg(long, value_name = "ENV", requires = "job_task")]
+    pub job_game: Option<String>,
+    /// The game's environment parameters, `name=value`; repeatable.
+    #[arg(long = "job-game-param", value_name = "NAME=VALUE", requires = "job_game")]
+    pub job_game_params: Vec<String>,
+    /// Instances of the game.
+    #[arg(long, default_value_t = 8, requires = "job_game")]
+    pub job_game_instances: usize,
 }
 
 /// What the action phase calls.
@@ -178,7 +189,7 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
     let (target, version) = target(remote, &args).await?;
     let (floor, main) = measure(&target, load, &args).await?;
     let with_job = match &args.job_task {
-        Some(task) => Some(measure_with_job(&target, load, &args, task).await?),
+        Some(task) => Some(measure_with_job(remote, &target, load, &args, task).await?),
         None => None,
     };
     let report = Report { addr: &remote.addr, target: &target, version, args: &args, floor, main, with_job };
@@ -308,17 +319,14 @@ fn p99_ratio(idle: &Phase, with_job: &Phase) -> f64 {
 /// Submits a residual transfer job on the bench model, waits until it trains, measures again,
 /// and cancels it. Returns (floor, load, job id).
 async fn measure_with_job(
+    remote: &Remote,
     target: &Target,
     load: Load,
     args: &BenchArgs,
     task: &str,
 ) -> anyhow::Result<(Phase, Phase, String)> {
     let mut training = TrainingClient::new(target.channels[0].clone());
-    let mut params = std::collections::HashMap::new();
-    for kv in &args.job_params {
-        let (k, v) = kv.split_once('=').with_context(|| format!("--job-param `{kv}` is not `name=value`"))?;
-        params.insert(k.to_string(), v.to_string());
-    }
+    let params = name_values(&args.job_params, "--job-param")?;
     let request = pb::SubmitJobRequest {
         kind: pb::JobKind::TransferResidual as i32,
         base_model: target.model.clone(),
@@ -328,6 +336,10 @@ async fn measure_with_job(
         ..Default::default()
     };
     let id = training.submit_job(request).await.map_err(|s| status_error("SubmitJob", s))?.into_inner().id;
+    let game = match &args.job_game {
+        Some(env) => Some(spawn_game(remote, env, args, &id)?),
+        None => None,
+    };
     let until = Instant::now() + Duration::from_secs(60);
     loop {
         let j = training.get_job(pb::GetJobRequest { id: id.clone() }).await.map_err(|s| status_error("GetJob", s))?;
@@ -341,6 +353,11 @@ async fn measure_with_job(
     }
     let measured = measure(target, load, args).await;
     let cancelled = training.cancel_job(pb::CancelJobRequest { id: id.clone() }).await;
+    if let Some(game) = game {
+        // Detached by the cancellation; its own error (if any) is the measurement's business only
+        // when the job ended early, which the check below reports.
+        let _ = tokio::time::timeout(Duration::from_secs(30), game).await;
+    }
     let (f, m) = measured?;
     let j = cancelled.map_err(|s| status_error("CancelJob", s))?.into_inner();
     anyhow::ensure!(
@@ -349,6 +366,36 @@ async fn measure_with_job(
         j.state
     );
     Ok((f, m, id))
+}
+
+/// `name=value` arguments of `flag` as a map.
+fn name_values(args: &[String], flag: &str) -> anyhow::Result<std::collections::HashMap<String, String>> {
+    let mut params = std::collections::HashMap::new();
+    for kv in args {
+        let (k, v) = kv.split_once('=').with_context(|| format!("{flag} `{kv}` is not `name=value`"))?;
+        params.insert(k.to_string(), v.to_string());
+    }
+    Ok(params)
+}
+
+/// The engine's environment `env` (`--job-game`) attached to job `id` as its remote game.
+fn spawn_game(
+    remote: &Remote,
+    env: &str,
+    args: &BenchArgs,
+    id: &str,
+) -> anyhow::Result<tokio::task::JoinHandle<anyhow::Result<crate::attach::AttachReport>>> {
+    let mut spec = prr_engine::env::EnvSpec::new(env);
+    for (k, v) in name_values(&args.job_game_params, "--job-game-param")? {
+        spec = spec.with(&k, v);
+    }
+    let mut envs = crate::game::BuiltinEnvs::new(&spec, args.job_game_instances, 1)?;
+    let (remote, opts) = (remote.clone(), crate::attach::AttachOptions {
+        job_id: id.to_string(),
+        client_name: "prrctl-bench".into(),
+        ..Default::default()
+    });
+    Ok(tokio::spawn(async move { crate::attach::attach(&remote, &mut envs, &opts).await }))
 }
 
 /// The schedule every worker follows: a warm-up, then slices alternating action, health, ...

@@ -15,6 +15,7 @@ mod policy;
 mod process;
 mod reload;
 mod remote;
+mod remote_recovery;
 mod shutdown;
 mod tls;
 mod transport;

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use prr_client::attach::{AttachOptions, AttachReport, GameAction, InstanceStep, Space, VectorEnv, attach};
 use prr_client::game::BuiltinEnvs;
-use prr_client::{BearerToken, Remote};
+use prr_client::{AuthedChannel, BearerToken, Remote};
 use prr_engine::env::EnvSpec;
 use prr_proto::v1 as pb;
 use prr_proto::v1::training_client::TrainingClient;
@@ -16,7 +16,7 @@ use prr_server::config::ServeConfig;
 use prr_tests::{SHIPPED, TestDaemon, root_with_test_model};
 use tonic::Code;
 
-fn remote_env(name: &str, spaces: bool) -> pb::Environment {
+pub(crate) fn remote_env(name: &str, spaces: bool) -> pb::Environment {
     let mut params: std::collections::HashMap<String, String> = [("name".to_string(), name.to_string())].into();
     if spaces {
         params.insert("observation_size".into(), "4".into());
@@ -25,13 +25,13 @@ fn remote_env(name: &str, spaces: bool) -> pb::Environment {
     pb::Environment { id: "remote".into(), params }
 }
 
-fn hp(fields: &[(&str, f64)]) -> prost_types::Struct {
+pub(crate) fn hp(fields: &[(&str, f64)]) -> prost_types::Struct {
     let v = |x: f64| prost_types::Value { kind: Some(prost_types::value::Kind::NumberValue(x)) };
     prost_types::Struct { fields: fields.iter().map(|(k, x)| (k.to_string(), v(*x))).collect() }
 }
 
 /// PPO from scratch on the remote CartPole `name`.
-fn scratch(name: &str, episodes: u64, hyperparameters: &[(&str, f64)]) -> pb::SubmitJobRequest {
+pub(crate) fn scratch(name: &str, episodes: u64, hyperparameters: &[(&str, f64)]) -> pb::SubmitJobRequest {
     pb::SubmitJobRequest {
         kind: pb::JobKind::PpoScratch as i32,
         environment: Some(remote_env(name, true)),
@@ -44,26 +44,26 @@ fn scratch(name: &str, episodes: u64, hyperparameters: &[(&str, f64)]) -> pb::Su
 }
 
 /// Small and quick: 64-step rollouts.
-const QUICK: &[(&str, f64)] = &[("num_steps", 64.0), ("epochs", 2.0), ("minibatches", 2.0)];
+pub(crate) const QUICK: &[(&str, f64)] = &[("num_steps", 64.0), ("epochs", 2.0), ("minibatches", 2.0)];
 
-fn tweak(step_timeout_ms: u64, wait_secs: f64) -> impl FnOnce(&mut ServeConfig) {
+pub(crate) fn tweak(step_timeout_ms: u64, wait_secs: f64) -> impl FnOnce(&mut ServeConfig) {
     move |c: &mut ServeConfig| {
         c.remote.step_timeout = Duration::from_millis(step_timeout_ms);
         c.remote.wait = Duration::from_secs_f64(wait_secs);
     }
 }
 
-fn game_remote(d: &TestDaemon, token: Option<&str>) -> Remote {
+pub(crate) fn game_remote(d: &TestDaemon, token: Option<&str>) -> Remote {
     let token = token.map_or_else(BearerToken::none, |t| BearerToken::new(t).unwrap());
     Remote::with(&d.addr.to_string(), None, token).unwrap()
 }
 
-fn options(job: &str) -> AttachOptions {
+pub(crate) fn options(job: &str) -> AttachOptions {
     AttachOptions { job_id: job.into(), client_name: "remote-test".into(), max_attempts: 3, ..AttachOptions::default() }
 }
 
 /// A game of `n` CartPoles attached to `job` in a task of its own.
-fn cartpole_game(
+pub(crate) fn cartpole_game(
     d: &TestDaemon,
     job: &str,
     n: usize,
@@ -77,19 +77,29 @@ fn cartpole_game(
     })
 }
 
-async fn submit(d: &TestDaemon, r: pb::SubmitJobRequest) -> String {
+pub(crate) async fn submit(d: &TestDaemon, r: pb::SubmitJobRequest) -> String {
     TrainingClient::new(d.admin_channel()).submit_job(r).await.expect("SubmitJob").into_inner().id
 }
 
-async fn job(d: &TestDaemon, id: &str) -> pb::Job {
+pub(crate) async fn job(d: &TestDaemon, id: &str) -> pb::Job {
     TrainingClient::new(d.admin_channel()).get_job(pb::GetJobRequest { id: id.into() }).await.unwrap().into_inner()
 }
 
 /// Waits (at most `secs`) until the job satisfies `done`.
-async fn wait_until(d: &TestDaemon, id: &str, secs: u64, done: impl Fn(&pb::Job) -> bool) -> pb::Job {
+pub(crate) async fn wait_until(d: &TestDaemon, id: &str, secs: u64, done: impl Fn(&pb::Job) -> bool) -> pb::Job {
+    wait_for_job(&mut TrainingClient::new(d.admin_channel()), id, secs, done).await
+}
+
+/// [`wait_until`] through any daemon's Training service.
+pub(crate) async fn wait_for_job(
+    training: &mut TrainingClient<AuthedChannel>,
+    id: &str,
+    secs: u64,
+    done: impl Fn(&pb::Job) -> bool,
+) -> pb::Job {
     let until = Instant::now() + Duration::from_secs(secs);
     loop {
-        let j = job(d, id).await;
+        let j = training.get_job(pb::GetJobRequest { id: id.into() }).await.expect("GetJob").into_inner();
         if done(&j) {
             return j;
         }
@@ -98,15 +108,15 @@ async fn wait_until(d: &TestDaemon, id: &str, secs: u64, done: impl Fn(&pb::Job)
     }
 }
 
-fn ended(j: &pb::Job) -> bool {
+pub(crate) fn ended(j: &pb::Job) -> bool {
     j.state >= pb::JobState::Succeeded as i32
 }
 
-fn succeeded(j: &pb::Job) {
+pub(crate) fn succeeded(j: &pb::Job) {
     assert_eq!(j.state, pb::JobState::Succeeded as i32, "{j:?}");
 }
 
-fn attached(j: &pb::Job) -> u32 {
+pub(crate) fn attached(j: &pb::Job) -> u32 {
     j.progress.as_ref().map_or(0, |p| p.attached_instances)
 }
 
@@ -167,8 +177,12 @@ async fn a_transfer_on_a_remote_environment_takes_the_base_models_spaces_and_is_
 
 /// An attach request as a game would send it, for the refusals.
 async fn try_attach(d: &TestDaemon, token: Option<&str>, request: pb::AttachRequest) -> tonic::Status {
-    let mut client =
-        prr_proto::v1::environments_client::EnvironmentsClient::new(game_remote(d, token).connect().await.unwrap());
+    try_attach_to(&game_remote(d, token), request).await
+}
+
+/// The status that refuses `request` at `remote`'s daemon.
+pub(crate) async fn try_attach_to(remote: &Remote, request: pb::AttachRequest) -> tonic::Status {
+    let mut client = prr_proto::v1::environments_client::EnvironmentsClient::new(remote.connect().await.unwrap());
     let first = pb::GameMessage { kind: Some(pb::game_message::Kind::Attach(request)) };
     // The stream stays open, so that a refusal is the handshake's, not the end of the stream.
     let (tx, rx) = tokio::sync::mpsc::channel(1);
@@ -178,7 +192,7 @@ async fn try_attach(d: &TestDaemon, token: Option<&str>, request: pb::AttachRequ
     result.expect_err("refused")
 }
 
-fn cartpole_request(job: &str) -> pb::AttachRequest {
+pub(crate) fn cartpole_request(job: &str) -> pb::AttachRequest {
     pb::AttachRequest {
         protocol_version: 1,
         job_id: job.into(),
@@ -238,17 +252,19 @@ async fn games_that_do_not_fit_are_refused_with_the_reason() {
 
 /// CartPoles that misbehave once `after` batches were answered: they stall, die, or answer
 /// with a malformed batch.
-struct Faulty {
-    inner: BuiltinEnvs,
-    after: usize,
-    batches: Arc<AtomicUsize>,
-    fault: Fault,
+pub(crate) struct Faulty {
+    pub(crate) inner: BuiltinEnvs,
+    pub(crate) after: usize,
+    pub(crate) batches: Arc<AtomicUsize>,
+    pub(crate) fault: Fault,
 }
 
 #[derive(Clone, Copy)]
-enum Fault {
+pub(crate) enum Fault {
     /// Sleeps this long in a step.
     Stall(Duration),
+    /// Sleeps this long in one step only (the `after`-th), then plays on.
+    StallOnce(Duration),
     /// Answers with one instance step too few.
     WrongCount,
     /// Answers with a NaN in instance 1's observation.
@@ -272,11 +288,14 @@ impl VectorEnv for Faulty {
     }
     fn step(&mut self, actions: &[GameAction]) -> Vec<InstanceStep> {
         let mut steps = self.inner.step(actions);
-        if self.batches.fetch_add(1, Ordering::SeqCst) < self.after {
+        let batch = self.batches.fetch_add(1, Ordering::SeqCst);
+        if batch < self.after {
             return steps;
         }
         match self.fault {
             Fault::Stall(t) => std::thread::sleep(t),
+            Fault::StallOnce(t) if batch == self.after => std::thread::sleep(t),
+            Fault::StallOnce(_) => {}
             Fault::WrongCount => {
                 steps.pop();
             }
@@ -303,6 +322,8 @@ async fn one_game_misbehaves(fault: Fault, step_timeout_ms: u64) -> (anyhow::Res
     let bad = bad.await.unwrap_or_else(|e| Err(anyhow::anyhow!("the game task: {e}")));
     assert!(batches.load(Ordering::SeqCst) > 20, "the faulty game played before its fault");
     let j = wait_until(&d, &id, 120, ended).await;
+    // An ended job has no games: its last report (4 or 8 instances) does not stay.
+    assert_eq!(attached(&j), 0, "{j:?}");
     let report = good.await.unwrap().unwrap();
     assert_eq!(report.reason, format!("job {id} succeeded"));
     (bad, j)
@@ -350,6 +371,35 @@ async fn a_job_without_games_fails_after_the_wait() {
     assert!(j.error.contains("no game attached for task `pole` within 1 s"), "{}", j.error);
 }
 
+/// A game of 4 CartPoles that attaches to job `id` at `addr` again and again (the daemon comes
+/// back on another port after a restart: the test points it there) until the daemon detaches
+/// it, or `stop`; its report and the attempts it made.
+pub(crate) fn reattaching_game(
+    addr: Arc<std::sync::Mutex<String>>,
+    token: String,
+    id: String,
+    stop: Arc<AtomicBool>,
+) -> tokio::task::JoinHandle<anyhow::Result<(AttachReport, u32)>> {
+    tokio::spawn(async move {
+        let mut envs = BuiltinEnvs::new(&EnvSpec::new("cartpole"), 4, 1).unwrap();
+        let mut attempts = 0;
+        while !stop.load(Ordering::SeqCst) {
+            let target = addr.lock().unwrap().clone();
+            let remote = Remote::with(&target, None, BearerToken::new(&token).unwrap()).unwrap();
+            attempts += 1;
+            match attach(&remote, &mut envs, &AttachOptions { max_attempts: 1, ..options(&id) }).await {
+                Ok(r) => return Ok((r, attempts)),
+                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
+        anyhow::bail!("stopped")
+    })
+}
+
+/// A policy that hardly learns keeps episodes short: 2000 of them take a few seconds.
+pub(crate) const SLOW: &[(&str, f64)] =
+    &[("num_steps", 64.0), ("epochs", 1.0), ("minibatches", 1.0), ("learning_rate", 1e-6)];
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn after_a_restart_the_games_attach_again_and_the_job_finishes() {
     let root = root_with_test_model();
@@ -363,31 +413,10 @@ async fn after_a_restart_the_games_attach_again_and_the_job_finishes() {
         }
     };
     let d = TestDaemon::start(root.path(), config(data.path())).await;
-    // A policy that hardly learns keeps episodes short: 2000 of them take a few seconds.
-    let slow = [("num_steps", 64.0), ("epochs", 1.0), ("minibatches", 1.0), ("learning_rate", 1e-6)];
-    let id = submit(&d, scratch("cartpole", 2000, &slow)).await;
-    // A game that reconnects: the daemon comes back on another port, so the test points it
-    // there through a shared address.
+    let id = submit(&d, scratch("cartpole", 2000, SLOW)).await;
     let addr = Arc::new(std::sync::Mutex::new(d.addr.to_string()));
-    let token = d.admin_token.clone();
     let stop = Arc::new(AtomicBool::new(false));
-    let game = {
-        let (addr, id, stop) = (addr.clone(), id.clone(), stop.clone());
-        tokio::spawn(async move {
-            let mut envs = BuiltinEnvs::new(&EnvSpec::new("cartpole"), 4, 1).unwrap();
-            let mut attachments = 0;
-            while !stop.load(Ordering::SeqCst) {
-                let target = addr.lock().unwrap().clone();
-                let remote = Remote::with(&target, None, BearerToken::new(&token).unwrap()).unwrap();
-                match attach(&remote, &mut envs, &AttachOptions { max_attempts: 1, ..options(&id) }).await {
-                    Ok(r) => return Ok::<_, anyhow::Error>((r, attachments + 1)),
-                    Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-                }
-                attachments += 1;
-            }
-            anyhow::bail!("stopped")
-        })
-    };
+    let game = reattaching_game(addr.clone(), d.admin_token.clone(), id.clone(), stop.clone());
     wait_until(&d, &id, 60, |j| j.progress.as_ref().is_some_and(|p| p.episodes >= 40)).await;
     tokio::time::sleep(Duration::from_millis(400)).await;
     assert_eq!(job(&d, &id).await.state, pb::JobState::Running as i32, "make the budget larger");

@@ -16,7 +16,7 @@ use tonic::transport::{ClientTlsConfig, Endpoint};
 use crate::policy::request;
 
 /// Writes a self-signed certificate for `localhost` and its key into `dir`.
-fn self_signed(dir: &Path) -> TlsFiles {
+pub(crate) fn self_signed(dir: &Path) -> TlsFiles {
     let made = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).expect("a certificate");
     let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
     std::fs::write(&cert, made.cert.pem()).unwrap();

@@ -48,7 +48,9 @@ pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
     for (connections, instances) in [(1usize, 8usize), (4, 8)] {
         let n = connections * instances;
         let cfg = PpoConfig { num_envs: n, ..PpoConfig::default() };
+        let cpu = process_cpu_seconds();
         let local = bench::time_training(&cart, &cfg, Budget::Steps(a.steps), 1)?;
+        let local_cpu_us = cpu.zip(process_cpu_seconds()).map(|(a, b)| (b - a) * 1e6 / local.steps.max(1) as f64);
         let r = runtime.block_on(remote_run(connections, instances, a.episodes))?;
         let (local_sps, remote_sps) = (local.steps_per_sec(), r.steps as f64 / r.seconds);
         // Per lock-step batch of all instances: what the remote loop costs beyond the local one.
@@ -60,6 +62,7 @@ pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
                 "in_process_steps_per_second": local_sps, "remote_steps_per_second": remote_sps,
                 "remote_steps": r.steps, "remote_seconds": r.seconds,
                 "extra_us_per_batch": extra_us, "stepping_us_per_batch": stepping_us,
+                "in_process_cpu_us_per_step": local_cpu_us,
             });
             println!("{figures}");
             continue;
@@ -74,6 +77,18 @@ pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
         );
     }
     Ok(0)
+}
+
+/// CPU seconds (user and system) of this process so far, from /proc/self/stat (Linux; `None`
+/// elsewhere). Its clock ticks are 10 ms: over a run of seconds, 1% or better.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which may hold spaces) end with ')': utime and stime are
+    // fields 14 and 15 of the line, 12 and 13 after it.
+    let rest = stat.rsplit_once(')')?.1;
+    let mut fields = rest.split_whitespace().skip(11);
+    let (utime, stime): (f64, f64) = (fields.next()?.parse().ok()?, fields.next()?.parse().ok()?);
+    Some((utime + stime) / 100.0)
 }
 
 /// A daemon in this process, a PPO_SCRATCH job on a remote CartPole, and `connections` games of

@@ -373,6 +373,9 @@ impl Jobs {
         let entry = inner.jobs.get_mut(&id).ok_or_else(|| anyhow::anyhow!("job {id} vanished"))?;
         let mut record = entry.record.clone();
         change(&mut record);
+        if record.state.is_final() {
+            remote::no_games(&mut record);
+        }
         lock(&self.store).update(&record, event)?;
         entry.record = record.clone();
         entry.watch.send_replace(record.clone());

@@ -68,6 +68,8 @@ pub(super) fn recover(
     record: &mut JobRecord,
     max_restarts: u32,
 ) -> anyhow::Result<()> {
+    // The games of the run before are gone with it.
+    super::remote::no_games(record);
     if record.result_version > 0 {
         let dir = artifact::version_dir(models_root, &record.result_model, record.result_version);
         let written =

@@ -72,13 +72,23 @@ impl Jobs {
         }
     }
 
-    /// Job `id` ended: its games are told why (`Err`: the daemon stops; they attach again later).
+    /// Job `id` ended: its games are told why (`Err`: the daemon stops; they attach again later),
+    /// and its progress shows none attached.
     pub(super) fn close_remote(&self, id: u64, ending: remote::Result<String>) {
         self.hub.unregister(id, ending);
+        self.set_remote_status(id, 0, false);
     }
 
     /// The hub of remote environments.
     pub fn hub(&self) -> &Arc<remote::Hub> {
         &self.hub
+    }
+}
+
+/// A record with no games attached and none awaited (a job that ended, or one just loaded at a
+/// start, before any game attached again).
+pub(super) fn no_games(record: &mut super::store::JobRecord) {
+    if let Some(p) = &mut record.progress {
+        (p.attached_instances, p.waiting_for_environment) = (0, false);
     }
 }

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The jobs benchmark (`make bench-jobs`): a release prrd on a copy of the shipped models, then
 #  1. unary GetAction at concurrency 16, idle and with a TRANSFER_RESIDUAL job training, in one
-#     `prrctl bench` run (the p99 ratio);
+#     `prrctl bench` run (the p99 ratio); 1b. the same with the job on a remote environment
+#     whose game (8 FetchTheKeys, `--job-game`) runs in prrctl's process;
 #  2. the paper's key=3 transfer: TRANSFER_RESIDUAL on the shipped model with 7000 episodes, timed
 #     from submission to the new version being served;
 #  3. the served key3 task, greedy, over 100 evaluation episodes (`prrd eval`).
@@ -31,6 +32,10 @@ for kv in ${PRR_BENCH_HP:-}; do hp+=(--hp "$kv"); done
 echo "== 1. GetAction p99 at concurrency 16, idle and with a transfer job training"
 "${ctl[@]}" bench --concurrency 16 --duration "${PRR_BENCH_SECS:-10}" --model fetch-the-key --task key1 \
   --job-task key3 --job-param keys=3
+
+echo "== 1b. The same with a TRANSFER_RESIDUAL job on a remote environment, fed by a game of 8 FetchTheKeys"
+"${ctl[@]}" bench --concurrency 16 --duration "${PRR_BENCH_SECS:-10}" --model fetch-the-key --task key1 \
+  --job-task key3 --job-env remote --job-param name=bench-key3 --job-game fetch-the-key --job-game-param keys=3
 
 echo "== 2. TRANSFER_RESIDUAL to fetch-the-key keys=3, 7000 episodes (seed $seed; overrides: ${PRR_BENCH_HP:-none})"
 start=$(date +%s%N)

@@ -390,11 +390,14 @@ fn spawn_game(
         spec = spec.with(&k, v);
     }
     let mut envs = crate::game::BuiltinEnvs::new(&spec, args.job_game_instances, 1)?;
-    let (remote, opts) = (remote.clone(), crate::attach::AttachOptions {
-        job_id: id.to_string(),
-        client_name: "prrctl-bench".into(),
-        ..Default::default()
-    });
+    let (remote, opts) = (
+        remote.clone(),
+        crate::attach::AttachOptions {
+            job_id: id.to_string(),
+            client_name: "prrctl-bench".into(),
+            ..Default::default()
+        },
+    );
     Ok(tokio::spawn(async move { crate::attach::attach(&remote, &mut envs, &opts).await }))
 }
 

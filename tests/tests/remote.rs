@@ -426,10 +426,20 @@ async fn after_a_restart_the_games_attach_again_and_the_job_finishes() {
     let j = wait_until(&d, &id, 120, ended).await;
     succeeded(&j);
     assert_eq!(j.resumes, 1, "{j:?}");
-    let (report, attempts) = tokio::time::timeout(Duration::from_secs(30), game).await.unwrap().unwrap().unwrap();
+    game_came_back(game, &stop, &id).await;
+}
+
+/// A [`reattaching_game`] attached again after its daemon went away and saw job `id` succeed.
+pub(crate) async fn game_came_back(
+    game: tokio::task::JoinHandle<anyhow::Result<(AttachReport, u32)>>,
+    stop: &AtomicBool,
+    id: &str,
+) {
+    let ended = tokio::time::timeout(Duration::from_secs(30), game).await;
     stop.store(true, Ordering::SeqCst);
+    let (report, attempts) = ended.expect("the game ends").unwrap().unwrap();
     assert_eq!(report.reason, format!("job {id} succeeded"));
-    assert!(attempts >= 2, "the game attached again after the restart: {attempts}");
+    assert!(attempts >= 2, "the game attached again after its daemon went away: {attempts}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

@@ -18,8 +18,8 @@ use tonic::Code;
 
 use crate::process::Prrd;
 use crate::remote::{
-    Fault, Faulty, QUICK, SLOW, attached, cartpole_request, ended, options, reattaching_game, scratch, submit,
-    succeeded, try_attach_to, tweak, wait_for_job, wait_until,
+    Fault, Faulty, QUICK, SLOW, attached, cartpole_request, ended, game_came_back, game_remote, options,
+    reattaching_game, scratch, submit, succeeded, try_attach_to, tweak, wait_for_job, wait_until,
 };
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -29,7 +29,7 @@ async fn a_game_detached_for_being_slow_reconnects_and_finishes_the_job() {
     // `attach` retries on the same daemon.
     let d = TestDaemon::start(root.path(), tweak(500, 30.0)).await;
     let id = submit(&d, scratch("cartpole", 150, QUICK)).await;
-    let remote = Remote::with(&d.addr.to_string(), None, BearerToken::new(&d.admin_token).unwrap()).unwrap();
+    let remote = game_remote(&d, Some(&d.admin_token));
     let opts = AttachOptions { backoff: Duration::from_millis(100), ..options(&id) };
     let batches = Arc::new(AtomicUsize::new(0));
     let inner = BuiltinEnvs::new(&EnvSpec::new("cartpole"), 4, 1).unwrap();
@@ -86,10 +86,7 @@ async fn after_a_sigkill_the_game_attaches_again_and_the_job_resumes_from_its_ch
     succeeded(&j);
     assert_eq!(j.resumes, 1, "{j:?}");
     assert!(prrd.log_contains("resumes from its checkpoint"), "{:?}", prrd.log());
-    let (report, attempts) = tokio::time::timeout(Duration::from_secs(30), game).await.unwrap().unwrap().unwrap();
-    stop.store(true, Ordering::SeqCst);
-    assert_eq!(report.reason, format!("job {id} succeeded"));
-    assert!(attempts >= 2, "the game attached again after the kill: {attempts}");
+    game_came_back(game, &stop, &id).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -106,7 +103,7 @@ async fn attach_works_over_tls_and_is_refused_without_a_token() {
     let refused = try_attach_to(&anonymous, cartpole_request(&id)).await;
     assert_eq!(refused.code(), Code::Unauthenticated, "{refused:?}");
     // Nor does a plain-text game reach it.
-    let plain = Remote::with(&d.addr.to_string(), None, BearerToken::new(&d.admin_token).unwrap()).unwrap();
+    let plain = game_remote(&d, Some(&d.admin_token));
     let mut envs = BuiltinEnvs::new(&EnvSpec::new("cartpole"), 4, 1).unwrap();
     let once = AttachOptions { max_attempts: 1, ..options(&id) };
     assert!(attach(&plain, &mut envs, &once).await.is_err(), "a plain-text game attached over TLS");
@@ -122,7 +119,7 @@ async fn a_game_that_half_closes_its_stream_leaves_and_the_stream_ends_with_ok()
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), tweak(10_000, 30.0)).await;
     let id = submit(&d, scratch("cartpole", 1000, QUICK)).await;
-    let remote = Remote::with(&d.addr.to_string(), None, BearerToken::new(&d.admin_token).unwrap()).unwrap();
+    let remote = game_remote(&d, Some(&d.admin_token));
     let mut client = pb::environments_client::EnvironmentsClient::new(remote.connect().await.unwrap());
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     let message = |kind| pb::GameMessage { kind: Some(kind) };

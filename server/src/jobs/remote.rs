@@ -72,11 +72,11 @@ impl Jobs {
         }
     }
 
-    /// Job `id` ended: its games are told why (`Err`: the daemon stops; they attach again later),
-    /// and its progress shows none attached.
+    /// Job `id` ended: its games are told why (`Err`: the daemon stops; they attach again later).
+    /// Called with the jobs' lock held (a queued job's cancel): its record was cleared of games
+    /// where it changed state ([`no_games`]).
     pub(super) fn close_remote(&self, id: u64, ending: remote::Result<String>) {
         self.hub.unregister(id, ending);
-        self.set_remote_status(id, 0, false);
     }
 
     /// The hub of remote environments.

@@ -1,6 +1,9 @@
 //! `prrd bench remote`: PPO training throughput on CartPole stepped by remote games (the engine's
 //! CartPole attached through `prr_client::attach` over gRPC on loopback, in this process) next to
-//! the same training on local environments, in one run.
+//! the same training on local environments, in one run. The daemon's job thread runs at nice 0,
+//! as the in-process training does (`--job-nice` 10 would compare a niced thread with one that
+//! is not, which on a machine with other load measures the load). `--json` prints one object per
+//! shape (client/python/bench_remote.py reads them to put Python games in the same table).
 use std::time::{Duration, Instant};
 
 use clap::Args;
@@ -25,6 +28,9 @@ pub struct BenchRemoteArgs {
     /// Environment steps of each in-process run.
     #[arg(long, default_value_t = 100_000)]
     pub steps: u64,
+    /// One JSON object per shape instead of a sentence.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// One remote run: whole-loop steps/s and the games' own stepping time.
@@ -42,12 +48,25 @@ pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
     for (connections, instances) in [(1usize, 8usize), (4, 8)] {
         let n = connections * instances;
         let cfg = PpoConfig { num_envs: n, ..PpoConfig::default() };
+        let cpu = process_cpu_seconds();
         let local = bench::time_training(&cart, &cfg, Budget::Steps(a.steps), 1)?;
+        let local_cpu_us = cpu.zip(process_cpu_seconds()).map(|(a, b)| (b - a) * 1e6 / local.steps.max(1) as f64);
         let r = runtime.block_on(remote_run(connections, instances, a.episodes))?;
         let (local_sps, remote_sps) = (local.steps_per_sec(), r.steps as f64 / r.seconds);
         // Per lock-step batch of all instances: what the remote loop costs beyond the local one.
         let extra_us = (1.0 / remote_sps - 1.0 / local_sps) * n as f64 * 1e6;
         let stepping_us = r.stepping / r.batches.max(1) as f64 * connections as f64 * 1e6;
+        if a.json {
+            let figures = serde_json::json!({
+                "connections": connections, "instances": instances,
+                "in_process_steps_per_second": local_sps, "remote_steps_per_second": remote_sps,
+                "remote_steps": r.steps, "remote_seconds": r.seconds,
+                "extra_us_per_batch": extra_us, "stepping_us_per_batch": stepping_us,
+                "in_process_cpu_us_per_step": local_cpu_us,
+            });
+            println!("{figures}");
+            continue;
+        }
         println!(
             "cartpole ppo {n:>2} envs x 128 steps: in-process {local_sps:>7.0} env steps/s; remote {connections} x {instances} \
              {remote_sps:>7.0} env steps/s ({:.2} of in-process; {} steps in {:.2} s); per batch of {n}: {extra_us:.0} µs \
@@ -60,14 +79,27 @@ pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
     Ok(0)
 }
 
+/// CPU seconds (user and system) of this process so far, from /proc/self/stat (Linux; `None`
+/// elsewhere). Its clock ticks are 10 ms: over a run of seconds, 1% or better.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which may hold spaces) end with ')': utime and stime are
+    // fields 14 and 15 of the line, 12 and 13 after it.
+    let rest = stat.rsplit_once(')')?.1;
+    let mut fields = rest.split_whitespace().skip(11);
+    let (utime, stime): (f64, f64) = (fields.next()?.parse().ok()?, fields.next()?.parse().ok()?);
+    Some((utime + stime) / 100.0)
+}
+
 /// A daemon in this process, a PPO_SCRATCH job on a remote CartPole, and `connections` games of
 /// `instances` CartPoles each, to the job's end.
 async fn remote_run(connections: usize, instances: usize, episodes: u64) -> anyhow::Result<RemoteRun> {
     let dir = std::env::temp_dir().join(format!("prrd-bench-remote-{}-{connections}", std::process::id()));
     let models = dir.join("models");
     std::fs::create_dir_all(&models)?;
-    let config =
+    let mut config =
         ServeConfig { remote: crate::remote::RemoteConfig::default(), ..ServeConfig::for_tests(&models, &dir) };
+    config.jobs.nice = 0;
     let daemon = Daemon::bind(config).await?;
     let (addr, state) = (daemon.local_addr(), daemon.state());
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();

@@ -73,6 +73,8 @@ impl Jobs {
     }
 
     /// Job `id` ended: its games are told why (`Err`: the daemon stops; they attach again later).
+    /// Called with the jobs' lock held (a queued job's cancel): its record was cleared of games
+    /// where it changed state ([`no_games`]).
     pub(super) fn close_remote(&self, id: u64, ending: remote::Result<String>) {
         self.hub.unregister(id, ending);
     }
@@ -80,5 +82,13 @@ impl Jobs {
     /// The hub of remote environments.
     pub fn hub(&self) -> &Arc<remote::Hub> {
         &self.hub
+    }
+}
+
+/// A record with no games attached and none awaited (a job that ended, or one just loaded at a
+/// start, before any game attached again).
+pub(super) fn no_games(record: &mut super::store::JobRecord) {
+    if let Some(p) = &mut record.progress {
+        (p.attached_instances, p.waiting_for_environment) = (0, false);
     }
 }

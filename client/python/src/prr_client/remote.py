@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import logging
+import math
 import os
 import random
 import time
 from collections import deque
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Coroutine
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
 
 from . import __version__
-from ._grpc import BidiStream, StreamEnded, StreamTimeout, TlsOption, metadata, open_channel, read_token
+from ._grpc import AioBidiStream, StreamEnded, StreamTimeout, TlsOption, metadata, open_aio_channel, read_token
 from ._proto.prr.v1 import common_pb2, environments_pb2, environments_pb2_grpc
 from .envs import ContinuousActions, DiscreteActions, Stepper, Steps
 from .errors import InputError, PrrError, ProtocolError, StatusError
@@ -25,7 +28,8 @@ PROTOCOL_VERSION = 1
 
 log = logging.getLogger("prr_client.remote")
 
-_Stream = BidiStream[environments_pb2.GameMessage, environments_pb2.TrainerMessage]
+_Stream = AioBidiStream[environments_pb2.GameMessage, environments_pb2.TrainerMessage]
+T = TypeVar("T")
 
 
 @dataclass
@@ -42,6 +46,11 @@ class AttachStats:
     """Seconds inside the environment's step and reset calls."""
     wait_seconds: float = 0.0
     """Seconds waiting for the daemon (from sending Reset/StepBatch to its next message)."""
+    update_wait_seconds: float = 0.0
+    """The part of `wait_seconds` spent on ActionBatches that came after a PPO update (their
+    `policy_version` grew): the daemon's training time, as opposed to round trips."""
+    updates_waited: int = 0
+    """ActionBatches whose wait held a PPO update."""
     total_seconds: float = 0.0
     """Wall time of the whole attach."""
     connections: int = 0
@@ -106,6 +115,9 @@ def attach(
     them too) and every instance starts a new one. A refusal raises StatusError with the
     daemon's code and message (NOT_FOUND, FAILED_PRECONDITION, UNAUTHENTICATED, ...).
     `on_episode(instance, return, episode_id)` is called for every episode that ends.
+
+    The stream runs on grpc.aio in an event loop of its own (in a helper thread when the caller's
+    thread already runs one); `env` is stepped on that loop, between two messages.
     """
     if (job is None) == (environment is None):
         raise InputError("give exactly one of job (a job id) and environment (a remote environment's name)")
@@ -124,32 +136,24 @@ def attach(
         seed=seed,
         retry_codes=frozenset(retry_codes),
     )
-    channel = open_channel(addr, tls, tls_domain)
     start = time.perf_counter()
-    failures = 0
     try:
-        stub = environments_pb2_grpc.EnvironmentsStub(channel)
-        while True:
-            try:
-                session.run(stub)
-                break
-            except _Retry as e:
-                failures = 1 if session.attached_this_time else failures + 1
-                if failures > max_reconnects:
-                    raise StatusError(
-                        grpc.StatusCode.UNAVAILABLE,
-                        f"{e} (gave up after {max_reconnects} reconnect attempts)",
-                        "Attach",
-                    ) from None
-                delay = min(backoff_max, backoff_initial * 2 ** (failures - 1)) * random.uniform(0.8, 1.2)
-                log.warning("attach: %s; reconnecting in %.2f s (attempt %d of %d)", e, delay, failures, max_reconnects)
-                session.stats.reconnects += 1
-                time.sleep(delay)
+        _run_on_a_loop(session.attach(addr, tls, tls_domain, max_reconnects, (backoff_initial, backoff_max)))
     finally:
-        channel.close()
         session.stats.env_seconds = stepper.env_seconds
         session.stats.total_seconds = time.perf_counter() - start
     return session.stats
+
+
+def _run_on_a_loop(coroutine: Coroutine[Any, Any, T]) -> T:
+    """Runs `coroutine` to its end on a new event loop (in a helper thread if this one has a loop)."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coroutine)
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="prr-attach") as pool:
+        return pool.submit(asyncio.run, coroutine).result()
+
 
 
 def _attach_request(
@@ -219,19 +223,42 @@ class _Attachment:
             self.next_episode_id = self.next_episode_id + 1
             self.returns[i] = 0.0
 
-    def run(self, stub: environments_pb2_grpc.EnvironmentsStub) -> None:
+    async def attach(
+        self, addr: str, tls: TlsOption, tls_domain: str | None, max_reconnects: int, backoff: tuple[float, float]
+    ) -> None:
+        """Connections until Detached or max_steps, reattaching after a lost one (see `attach`)."""
+        failures = 0
+        async with open_aio_channel(addr, tls, tls_domain) as channel:
+            stub = environments_pb2_grpc.EnvironmentsStub(channel)
+            while True:
+                try:
+                    return await self.run(stub)
+                except _Retry as e:
+                    failures = 1 if self.attached_this_time else failures + 1
+                    if failures > max_reconnects:
+                        raise StatusError(
+                            grpc.StatusCode.UNAVAILABLE,
+                            f"{e} (gave up after {max_reconnects} reconnect attempts)",
+                            "Attach",
+                        ) from None
+                    delay = min(backoff[1], backoff[0] * 2 ** (failures - 1)) * random.uniform(0.8, 1.2)
+                    log.warning("attach: %s; reconnecting in %.2f s (attempt %d of %d)", e, delay, failures, max_reconnects)
+                    self.stats.reconnects += 1
+                    await asyncio.sleep(delay)
+
+    async def run(self, stub: environments_pb2_grpc.EnvironmentsStub) -> None:
         """One connection: returns at Detached or max_steps; _Retry when the connection is lost."""
         self.attached_this_time = False
-        stream: _Stream = BidiStream(stub.Attach, self.meta)
+        stream: _Stream = AioBidiStream(stub.Attach, self.meta)
         try:
-            self._run(stream)
+            await self._run(stream)
         finally:
             stream.close()
 
-    def _recv(self, stream: _Stream, timeout: float, what: str) -> environments_pb2.TrainerMessage:
+    async def _recv(self, stream: _Stream, timeout: float, what: str) -> environments_pb2.TrainerMessage:
         start = time.perf_counter()
         try:
-            return stream.recv(timeout)
+            return await stream.recv(timeout)
         except StatusError as e:
             if e.code in self.retry_codes:
                 raise _Retry(f"{what}: {e.code.name}: {e.details}") from None
@@ -243,10 +270,10 @@ class _Attachment:
         finally:
             self.stats.wait_seconds += time.perf_counter() - start
 
-    def _run(self, stream: _Stream) -> None:
+    async def _run(self, stream: _Stream) -> None:
         n = self.stepper.instances
-        stream.send(environments_pb2.GameMessage(attach=self.request))
-        first = self._recv(stream, self.handshake_timeout, "waiting for Attached")
+        await stream.send(environments_pb2.GameMessage(attach=self.request))
+        first = await self._recv(stream, self.handshake_timeout, "waiting for Attached")
         kind = first.WhichOneof("kind")
         if kind == "detached":
             self.stats.detached_reason = first.detached.reason
@@ -272,14 +299,15 @@ class _Attachment:
         observations = self.stepper.reset(self.seed if self.stats.connections == 1 else None)
         self._new_episodes(np.arange(n))
         _check_observations(observations, "reset observation")
-        self._send(stream, environments_pb2.GameMessage(
+        await self._send(stream, environments_pb2.GameMessage(
             reset=environments_pb2.Reset(
                 observations=observations.ravel().tolist(), episode_ids=self.episode_ids.tolist()
             )
         ))
         expected = 1
         while True:
-            message = self._recv(stream, self.action_timeout, f"waiting for ActionBatch {expected}")
+            waited = self.stats.wait_seconds
+            message = await self._recv(stream, self.action_timeout, f"waiting for ActionBatch {expected}")
             kind = message.WhichOneof("kind")
             if kind == "detached":
                 self.stats.detached_reason = message.detached.reason
@@ -292,6 +320,9 @@ class _Attachment:
                 raise ProtocolError(f"Attach: ActionBatch {batch.batch} arrived, {expected} was next")
             if len(batch.actions) != n:
                 raise ProtocolError(f"Attach: ActionBatch {batch.batch} has {len(batch.actions)} actions for {n} instances")
+            if expected > 1 and batch.policy_version != self.stats.policy_version:
+                self.stats.update_wait_seconds += self.stats.wait_seconds - waited
+                self.stats.updates_waited += 1
             self.stats.policy_version = int(batch.policy_version)
             before = time.perf_counter()
             steps = self.stepper.step(_actions(self.stepper, batch))
@@ -302,7 +333,7 @@ class _Attachment:
                     "stepping %d instances took %.3f s, more than half the daemon's step timeout of %.3f s",
                     n, took, self.step_timeout,
                 )
-            self._send(stream, environments_pb2.GameMessage(step=self._step_batch(batch.batch, steps)))
+            await self._send(stream, environments_pb2.GameMessage(step=self._step_batch(batch.batch, steps)))
             self.stats.batches += 1
             self.stats.steps += n
             expected += 1
@@ -311,46 +342,53 @@ class _Attachment:
             if self.deadline is not None and time.monotonic() >= self.deadline:
                 return
 
-    def _send(self, stream: _Stream, message: environments_pb2.GameMessage) -> None:
+    async def _send(self, stream: _Stream, message: environments_pb2.GameMessage) -> None:
         if self.max_message_bytes and message.ByteSize() > self.max_message_bytes:
             raise InputError(
                 f"a {message.WhichOneof('kind')} message of {message.ByteSize()} bytes exceeds the daemon's "
                 f"limit of {self.max_message_bytes} bytes: attach fewer instances per connection"
             )
-        stream.send(message)
+        await stream.send(message)
 
     def _step_batch(self, batch: int, steps: Steps) -> environments_pb2.StepBatch:
-        _check_observations(steps.observations, "observation")
+        # One sum checks every number at once (NaN and infinities carry through it); only a sum
+        # that is not finite (or overflowed) looks for the culprit.
+        if not math.isfinite(float(steps.observations.sum(dtype=np.float64)) + float(steps.rewards.sum(dtype=np.float64))):
+            self._check_finite(steps)
         ended = steps.terminated | steps.truncated
-        if steps.truncated.any():
-            finals = np.where(steps.truncated[:, None], steps.final_observations, np.float32(0))
-            _check_observations(finals, "final observation")
+        self.returns += steps.rewards
+        out = environments_pb2.StepBatch(batch=batch)
+        add = out.steps.add
+        for row, reward, episode_id in zip(steps.observations.tolist(), steps.rewards.tolist(), self.episode_ids.tolist()):
+            step = add()
+            step.observation.extend(row)
+            step.reward = reward
+            step.episode_id = episode_id
+        if not ended.any():
+            return out
+        which = np.flatnonzero(ended)
+        for k in which.tolist():
+            step = out.steps[k]
+            step.terminated = bool(steps.terminated[k])
+            if steps.truncated[k]:
+                step.truncated = True
+                final = steps.final_observations[k]
+                _check_observations(final.reshape(1, -1), "final observation", k)
+                step.final_observation.extend(final.tolist())
+            self.stats.episodes += 1
+            self.stats.recent_returns.append(float(self.returns[k]))
+            if self.on_episode is not None:
+                self.on_episode(k, float(self.returns[k]), int(self.episode_ids[k]))
+        self._new_episodes(which)
+        return out
+
+    @staticmethod
+    def _check_finite(steps: Steps) -> None:
+        """Raises InputError naming the first observation or reward that is not finite."""
+        _check_observations(steps.observations, "observation")
         if not np.isfinite(steps.rewards).all():
             i = int(np.flatnonzero(~np.isfinite(steps.rewards))[0])
             raise InputError(f"instance {i}'s reward is {steps.rewards[i]}, not a finite number")
-        self.returns += steps.rewards
-        out = environments_pb2.StepBatch(batch=batch)
-        rows = steps.observations.tolist()
-        rewards = steps.rewards.tolist()
-        for i in range(self.stepper.instances):
-            step = out.steps.add()
-            step.observation.extend(rows[i])
-            step.reward = rewards[i]
-            step.episode_id = int(self.episode_ids[i])
-            if ended[i]:
-                step.terminated = bool(steps.terminated[i])
-                step.truncated = bool(steps.truncated[i])
-                if steps.truncated[i]:
-                    step.final_observation.extend(steps.final_observations[i].tolist())
-        if ended.any():
-            which = np.flatnonzero(ended)
-            for k in which.tolist():
-                self.stats.episodes += 1
-                self.stats.recent_returns.append(float(self.returns[k]))
-                if self.on_episode is not None:
-                    self.on_episode(k, float(self.returns[k]), int(self.episode_ids[k]))
-            self._new_episodes(which)
-        return out
 
 
 def _actions(stepper: Stepper, batch: environments_pb2.ActionBatch) -> list[int] | np.ndarray[Any, np.dtype[np.float32]]:
@@ -373,10 +411,11 @@ def _actions(stepper: Stepper, batch: environments_pb2.ActionBatch) -> list[int]
     return values
 
 
-def _check_observations(rows: np.ndarray[Any, np.dtype[np.float32]], what: str) -> None:
+def _check_observations(rows: np.ndarray[Any, np.dtype[np.float32]], what: str, first: int = 0) -> None:
+    """Raises InputError naming the first number of `rows` that is not finite (row 0 is `first`)."""
     if not np.isfinite(rows).all():
         i, j = (int(k) for k in np.argwhere(~np.isfinite(rows))[0])
-        raise InputError(f"instance {i}'s {what}[{j}] is {rows[i, j]}, not a finite number")
+        raise InputError(f"instance {first + i}'s {what}[{j}] is {rows[i, j]}, not a finite number")
 
 
 __all__ = ["AttachStats", "PROTOCOL_VERSION", "PrrError", "attach"]

@@ -700,12 +700,15 @@ pub(crate) mod tests {
             (1, "L1.2", &[27, 16, 16, w], Activation::Tanh),
         ];
         for (level, id, sizes, act) in specs {
-            stack.push_module(Module {
-                level,
-                id: id.into(),
-                mask: vec!["key1".into(), "key2".into()],
-                mlp: mlp(&mut rng, sizes, act),
-            });
+            let mut mlp = mlp(&mut rng, sizes, act);
+            // Continuous modules carry their own input normalisation (L1.1 none), as training
+            // with normalised observations leaves them.
+            if continuous && id != "L1.1" {
+                let mean = (0..27).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect();
+                let std = (0..27).map(|i| 0.05 + (i % 7) as f32 * 0.3).collect();
+                mlp.input_norm = Some(crate::mlp::InputNorm { mean, std, clip: 10.0 });
+            }
+            stack.push_module(Module { level, id: id.into(), mask: vec!["key1".into(), "key2".into()], mlp });
         }
         stack.tasks[0].weights = vec![1.0, 0.25, 0.0];
         stack.tasks[1].weights = vec![0.5, 0.0, 0.75];

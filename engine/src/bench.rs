@@ -17,6 +17,11 @@ pub fn cartpole_task() -> TaskEnv {
     TaskEnv { name: "cartpole".into(), env: EnvSpec::new(crate::env::cartpole::ID) }
 }
 
+/// The Pendulum task (Gymnasium's Pendulum-v1 dynamics, continuous torque).
+pub fn pendulum_task() -> TaskEnv {
+    TaskEnv { name: "pendulum".into(), env: EnvSpec::new(crate::env::pendulum::ID) }
+}
+
 /// Result of one timed training run.
 #[derive(Clone, Debug)]
 pub struct Throughput {

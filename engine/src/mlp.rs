@@ -39,13 +39,58 @@ pub struct Layer {
     pub bias: Vec<f32>,
 }
 
-/// Affine layers with `activation` between them.
+/// A fixed normalisation of a module's input, in front of its first layer:
+/// `x_i -> clamp((x_i - mean_i) / std_i, -clip, clip)` in f32. Training fits it to the
+/// observations the module was trained on (the running mean and `sqrt(var + 1e-8)` of
+/// CleanRL's `NormalizeObservation`, clip 10) and freezes it with the module: it is part of
+/// the module as much as its layers (artifact, ONNX export and serving all apply it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InputNorm {
+    /// Per-input mean.
+    pub mean: Vec<f32>,
+    /// Per-input standard deviation (positive).
+    pub std: Vec<f32>,
+    /// The normalised input is clamped to [-clip, clip] (positive).
+    pub clip: f32,
+}
+
+impl InputNorm {
+    /// Normalises rows of `mean.len()` numbers in place.
+    pub fn apply(&self, x: &mut [f32]) {
+        let width = self.mean.len().max(1);
+        for row in x.chunks_mut(width) {
+            for ((v, m), s) in row.iter_mut().zip(&self.mean).zip(&self.std) {
+                *v = ((*v - m) / s).clamp(-self.clip, self.clip);
+            }
+        }
+    }
+
+    /// Checks it fits `input` numbers: lengths, finite means, positive finite stds and clip.
+    pub fn validate(&self, input: usize) -> std::result::Result<(), String> {
+        if self.mean.len() != input || self.std.len() != input {
+            let (m, s) = (self.mean.len(), self.std.len());
+            return Err(format!("input normalisation has {m} means and {s} stds for {input} inputs"));
+        }
+        if self.mean.iter().any(|m| !m.is_finite()) {
+            return Err("input normalisation has a non-finite mean".into());
+        }
+        if self.std.iter().chain([&self.clip]).any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err("input normalisation has a std or clip that is not positive and finite".into());
+        }
+        Ok(())
+    }
+}
+
+/// Affine layers with `activation` between them, after an optional input normalisation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Mlp {
     /// The layers, input first.
     pub layers: Vec<Layer>,
     /// The nonlinearity after every layer but the last.
     pub activation: Activation,
+    /// The normalisation applied to the input before the first layer, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_norm: Option<InputNorm>,
 }
 
 impl Mlp {
@@ -61,7 +106,7 @@ impl Mlp {
                 Layer { input, output, weight: orthogonal_matrix(output, input, gain, rng), bias: vec![0.0; output] }
             })
             .collect();
-        Mlp { layers, activation }
+        Mlp { layers, activation, input_norm: None }
     }
 
     /// Input width.
@@ -94,6 +139,9 @@ impl Mlp {
         let (mut cur, mut next) = (std::mem::take(&mut scratch.a), std::mem::take(&mut scratch.b));
         cur.clear();
         cur.extend_from_slice(x);
+        if let Some(norm) = &self.input_norm {
+            norm.apply(&mut cur);
+        }
         for layer in hidden {
             affine(layer, &cur, batch, &mut next);
             self.activation.apply(&mut next);
@@ -208,6 +256,7 @@ mod tests {
                 Layer { input: 2, output: 1, weight: vec![2.0, -3.0], bias: vec![0.5] },
             ],
             activation: Activation::Tanh,
+            input_norm: None,
         };
         let x = [0.3f32, -0.4, 1.0, 2.0];
         let out = mlp.forward_vec(&x, 2);
@@ -218,5 +267,18 @@ mod tests {
             let y = 2.0 * h0 - 3.0 * h1 + 0.5;
             assert!((out[b] - y).abs() < 1e-6);
         }
+    }
+
+    #[test]
+    fn input_norm_is_applied_before_the_first_layer() {
+        let layer = Layer { input: 2, output: 1, weight: vec![1.0, 1.0], bias: vec![0.0] };
+        let norm = InputNorm { mean: vec![1.0, -2.0], std: vec![2.0, 0.5], clip: 3.0 };
+        let mlp = Mlp { layers: vec![layer], activation: Activation::Tanh, input_norm: Some(norm.clone()) };
+        // (5 - 1) / 2 = 2 and (0 + 2) / 0.5 = 4, clipped to 3.
+        assert_eq!(mlp.forward_vec(&[5.0, 0.0, 1.0, -2.0], 2), vec![5.0, 0.0]);
+        assert!(norm.validate(2).is_ok());
+        assert!(norm.validate(3).is_err());
+        assert!(InputNorm { std: vec![1.0, 0.0], ..norm.clone() }.validate(2).is_err());
+        assert!(InputNorm { clip: f32::NAN, ..norm }.validate(2).is_err());
     }
 }

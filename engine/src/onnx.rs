@@ -14,6 +14,8 @@ use prost::Message as _;
 
 use crate::mlp::{Activation, Layer, Mlp};
 
+mod input_norm;
+
 /// The ONNX schema subset, generated from `proto/onnx/onnx.proto` by the build script.
 #[allow(missing_docs, clippy::all, clippy::pedantic)]
 pub mod proto {
@@ -97,7 +99,10 @@ pub fn module_to_onnx(mlp: &Mlp, name: &str) -> Vec<u8> {
     let n = mlp.layers.len();
     let mut nodes = Vec::with_capacity(2 * n - 1);
     let mut initializers = Vec::with_capacity(2 * n);
-    let mut prev = INPUT.to_string();
+    let mut prev = match &mlp.input_norm {
+        Some(norm) => input_norm::write(norm, INPUT, &mut nodes, &mut initializers),
+        None => INPUT.to_string(),
+    };
     for (i, layer) in mlp.layers.iter().enumerate() {
         let (w, b) = (format!("W{i}"), format!("b{i}"));
         initializers.push(float_tensor(w.clone(), &[layer.output, layer.input], &layer.weight));
@@ -164,7 +169,8 @@ pub fn module_from_onnx(bytes: &[u8]) -> Result<Mlp, String> {
     let io = graph_io(graph)?;
     let tensors = initializers(graph, &io)?;
     let metadata_activation = metadata_activation(&model)?;
-    let (layers, node_activation) = read_layers(graph, &io, &tensors)?;
+    let prefix = input_norm::read(&graph.node, io.input, io.input_width, &tensors)?;
+    let (layers, node_activation) = read_layers(graph, &io, &tensors, prefix.is_some())?;
     let activation = match (node_activation, metadata_activation) {
         (Some(a), Some(m)) if a != m => {
             return Err(format!(
@@ -176,7 +182,7 @@ pub fn module_from_onnx(bytes: &[u8]) -> Result<Mlp, String> {
         (Some(a), _) | (None, Some(a)) => a,
         (None, None) => Activation::default(),
     };
-    Ok(Mlp { layers, activation })
+    Ok(Mlp { layers, activation, input_norm: prefix.map(|(norm, _)| norm) })
 }
 
 /// The IR version and the one default-domain opset import.
@@ -275,17 +281,25 @@ impl<'a> Walk<'a> {
     }
 }
 
-/// The chain `Gemm (activation Gemm)*` from the input to the output: the layers and the one
-/// activation between them (none for a single layer).
+/// The chain `Gemm (activation Gemm)*` from the input (or, when `normalised`, from the end of
+/// the input normalisation that [`input_norm::read`] checked) to the output: the layers and the
+/// one activation between them (none for a single layer).
 fn read_layers(
     graph: &GraphProto,
     io: &GraphIo<'_>,
     tensors: &HashMap<&str, &TensorProto>,
+    normalised: bool,
 ) -> Result<(Vec<Layer>, Option<Activation>), String> {
     let mut layers: Vec<Layer> = Vec::new();
     let mut node_activation: Option<Activation> = None;
     let mut walk = Walk { prev: io.input.to_string(), width: io.input_width, seen: vec![io.input] };
-    let mut nodes = graph.node.iter().enumerate();
+    let skip = if normalised { input_norm::NODES } else { 0 };
+    for n in &graph.node[..skip] {
+        walk.seen.push(n.output[0].as_str());
+        walk.prev = n.output[0].clone();
+    }
+    let extra_tensors = if normalised { input_norm::TENSORS } else { 0 };
+    let mut nodes = graph.node.iter().enumerate().skip(skip);
     loop {
         let Some((k, gemm)) = nodes.next() else {
             return Err("the graph has no Gemm node".into());
@@ -312,8 +326,9 @@ fn read_layers(
     if let Some((k, n)) = nodes.next() {
         return Err(format!("node {k} (`{}`) comes after the node that writes the graph output", n.op_type));
     }
-    if 2 * layers.len() != tensors.len() {
-        return Err(format!("the graph has {} initializers, its Gemm nodes use {}", tensors.len(), 2 * layers.len()));
+    if 2 * layers.len() + extra_tensors != tensors.len() {
+        let used = 2 * layers.len() + extra_tensors;
+        return Err(format!("the graph has {} initializers, its nodes use {used}", tensors.len()));
     }
     if walk.width != io.output_width {
         return Err(format!(
@@ -514,6 +529,37 @@ pub(crate) mod tests {
         // One layer: the activation survives through the metadata.
         let single = random_mlp(8, &[3, 2], Activation::Relu);
         assert_eq!(module_from_onnx(&module_to_onnx(&single, "x")).unwrap(), single);
+    }
+
+    pub(crate) fn normalised_mlp(seed: u64, sizes: &[usize]) -> Mlp {
+        let mut mlp = random_mlp(seed, sizes, Activation::Tanh);
+        let n = sizes[0];
+        let mean = (0..n).map(|i| i as f32 * 0.3 - 0.7).collect();
+        let std = (0..n).map(|i| 0.5 + i as f32 * 0.25).collect();
+        mlp.input_norm = Some(crate::mlp::InputNorm { mean, std, clip: 10.0 });
+        mlp
+    }
+
+    #[test]
+    fn onnx_round_trip_keeps_the_input_normalisation() {
+        let mlp = normalised_mlp(3, &[3, 16, 1]);
+        let bytes = module_to_onnx(&mlp, "L0");
+        assert_eq!(module_from_onnx(&bytes).unwrap(), mlp);
+        let g = ModelProto::decode(bytes.as_slice()).unwrap().graph.unwrap();
+        let ops: Vec<&str> = g.node.iter().map(|n| n.op_type.as_str()).collect();
+        assert_eq!(ops, ["Sub", "Div", "Clip", "Gemm", "Tanh", "Gemm"]);
+        let refused = |f: &dyn Fn(&mut GraphProto), want: &str| {
+            let err = edit(&mlp, |m| f(m.graph.as_mut().unwrap())).unwrap_err();
+            assert!(err.contains(want), "{err} (wanted {want})");
+        };
+        refused(&|g| g.node[0].input[0] = "x".into(), "reads `x`");
+        refused(&|g| g.node[1].input[0] = "obs".into(), "reads `obs`");
+        refused(&|g| g.initializer[1].raw_data[..4].copy_from_slice(&0f32.to_le_bytes()), "not positive");
+        refused(&|g| g.initializer[2].raw_data.copy_from_slice(&(-5f32).to_le_bytes()), "not to [-c, c]");
+        refused(&|g| g.initializer[0].dims = vec![1, 3], "shape");
+        refused(&|g| g.node[2].op_type = "Relu".into(), "expected Clip");
+        refused(&|g| g.node.truncate(2), "ends inside");
+        refused(&|g| g.node[3].input[0] = "obs".into(), "reads `obs`");
     }
 
     #[test]

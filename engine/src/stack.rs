@@ -178,6 +178,9 @@ impl Stack {
                 }
                 prev = l.output;
             }
+            if let Some(norm) = &m.mlp.input_norm {
+                norm.validate(self.observation_size).map_err(|e| format!("module {}: {e}", m.id))?;
+            }
             for t in &m.mask {
                 if self.tasks.iter().all(|x| &x.name != t) {
                     return Err(format!("module {} has task `{t}` in its mask, which the stack does not have", m.id));
@@ -325,7 +328,7 @@ mod tests {
 
     fn linear(w: Vec<f32>, b: Vec<f32>, input: usize) -> Mlp {
         let output = b.len();
-        Mlp { layers: vec![Layer { input, output, weight: w, bias: b }], activation: Activation::Tanh }
+        Mlp { layers: vec![Layer { input, output, weight: w, bias: b }], activation: Activation::Tanh, input_norm: None }
     }
 
     fn two_module_stack() -> Stack {

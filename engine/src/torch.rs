@@ -3,7 +3,7 @@
 use tch::{Kind, Tensor, nn};
 
 use crate::error::{Error, Result};
-use crate::mlp::{Activation, Layer, Mlp};
+use crate::mlp::{Activation, InputNorm, Layer, Mlp};
 use crate::space::{Action, ActionSpace};
 use crate::stack::Stack;
 
@@ -12,6 +12,7 @@ use crate::stack::Stack;
 pub struct TorchMlp {
     layers: Vec<(Tensor, Tensor)>,
     activation: Activation,
+    input_norm: Option<InputNorm>,
 }
 
 impl TorchMlp {
@@ -27,13 +28,19 @@ impl TorchMlp {
                 (path.var_copy(&format!("l{i}_weight"), &w), path.var_copy(&format!("l{i}_bias"), &b))
             })
             .collect();
-        TorchMlp { layers, activation: mlp.activation }
+        TorchMlp { layers, activation: mlp.activation, input_norm: mlp.input_norm.clone() }
     }
 
-    /// Forward pass of a `[batch, input]` tensor.
+    /// Forward pass of a `[batch, input]` tensor (through the input normalisation first).
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let n = self.layers.len();
-        let mut h = x.shallow_clone();
+        let mut h = match &self.input_norm {
+            Some(norm) => {
+                let (mean, std) = (Tensor::from_slice(&norm.mean), Tensor::from_slice(&norm.std));
+                ((x - mean) / std).clamp(-f64::from(norm.clip), f64::from(norm.clip))
+            }
+            None => x.shallow_clone(),
+        };
         for (i, (w, b)) in self.layers.iter().enumerate() {
             h = h.linear(w, Some(b));
             if i + 1 < n {
@@ -68,7 +75,7 @@ impl TorchMlp {
                 l
             })
             .collect();
-        Mlp { layers, activation: self.activation }
+        Mlp { layers, activation: self.activation, input_norm: self.input_norm.clone() }
     }
 }
 

@@ -64,3 +64,92 @@ async fn served_log_probs_equal_the_tch_computation() {
         }
     }
 }
+
+/// A continuous model whose modules carry input normalisations (as Gaussian training leaves
+/// them; L1.1 has none): 3 observations, 2 action numbers, two tasks with their own log-std.
+fn continuous_model() -> artifact::Model {
+    use prr_engine::mlp::{Activation, InputNorm, Mlp};
+    use prr_engine::space::ActionSpace;
+    use prr_engine::stack::{Module, Stack, Task};
+    use rand::SeedableRng;
+    let mut rng = prr_engine::env::Rng::seed_from_u64(21);
+    let mut stack = Stack::new(3, ActionSpace::Continuous { dim: 2 });
+    for (name, s) in [("a", -0.5), ("b", 0.3)] {
+        stack.tasks.push(Task { name: name.into(), weights: vec![], log_std: Some(vec![s, s - 0.2]) });
+    }
+    for (i, id) in ["L0", "L1.1", "L1.2"].into_iter().enumerate() {
+        let mut mlp = Mlp::orthogonal(&[3, 16, 16, 2], 1.0, Activation::Tanh, &mut rng);
+        if id != "L1.1" {
+            let k = i as f32;
+            let norm = InputNorm { mean: vec![0.3 * k, -1.0, 2.0], std: vec![0.1, 0.5 + k, 3.0], clip: 10.0 };
+            mlp.input_norm = Some(norm);
+        }
+        let mask = vec!["a".to_string(), "b".to_string()];
+        stack.push_module(Module { level: u32::from(i > 0), id: id.into(), mask, mlp });
+    }
+    stack.tasks[0].weights = vec![0.7, 0.4, 0.0];
+    stack.tasks[1].weights = vec![0.5, 0.0, 0.9];
+    stack.validate().unwrap();
+    artifact::Model { name: "pendulum-like".into(), version: 1, stack, provenance: Default::default() }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn served_gaussian_means_with_input_normalisation_equal_the_engine() {
+    let root = tempfile::tempdir().unwrap();
+    let model = continuous_model();
+    artifact::save(&model, root.path()).unwrap();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    let stack = &model.stack;
+    let n = 100;
+    // Observations in [-2, 2], then rows whose normalised values reach the clip (0.1 std).
+    let mut obs = observations(3, n, 3);
+    obs[..3].copy_from_slice(&[50.0, -50.0, 0.0]);
+    let mut p = d.policy();
+    for task in &stack.tasks {
+        let want = stack.forward(&task.name, &obs, n).unwrap();
+        for greedy in [true, false] {
+            let r = p
+                .get_actions(pb::GetActionsRequest {
+                    model: model.name.clone(),
+                    version: 1,
+                    task: task.name.clone(),
+                    observations: obs.clone(),
+                    include_distribution: true,
+                    seed: Some(9),
+                    greedy,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            let actions: Vec<Vec<f32>> = r
+                .actions
+                .iter()
+                .map(|a| match &a.kind {
+                    Some(pb::action::Kind::Continuous(c)) => c.values.clone(),
+                    other => panic!("not continuous: {other:?}"),
+                })
+                .collect();
+            for (row, d) in r.distributions.iter().enumerate() {
+                let Some(pb::distribution::Kind::Gaussian(g)) = &d.kind else { panic!("not Gaussian") };
+                assert_eq!(g.log_std, *task.log_std.as_ref().unwrap());
+                for (j, m) in g.mean.iter().enumerate() {
+                    let w = want[row * 2 + j];
+                    assert!((m - w).abs() < 1e-5, "task {} row {row}: served mean {m}, engine {w}", task.name);
+                    if greedy {
+                        assert!((actions[row][j] - w).abs() < 1e-5, "greedy action is the mean");
+                    }
+                }
+            }
+            let sampled: Vec<Action> = actions.iter().map(|v| Action::Continuous(v.clone())).collect();
+            let logp = prr_engine::torch::stack_log_probs(stack, &task.name, &obs, n, &sampled).unwrap();
+            for (row, (g, w)) in r.log_probs.iter().zip(&logp).enumerate() {
+                assert!((g - w).abs() < 1e-4, "task {} row {row}: served log-prob {g}, tch {w}", task.name);
+            }
+            if !greedy {
+                // Sampled with the task's std: the actions spread around the means.
+                let moved = actions.iter().flatten().zip(&want).filter(|(a, m)| (*a - *m).abs() > 1e-3).count();
+                assert!(moved > n, "{moved} of {} numbers differ from the mean", 2 * n);
+            }
+        }
+    }
+}

@@ -6,6 +6,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use super::normalisers::Normalisers;
 use super::packed;
 use super::record::{Curve, EpisodeRecord};
 use super::{Budget, Episode, Setup};
@@ -25,7 +26,8 @@ pub(super) const CHECKPOINT_MAGIC: &[u8; 8] = b"PRR-CKPT";
 /// parameters (the trained module, the critic, the log-std: one flat vector) and the weight
 /// vector `w`, the Adam moments, every random number generator, each environment slot's task,
 /// episode so far and environment state, the current observations, the [`EpisodeRecord`], the
-/// weight curve, the step count and the training time so far, and a fingerprint of the
+/// weight curve, the step count and the training time so far, the observation and reward
+/// normalisers' statistics, and a fingerprint of the
 /// [`Setup`]. Its size does not grow with the run: the episodes and weights are kept downsampled
 /// to at most [`MAX_CURVE_POINTS`](super::record::MAX_CURVE_POINTS) points each.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -59,6 +61,10 @@ pub struct Checkpoint {
     pub(super) steps: u64,
     /// Training time so far (over every resumed part).
     pub(super) elapsed: Duration,
+    /// The observation normaliser's statistics and the reward scale's (none in checkpoints of
+    /// runs that normalise nothing, and of runs from before normalisation existed).
+    #[serde(default)]
+    pub(super) norms: Normalisers,
 }
 
 impl Checkpoint {
@@ -359,6 +365,7 @@ impl CheckpointV1 {
             weight_curve,
             steps: self.steps,
             elapsed: self.elapsed,
+            norms: Normalisers::default(),
         })
     }
 }

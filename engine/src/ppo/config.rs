@@ -3,6 +3,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::mlp::Activation;
+use crate::space::ActionSpace;
 
 /// PPO hyperparameters. Defaults follow CleanRL's `ppo.py` where it has one.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +52,19 @@ pub struct PpoConfig {
     /// module's weight starts at 0 (Algorithm 1), but a weight held at exactly 0 passes no
     /// gradient to the module, so the residual could never start to learn; 0 disables the floor.
     pub min_trained_weight: f32,
+    /// Normalise observations with running statistics for the trained module and the critic
+    /// (Gymnasium's `NormalizeObservation`, clip 10); the trained module keeps them, frozen, as
+    /// its input normalisation ([`InputNorm`](crate::mlp::InputNorm)). Unset (the default): on
+    /// for continuous action spaces (as CleanRL's `ppo_continuous_action`), off for discrete
+    /// ones (as CleanRL's `ppo.py`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub normalize_observations: Option<bool>,
+    /// Divide rewards by the running standard deviation of each environment's discounted
+    /// return, then clip them to [-10, 10] (Gymnasium's `NormalizeReward`, CleanRL's clip);
+    /// training only, the returns reported are the environment's. Unset (the default): on for
+    /// continuous action spaces, off for discrete ones.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scale_rewards: Option<bool>,
 }
 
 impl Default for PpoConfig {
@@ -75,6 +89,8 @@ impl Default for PpoConfig {
             activation: Activation::Tanh,
             init_log_std: 0.0,
             min_trained_weight: 0.01,
+            normalize_observations: None,
+            scale_rewards: None,
         }
     }
 }
@@ -105,6 +121,36 @@ pub const MAX_RUN_BYTES: u64 = 8 << 30;
 const F32: u64 = 4;
 
 impl PpoConfig {
+    /// The fields that are left out of the JSON form while unset (so that the hyperparameters
+    /// of runs from before they existed, and their checkpoints' fingerprints, stay the same).
+    pub const UNSET_FIELDS: [&'static str; 2] = ["normalize_observations", "scale_rewards"];
+
+    /// CleanRL's `ppo_continuous_action` hyperparameters (its MuJoCo defaults) at `num_envs`
+    /// environments: 2048 steps per environment per rollout, 32 minibatches, 10 epochs, learning
+    /// rate 3e-4 annealed, gamma 0.99, GAE lambda 0.95, no entropy bonus, log-std starting at 0;
+    /// observations normalised and rewards scaled (the defaults for continuous spaces).
+    pub fn cleanrl_continuous(num_envs: usize) -> Self {
+        PpoConfig {
+            num_envs,
+            num_steps: 2048,
+            learning_rate: 3e-4,
+            minibatches: 32,
+            epochs: 10,
+            entropy_coef: 0.0,
+            ..PpoConfig::default()
+        }
+    }
+
+    /// Whether a run on `space` normalises observations ([`normalize_observations`](Self::normalize_observations)).
+    pub fn normalizes_observations(&self, space: ActionSpace) -> bool {
+        self.normalize_observations.unwrap_or(matches!(space, ActionSpace::Continuous { .. }))
+    }
+
+    /// Whether a run on `space` scales rewards ([`scale_rewards`](Self::scale_rewards)).
+    pub fn scales_rewards(&self, space: ActionSpace) -> bool {
+        self.scale_rewards.unwrap_or(matches!(space, ActionSpace::Continuous { .. }))
+    }
+
     /// Rejects values that cannot train, that diverge at once, or that size an allocation or a
     /// loop beyond the limits above, naming the field and the limit.
     pub fn validate(&self) -> Result<()> {

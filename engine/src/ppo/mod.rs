@@ -28,9 +28,11 @@ use crate::stack::{normalise, project};
 use crate::torch::{FlatBuilder, FlatMlp, to_vec};
 
 mod adam;
+mod checks;
 pub mod checkpoint;
 mod config;
 mod gae;
+pub mod normalisers;
 mod packed;
 pub mod record;
 pub mod rollout;
@@ -39,12 +41,16 @@ mod update;
 #[cfg(test)]
 mod batch_tests;
 #[cfg(test)]
+mod continuous_tests;
+#[cfg(test)]
 mod stop_tests;
 #[cfg(test)]
 mod tests;
 
 use adam::Adam;
 use checkpoint::Fingerprint;
+use checks::{check_setup, check_spaces};
+use normalisers::{Normalisers, ObsNorm, RunningMeanStd};
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, EnvState, SlotState};
 pub use config::{
     Budget, MAX_EPOCHS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE, MAX_MINIBATCHES, MAX_NUM_ENVS, MAX_NUM_STEPS,
@@ -225,6 +231,8 @@ pub struct Trainer {
     space: ActionSpace,
     params: Params,
     policy: Policy,
+    /// How the trained module and the critic see observations, and reward scaling.
+    norm: Normalisers,
     opt: Adam,
     envs: Box<dyn EnvBatch>,
     /// The generator of actions and minibatch shuffles.
@@ -283,7 +291,10 @@ impl Trainer {
         opt_vars.extend(w_var.as_ref().map(|wv| (wv, cfg.weight_lr_scale)));
         let opt = Adam::new(&opt_vars);
         let log_std = log_std_at.map(|_| log_std_init).unwrap_or_default();
-        let policy = Policy { module: setup.trainable.clone(), critic: critic_init, log_std };
+        let norm = Normalisers::new(obs_norm(&setup, space, obs_size), cfg.scales_rewards(space));
+        // The rollout normalises the trained module's input itself (see `normalise`).
+        let rollout_module = setup.trainable.clone().map(|m| Mlp { input_norm: None, ..m });
+        let policy = Policy { module: rollout_module, critic: critic_init, log_std };
         let w = setup.weights.clone();
         let params = Params { theta, theta_host: flat.values, critic, module, log_std_at, w_var, w };
         let rows = envs.num_envs() * cfg.num_steps;
@@ -296,6 +307,7 @@ impl Trainer {
             space,
             params,
             policy,
+            norm,
             opt,
             envs,
             policy_rng,
@@ -323,6 +335,7 @@ impl Trainer {
         });
         (p.theta_host, p.w) = (ck.theta, ck.weights);
         self.opt.restore(&ck.adam);
+        self.norm.restore(&ck.norms, self.envs.observation_size()).map_err(checkpoint::bad_checkpoint)?;
         self.refresh_policy();
         self.policy_rng = ck.policy_rng;
         (self.episodes, self.weight_curve) = (ck.episodes, ck.weight_curve);
@@ -345,6 +358,7 @@ impl Trainer {
             weight_curve: self.weight_curve.clone(),
             steps: self.steps,
             elapsed: self.elapsed_before + self.started.elapsed(),
+            norms: self.norm.clone(),
         }
     }
 
@@ -461,7 +475,9 @@ impl Trainer {
     fn advantages(&mut self) -> (Vec<f32>, Vec<f32>) {
         let (n, cfg) = (self.envs.num_envs(), &self.setup.config);
         let mut last_values = Vec::new();
-        self.policy.critic.forward(self.envs.observations(), n, &mut last_values, &mut Scratch::default());
+        let mut obs = self.envs.observations().to_vec();
+        self.norm.normalise(&mut obs);
+        self.policy.critic.forward(&obs, n, &mut last_values, &mut Scratch::default());
         gae::gae(&self.buf, &last_values, n, cfg.num_steps, cfg.gamma as f32, cfg.gae_lambda as f32)
     }
 
@@ -515,8 +531,9 @@ impl Trainer {
     }
 
     fn outcome(self) -> Outcome {
+        let input_norm = self.norm.input_norm();
         Outcome {
-            trainable: self.policy.module,
+            trainable: self.policy.module.map(|m| Mlp { input_norm, ..m }),
             weights: self.params.w,
             log_std: self.params.log_std_at.map(|_| self.policy.log_std),
             episodes: self.episodes,
@@ -525,52 +542,6 @@ impl Trainer {
             critic: self.policy.critic,
         }
     }
-}
-
-/// What a setup must hold whatever the environments.
-fn check_setup(setup: &Setup) -> Result<()> {
-    setup.config.validate()?;
-    if setup.tasks.is_empty() {
-        return Err(Error::param("tasks", "at least one task is needed"));
-    }
-    if matches!(setup.budget, Budget::Episodes(0) | Budget::Steps(0)) {
-        return Err(Error::param("budget", "must be at least 1"));
-    }
-    let n_modules = setup.frozen.len() + usize::from(setup.trainable.is_some());
-    if n_modules == 0 || setup.weights.len() != n_modules {
-        return Err(Error::param("weights", format!("{} weights for {n_modules} modules", setup.weights.len())));
-    }
-    Ok(())
-}
-
-/// The modules and the environments must agree on the spaces.
-fn check_spaces(setup: &Setup, envs: &dyn EnvBatch) -> Result<()> {
-    if envs.fixed_size() && envs.num_envs() != setup.config.num_envs {
-        let reason =
-            format!("{} environments where the hyperparameters say {}", envs.num_envs(), setup.config.num_envs);
-        return Err(Error::param("num_envs", reason));
-    }
-    let (obs_size, width) = (envs.observation_size(), envs.action_space().output_size());
-    let n_modules = setup.frozen.len() + usize::from(setup.trainable.is_some());
-    let bytes = setup.config.memory_estimate_bytes(obs_size, width, n_modules);
-    if bytes > MAX_RUN_BYTES {
-        let reason = format!(
-            "a run of these hyperparameters needs about {} MiB; at most {} MiB",
-            bytes >> 20,
-            MAX_RUN_BYTES >> 20
-        );
-        return Err(Error::param("config", reason));
-    }
-    for m in setup.frozen.iter().chain(&setup.trainable) {
-        if m.input_size() != obs_size || m.output_size() != width {
-            return Err(Error::FailedPrecondition(format!(
-                "a module maps {} -> {}, the environment needs {obs_size} -> {width}",
-                m.input_size(),
-                m.output_size(),
-            )));
-        }
-    }
-    Ok(())
 }
 
 /// [`Error::Cancelled`] once `cancelled` says so; polled inside every loop of a run.
@@ -597,4 +568,16 @@ pub fn train(setup: Setup, mut hooks: Hooks<'_>) -> Result<Outcome> {
 pub fn recent_mean(episodes: &[Episode], k: usize) -> f32 {
     let tail = &episodes[episodes.len().saturating_sub(k)..];
     if tail.is_empty() { 0.0 } else { tail.iter().map(|e| e.ret).sum::<f32>() / tail.len() as f32 }
+}
+
+/// How a run normalises observations: a trained module's own normalisation stays as it is;
+/// otherwise running statistics when [`PpoConfig::normalize_observations`] says so.
+fn obs_norm(setup: &Setup, space: ActionSpace, observation_size: usize) -> ObsNorm {
+    match setup.trainable.as_ref().and_then(|m| m.input_norm.clone()) {
+        Some(fixed) => ObsNorm::Fixed(fixed),
+        None if setup.config.normalizes_observations(space) => {
+            ObsNorm::Running(RunningMeanStd::new(observation_size))
+        }
+        None => ObsNorm::Off,
+    }
 }

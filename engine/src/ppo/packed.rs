@@ -61,6 +61,17 @@ pub mod f32_bits {
     }
 }
 
+/// One `f64` as its bit pattern (a `u64`), so that it round-trips exactly.
+pub mod f64_bits {
+    use super::*;
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_u64(v.to_bits())
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(f64::from_bits(u64::deserialize(d)?))
+    }
+}
+
 /// Episodes as base64 of 12-byte records: task (u32), return (f32), length (u32).
 pub mod episodes {
     use super::*;

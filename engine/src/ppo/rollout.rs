@@ -3,10 +3,11 @@
 use rand::Rng as _;
 
 use super::checkpoint::{EnvState, SlotState, bad_checkpoint};
+use super::normalisers::Normalisers;
 use super::{Episode, TaskEnv, Trainer};
 use crate::env::Environment;
 use crate::error::{Error, Result};
-use crate::mlp::Scratch;
+use crate::mlp::{Mlp, Scratch};
 use crate::rng::{Rng, Stream};
 use crate::space::{Action, ActionSpace};
 use crate::stack::{Distribution, combine};
@@ -249,6 +250,8 @@ impl Buffer {
 #[derive(Default)]
 pub(super) struct Work {
     outs: Vec<Vec<f32>>,
+    /// The step's observations as the trained module and the critic see them.
+    normed: Vec<f32>,
     values: Vec<f32>,
     combined: Vec<f32>,
     actions: Vec<Action>,
@@ -275,7 +278,8 @@ impl Trainer {
             super::stop_if(cancelled)?;
             self.act(t, w_hat);
             let step = self.envs.step(&self.work.actions)?;
-            record_step(&mut self.buf, t, step, &self.policy.critic, self.setup.config.gamma as f32);
+            let gamma = self.setup.config.gamma as f32;
+            record_step(&mut self.buf, t, step, &self.policy.critic, &mut self.norm, gamma);
             let taken = self.episodes.add(&step.finished, self.setup.budget.episode_cap());
             self.finished.extend_from_slice(&step.finished[..taken]);
             self.steps += step.valid.iter().filter(|v| **v).count() as u64;
@@ -303,11 +307,18 @@ impl Trainer {
         let (kf, base) = (self.setup.frozen.len(), t * n);
         let obs = self.envs.observations();
         let (buf, work, policy) = (&mut self.buf, &mut self.work, &self.policy);
-        buf.obs[base * obs_size..(base + n) * obs_size].copy_from_slice(obs);
-        let modules = self.setup.frozen.iter().chain(policy.module.as_ref());
+        // Frozen modules see the observations as they are (through their own input
+        // normalisation); the trained module and the critic see them through the run's.
+        work.normed.clear();
+        work.normed.extend_from_slice(obs);
+        self.norm.observe(&mut work.normed, |_| true);
+        buf.obs[base * obs_size..(base + n) * obs_size].copy_from_slice(&work.normed);
         work.outs.resize(kf + usize::from(policy.module.is_some()), Vec::new());
-        for (k, m) in modules.enumerate() {
+        for (k, m) in self.setup.frozen.iter().enumerate() {
             m.forward(obs, n, &mut work.outs[k], &mut work.scratch);
+        }
+        if let Some(m) = &policy.module {
+            m.forward(&work.normed, n, &mut work.outs[kf], &mut work.scratch);
         }
         for (k, out_k) in work.outs.iter().enumerate().take(kf) {
             for e in 0..n {
@@ -318,7 +329,7 @@ impl Trainer {
         let refs: Vec<&[f32]> = work.outs.iter().map(Vec::as_slice).collect();
         work.combined.resize(n * width, 0.0);
         combine(w_hat, &refs, &mut work.combined);
-        policy.critic.forward(obs, n, &mut work.values, &mut work.scratch);
+        policy.critic.forward(&work.normed, n, &mut work.values, &mut work.scratch);
         work.actions.clear();
         for e in 0..n {
             let row = base + e;
@@ -335,18 +346,22 @@ impl Trainer {
     }
 }
 
-/// Step `t`'s rewards and episode ends, bootstrapping through time limits.
-fn record_step(buf: &mut Buffer, t: usize, step: &StepBatch, critic: &crate::mlp::Mlp, gamma: f32) {
+/// Step `t`'s (scaled) rewards and episode ends, bootstrapping through time limits.
+fn record_step(buf: &mut Buffer, t: usize, step: &StepBatch, critic: &Mlp, norm: &mut Normalisers, gamma: f32) {
     let n = step.rewards.len();
     let obs_size = step.final_observations.len() / n.max(1);
-    let mut v = Vec::new();
-    let mut scratch = Scratch::default();
+    let (mut v, mut scratch) = (Vec::new(), Scratch::default());
+    let mut rewards = step.rewards.clone();
+    let ended: Vec<bool> = step.terminated.iter().zip(&step.truncated).map(|(a, b)| *a || *b).collect();
+    norm.scale_rewards(&mut rewards, &ended, &step.valid, gamma);
     for e in 0..n {
         let row = t * n + e;
-        let mut reward = step.rewards[e];
+        let mut reward = rewards[e];
         if step.truncated[e] && !step.terminated[e] {
             // Bootstrap through a time limit: the episode did not really end.
-            critic.forward(&step.final_observations[e * obs_size..(e + 1) * obs_size], 1, &mut v, &mut scratch);
+            let mut last = step.final_observations[e * obs_size..(e + 1) * obs_size].to_vec();
+            norm.normalise(&mut last);
+            critic.forward(&last, 1, &mut v, &mut scratch);
             reward += gamma * v[0];
         }
         buf.rewards[row] = reward;

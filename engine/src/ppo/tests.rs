@@ -81,8 +81,17 @@ fn cartpole_setup() -> Setup {
     crate::algo::module_setup(&Stack::empty(), &[cartpole_task()], Budget::Steps(3000), 3, &tiny()).unwrap().1
 }
 
+/// PPO from scratch on Pendulum (Gaussian actions, observations normalised and rewards scaled
+/// by default), with a step budget that ends mid-rollout.
+fn pendulum_setup() -> Setup {
+    let task = crate::bench::pendulum_task();
+    crate::algo::module_setup(&Stack::empty(), &[task], Budget::Steps(3000), 3, &tiny()).unwrap().1
+}
+
+/// Every number of an MLP as bits: its layers, then its input normalisation if it has one.
 fn mlp_bits(m: &Mlp) -> Vec<u32> {
-    m.layers.iter().flat_map(|l| l.weight.iter().chain(&l.bias)).map(|x| x.to_bits()).collect()
+    let norm = m.input_norm.iter().flat_map(|n| n.mean.iter().chain(&n.std).chain([&n.clip]));
+    m.layers.iter().flat_map(|l| l.weight.iter().chain(&l.bias)).chain(norm).map(|x| x.to_bits()).collect()
 }
 
 /// Every number of an outcome, floats as bits (the record and the curve in their packed form).
@@ -120,7 +129,7 @@ fn interrupt_at(setup: &Setup, resume: Option<Checkpoint>, k: usize) -> Vec<u8> 
 
 #[test]
 fn resume_from_a_checkpoint_is_exact() {
-    for setup in [residual_setup(&tiny(), Budget::Episodes(60)), cartpole_setup()] {
+    for setup in [residual_setup(&tiny(), Budget::Episodes(60)), cartpole_setup(), pendulum_setup()] {
         let a = outcome_bits(&train(setup.clone(), Hooks::default()).unwrap());
         // Taking checkpoints does not disturb the run; they come after every update but the last.
         let mut all = Vec::new();

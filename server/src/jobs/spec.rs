@@ -141,8 +141,8 @@ pub fn ppo_config(overrides: &serde_json::Map<String, serde_json::Value>) -> Res
         _ => return Err("the default hyperparameters do not serialise".into()),
     };
     for (k, v) in overrides {
-        if !base.contains_key(k) {
-            let known: Vec<&str> = base.keys().map(String::as_str).collect();
+        if !base.contains_key(k) && !PpoConfig::UNSET_FIELDS.contains(&k.as_str()) {
+            let known: Vec<&str> = base.keys().map(String::as_str).chain(PpoConfig::UNSET_FIELDS).collect();
             return Err(format!("{k}: unknown hyperparameter; known: {}", known.join(", ")));
         }
         base.insert(k.clone(), v.clone());
@@ -175,7 +175,8 @@ pub trait Models {
 
 /// The known environments, for messages.
 fn known_environments() -> String {
-    format!("{}, {}, {}", prr_engine::env::fetch_the_key::ID, prr_engine::env::cartpole::ID, remote::ID)
+    use prr_engine::env::{cartpole, fetch_the_key, pendulum};
+    format!("{}, {}, {}, {}", fetch_the_key::ID, cartpole::ID, pendulum::ID, remote::ID)
 }
 
 /// An engine parameter error as a field of `field`'s parameters.

@@ -125,19 +125,28 @@ impl PpoConfig {
     /// of runs from before they existed, and their checkpoints' fingerprints, stay the same).
     pub const UNSET_FIELDS: [&'static str; 2] = ["normalize_observations", "scale_rewards"];
 
-    /// CleanRL's `ppo_continuous_action` hyperparameters (its MuJoCo defaults) at `num_envs`
-    /// environments: 2048 steps per environment per rollout, 32 minibatches, 10 epochs, learning
-    /// rate 3e-4 annealed, gamma 0.99, GAE lambda 0.95, no entropy bonus, log-std starting at 0;
-    /// observations normalised and rewards scaled (the defaults for continuous spaces).
-    pub fn cleanrl_continuous(num_envs: usize) -> Self {
+    /// The defaults for continuous action spaces: CleanRL's `ppo_continuous_action` (its
+    /// MuJoCo defaults: rollouts of 2048 rows, 32 minibatches, 10 epochs, learning rate 3e-4
+    /// annealed, gamma 0.99, GAE lambda 0.95, no entropy bonus, log-std starting at 0), the
+    /// 2048 rows as 8 environments x 256 steps; observations normalised and rewards scaled.
+    /// [`default`](Self::default) is CleanRL's `ppo.py` (discrete): on Pendulum it does not
+    /// learn (README, "Continuous actions").
+    pub fn continuous() -> Self {
         PpoConfig {
-            num_envs,
-            num_steps: 2048,
+            num_steps: 256,
             learning_rate: 3e-4,
             minibatches: 32,
             epochs: 10,
             entropy_coef: 0.0,
             ..PpoConfig::default()
+        }
+    }
+
+    /// The defaults for `space`: [`continuous`](Self::continuous) or [`default`](Self::default).
+    pub fn defaults_for(space: ActionSpace) -> Self {
+        match space {
+            ActionSpace::Continuous { .. } => Self::continuous(),
+            ActionSpace::Discrete { .. } => Self::default(),
         }
     }
 
@@ -306,6 +315,7 @@ mod tests {
     #[test]
     fn defaults_and_the_limits_themselves_pass() {
         PpoConfig::default().validate().unwrap();
+        PpoConfig::continuous().validate().unwrap();
         crate::bench::cleanrl_cartpole().validate().unwrap();
         let edge = PpoConfig {
             num_envs: MAX_NUM_ENVS,

@@ -1,4 +1,4 @@
-//! `prrd bench train`: PPO training throughput.
+//! `prrd bench train`: PPO training throughput; `prrd bench pendulum`: continuous PPO's learning.
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
@@ -16,6 +16,45 @@ pub enum BenchCommand {
     /// PPO training throughput on CartPole stepped by remote games (1 x 8 and 4 x 8 instances)
     /// next to in-process environments of the same shape.
     Remote(super::bench_remote::BenchRemoteArgs),
+    /// Continuous PPO on the engine's Pendulum-v1 with the continuous defaults, over seeds: the
+    /// last-100-episode mean return of each and their mean and spread.
+    Pendulum(BenchPendulumArgs),
+}
+
+/// Arguments of `prrd bench pendulum`.
+#[derive(Debug, Args)]
+pub struct BenchPendulumArgs {
+    /// Environment steps per seed.
+    #[arg(long, default_value_t = 200_000)]
+    pub steps: u64,
+    /// Seeds 1..=N.
+    #[arg(long, default_value_t = 5)]
+    pub seeds: u64,
+    /// Without observation normalisation and reward scaling (to see what they do).
+    #[arg(long)]
+    pub no_normalisation: bool,
+}
+
+/// `prrd bench pendulum`.
+pub fn pendulum(a: BenchPendulumArgs) -> anyhow::Result<i32> {
+    let task = bench::pendulum_task();
+    let mut cfg = prr_engine::ppo::PpoConfig::continuous();
+    if a.no_normalisation {
+        (cfg.normalize_observations, cfg.scale_rewards) = (Some(false), Some(false));
+    }
+    let mut finals = Vec::new();
+    for seed in 1..=a.seeds {
+        let t = bench::time_training(&task, &cfg, Budget::Steps(a.steps), seed)?;
+        let last = prr_engine::ppo::recent_mean(&t.episodes, 100);
+        println!("pendulum seed {seed}: last-100-episode mean return {last:.1} after {} steps ({:.1} s)", t.steps, t.seconds);
+        finals.push(f64::from(last));
+    }
+    let n = finals.len().max(1) as f64;
+    let mean = finals.iter().sum::<f64>() / n;
+    let sd = (finals.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+    let (lo, hi) = finals.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| (l.min(*x), h.max(*x)));
+    println!("pendulum {} seeds: mean {mean:.1}, sd {sd:.1}, min {lo:.1}, max {hi:.1}", finals.len());
+    Ok(0)
 }
 
 /// Arguments of `prrd bench train`.

@@ -37,6 +37,7 @@ pub fn run(cmd: EngineCommand) -> anyhow::Result<i32> {
         EngineCommand::Env(cmd) => env::run(cmd),
         EngineCommand::Bench(BenchCommand::Train(a)) => bench::train(a),
         EngineCommand::Bench(BenchCommand::Remote(a)) => bench_remote::remote(a),
+        EngineCommand::Bench(BenchCommand::Pendulum(a)) => bench::pendulum(a),
         EngineCommand::Eval(a) => eval::run(a),
     }
 }

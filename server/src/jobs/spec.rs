@@ -103,9 +103,12 @@ pub struct JobSpec {
 }
 
 impl JobSpec {
-    /// The PPO hyperparameters: the defaults with the overrides applied.
+    /// The PPO hyperparameters: the defaults of the job's action space (see [`ppo_config`])
+    /// with the overrides applied.
     pub fn ppo_config(&self) -> Result<PpoConfig, String> {
-        ppo_config(&self.hyperparameters)
+        let first = self.task.as_ref().or(self.tasks.first());
+        let space = first.and_then(|t| t.env.spaces().ok()).map(|(_, space)| space);
+        ppo_config(&self.hyperparameters, space)
     }
 
     /// The acquisition phases (Algorithm 2), one per mask.
@@ -134,9 +137,16 @@ impl JobSpec {
     }
 }
 
-/// The defaults of [`PpoConfig`] with `overrides` applied; names the bad field.
-pub fn ppo_config(overrides: &serde_json::Map<String, serde_json::Value>) -> Result<PpoConfig, String> {
-    let mut base = match serde_json::to_value(PpoConfig::default()) {
+/// The defaults of [`PpoConfig`] for `space` ([`PpoConfig::defaults_for`]: CleanRL's
+/// continuous ones for a continuous space; the discrete ones when the job does not name its
+/// space, a transfer on a remote environment that takes the base model's) with `overrides`
+/// applied; names the bad field.
+pub fn ppo_config(
+    overrides: &serde_json::Map<String, serde_json::Value>,
+    space: Option<ActionSpace>,
+) -> Result<PpoConfig, String> {
+    let defaults = space.map_or_else(PpoConfig::default, PpoConfig::defaults_for);
+    let mut base = match serde_json::to_value(defaults) {
         Ok(serde_json::Value::Object(o)) => o,
         _ => return Err("the default hyperparameters do not serialise".into()),
     };
@@ -266,7 +276,7 @@ fn precondition(e: prr_engine::Error) -> Error {
 
 /// Validates a submission into a spec.
 pub fn validate(r: &Submission, models: &dyn Models, limits: Limits) -> Result<JobSpec> {
-    ppo_config(&r.hyperparameters).map_err(|e| {
+    ppo_config(&r.hyperparameters, None).map_err(|e| {
         let (field, reason) = e.split_once(": ").unwrap_or(("", &e));
         Error::invalid(format!("hyperparameters.{field}"), reason)
     })?;
@@ -521,12 +531,27 @@ mod tests {
     fn overrides_are_checked_by_name_and_value() {
         let mut o = serde_json::Map::new();
         o.insert("num_envs".into(), serde_json::json!(4));
-        assert_eq!(ppo_config(&o).unwrap().num_envs, 4);
+        assert_eq!(ppo_config(&o, None).unwrap().num_envs, 4);
         o.insert("learning_rat".into(), serde_json::json!(0.1));
-        assert!(ppo_config(&o).unwrap_err().starts_with("learning_rat: unknown"));
+        assert!(ppo_config(&o, None).unwrap_err().starts_with("learning_rat: unknown"));
         let mut o = serde_json::Map::new();
         o.insert("gamma".into(), serde_json::json!(2.0));
-        assert!(ppo_config(&o).unwrap_err().starts_with("gamma:"));
+        assert!(ppo_config(&o, None).unwrap_err().starts_with("gamma:"));
+    }
+
+    #[test]
+    fn continuous_jobs_start_from_the_continuous_defaults_and_may_set_the_normalisers() {
+        let continuous = Some(prr_engine::space::ActionSpace::Continuous { dim: 1 });
+        let discrete = Some(prr_engine::space::ActionSpace::Discrete { n: 2 });
+        let mut o = serde_json::Map::new();
+        assert_eq!(ppo_config(&o, continuous).unwrap(), PpoConfig::continuous());
+        assert_eq!(ppo_config(&o, discrete).unwrap(), PpoConfig::default());
+        o.insert("scale_rewards".into(), serde_json::json!(false));
+        o.insert("normalize_observations".into(), serde_json::json!(true));
+        let cfg = ppo_config(&o, discrete).unwrap();
+        assert_eq!((cfg.scale_rewards, cfg.normalize_observations), (Some(false), Some(true)));
+        o.insert("normalize_observations".into(), serde_json::json!(3));
+        assert!(ppo_config(&o, discrete).unwrap_err().contains("invalid type"));
     }
 
     #[test]

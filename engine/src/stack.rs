@@ -328,7 +328,11 @@ mod tests {
 
     fn linear(w: Vec<f32>, b: Vec<f32>, input: usize) -> Mlp {
         let output = b.len();
-        Mlp { layers: vec![Layer { input, output, weight: w, bias: b }], activation: Activation::Tanh, input_norm: None }
+        Mlp {
+            layers: vec![Layer { input, output, weight: w, bias: b }],
+            activation: Activation::Tanh,
+            input_norm: None,
+        }
     }
 
     fn two_module_stack() -> Stack {

@@ -57,7 +57,9 @@ fn constant(
     tensors: &HashMap<&str, &TensorProto>,
 ) -> Result<Vec<f32>, String> {
     let name = n.input[i].as_str();
-    let t = tensors.get(name).ok_or_else(|| format!("node {k} ({}) takes `{name}`, which is not an initializer", n.op_type))?;
+    let t = tensors
+        .get(name)
+        .ok_or_else(|| format!("node {k} ({}) takes `{name}`, which is not an initializer", n.op_type))?;
     let (d, data) = float_data(t)?;
     if d != dims {
         return Err(format!("tensor `{name}` has shape {d:?} (expected {dims:?})"));

@@ -28,8 +28,8 @@ use crate::stack::{normalise, project};
 use crate::torch::{FlatBuilder, FlatMlp, to_vec};
 
 mod adam;
-mod checks;
 pub mod checkpoint;
+mod checks;
 mod config;
 mod gae;
 pub mod normalisers;
@@ -49,13 +49,13 @@ mod tests;
 
 use adam::Adam;
 use checkpoint::Fingerprint;
-use checks::{check_setup, check_spaces};
-use normalisers::{Normalisers, ObsNorm, RunningMeanStd};
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, EnvState, SlotState};
+use checks::{check_setup, check_spaces};
 pub use config::{
     Budget, MAX_EPOCHS, MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE, MAX_MINIBATCHES, MAX_NUM_ENVS, MAX_NUM_STEPS,
     MAX_ROLLOUT_ROWS, MAX_RUN_BYTES, PpoConfig,
 };
+use normalisers::{Normalisers, ObsNorm, RunningMeanStd};
 pub use record::{Curve, CurvePoint, EpisodeRecord, MAX_CURVE_POINTS, RECENT_EPISODES};
 use rollout::{Buffer, Work};
 pub use rollout::{EnvBatch, LocalEnvs, StepBatch};
@@ -575,9 +575,7 @@ pub fn recent_mean(episodes: &[Episode], k: usize) -> f32 {
 fn obs_norm(setup: &Setup, space: ActionSpace, observation_size: usize) -> ObsNorm {
     match setup.trainable.as_ref().and_then(|m| m.input_norm.clone()) {
         Some(fixed) => ObsNorm::Fixed(fixed),
-        None if setup.config.normalizes_observations(space) => {
-            ObsNorm::Running(RunningMeanStd::new(observation_size))
-        }
+        None if setup.config.normalizes_observations(space) => ObsNorm::Running(RunningMeanStd::new(observation_size)),
         None => ObsNorm::Off,
     }
 }

@@ -210,7 +210,8 @@ mod tests {
     #[test]
     fn running_statistics_match_the_whole_sample() {
         let mut s = RunningMeanStd::new(2);
-        let rows: Vec<f32> = (0..60).map(|i| ((i * 37 % 11) as f32 - 3.0) * if i % 2 == 0 { 1.0 } else { 0.1 }).collect();
+        let rows: Vec<f32> =
+            (0..60).map(|i| ((i * 37 % 11) as f32 - 3.0) * if i % 2 == 0 { 1.0 } else { 0.1 }).collect();
         for chunk in rows.chunks(10) {
             s.update(chunk, |_| true);
         }

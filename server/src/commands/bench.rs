@@ -46,7 +46,10 @@ pub fn pendulum(a: BenchPendulumArgs) -> anyhow::Result<i32> {
     for seed in 1..=a.seeds {
         let t = bench::time_training(&task, &cfg, Budget::Steps(a.steps), seed)?;
         let last = prr_engine::ppo::recent_mean(&t.episodes, 100);
-        println!("pendulum seed {seed}: last-100-episode mean return {last:.1} after {} steps ({:.1} s)", t.steps, t.seconds);
+        println!(
+            "pendulum seed {seed}: last-100-episode mean return {last:.1} after {} steps ({:.1} s)",
+            t.steps, t.seconds
+        );
         finals.push(f64::from(last));
     }
     let n = finals.len().max(1) as f64;

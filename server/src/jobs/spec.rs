@@ -8,6 +8,7 @@ use prr_engine::artifact;
 use prr_engine::env::EnvSpec;
 use prr_engine::env::remote::{self, RemoteSpec};
 use prr_engine::ppo::{Budget, PpoConfig, TaskEnv};
+use prr_engine::space::ActionSpace;
 use prr_engine::stack::Stack;
 use serde::{Deserialize, Serialize};
 

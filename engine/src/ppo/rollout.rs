@@ -354,9 +354,8 @@ fn record_step(buf: &mut Buffer, t: usize, step: &StepBatch, critic: &Mlp, norm:
     let mut rewards = step.rewards.clone();
     let ended: Vec<bool> = step.terminated.iter().zip(&step.truncated).map(|(a, b)| *a || *b).collect();
     norm.scale_rewards(&mut rewards, &ended, &step.valid, gamma);
-    for e in 0..n {
+    for (e, mut reward) in rewards.into_iter().enumerate() {
         let row = t * n + e;
-        let mut reward = rewards[e];
         if step.truncated[e] && !step.terminated[e] {
             // Bootstrap through a time limit: the episode did not really end.
             let mut last = step.final_observations[e * obs_size..(e + 1) * obs_size].to_vec();

@@ -23,14 +23,18 @@ fn onnx_schema() {
     config.compile_protos(&[&proto], &[&root]).unwrap_or_else(|e| panic!("compiling {}: {e}", proto.display()));
 }
 
-/// rpath for libtorch and a compile-time default for the ONNX Runtime library, so the built
+/// rpath for libtorch and MuJoCo and a compile-time default for the ONNX Runtime library, so the built
 /// binaries run without any environment variable.
 fn native_paths() {
     println!("cargo:rerun-if-env-changed=LIBTORCH");
     println!("cargo:rerun-if-env-changed=ORT_DYLIB_PATH");
+    println!("cargo:rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     if let Ok(libtorch) = std::env::var("LIBTORCH") {
         let lib = canonical(PathBuf::from(libtorch).join("lib"));
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
+    }
+    if let Ok(mujoco) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", canonical(PathBuf::from(mujoco)).display());
     }
     if let Ok(ort) = std::env::var("ORT_DYLIB_PATH") {
         println!("cargo:rustc-env=PRR_ORT_DYLIB_DEFAULT={}", canonical(PathBuf::from(ort)).display());

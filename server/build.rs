@@ -1,11 +1,13 @@
-//! rpath for libtorch (prr-engine links it), so that `prrd` (and `prrctl`, whose Cargo.toml names this script) run without `LD_LIBRARY_PATH`.
+//! rpath for libtorch and MuJoCo (prr-engine links both), so that `prrd` (and `prrctl`, whose Cargo.toml names this script) run without `LD_LIBRARY_PATH`.
 use std::path::PathBuf;
 
 fn main() {
-    println!("cargo:rerun-if-env-changed=LIBTORCH");
-    if let Ok(libtorch) = std::env::var("LIBTORCH") {
-        let lib = PathBuf::from(libtorch).join("lib");
-        let lib = std::fs::canonicalize(&lib).unwrap_or(lib);
-        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
+    for (var, sub) in [("LIBTORCH", "lib"), ("MUJOCO_DYNAMIC_LINK_DIR", "")] {
+        println!("cargo:rerun-if-env-changed={var}");
+        if let Ok(dir) = std::env::var(var) {
+            let lib = PathBuf::from(dir).join(sub);
+            let lib = std::fs::canonicalize(&lib).unwrap_or(lib);
+            println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
+        }
     }
 }

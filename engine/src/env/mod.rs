@@ -10,6 +10,7 @@ use crate::space::{Action, ActionSpace};
 pub mod cartpole;
 pub mod fetch_the_key;
 pub mod remote;
+pub mod swimmer_gather;
 
 pub use crate::rng::Rng;
 
@@ -67,7 +68,7 @@ pub trait Environment: Send {
 /// A built-in environment and its parameters, e.g. `fetch-the-key` with `keys=3`.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EnvSpec {
-    /// `fetch-the-key` or `cartpole`.
+    /// `fetch-the-key`, `cartpole` or `swimmer-gather`.
     pub id: String,
     /// Parameters by name, as strings (`keys = "3"`).
     #[serde(default)]
@@ -91,6 +92,9 @@ impl EnvSpec {
                 Ok(Box::new(fetch_the_key::FetchTheKey::new(fetch_the_key::Config::from_params(&self.params)?)))
             }
             cartpole::ID => Ok(Box::new(cartpole::CartPole::new(cartpole::Config::from_params(&self.params)?))),
+            swimmer_gather::ID => {
+                Ok(Box::new(swimmer_gather::SwimmerGather::new(swimmer_gather::Config::from_params(&self.params)?)?))
+            }
             remote::ID => {
                 let r = remote::RemoteSpec::from_params(&self.params)?;
                 Err(Error::FailedPrecondition(format!(

@@ -80,7 +80,7 @@ pub struct TransferArgs {
     /// Its version; 0 means latest.
     #[arg(long, default_value_t = 0)]
     pub base_version: u32,
-    /// The new task's environment (`fetch-the-key`, `cartpole`, or `remote:NAME` for games that
+    /// The new task's environment (`fetch-the-key`, `cartpole`, `swimmer-gather`, or `remote:NAME` for games that
     /// attach: give its spaces with `--param observation_size=4 --param actions=2` or
     /// `action_dim=N` when no base model has them).
     #[arg(long)]

@@ -34,6 +34,9 @@ pub enum Error {
     /// An ONNX Runtime failure.
     #[error("onnx runtime: {0}")]
     Runtime(String),
+    /// A MuJoCo failure (the physics of SwimmerGather).
+    #[error("mujoco: {0}")]
+    Physics(String),
 }
 
 /// The engine's result alias.

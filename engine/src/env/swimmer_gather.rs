@@ -116,7 +116,10 @@ impl Config {
             let name = if self.red > self.green { "red" } else { "green" };
             return Err(Error::param(
                 name,
-                format!("green + red must be in 1..={CELLS} (the grid's free cells), got {} + {}", self.green, self.red),
+                format!(
+                    "green + red must be in 1..={CELLS} (the grid's free cells), got {} + {}",
+                    self.green, self.red
+                ),
             ));
         }
         Ok(())
@@ -147,7 +150,7 @@ fn model() -> Result<Arc<MjModel>> {
     MODEL
         .get_or_init(|| MjModel::from_xml_string(MODEL_XML).map(Arc::new).map_err(|e| e.to_string()))
         .clone()
-        .map_err(|e| Error::Runtime(format!("MuJoCo refused the swimmer model: {e}")))
+        .map_err(|e| Error::Physics(format!("the swimmer model does not compile: {e}")))
 }
 
 /// The SwimmerGather environment; see the module documentation.
@@ -261,7 +264,7 @@ impl SwimmerGather {
 
     /// The 10 green and 10 red sensor bins, as the module documentation defines them.
     pub fn readings(&self) -> ([f64; SENSOR_BINS], [f64; SENSOR_BINS]) {
-        let (mut green, mut red) = ([0.0; SENSOR_BINS], [0.0; SENSOR_BINS]);
+        let (mut green, mut red) = ([0.0f64; SENSOR_BINS], [0.0f64; SENSOR_BINS]);
         let [cx, cy, _] = self.com();
         let heading = self.data.qpos()[2];
         let bin_width = SENSOR_SPAN / SENSOR_BINS as f64;
@@ -514,7 +517,7 @@ mod tests {
     }
 
     #[test]
-    fn physics_is_muojocos_own_stepping_bit_for_bit() {
+    fn physics_is_mujocos_own_stepping_bit_for_bit() {
         // A plain mj_step loop on a separately compiled copy of the same model, same controls.
         let mut e = env(20, 3);
         let mut r = rng(3);
@@ -546,24 +549,27 @@ mod tests {
     }
 
     #[test]
-    fn a_travelling_wave_swims_and_no_torque_drifts() {
-        // Hinge torques in a travelling wave (hinge 2 lags hinge 1 by 90 degrees) push the
-        // swimmer through the viscous medium; the same start without torque stays put.
-        let travel = |amplitude: f32| {
+    fn a_travelling_wave_swims_its_way_and_no_torque_stays_put() {
+        // Full torques in a 0.25 Hz wave, hinge 2 a quarter period behind hinge 1 (or ahead),
+        // for 10 s from rest: the viscous medium pushes the swimmer one way (or the other).
+        // Measured: x = +0.340 (behind) and -0.481 (ahead); nothing moves without torque.
+        let travel = |amplitude: f32, lag: f32| {
             let mut e = env(1, 0);
             e.set_state([0.0; NQ], [0.0; NQ], &[ball(4.0, 4.0, true)]);
             let mut obs = [0.0; OBS_SIZE];
             for t in 0..200 {
-                let phase = t as f32 * 0.05 * 2.0 * std::f32::consts::PI;
-                e.step(&act(amplitude * phase.sin(), amplitude * phase.cos()), &mut rng(0), &mut obs);
+                let phase = t as f32 * 0.05 * 0.25 * 2.0 * std::f32::consts::PI;
+                e.step(&act(amplitude * phase.sin(), amplitude * (phase - lag).sin()), &mut rng(0), &mut obs);
                 assert!(obs.iter().all(|v| v.is_finite()));
             }
-            let [x, y, _] = e.com();
-            x.hypot(y)
+            e.com()
         };
-        let swum = travel(50.0);
-        assert!(swum > 0.5, "a 1 Hz wave of full torque for 10 s swam only {swum}");
-        assert!(travel(0.0) < 1e-9, "no torque, no motion");
+        let quarter = std::f32::consts::FRAC_PI_2;
+        let [x, y, _] = travel(50.0, quarter);
+        assert!(x > 0.2 && y.abs() < 0.2, "hinge 2 behind: ({x}, {y})");
+        let [x, y, _] = travel(50.0, -quarter);
+        assert!(x < -0.3 && y.abs() < 0.2, "hinge 2 ahead: ({x}, {y})");
+        assert_eq!(travel(0.0, quarter), [0.0; 3], "no torque, no motion");
     }
 
     #[test]
@@ -575,7 +581,13 @@ mod tests {
         e.set_state(
             at_rest,
             at_rest,
-            &[ball(3.0, 0.0, true), ball(-2.0, 0.0, true), ball(6.5, 0.0, true), ball(0.0, 3.0, false), ball(0.0, -7.0, false)],
+            &[
+                ball(3.0, 0.0, true),
+                ball(-2.0, 0.0, true),
+                ball(6.5, 0.0, true),
+                ball(0.0, 3.0, false),
+                ball(0.0, -7.0, false),
+            ],
         );
         assert!(e.com().iter().all(|c| c.abs() < 1e-12), "the swimmer's centre of mass starts at the origin");
         let (green, red) = e.readings();
@@ -589,7 +601,13 @@ mod tests {
         e.set_state(
             at_rest,
             at_rest,
-            &[ball(3.0, -3.0, true), ball(4.0, -4.0, true), ball(5.5, 0.0, true), ball(4.0, 0.0, false), ball(2.0, 0.1, false)],
+            &[
+                ball(3.0, -3.0, true),
+                ball(4.0, -4.0, true),
+                ball(5.5, 0.0, true),
+                ball(4.0, 0.0, false),
+                ball(2.0, 0.1, false),
+            ],
         );
         let (green, red) = e.readings();
         assert!((green[2] - (1.0 - 18f64.sqrt() / 6.0)).abs() < 1e-12, "{green:?}");
@@ -600,7 +618,13 @@ mod tests {
         e.set_state(
             [0.0, 0.0, PI / 2.0, 0.0, 0.0],
             at_rest,
-            &[ball(3.0, 0.0, true), ball(0.0, 3.0, true), ball(-1.0, -1.0, true), ball(-3.0, 0.0, false), ball(0.0, -3.0, false)],
+            &[
+                ball(3.0, 0.0, true),
+                ball(0.0, 3.0, true),
+                ball(-1.0, -1.0, true),
+                ball(-3.0, 0.0, false),
+                ball(0.0, -3.0, false),
+            ],
         );
         let (green, red) = e.readings();
         assert!((green[5] - 0.5).abs() < 1e-12 && (green[0] - 0.5).abs() < 1e-12, "{green:?}");
@@ -626,12 +650,15 @@ mod tests {
         e.set_state([0.0; NQ], [0.0; NQ], &[ball(0.5, 0.5, true), ball(1.05, 0.0, true), ball(4.0, 0.0, false)]);
         assert_eq!(e.step(&act(0.0, 0.0), &mut rng(0), &mut obs).reward, 1.0);
         // The last ball brought within range by moving the swimmer: all caught, terminated.
-        let mut b = *e.balls();
+        let mut b = e.balls().to_vec();
         b[2].caught = true;
-        e.set_state([0.3, 0.0, 0.0, 0.0, 0.0], [0.0; NQ], &[b[0], b[1], b[2]]);
+        e.set_state([0.3, 0.0, 0.0, 0.0, 0.0], [0.0; NQ], &b);
         let s = e.step(&act(0.0, 0.0), &mut rng(0), &mut obs);
         assert_eq!(s, Step { reward: 1.0, terminated: true, truncated: false });
-        assert_eq!(e.step(&act(0.0, 0.0), &mut rng(0), &mut obs), Step { reward: 0.0, terminated: true, truncated: false });
+        assert_eq!(
+            e.step(&act(0.0, 0.0), &mut rng(0), &mut obs),
+            Step { reward: 0.0, terminated: true, truncated: false }
+        );
     }
 
     /// `n` random steps with resets; the rewards, flags and observations along the way.
@@ -707,7 +734,10 @@ mod tests {
             let mut obs2 = obs;
             let a = random_walk(&mut e, &mut r1, &mut obs, 80);
             let b = random_walk(&mut fresh, &mut r2, &mut obs2, 80);
-            assert_eq!(a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), b.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            assert_eq!(
+                a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                b.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
             assert_eq!(e.snapshot(), fresh.snapshot(), "warmup={warmup}");
         }
     }
@@ -720,7 +750,18 @@ mod tests {
         let good = e.snapshot();
         assert_eq!(good.len(), 18);
         let mut bad_states = vec![vec![], good[..17].to_vec(), [&good[..], &[0.0]].concat()];
-        for (i, v) in [(0, -1.0), (0, f64::NAN), (3, f64::INFINITY), (10, f64::NAN), (11, 2.5), (11, -1.0), (12, 7.5), (13, f64::NAN), (14, 0.5), (17, 2.0)] {
+        for (i, v) in [
+            (0, -1.0),
+            (0, f64::NAN),
+            (3, f64::INFINITY),
+            (10, f64::NAN),
+            (11, 2.5),
+            (11, -1.0),
+            (12, 7.5),
+            (13, f64::NAN),
+            (14, 0.5),
+            (17, 2.0),
+        ] {
             let mut s = good.clone();
             s[i] = v;
             bad_states.push(s);
@@ -747,8 +788,12 @@ mod tests {
         assert_eq!(trace(&act(400.0, -51.0)), trace(&act(50.0, -50.0)));
         assert_ne!(trace(&act(49.0, -50.0)), trace(&act(50.0, -50.0)));
         let idle = trace(&act(0.0, 0.0));
-        for a in [Action::Discrete(1), act(f32::NAN, 1.0), Action::Continuous(vec![1.0]), Action::Continuous(vec![1.0; 3])] {
-            assert!(matches!(env(1, 0).check_action(&a), Err(Error::InvalidInput { ref field, .. }) if field == "action"));
+        for a in
+            [Action::Discrete(1), act(f32::NAN, 1.0), Action::Continuous(vec![1.0]), Action::Continuous(vec![1.0; 3])]
+        {
+            assert!(
+                matches!(env(1, 0).check_action(&a), Err(Error::InvalidInput { ref field, .. }) if field == "action")
+            );
             assert_eq!(trace(&a), idle, "{a:?}");
         }
         env(1, 0).check_action(&act(-80.0, 3.0)).unwrap();
@@ -762,7 +807,8 @@ mod tests {
         e.reset(&mut rng(4), &mut obs);
         let flags: Vec<_> = (0..3).map(|_| e.step(&act(10.0, 10.0), &mut rng(0), &mut obs).truncated).collect();
         assert_eq!(flags, [false, false, true]);
-        let p = |kv: &[(&str, &str)]| kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<BTreeMap<_, _>>();
+        let p =
+            |kv: &[(&str, &str)]| kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<BTreeMap<_, _>>();
         assert_eq!(Config::from_params(&p(&[])).unwrap(), Config { green: 22, red: 0, max_steps: 5000 });
         assert_eq!(Config::from_params(&p(&[("green", "18"), ("red", "5")])).unwrap().balls(), 23);
         for (kv, name) in [
@@ -784,13 +830,21 @@ mod tests {
         made.reset(&mut rng(9), &mut obs);
         let picture = made.render();
         assert_eq!(picture.matches('G').count(), 20, "{picture}");
-        assert_eq!(picture.matches('R').count(), 3 + 1, "the header's \"red left\" and 3 balls: {picture}");
+        assert_eq!(picture.matches('R').count(), 3, "{picture}");
         assert_eq!(picture.matches('@').count(), 1, "{picture}");
         assert!(picture.contains("green left=20/20 red left=3/3"), "{picture}");
     }
 
-    /// Environment steps per second on one core, random torques: `cargo test -p prr-engine --lib
-    /// swimmer_gather::tests::speed -- --ignored --nocapture` (prr-engine builds at opt-level 3).
+    /// This thread's CPU time in seconds (utime + stime of /proc/thread-self/stat, 100 ticks/s).
+    fn thread_cpu_seconds() -> f64 {
+        let stat = std::fs::read_to_string("/proc/thread-self/stat").unwrap();
+        let fields: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
+        (fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap()) / 100.0
+    }
+
+    /// Environment steps per second, random torques, 18/5: `cargo test -p prr-engine --lib
+    /// swimmer_gather::tests::speed -- --ignored --nocapture` (prr-engine builds at opt-level 3 in
+    /// every profile). Per wall second, and per second of this thread's CPU time (one core).
     #[test]
     #[ignore = "a benchmark: run with --ignored --nocapture"]
     fn speed() {
@@ -799,14 +853,20 @@ mod tests {
         let mut obs = [0.0; OBS_SIZE];
         e.reset(&mut r, &mut obs);
         let actions: Vec<_> = (0..1000).map(|_| random_action(&mut r)).collect();
-        let n = 20_000;
-        let start = std::time::Instant::now();
+        let n = 40_000;
+        let (start, cpu) = (std::time::Instant::now(), thread_cpu_seconds());
         for i in 0..n {
-            if e.step(&actions[i % actions.len()], &mut r, &mut obs).truncated {
+            let s = e.step(&actions[i % actions.len()], &mut r, &mut obs);
+            if s.terminated || s.truncated {
                 e.reset(&mut r, &mut obs);
             }
         }
-        let secs = start.elapsed().as_secs_f64();
-        println!("swimmer-gather: {n} env steps in {secs:.2} s = {:.0} env steps/s (frame skip 50)", n as f64 / secs);
+        let (wall, cpu) = (start.elapsed().as_secs_f64(), thread_cpu_seconds() - cpu);
+        println!(
+            "swimmer-gather: {n} env steps (frame skip 50) in {wall:.2} s wall, {cpu:.2} s CPU: {:.0} env steps/s wall, {:.0} per CPU second",
+            n as f64 / wall,
+            n as f64 / cpu
+        );
+        assert!(cpu > 0.0);
     }
 }

@@ -189,7 +189,9 @@ fn engine_code(e: &EngineError) -> Code {
         EngineError::FailedPrecondition(_) | EngineError::Artifact { .. } => Code::FailedPrecondition,
         EngineError::Cancelled => Code::Cancelled,
         EngineError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => Code::NotFound,
-        EngineError::Io { .. } | EngineError::Torch(_) | EngineError::Runtime(_) => Code::Internal,
+        EngineError::Io { .. } | EngineError::Torch(_) | EngineError::Runtime(_) | EngineError::Physics(_) => {
+            Code::Internal
+        }
     }
 }
 

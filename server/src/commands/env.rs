@@ -11,7 +11,7 @@ use super::env_spec;
 pub enum EnvCommand {
     /// Prints an environment's map after a reset, as ASCII.
     Render {
-        /// Environment id: `fetch-the-key` or `cartpole`.
+        /// Environment id: `fetch-the-key`, `cartpole` or `swimmer-gather`.
         id: String,
         /// Number of keys (FetchTheKey).
         #[arg(long)]

@@ -32,7 +32,9 @@ if [ ! -f "$cache/mujoco/mujoco/libmujoco.so.3.17.0" ]; then
   tmp="$cache/mujoco.tmp.$$"
   rm -rf "$tmp"
   mkdir -p "$tmp/wheel"
+  # One fixed wheel whatever the local Python (only its C library is used).
   python3 -m pip download --quiet --disable-pip-version-check --no-deps --only-binary=:all: \
+    --python-version 3.11 --implementation cp --abi cp311 --platform "manylinux_2_28_$(uname -m)" \
     --dest "$tmp/wheel" mujoco==3.17.0
   python3 -m zipfile -e "$tmp"/wheel/mujoco-3.17.0-*.whl "$tmp"
   rm -rf "$tmp/wheel"

@@ -835,9 +835,9 @@ mod tests {
         assert!(picture.contains("green left=20/20 red left=3/3"), "{picture}");
     }
 
-    /// This thread's CPU time in seconds (utime + stime of /proc/thread-self/stat, 100 ticks/s).
-    fn thread_cpu_seconds() -> f64 {
-        let stat = std::fs::read_to_string("/proc/thread-self/stat").unwrap();
+    /// CPU time in seconds of `/proc/thread-self` or `/proc/self` (utime + stime, 100 ticks/s).
+    fn cpu_seconds(of: &str) -> f64 {
+        let stat = std::fs::read_to_string(format!("{of}/stat")).unwrap();
         let fields: Vec<&str> = stat[stat.rfind(')').unwrap() + 2..].split(' ').collect();
         (fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap()) / 100.0
     }
@@ -854,19 +854,43 @@ mod tests {
         e.reset(&mut r, &mut obs);
         let actions: Vec<_> = (0..1000).map(|_| random_action(&mut r)).collect();
         let n = 40_000;
-        let (start, cpu) = (std::time::Instant::now(), thread_cpu_seconds());
+        let (start, cpu) = (std::time::Instant::now(), cpu_seconds("/proc/thread-self"));
         for i in 0..n {
             let s = e.step(&actions[i % actions.len()], &mut r, &mut obs);
             if s.terminated || s.truncated {
                 e.reset(&mut r, &mut obs);
             }
         }
-        let (wall, cpu) = (start.elapsed().as_secs_f64(), thread_cpu_seconds() - cpu);
+        let (wall, cpu) = (start.elapsed().as_secs_f64(), cpu_seconds("/proc/thread-self") - cpu);
         println!(
             "swimmer-gather: {n} env steps (frame skip 50) in {wall:.2} s wall, {cpu:.2} s CPU: {:.0} env steps/s wall, {:.0} per CPU second",
             n as f64 / wall,
             n as f64 / cpu
         );
         assert!(cpu > 0.0);
+    }
+
+    /// The whole PPO loop (default config: rollouts and updates) on 18/5 with 1000-step episodes:
+    /// `cargo test -p prr-engine --lib swimmer_gather::tests::ppo_speed -- --ignored --nocapture`.
+    /// Per wall second, and per second of the process's CPU time (all its threads).
+    #[test]
+    #[ignore = "a benchmark: run with --ignored --nocapture"]
+    fn ppo_speed() {
+        let env = crate::env::EnvSpec::new(ID).with("green", 18).with("red", 5).with("max_steps", 1000);
+        let task = crate::ppo::TaskEnv { name: "t3".into(), env };
+        let cpu = cpu_seconds("/proc/self");
+        let cfg = crate::ppo::PpoConfig::default();
+        let t = crate::bench::time_training(&task, &cfg, crate::ppo::Budget::Steps(20_480), 1).unwrap();
+        let cpu = cpu_seconds("/proc/self") - cpu;
+        println!(
+            "swimmer-gather PPO, {} envs x {} steps: {} env steps in {:.2} s wall, {cpu:.2} s CPU: {:.0} env steps/s wall, {:.0} per CPU second",
+            cfg.num_envs,
+            cfg.num_steps,
+            t.steps,
+            t.seconds,
+            t.steps_per_sec(),
+            t.steps as f64 / cpu
+        );
+        assert!(t.steps >= 20_480);
     }
 }

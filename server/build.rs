@@ -1,4 +1,4 @@
-//! rpath for libtorch and MuJoCo (prr-engine links both), so that `prrd` (and `prrctl`, whose Cargo.toml names this script) run without `LD_LIBRARY_PATH`.
+//! rpath for libtorch and MuJoCo (prr-engine links both), so that `prrd` (and `prrctl` and the integration tests' binaries, whose Cargo.toml files name this script) run without `LD_LIBRARY_PATH`.
 use std::path::PathBuf;
 
 fn main() {

@@ -400,20 +400,10 @@ mod tests {
         assert!(e.render().contains('C'));
     }
 
-    /// Random pushes from `r` for `n` steps, resetting after every episode; the rewards and
-    /// observations along the way.
+    /// Random pushes from `r` for `n` steps, resetting after every episode (see
+    /// [`crate::env::random_walk`]).
     fn random_walk(e: &mut CartPole, r: &mut Rng, obs: &mut [f32; OBS_SIZE], n: usize) -> Vec<f32> {
-        let mut trace = Vec::new();
-        for _ in 0..n {
-            let s = e.step(&Action::Discrete(r.random_range(0..2)), r, obs);
-            trace.push(s.reward);
-            trace.extend_from_slice(obs);
-            if s.terminated || s.truncated {
-                e.reset(r, obs);
-                trace.extend_from_slice(obs);
-            }
-        }
-        trace
+        crate::env::random_walk(e, r, obs, n, |r| Action::Discrete(r.random_range(0..2)))
     }
 
     #[test]

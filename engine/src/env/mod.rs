@@ -174,3 +174,27 @@ pub(crate) fn check_snapshot_len(env: &str, state: &[f64], expected: usize) -> R
         })
     }
 }
+
+/// Test helper: `n` steps with actions drawn by `action` from `r`, resetting after every episode;
+/// the reward of every step, then the observation (and the reset's observation after an episode).
+#[cfg(test)]
+pub(crate) fn random_walk(
+    e: &mut dyn Environment,
+    r: &mut Rng,
+    obs: &mut [f32],
+    n: usize,
+    mut action: impl FnMut(&mut Rng) -> Action,
+) -> Vec<f32> {
+    let mut trace = Vec::new();
+    for _ in 0..n {
+        let a = action(r);
+        let s = e.step(&a, r, obs);
+        trace.push(s.reward);
+        trace.extend_from_slice(obs);
+        if s.terminated || s.truncated {
+            e.reset(r, obs);
+            trace.extend_from_slice(obs);
+        }
+    }
+    trace
+}

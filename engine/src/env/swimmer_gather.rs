@@ -661,19 +661,9 @@ mod tests {
         );
     }
 
-    /// `n` random steps with resets; the rewards, flags and observations along the way.
+    /// `n` random steps with resets (see [`crate::env::random_walk`]).
     fn random_walk(e: &mut SwimmerGather, r: &mut Rng, obs: &mut [f32; OBS_SIZE], n: usize) -> Vec<f32> {
-        let mut trace = Vec::new();
-        for _ in 0..n {
-            let s = e.step(&random_action(r), r, obs);
-            trace.extend([s.reward, f32::from(u8::from(s.terminated)), f32::from(u8::from(s.truncated))]);
-            trace.extend_from_slice(obs);
-            if s.terminated || s.truncated {
-                e.reset(r, obs);
-                trace.extend_from_slice(obs);
-            }
-        }
-        trace
+        crate::env::random_walk(e, r, obs, n, random_action)
     }
 
     #[test]
@@ -691,7 +681,7 @@ mod tests {
         let (balls, trace) = run(7);
         assert_eq!(run(7), (balls.clone(), trace.clone()));
         assert_ne!(run(8).1, trace);
-        assert_eq!(trace.len(), 33 + 100 * 36 + 2 * 33, "truncated at 40 and 80");
+        assert_eq!(trace.len(), 33 + 100 * 34 + 2 * 33, "truncated at 40 and 80");
         assert!(trace.iter().all(|v| v.is_finite()));
         assert_eq!(balls.iter().filter(|b| b.green).count(), 18);
         for (i, b) in balls.iter().enumerate() {

@@ -860,6 +860,21 @@ mod tests {
         assert!(cpu > 0.0);
     }
 
+    #[test]
+    fn ppo_runs_on_it_through_the_registry() {
+        // What a job does with `env: swimmer-gather`: a PPO run on the continuous path.
+        let env = crate::env::EnvSpec::new(ID).with("green", 18).with("red", 5).with("max_steps", 64);
+        let task = crate::ppo::TaskEnv { name: "t3".into(), env };
+        let cfg = crate::ppo::PpoConfig { num_envs: 2, num_steps: 128, ..crate::ppo::PpoConfig::default() };
+        let t = crate::bench::time_training(&task, &cfg, crate::ppo::Budget::Steps(1024), 1).unwrap();
+        assert!(t.steps >= 1024);
+        assert!(t.episodes.len() >= 14, "64-step episodes: {}", t.episodes.len());
+        for e in &t.episodes {
+            assert_eq!(e.length, 64);
+            assert!(e.ret.fract() == 0.0 && (-5.0..=18.0).contains(&e.ret), "{e:?}");
+        }
+    }
+
     /// The whole PPO loop (default config: rollouts and updates) on 18/5 with 1000-step episodes:
     /// `cargo test -p prr-engine --lib swimmer_gather::tests::ppo_speed -- --ignored --nocapture`.
     /// Per wall second, and per second of the process's CPU time (all its threads).

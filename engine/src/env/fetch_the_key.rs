@@ -976,21 +976,10 @@ mod tests {
         assert!(matches!(e.set_state((0, 0), 0, &keys), Err(Error::InvalidInput { .. })));
     }
 
-    /// Random actions from `r` for `n` steps, resetting after every episode; the rewards and
-    /// observations along the way.
+    /// Random actions from `r` for `n` steps, resetting after every episode (see
+    /// [`crate::env::random_walk`]).
     fn random_walk(e: &mut FetchTheKey, r: &mut Rng, obs: &mut [f32; OBS_SIZE], n: usize) -> Vec<f32> {
-        let mut trace = Vec::new();
-        for _ in 0..n {
-            let a = r.random_range(0..4);
-            let s = e.step(&Action::Discrete(a), r, obs);
-            trace.push(s.reward);
-            trace.extend_from_slice(obs);
-            if s.terminated || s.truncated {
-                e.reset(r, obs);
-                trace.extend_from_slice(obs);
-            }
-        }
-        trace
+        crate::env::random_walk(e, r, obs, n, |r| Action::Discrete(r.random_range(0..4)))
     }
 
     #[test]

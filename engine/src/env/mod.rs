@@ -11,6 +11,7 @@ pub mod cartpole;
 pub mod fetch_the_key;
 pub mod pendulum;
 pub mod remote;
+pub mod swimmer_gather;
 
 pub use crate::rng::Rng;
 
@@ -68,7 +69,7 @@ pub trait Environment: Send {
 /// A built-in environment and its parameters, e.g. `fetch-the-key` with `keys=3`.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EnvSpec {
-    /// `fetch-the-key`, `cartpole` or `pendulum` (or `remote`).
+    /// `fetch-the-key`, `cartpole`, `pendulum` or `swimmer-gather` (or `remote`).
     pub id: String,
     /// Parameters by name, as strings (`keys = "3"`).
     #[serde(default)]
@@ -93,6 +94,9 @@ impl EnvSpec {
             }
             cartpole::ID => Ok(Box::new(cartpole::CartPole::new(cartpole::Config::from_params(&self.params)?))),
             pendulum::ID => Ok(Box::new(pendulum::Pendulum::new(pendulum::Config::from_params(&self.params)?))),
+            swimmer_gather::ID => {
+                Ok(Box::new(swimmer_gather::SwimmerGather::new(swimmer_gather::Config::from_params(&self.params)?)?))
+            }
             remote::ID => {
                 let r = remote::RemoteSpec::from_params(&self.params)?;
                 Err(Error::FailedPrecondition(format!(
@@ -171,4 +175,28 @@ pub(crate) fn check_snapshot_len(env: &str, state: &[f64], expected: usize) -> R
             reason: format!("a {env} state has {expected} numbers, got {}", state.len()),
         })
     }
+}
+
+/// Test helper: `n` steps with actions drawn by `action` from `r`, resetting after every episode;
+/// the reward of every step, then the observation (and the reset's observation after an episode).
+#[cfg(test)]
+pub(crate) fn random_walk(
+    e: &mut dyn Environment,
+    r: &mut Rng,
+    obs: &mut [f32],
+    n: usize,
+    mut action: impl FnMut(&mut Rng) -> Action,
+) -> Vec<f32> {
+    let mut trace = Vec::new();
+    for _ in 0..n {
+        let a = action(r);
+        let s = e.step(&a, r, obs);
+        trace.push(s.reward);
+        trace.extend_from_slice(obs);
+        if s.terminated || s.truncated {
+            e.reset(r, obs);
+            trace.extend_from_slice(obs);
+        }
+    }
+    trace
 }

@@ -11,7 +11,7 @@ use super::env_spec;
 pub enum EnvCommand {
     /// Prints an environment's map after a reset, as ASCII.
     Render {
-        /// Environment id: `fetch-the-key`, `cartpole` or `pendulum`.
+        /// Environment id: `fetch-the-key`, `cartpole`, `pendulum` or `swimmer-gather`.
         id: String,
         /// Number of keys (FetchTheKey).
         #[arg(long)]

@@ -8,6 +8,7 @@
 //! - [`rng`]: every random stream and sub-run seed, named; [`files`]: durable writes.
 
 pub mod algo;
+pub mod baselines;
 pub mod artifact;
 pub mod bench;
 pub mod env;

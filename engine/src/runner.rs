@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::{self, AcquireObserver, AcquireStart, MaskPhase, PhaseTraining, TransferKind};
+use crate::baselines::{self, BaselineConfig, Method};
 use crate::env::EnvSpec;
 use crate::env::fetch_the_key;
 use crate::error::{Error, Result};
@@ -32,6 +33,15 @@ pub struct Protocol {
     pub l12_episodes: u64,
     /// Each method on key=3 (paper: 7000).
     pub transfer_episodes: u64,
+    /// Meta-training of each baseline (MLSH, MAML, MAESN) on key=1 and key=2 (paper: 8500).
+    #[serde(default = "paper_meta_episodes")]
+    pub meta_episodes: u64,
+    /// The methods to run on key=3, in report order (default: every one).
+    #[serde(default = "all_methods")]
+    pub methods: Vec<Method>,
+    /// The baselines' hyperparameters.
+    #[serde(default)]
+    pub baselines: BaselineConfig,
     /// PPO hyperparameters, the same for every method.
     pub ppo: PpoConfig,
     /// Worker threads (seeds run in parallel).
@@ -55,6 +65,9 @@ impl Protocol {
             l11_episodes: s(1500.0),
             l12_episodes: s(4000.0),
             transfer_episodes: s(7000.0),
+            meta_episodes: s(8500.0),
+            methods: all_methods(),
+            baselines: BaselineConfig::default(),
             ppo: PpoConfig::default(),
             workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
         })
@@ -62,8 +75,24 @@ impl Protocol {
 
     /// Episodes of one seed over all phases and methods.
     pub fn episodes_per_seed(&self) -> u64 {
-        self.l0_episodes + self.l11_episodes + self.l12_episodes + 4 * self.transfer_episodes
+        let acquisition =
+            if self.acquires() { self.l0_episodes + self.l11_episodes + self.l12_episodes } else { 0 };
+        let meta = self.methods.iter().filter(|m| !matches!(m, Method::Transfer(_))).count() as u64;
+        acquisition + self.methods.len() as u64 * self.transfer_episodes + meta * self.meta_episodes
     }
+
+    /// Whether a method reuses the acquired stack (else the acquisition is skipped).
+    pub fn acquires(&self) -> bool {
+        self.methods.iter().any(|m| matches!(m, Method::Transfer(k) if *k != TransferKind::Scratch))
+    }
+}
+
+fn paper_meta_episodes() -> u64 {
+    8500
+}
+
+fn all_methods() -> Vec<Method> {
+    Method::ALL.to_vec()
 }
 
 /// A FetchTheKey task with `keys` keys: named `key{keys}`.
@@ -92,8 +121,8 @@ pub struct SeedResult {
     pub stack: Stack,
     /// (phase name, episodes, weight history) of the acquisition phases.
     pub acquisition: Vec<(String, Vec<Episode>, WeightHistory)>,
-    /// (method, episodes on key=3, weight history) per method.
-    pub transfer: Vec<(TransferKind, Vec<Episode>, WeightHistory)>,
+    /// (method, episodes on key=3, weight history: empty for the baselines) per method.
+    pub transfer: Vec<(Method, Vec<Episode>, WeightHistory)>,
     /// Environment steps over all phases.
     pub steps: u64,
 }
@@ -101,20 +130,31 @@ pub struct SeedResult {
 /// Runs one seed of the protocol; `tick` is called with the number of episodes just finished.
 pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<SeedResult> {
     let mut ticker = EpisodeTicker { tick, done: 0, episodes: Vec::new(), weights: Vec::new(), runs: Vec::new() };
-    let (stack, outcomes) = algo::acquire(&acquisition_phases(p), seed, &p.ppo, AcquireStart::default(), &mut ticker)?;
+    let (stack, outcomes) = if p.acquires() {
+        algo::acquire(&acquisition_phases(p), seed, &p.ppo, AcquireStart::default(), &mut ticker)?
+    } else {
+        (Stack::empty(), Vec::new())
+    };
     let mut steps: u64 = outcomes.iter().map(|o| o.steps).sum();
     let names = ["L0", "L1.1", "L1.2"];
     let acquisition = names.iter().zip(ticker.runs.drain(..)).map(|(n, (e, w))| (n.to_string(), e, w)).collect();
     let task = key_task(3);
     let budget = Budget::Episodes(p.transfer_episodes);
     let mut transfer = Vec::new();
-    for (k, kind) in TransferKind::ALL.into_iter().enumerate() {
-        let s = SubRun::Transfer(k as u64).seed(seed);
+    for &method in &p.methods {
+        let s = SubRun::Transfer(method.index() as u64).seed(seed);
+        let Method::Transfer(kind) = method else {
+            let train = [key_task(1), key_task(2)];
+            let eps = baselines::run(method, &train, &task, p.meta_episodes, p.transfer_episodes, s, &p.baselines, tick)?;
+            steps += eps.iter().map(|e| u64::from(e.length)).sum::<u64>();
+            transfer.push((method, eps, WeightHistory::new()));
+            continue;
+        };
         let (_, o) = ticker.train(|hooks| kind.run(&stack, &task, budget, s, &p.ppo, hooks))?;
         ticker.finish(&o);
         steps += o.steps;
         let (episodes, weights) = ticker.runs.pop().unwrap_or_default();
-        transfer.push((kind, episodes, weights));
+        transfer.push((method, episodes, weights));
     }
     Ok(SeedResult { seed, stack, acquisition, transfer, steps })
 }
@@ -240,7 +280,7 @@ pub struct MethodSummary {
 
 /// Per-method summary of the key=3 phase.
 pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
-    TransferKind::ALL
+    methods_of(results)
         .iter()
         .map(|kind| {
             let runs: Vec<&Vec<Episode>> =
@@ -262,7 +302,7 @@ pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
                 })
                 .collect();
             MethodSummary {
-                method: kind.method_name().to_string(),
+                method: kind.name().to_string(),
                 first500: mean_std(&first),
                 last500: mean_std(&last),
                 episodes_to_9: mean_std(&reach),
@@ -314,7 +354,7 @@ pub fn write_report(p: &Protocol, results: &[SeedResult], out: &Path, wall_secs:
             push_rows(&mut returns, &mut weights, "acquire", r.seed, phase, eps, wh);
         }
         for (kind, eps, wh) in &r.transfer {
-            push_rows(&mut returns, &mut weights, kind.method_name(), r.seed, "key3", eps, wh);
+            push_rows(&mut returns, &mut weights, kind.name(), r.seed, "key3", eps, wh);
         }
     }
     let paths = [out.join("returns.csv"), out.join("weights.csv"), out.join("summary.md")];
@@ -346,9 +386,14 @@ fn push_rows(
     }
 }
 
+/// The methods the results have, in their order (the seeds all ran the same ones).
+fn methods_of(results: &[SeedResult]) -> Vec<Method> {
+    results.first().map(|r| r.transfer.iter().map(|t| t.0).collect()).unwrap_or_default()
+}
+
 /// Key=3 learning curves: 100-episode moving mean per seed, then mean and spread over seeds.
 fn curve_chart(results: &[SeedResult]) -> Chart {
-    let series = TransferKind::ALL
+    let series = methods_of(results)
         .iter()
         .map(|kind| {
             let curves: Vec<Vec<f64>> = results
@@ -366,7 +411,7 @@ fn curve_chart(results: &[SeedResult]) -> Chart {
                 mean.push(m);
                 spread.push(s);
             }
-            Series { name: kind.method_name().to_string(), x, mean, spread: Some(spread) }
+            Series { name: kind.name().to_string(), x, mean, spread: Some(spread) }
         })
         .collect();
     Chart {
@@ -390,7 +435,9 @@ fn weights_chart(results: &[SeedResult]) -> Chart {
         results.iter().filter_map(|r| r.acquisition.get(2).map(|a| &a.2)).collect(),
         results
             .iter()
-            .filter_map(|r| r.transfer.iter().find(|t| t.0 == TransferKind::WeightsOnly).map(|t| &t.2))
+            .filter_map(|r| {
+                r.transfer.iter().find(|t| t.0 == Method::Transfer(TransferKind::WeightsOnly)).map(|t| &t.2)
+            })
             .collect(),
     ];
     for seg in segments {
@@ -434,6 +481,9 @@ mod tests {
             hidden: vec![8],
             ..PpoConfig::default()
         };
+        p.baselines.mlsh.hidden = vec![8];
+        p.baselines.maml.hidden = vec![8];
+        p.baselines.maesn.hidden = vec![8];
         p.workers = workers;
         p
     }
@@ -442,7 +492,11 @@ mod tests {
     fn paper_budgets_scale() {
         let p = Protocol::paper(10, 1.0).unwrap();
         assert_eq!((p.l0_episodes, p.l11_episodes, p.l12_episodes, p.transfer_episodes), (3000, 1500, 4000, 7000));
-        assert_eq!(p.episodes_per_seed(), 3000 + 1500 + 4000 + 4 * 7000);
+        assert_eq!(p.meta_episodes, 8500);
+        assert_eq!(p.episodes_per_seed(), 3000 + 1500 + 4000 + 7 * 7000 + 3 * 8500);
+        let baselines_only = Protocol { methods: vec![Method::Mlsh, Method::Maesn], ..p.clone() };
+        assert!(!baselines_only.acquires());
+        assert_eq!(baselines_only.episodes_per_seed(), 2 * 7000 + 2 * 8500);
         assert!(
             Protocol::paper(0, 1.0).is_err()
                 && Protocol::paper(1, 0.0).is_err()
@@ -477,8 +531,10 @@ mod tests {
         let per_method = csv.lines().filter(|l| l.starts_with("prr,1,key3,")).count() as u64;
         assert_eq!(per_method, tiny(1).transfer_episodes);
         let md = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
-        for m in TransferKind::ALL {
-            assert!(md.contains(&format!("| {} |", m.method_name())), "{md}");
+        for m in Method::ALL {
+            assert!(md.contains(&format!("| {} |", m.name())), "{md}");
+            let rows = csv.lines().filter(|l| l.starts_with(&format!("{m},0,key3,"))).count() as u64;
+            assert_eq!(rows, tiny(1).transfer_episodes, "{m}");
         }
     }
 
@@ -491,7 +547,7 @@ mod tests {
             seed: 0,
             stack: Stack::new(1, crate::space::ActionSpace::Discrete { n: 2 }),
             acquisition: vec![],
-            transfer: vec![(TransferKind::Residual, eps(&rets), vec![])],
+            transfer: vec![(Method::Transfer(TransferKind::Residual), eps(&rets), vec![])],
             steps: 600,
         };
         let s = &summarise(&[r])[0];

@@ -13,7 +13,7 @@ const ADAM_EPS: f64 = 1e-5;
 /// AMSGrad), over the flat vector `theta` and, when it is learned, the weight vector `w` with
 /// its own learning-rate multiplier. Written out with tensor operations (rather than
 /// `tch::nn::Adam`) so that its moments can go into a [`Checkpoint`].
-pub(super) struct Adam {
+pub(crate) struct Adam {
     /// Steps taken (the bias corrections' exponent).
     step: u64,
     vars: Vec<AdamVar>,
@@ -33,7 +33,7 @@ struct AdamVar {
 
 impl Adam {
     /// Zero moments for `vars`, each with its learning-rate multiplier.
-    pub(super) fn new(vars: &[(&Tensor, f64)]) -> Self {
+    pub(crate) fn new(vars: &[(&Tensor, f64)]) -> Self {
         let vars = vars
             .iter()
             .map(|&(p, lr_scale)| AdamVar { param: p.shallow_clone(), m: p.zeros_like(), v: p.zeros_like(), lr_scale })
@@ -61,7 +61,7 @@ impl Adam {
     }
 
     /// Zeroes every variable's gradient.
-    pub(super) fn zero_grad(&mut self) {
+    pub(crate) fn zero_grad(&mut self) {
         for var in &mut self.vars {
             var.param.zero_grad();
         }
@@ -69,7 +69,7 @@ impl Adam {
 
     /// Scales the gradients so that their global 2-norm is at most `max_norm`, as PyTorch's
     /// `clip_grad_norm_`: `g *= min(1, max_norm / (norm + 1e-6))`.
-    pub(super) fn clip_grad_norm(&mut self, max_norm: f64) {
+    pub(crate) fn clip_grad_norm(&mut self, max_norm: f64) {
         tch::no_grad(|| {
             let mut grads: Vec<Tensor> = self.vars.iter().map(|v| v.param.grad()).filter(Tensor::defined).collect();
             if grads.is_empty() {
@@ -86,7 +86,7 @@ impl Adam {
 
     /// One Adam step with base learning rate `lr`: `m = b1 m + (1 - b1) g`,
     /// `v = b2 v + (1 - b2) g^2`, `p -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)`.
-    pub(super) fn step(&mut self, lr: f64) {
+    pub(crate) fn step(&mut self, lr: f64) {
         self.step += 1;
         let (b1, b2) = ADAM_BETAS;
         let t = self.step as f64;

@@ -27,7 +27,7 @@ use crate::space::ActionSpace;
 use crate::stack::{normalise, project};
 use crate::torch::{FlatBuilder, FlatMlp, to_vec};
 
-mod adam;
+pub(crate) mod adam;
 pub mod checkpoint;
 mod config;
 mod gae;

@@ -8,6 +8,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use prr_engine::artifact::{self, Model, Provenance};
+use prr_engine::baselines::Method;
 use prr_engine::runner::{self, Protocol};
 
 /// Arguments of `prrd experiment`.
@@ -33,6 +34,10 @@ pub struct ExperimentArgs {
     /// Worker threads (default: the number of cores).
     #[arg(long)]
     pub workers: Option<usize>,
+    /// The methods to run on key=3, comma-separated, in report order: prr, prr-weights-only,
+    /// prr-l0-only, ppo-scratch, mlsh, maml, maesn, or `all`.
+    #[arg(long, default_value = "all")]
+    pub methods: String,
     /// PPO hyperparameter overrides as JSON, e.g. '{"weight_lr_scale": 10}' (names as in PpoConfig).
     #[arg(long, value_name = "JSON")]
     pub ppo: Option<String>,
@@ -44,6 +49,10 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
         bail!("unknown experiment `{}`; known: fetch-the-key", a.name);
     }
     let mut p = Protocol::paper(a.seeds, a.scale)?;
+    p.methods = Method::parse_list(&a.methods).context("--methods")?;
+    if a.save_model.is_some() && !p.acquires() {
+        bail!("--save-model: no method of --methods reuses the acquired stack, so none is acquired");
+    }
     if let Some(w) = a.workers {
         p.workers = w.max(1);
     }

@@ -1,0 +1,432 @@
+//! MLSH, Meta Learning Shared Hierarchies (Frans et al. 2018, as openai/mlsh does it), the
+//! paper's baseline: a master policy picks one of `subs` sub-policies every `macro_duration`
+//! steps (a tenth of the picks uniformly at random), and the picked sub-policy acts. Each
+//! meta-iteration resets the master, samples a training task and runs `warmup` mini-episodes
+//! that update only the master, then `joint` mini-episodes that update the master and the
+//! sub-policies. Both levels learn with PPO (clip 0.2, no entropy bonus, 10 epochs, clipped value
+//! loss, GAE with lambda 0.98), each network with its own critic. The new task gets a new master;
+//! the sub-policies are kept and fine-tuned in the joint phase.
+//!
+//! A mini-episode here is `mini_episode` whole episodes rather than the reference's fixed
+//! number of steps, so that the budgets count episodes as the paper's do. An episode's end (goal
+//! or step limit) ends its GAE trace.
+use rand::Rng as _;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+use super::net::{self, Params, TaskRunner};
+use crate::env::Rng;
+use crate::error::Result;
+use crate::mlp::Mlp;
+use crate::ppo::adam::Adam;
+use crate::ppo::{Episode, TaskEnv};
+use crate::rng::Stream;
+
+/// MLSH's hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MlshConfig {
+    /// Hidden layers of the master, the sub-policies and their critics.
+    pub hidden: Vec<usize>,
+    /// Number of sub-policies (the paper: four skills).
+    pub subs: usize,
+    /// Steps between two picks of the master. 10: a room is 5x5 cells, so a pick lasts about
+    /// one crossing of a room (to its key or its door), the granularity of a FetchTheKey skill.
+    pub macro_duration: usize,
+    /// Probability that a pick is uniform instead of the master's (the reference: 0.1).
+    pub random_pick: f64,
+    /// Mini-episodes per meta-iteration that update only the master.
+    pub warmup: usize,
+    /// Mini-episodes per meta-iteration that update the master and the sub-policies.
+    pub joint: usize,
+    /// Episodes per mini-episode.
+    pub mini_episode: usize,
+    /// Adam's learning rate of the master (the reference: 0.01).
+    pub master_lr: f64,
+    /// Adam's learning rate of the sub-policies (the reference: 3e-5; see the README).
+    pub sub_lr: f64,
+    /// Discount, per step for the sub-policies and per pick for the master.
+    pub gamma: f32,
+    /// GAE's lambda.
+    pub gae_lambda: f32,
+    /// PPO's clip range.
+    pub clip: f64,
+    /// PPO epochs per update.
+    pub epochs: usize,
+    /// Rows per minibatch of the master's update (the reference: 64).
+    pub master_minibatch: usize,
+    /// Minibatches per epoch of a sub-policy's update (the reference: 15).
+    pub sub_minibatches: usize,
+    /// Global gradient-norm clip of every update.
+    pub max_grad_norm: f64,
+}
+
+impl Default for MlshConfig {
+    fn default() -> Self {
+        MlshConfig {
+            hidden: vec![64, 64],
+            subs: 4,
+            macro_duration: 10,
+            random_pick: 0.1,
+            warmup: 8,
+            joint: 16,
+            mini_episode: 8,
+            master_lr: 0.01,
+            sub_lr: 3e-4,
+            gamma: 0.99,
+            gae_lambda: 0.98,
+            clip: 0.2,
+            epochs: 10,
+            master_minibatch: 64,
+            sub_minibatches: 15,
+            max_grad_norm: 0.5,
+        }
+    }
+}
+
+/// A policy, its critic and their optimiser.
+pub struct ActorCritic {
+    /// The policy's logits.
+    pub actor: Params,
+    /// The state value.
+    pub critic: Params,
+    opt: Adam,
+    lr: f64,
+}
+
+impl ActorCritic {
+    fn new(obs: usize, outputs: usize, hidden: &[usize], lr: f64, rng: &mut Rng) -> Self {
+        let actor = net::init(&[&[obs][..], hidden, &[outputs]].concat(), 0.01, rng);
+        let critic = net::init(&[&[obs][..], hidden, &[1]].concat(), 1.0, rng);
+        let opt = Adam::new(&actor.iter().chain(&critic).map(|p| (p, 1.0)).collect::<Vec<_>>());
+        ActorCritic { actor, critic, opt, lr }
+    }
+
+    /// Every number of the policy and the critic, bit for bit.
+    pub fn bits(&self) -> Vec<u32> {
+        [net::bits(&self.actor), net::bits(&self.critic)].concat()
+    }
+
+    /// PPO on `s` with its advantages `adv` and returns `ret` (clipped surrogate, clipped value
+    /// loss, no entropy bonus).
+    fn update(&mut self, s: &Samples, (adv, ret): (&[f32], &[f32]), cfg: &MlshConfig, minibatch: usize, rng: &mut Rng) {
+        let n = s.actions.len();
+        if n == 0 {
+            return;
+        }
+        let obs_size = s.obs.len() / n;
+        let t = |v: &[f32]| Tensor::from_slice(v);
+        let (obs, acts) = (t(&s.obs).view([n as i64, obs_size as i64]), Tensor::from_slice(&s.actions));
+        let (old_logp, old_v, adv, ret) = (t(&s.logp), t(&s.values), t(&normalised(adv)), t(ret));
+        let mut idx: Vec<i64> = (0..n as i64).collect();
+        for _ in 0..cfg.epochs {
+            idx.shuffle(rng);
+            for chunk in idx.chunks(minibatch.max(1)) {
+                let i = Tensor::from_slice(chunk);
+                let x = obs.index_select(0, &i);
+                let logp = net::log_probs(&net::forward(&self.actor, &x), &acts.index_select(0, &i));
+                let ratio = (logp - old_logp.index_select(0, &i)).exp();
+                let a = adv.index_select(0, &i);
+                let pg = -(&ratio * &a).min_other(&(ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * &a));
+                let v = net::forward(&self.critic, &x).squeeze_dim(1);
+                let (r, v_old) = (ret.index_select(0, &i), old_v.index_select(0, &i));
+                let v_clipped = &v_old + (&v - &v_old).clamp(-cfg.clip, cfg.clip);
+                let v_loss = (&v - &r).square().max_other(&(v_clipped - &r).square());
+                let loss = pg.mean(Kind::Float) + v_loss.mean(Kind::Float) * 0.25;
+                self.opt.zero_grad();
+                loss.backward();
+                self.opt.clip_grad_norm(cfg.max_grad_norm);
+                self.opt.step(self.lr);
+            }
+        }
+    }
+}
+
+fn normalised(xs: &[f32]) -> Vec<f32> {
+    let n = xs.len().max(1) as f32;
+    let mean = xs.iter().sum::<f32>() / n;
+    let std = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n).sqrt();
+    xs.iter().map(|x| (x - mean) / (std + 1e-8)).collect()
+}
+
+/// PPO samples of one network, in the order they were taken.
+#[derive(Clone, Debug, Default)]
+pub struct Samples {
+    obs: Vec<f32>,
+    actions: Vec<i64>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    /// The sample is the last of its episode.
+    last: Vec<bool>,
+}
+
+impl Samples {
+    fn push(&mut self, obs: &[f32], action: usize, logp: f32, value: f32) {
+        self.obs.extend_from_slice(obs);
+        self.actions.push(action as i64);
+        self.logp.push(logp);
+        self.values.push(value);
+        self.rewards.push(0.0);
+        self.last.push(false);
+    }
+
+    /// GAE advantages and returns; every episode's end ends the trace.
+    fn gae(&self, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+        let n = self.values.len();
+        let mut adv = vec![0.0f32; n];
+        let mut next = (0.0f32, 0.0f32);
+        for i in (0..n).rev() {
+            if self.last[i] {
+                next = (0.0, 0.0);
+            }
+            let delta = self.rewards[i] + gamma * next.0 - self.values[i];
+            adv[i] = delta + gamma * lambda * next.1;
+            next = (self.values[i], adv[i]);
+        }
+        let ret = adv.iter().zip(&self.values).map(|(a, v)| a + v).collect();
+        (adv, ret)
+    }
+
+    /// The samples at `rows`, in order (rewards and episode ends are left out: the advantages
+    /// are traced before).
+    fn select(&self, rows: &[usize], obs_size: usize) -> Samples {
+        let mut s = Samples::default();
+        for &i in rows {
+            s.obs.extend_from_slice(&self.obs[i * obs_size..(i + 1) * obs_size]);
+            s.actions.push(self.actions[i]);
+            s.logp.push(self.logp[i]);
+            s.values.push(self.values[i]);
+        }
+        s
+    }
+}
+
+/// What one mini-episode played.
+#[derive(Clone, Debug, Default)]
+pub struct Rollout {
+    /// The master's picks: the observation, the sub-policy, the reward until the next pick.
+    pub master: Samples,
+    /// Every step of the sub-policies, with the advantages of the acting sub-policy's critic.
+    pub steps: Samples,
+    /// The sub-policy acting at each step.
+    pub acting: Vec<usize>,
+    /// Per episode, the steps at which the master picked.
+    pub picks: Vec<Vec<usize>>,
+    /// The episodes.
+    pub episodes: Vec<Episode>,
+}
+
+/// An MLSH learner: the master and the shared sub-policies.
+pub struct Mlsh {
+    /// The master policy over sub-policies.
+    pub master: ActorCritic,
+    /// The sub-policies over actions.
+    pub subs: Vec<ActorCritic>,
+    cfg: MlshConfig,
+    obs_size: usize,
+    init_rng: Rng,
+    rng: Rng,
+}
+
+impl Mlsh {
+    /// A master and `cfg.subs` fresh sub-policies for observations of `obs_size` and `actions`.
+    pub fn new(obs_size: usize, actions: usize, seed: u64, cfg: &MlshConfig) -> Self {
+        tch::set_num_threads(1);
+        let mut init_rng = Stream::ModuleInit.rng(seed);
+        let subs = (0..cfg.subs).map(|_| ActorCritic::new(obs_size, actions, &cfg.hidden, cfg.sub_lr, &mut init_rng)).collect();
+        let master = ActorCritic::new(obs_size, cfg.subs, &cfg.hidden, cfg.master_lr, &mut init_rng);
+        Mlsh { master, subs, cfg: cfg.clone(), obs_size, init_rng, rng: Stream::Policy.rng(seed) }
+    }
+
+    /// A new master (fresh parameters and optimiser), as at the start of every meta-iteration.
+    pub fn reset_master(&mut self) {
+        let c = &self.cfg;
+        self.master = ActorCritic::new(self.obs_size, c.subs, &c.hidden, c.master_lr, &mut self.init_rng);
+    }
+
+    /// Plays `n` episodes on `runner`: the master picks every `macro_duration` steps.
+    pub fn play(&mut self, runner: &mut TaskRunner, n: usize) -> Rollout {
+        let policies = |ac: &ActorCritic| (net::to_mlp(&ac.actor), net::to_mlp(&ac.critic));
+        let master = policies(&self.master);
+        let subs: Vec<(Mlp, Mlp)> = self.subs.iter().map(policies).collect();
+        let (cfg, rng) = (&self.cfg, &mut self.rng);
+        let mut r = Rollout::default();
+        for _ in 0..n {
+            let (mut sub, mut picks) = (0usize, Vec::new());
+            let trajectory = runner.episode(|obs, t| {
+                if t % cfg.macro_duration == 0 {
+                    let (choice, logp) = net::sample(&master.0.forward_vec(obs, 1), rng);
+                    sub = if rng.random::<f64>() < cfg.random_pick { rng.random_range(0..cfg.subs) } else { choice };
+                    let logp = if sub == choice { logp } else { log_prob_of(&master.0, obs, sub) };
+                    r.master.push(obs, sub, logp, master.1.forward_vec(obs, 1)[0]);
+                    picks.push(t);
+                }
+                let (a, logp) = net::sample(&subs[sub].0.forward_vec(obs, 1), rng);
+                r.steps.push(obs, a, logp, subs[sub].1.forward_vec(obs, 1)[0]);
+                r.acting.push(sub);
+                a
+            });
+            // Rewards go to the steps, and to the master's pick that was acting.
+            let first = r.steps.rewards.len() - trajectory.rewards.len();
+            r.steps.rewards[first..].copy_from_slice(&trajectory.rewards);
+            let first_pick = r.master.rewards.len() - picks.len();
+            for (t, rew) in trajectory.rewards.iter().enumerate() {
+                r.master.rewards[first_pick + t / cfg.macro_duration] += rew;
+            }
+            for last in [r.steps.last.last_mut(), r.master.last.last_mut()].into_iter().flatten() {
+                *last = true;
+            }
+            r.episodes.push(trajectory.record(0));
+            r.picks.push(picks);
+        }
+        r
+    }
+
+    /// One mini-episode of `n` episodes: the master is updated, the sub-policies too when `joint`.
+    pub fn mini_episode(&mut self, runner: &mut TaskRunner, n: usize, joint: bool) -> Rollout {
+        let r = self.play(runner, n);
+        let (cfg, obs) = (self.cfg.clone(), self.obs_size);
+        let (adv, ret) = r.master.gae(cfg.gamma, cfg.gae_lambda);
+        self.master.update(&r.master, (&adv, &ret), &cfg, cfg.master_minibatch, &mut self.rng);
+        if joint {
+            // Advantages are traced along each episode, whichever sub-policy acted.
+            let (adv, ret) = r.steps.gae(cfg.gamma, cfg.gae_lambda);
+            for k in 0..self.subs.len() {
+                let rows: Vec<usize> = (0..r.acting.len()).filter(|&i| r.acting[i] == k).collect();
+                let s = r.steps.select(&rows, obs);
+                let (a, g): (Vec<f32>, Vec<f32>) = rows.iter().map(|&i| (adv[i], ret[i])).unzip();
+                let minibatch = rows.len().div_ceil(cfg.sub_minibatches.max(1));
+                self.subs[k].update(&s, (&a, &g), &cfg, minibatch, &mut self.rng);
+            }
+        }
+        r
+    }
+
+    /// Mini-episodes on `runner` from a new master until `budget` episodes are played (or
+    /// `warmup + joint` mini-episodes when `one_iteration`); returns the episodes.
+    pub fn train_master(&mut self, runner: &mut TaskRunner, budget: u64, one_iteration: bool, tick: &(dyn Fn(u64) + Sync)) -> Vec<Episode> {
+        self.reset_master();
+        let mut out = Vec::new();
+        for mini in 0.. {
+            let n = net::take(budget, out.len() as u64, self.cfg.mini_episode);
+            if n == 0 || (one_iteration && mini >= self.cfg.warmup + self.cfg.joint) {
+                break;
+            }
+            out.extend(self.mini_episode(runner, n, mini >= self.cfg.warmup).episodes);
+            tick(n as u64);
+        }
+        out
+    }
+}
+
+/// log pi(sub | obs) of the master `mlp`.
+fn log_prob_of(mlp: &Mlp, obs: &[f32], sub: usize) -> f32 {
+    let logits = mlp.forward_vec(obs, 1);
+    crate::stack::Distribution::Categorical { logits: &logits }.log_prob(&crate::space::Action::Discrete(sub))
+}
+
+/// MLSH meta-trained on `train` (a task sampled per meta-iteration) for `meta_episodes`, then
+/// a new master with the sub-policies kept on `test` for `episodes`.
+pub fn run(
+    train: &[TaskEnv],
+    test: &TaskEnv,
+    meta_episodes: u64,
+    episodes: u64,
+    seed: u64,
+    cfg: &MlshConfig,
+    tick: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<Episode>> {
+    let mut runners = train
+        .iter()
+        .enumerate()
+        .map(|(i, t)| TaskRunner::new(t, Stream::EnvSlot(i as u64).rng(seed)))
+        .collect::<Result<Vec<_>>>()?;
+    let (obs_size, actions) = super::spaces(&runners)?;
+    let mut test = super::test_runner(test, train.len(), seed, obs_size)?;
+    let mut mlsh = Mlsh::new(obs_size, actions, seed, cfg);
+    let mut task_rng = Stream::EnvSlot(train.len() as u64 + 1).rng(seed);
+    let mut done = 0u64;
+    while done < meta_episodes {
+        let i = task_rng.random_range(0..runners.len());
+        done += mlsh.train_master(&mut runners[i], meta_episodes - done, true, tick).len() as u64;
+    }
+    Ok(mlsh.train_master(&mut test, episodes, false, tick))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::baselines::tests::{key, tiny_hidden};
+
+    fn tiny() -> MlshConfig {
+        MlshConfig { hidden: tiny_hidden(), macro_duration: 3, warmup: 1, joint: 1, mini_episode: 2, epochs: 2, ..MlshConfig::default() }
+    }
+
+    fn setup(seed: u64) -> (Mlsh, TaskRunner) {
+        let runner = TaskRunner::new(&key(1), Stream::EnvSlot(0).rng(seed)).unwrap();
+        (Mlsh::new(runner.obs_size, runner.actions, seed, &tiny()), runner)
+    }
+
+    #[test]
+    fn the_master_picks_exactly_every_macro_duration_steps() {
+        let (mut m, mut runner) = setup(1);
+        let r = m.play(&mut runner, 3);
+        let mut step = 0;
+        for (e, picks) in r.episodes.iter().zip(&r.picks) {
+            let len = e.length as usize;
+            assert_eq!(picks, &(0..len).step_by(3).collect::<Vec<_>>());
+            // The acting sub-policy changes only at a pick.
+            for t in 1..len {
+                if t % 3 != 0 {
+                    assert_eq!(r.acting[step + t], r.acting[step + t - 1], "switched at step {t}");
+                }
+            }
+            step += len;
+        }
+        assert_eq!(r.acting.len(), step);
+        assert_eq!(r.master.actions.len(), r.picks.iter().map(Vec::len).sum::<usize>());
+        // Four sub-policies, all of them picked at some point in 3 long random episodes.
+        assert!((0..4).all(|k| r.acting.contains(&k)), "{:?}", r.acting);
+        // The master's rewards add up to the episodes' returns.
+        let total: f32 = r.episodes.iter().map(|e| e.ret).sum();
+        assert!((r.master.rewards.iter().sum::<f32>() - total).abs() < 1e-4);
+    }
+
+    #[test]
+    fn warm_up_updates_only_the_master_and_the_joint_phase_the_sub_policies() {
+        let (mut m, mut runner) = setup(2);
+        let subs0: Vec<Vec<u32>> = m.subs.iter().map(ActorCritic::bits).collect();
+        let master0 = m.master.bits();
+        let r = m.mini_episode(&mut runner, 2, false);
+        assert_ne!(m.master.bits(), master0, "warm-up did not update the master");
+        assert_eq!(m.subs.iter().map(ActorCritic::bits).collect::<Vec<_>>(), subs0, "warm-up changed a sub-policy");
+        let master1 = m.master.bits();
+        let r2 = m.mini_episode(&mut runner, 2, true);
+        assert_ne!(m.master.bits(), master1, "the joint phase updates the master too");
+        for (k, before) in subs0.iter().enumerate() {
+            let acted = r2.acting.contains(&k);
+            assert_eq!(&m.subs[k].bits() != before, acted, "sub-policy {k} (acted: {acted})");
+        }
+        assert_eq!(r.episodes.len(), 2);
+        // A reset master is new; the sub-policies stay.
+        let subs2: Vec<Vec<u32>> = m.subs.iter().map(ActorCritic::bits).collect();
+        m.reset_master();
+        assert_ne!(m.master.bits(), master1);
+        assert_eq!(m.subs.iter().map(ActorCritic::bits).collect::<Vec<_>>(), subs2);
+    }
+
+    #[test]
+    fn small_run_has_the_budgets_and_is_deterministic() {
+        let count = std::sync::atomic::AtomicU64::new(0);
+        let tick = |n: u64| {
+            count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+        };
+        let a = run(&[key(1), key(2)], &key(3), 9, 5, 5, &tiny(), &tick).unwrap();
+        assert_eq!(a.len(), 5);
+        assert_eq!(count.load(std::sync::atomic::Ordering::Relaxed), 14);
+        assert_eq!(a, run(&[key(1), key(2)], &key(3), 9, 5, 5, &tiny(), &|_| {}).unwrap());
+        assert_ne!(a, run(&[key(1), key(2)], &key(3), 9, 5, 6, &tiny(), &|_| {}).unwrap());
+    }
+}

@@ -1,0 +1,211 @@
+//! The meta-learning baselines the paper compares PRR with in figure 4: MLSH ([`mlsh`], Frans
+//! et al. 2018), MAML ([`maml`], Finn et al. 2017) and MAESN ([`maesn`], Gupta et al. 2018).
+//! Each meta-trains on the training tasks (key=1 and key=2) for its own budget, then learns the
+//! new task (key=3), and returns every episode of that phase: the learning curve the
+//! experiment's table and plot use. [`Method`] names every method of the experiment.
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::algo::TransferKind;
+use crate::error::{Error, Result};
+use crate::ppo::{Episode, TaskEnv};
+use crate::rng::Stream;
+
+pub mod maesn;
+pub mod maml;
+pub mod mlsh;
+pub mod net;
+
+use net::TaskRunner;
+
+/// A method of the FetchTheKey experiment: a way of reusing the acquired stack, or a baseline.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// A transfer of the acquired stack (PRR, weights-only, L0-only) or PPO from scratch.
+    Transfer(TransferKind),
+    /// MLSH: a master policy over four sub-policies.
+    Mlsh,
+    /// MAML with a policy-gradient inner step.
+    Maml,
+    /// MAESN: MAML over a per-task latent fed to a shared policy.
+    Maesn,
+}
+
+impl Method {
+    /// Every method, in the order the experiment reports them (which also gives each its seed).
+    pub const ALL: [Method; 7] = [
+        Method::Transfer(TransferKind::Residual),
+        Method::Transfer(TransferKind::WeightsOnly),
+        Method::Transfer(TransferKind::FinetuneL0),
+        Method::Transfer(TransferKind::Scratch),
+        Method::Mlsh,
+        Method::Maml,
+        Method::Maesn,
+    ];
+
+    /// The method's name in reports and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Transfer(k) => k.method_name(),
+            Method::Mlsh => "mlsh",
+            Method::Maml => "maml",
+            Method::Maesn => "maesn",
+        }
+    }
+
+    /// Its index in [`ALL`](Self::ALL).
+    pub fn index(self) -> usize {
+        Method::ALL.iter().position(|m| *m == self).unwrap_or(0)
+    }
+
+    /// Parses a comma-separated list of names (`all` for every method), refusing an unknown
+    /// name, a repeated one or an empty list with [`Error::InvalidParameter`] (`methods`).
+    pub fn parse_list(s: &str) -> Result<Vec<Method>> {
+        if s.trim() == "all" {
+            return Ok(Method::ALL.to_vec());
+        }
+        let mut out: Vec<Method> = Vec::new();
+        for name in s.split(',').map(str::trim) {
+            let m: Method = name.parse()?;
+            if out.contains(&m) {
+                return Err(Error::param("methods", format!("`{name}` is given twice")));
+            }
+            out.push(m);
+        }
+        Ok(out)
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Method {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Method::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let known: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+            Error::param("methods", format!("unknown method `{s}`; known: {}", known.join(", ")))
+        })
+    }
+}
+
+/// The hyperparameters of the three baselines.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct BaselineConfig {
+    /// MLSH's.
+    pub mlsh: mlsh::MlshConfig,
+    /// MAML's.
+    pub maml: maml::MamlConfig,
+    /// MAESN's.
+    pub maesn: maesn::MaesnConfig,
+}
+
+/// Runs baseline `method` (MLSH, MAML or MAESN): meta-training on `train` for `meta_episodes`,
+/// then `episodes` on `test`, whose episodes it returns; `tick` hears of every episode played.
+/// A transfer method is refused (the experiment runs those through [`TransferKind::run`]).
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    method: Method,
+    train: &[TaskEnv],
+    test: &TaskEnv,
+    meta_episodes: u64,
+    episodes: u64,
+    seed: u64,
+    cfg: &BaselineConfig,
+    tick: &(dyn Fn(u64) + Sync),
+) -> Result<Vec<Episode>> {
+    if train.is_empty() {
+        return Err(Error::param("tasks", "a baseline needs at least one training task"));
+    }
+    if episodes == 0 {
+        return Err(Error::param("budget", "must be at least 1 episode on the new task"));
+    }
+    match method {
+        Method::Mlsh => mlsh::run(train, test, meta_episodes, episodes, seed, &cfg.mlsh, tick),
+        Method::Maml => maml::run(train, test, meta_episodes, episodes, seed, &cfg.maml, tick),
+        Method::Maesn => maesn::run(train, test, meta_episodes, episodes, seed, &cfg.maesn, tick),
+        Method::Transfer(k) => Err(Error::FailedPrecondition(format!("{} is not a meta-learning baseline", k.method_name()))),
+    }
+}
+
+/// The observation size and action count the runners share (refused when they differ).
+fn spaces(runners: &[TaskRunner]) -> Result<(usize, usize)> {
+    let first = runners.first().ok_or_else(|| Error::param("tasks", "no task"))?;
+    for r in runners {
+        if (r.obs_size, r.actions) != (first.obs_size, first.actions) {
+            return Err(Error::FailedPrecondition(format!(
+                "task {} has {} observation numbers and {} actions; task {} has {} and {}",
+                r.task.name, r.obs_size, r.actions, first.task.name, first.obs_size, first.actions
+            )));
+        }
+    }
+    Ok((first.obs_size, first.actions))
+}
+
+/// The runner of the new task (environment slot `slot`), checked against the training tasks'
+/// observation size.
+fn test_runner(test: &TaskEnv, slot: usize, seed: u64, obs_size: usize) -> Result<TaskRunner> {
+    let r = TaskRunner::new(test, Stream::EnvSlot(slot as u64).rng(seed))?;
+    if r.obs_size != obs_size {
+        return Err(Error::FailedPrecondition(format!(
+            "the new task {} has {} observation numbers; the training tasks {obs_size}",
+            test.name, r.obs_size
+        )));
+    }
+    Ok(r)
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::env::EnvSpec;
+
+    /// FetchTheKey with `k` keys.
+    pub(crate) fn key(k: usize) -> TaskEnv {
+        TaskEnv { name: format!("key{k}"), env: EnvSpec::new("fetch-the-key").with("keys", k) }
+    }
+
+    /// Small networks for fast tests.
+    pub(crate) fn tiny_hidden() -> Vec<usize> {
+        vec![16]
+    }
+
+    #[test]
+    fn method_names_parse_back_and_bad_lists_are_refused() {
+        for m in Method::ALL {
+            assert_eq!(m.name().parse::<Method>().unwrap(), m);
+            assert_eq!(Method::ALL[m.index()], m);
+        }
+        assert_eq!(Method::parse_list("mlsh, maml,maesn").unwrap(), [Method::Mlsh, Method::Maml, Method::Maesn]);
+        assert_eq!(Method::parse_list("all").unwrap(), Method::ALL);
+        for (bad, why) in [("mlsh,nope", "unknown method `nope`"), ("maml,maml", "twice"), ("", "unknown method ``")] {
+            let err = Method::parse_list(bad).unwrap_err();
+            assert!(matches!(&err, Error::InvalidParameter { name, reason } if name == "methods" && reason.contains(why)), "{err}");
+        }
+    }
+
+    #[test]
+    fn baselines_refuse_what_they_cannot_run() {
+        let cfg = BaselineConfig::default();
+        let tick = |_: u64| {};
+        let err = run(Method::Transfer(TransferKind::Residual), &[key(1)], &key(3), 1, 1, 0, &cfg, &tick).unwrap_err();
+        assert!(matches!(err, Error::FailedPrecondition(_)), "{err}");
+        let err = run(Method::Maml, &[], &key(3), 1, 1, 0, &cfg, &tick).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "tasks"), "{err}");
+        let err = run(Method::Mlsh, &[key(1)], &key(3), 1, 0, 0, &cfg, &tick).unwrap_err();
+        assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "budget"), "{err}");
+        let cart = TaskEnv { name: "cart".into(), env: EnvSpec::new("cartpole") };
+        for m in [Method::Mlsh, Method::Maml, Method::Maesn] {
+            let err = run(m, &[key(1)], &cart, 1, 1, 0, &cfg, &tick).unwrap_err();
+            assert!(matches!(err, Error::FailedPrecondition(ref r) if r.contains("observation")), "{m}: {err}");
+        }
+    }
+}

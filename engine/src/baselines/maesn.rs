@@ -139,8 +139,16 @@ impl Maesn {
         Ok(Maesn { policy, latents, alpha, opt, cfg: cfg.clone(), runners, rng: Stream::Policy.rng(seed), obs_size })
     }
 
-    /// `n` episodes on `runner` with the policy `policy`, one `z` from `latent` per episode.
-    fn play(&mut self, runner: Option<&mut TaskRunner>, i: usize, policy: &[Tensor], latent: &Latent, n: usize) -> (Vec<Trajectory>, LatentBatch) {
+    /// `n` episodes on `runner` (task `i`'s when none) with the policy `policy`, one `z` from
+    /// `latent` per episode; returns them and the noise of each `z`.
+    fn play(
+        &mut self,
+        runner: Option<&mut TaskRunner>,
+        i: usize,
+        policy: &[Tensor],
+        latent: &Latent,
+        n: usize,
+    ) -> (Vec<Trajectory>, Tensor) {
         let dim = self.cfg.latent_dim;
         let eps: Vec<f32> = (0..n * dim).map(|_| standard_normal(&mut self.rng)).collect();
         let eps = Tensor::from_slice(&eps).view([n as i64, dim as i64]);
@@ -150,9 +158,27 @@ impl Maesn {
             Some(r) => r,
             None => &mut self.runners[i],
         };
-        let trajs = runner.sample_episodes(&mlp, n, &z, &mut self.rng);
-        let pg = net::pg_batch(&trajs, self.obs_size, self.cfg.gamma);
-        (trajs, LatentBatch { pg, eps })
+        (runner.sample_episodes(&mlp, n, &z, &mut self.rng), eps)
+    }
+
+    /// The batch of episodes `trajs` played with the noise `eps`.
+    pub fn batch(&self, trajs: &[Trajectory], eps: Tensor) -> LatentBatch {
+        LatentBatch { pg: net::pg_batch(trajs, self.obs_size, self.cfg.gamma), eps }
+    }
+
+    /// The outer step: one Adam step of the policy, the latents and the step sizes on the mean of
+    /// the tasks' post-adaptation `losses`.
+    pub fn outer_step(&mut self, losses: &[Tensor]) {
+        self.opt.zero_grad();
+        Tensor::stack(losses, 0).mean(Kind::Float).backward();
+        self.opt.clip_grad_norm(self.cfg.max_grad_norm);
+        self.opt.step(self.cfg.meta_lr);
+    }
+
+    /// The post-adaptation loss of task latent `latent` adapted to `adapted`, on `post`: the
+    /// policy-gradient loss with the adapted latent and both KLs to the prior.
+    pub fn post_loss(&self, latent: &Latent, adapted: &Latent, post: &LatentBatch) -> Tensor {
+        self.loss(&self.policy, adapted, post) + latent.kl_to_prior() * self.cfg.kl_weight
     }
 
     /// The policy-gradient loss of `b` with the policy `policy` and the latents of `latent`.
@@ -189,16 +215,13 @@ impl Maesn {
                     let _ = self.play(None, i, &policy, &latent, r);
                     break;
                 }
-                let (_, pre) = self.play(None, i, &policy, &latent, r / 2);
-                let adapted = self.inner_step(&latent, &pre);
-                let (_, post) = self.play(None, i, &policy, &adapted, r - r / 2);
-                losses.push(self.loss(&policy, &adapted, &post) + latent.kl_to_prior() * self.cfg.kl_weight);
+                let (trajs, eps) = self.play(None, i, &policy, &latent, r / 2);
+                let adapted = self.inner_step(&latent, &self.batch(&trajs, eps));
+                let (trajs, eps) = self.play(None, i, &policy, &adapted, r - r / 2);
+                losses.push(self.post_loss(&latent, &adapted, &self.batch(&trajs, eps)));
             }
             if !losses.is_empty() {
-                self.opt.zero_grad();
-                Tensor::stack(&losses, 0).mean(Kind::Float).backward();
-                self.opt.clip_grad_norm(self.cfg.max_grad_norm);
-                self.opt.step(self.cfg.meta_lr);
+                self.outer_step(&losses);
             }
         }
     }
@@ -218,7 +241,8 @@ impl Maesn {
         let mut out = Vec::new();
         while (out.len() as u64) < episodes {
             let n = net::take(episodes, out.len() as u64, self.cfg.fast_batch);
-            let (trajs, b) = self.play(Some(test), 0, &policy, &latent, n);
+            let (trajs, eps) = self.play(Some(test), 0, &policy, &latent, n);
+            let b = self.batch(&trajs, eps);
             out.extend(trajs.iter().map(|t| t.record(0)));
             tick(n as u64);
             let loss = self.loss(&policy, &latent, &b);
@@ -254,7 +278,7 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::baselines::tests::{key, tiny_hidden};
+    use crate::baselines::tests::{key, rewarded, tiny_hidden};
 
     fn tiny() -> MaesnConfig {
         MaesnConfig { hidden: tiny_hidden(), fast_batch: 2, ..MaesnConfig::default() }
@@ -267,18 +291,22 @@ mod tests {
         let alpha0 = net::bits(&m.alpha);
         let latent0 = m.latents[0].bits();
         let (policy, latent) = (net::shallow(&m.policy), m.latent(0));
-        let (_, pre) = m.play(None, 0, &policy, &latent, 3);
-        let adapted = m.inner_step(&latent, &pre);
+        let (trajs, eps) = m.play(None, 0, &policy, &latent, 3);
+        let adapted = m.inner_step(&latent, &m.batch(&rewarded(trajs), eps));
         assert_eq!(net::bits(&m.policy), policy0, "the inner step changed the policy");
         assert_eq!(net::bits(&m.alpha), alpha0, "the inner step changed the step sizes");
         assert_eq!(m.latents[0].bits(), latent0, "the inner step changed the pre-update latent");
         assert_ne!(adapted.bits(), latent0, "the inner step did not move the latent");
-        // The outer step moves the policy, the latent of the task and the step sizes.
-        m.meta_train(4, &|_| {});
+        // The outer step moves the policy, the latent of the task and the step sizes, not the
+        // latent of a task that had no episode.
+        let (trajs, eps) = m.play(None, 0, &policy, &adapted, 3);
+        let post = m.batch(&rewarded(trajs), eps);
+        let loss = m.post_loss(&latent, &adapted, &post);
+        m.outer_step(&[loss]);
         assert_ne!(net::bits(&m.policy), policy0);
         assert_ne!(m.latents[0].bits(), latent0);
         assert_ne!(net::bits(&m.alpha), alpha0);
-        assert_eq!(m.latents[1].bits(), Latent::prior(2).bits(), "task 2 had no budget left");
+        assert_eq!(m.latents[1].bits(), Latent::prior(2).bits());
     }
 
     #[test]

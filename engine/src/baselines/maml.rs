@@ -179,7 +179,7 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::baselines::tests::{key, tiny_hidden};
+    use crate::baselines::tests::{key, rewarded, tiny_hidden};
 
     fn tiny() -> MamlConfig {
         MamlConfig { hidden: tiny_hidden(), fast_batch: 2, ..MamlConfig::default() }
@@ -189,13 +189,13 @@ mod tests {
     fn inner_step_changes_only_the_fast_weights_and_the_outer_step_the_meta_parameters() {
         let mut m = Maml::new(&[key(1), key(2)], 3, &tiny()).unwrap();
         let theta0 = net::bits(&m.params);
-        let pre = m.sample(0, &net::shallow(&m.params), 2);
+        let pre = rewarded(m.sample(0, &net::shallow(&m.params), 2));
         let fast = m.inner_step(&m.batch(&pre));
         assert_eq!(net::bits(&m.params), theta0, "the inner step changed theta");
         assert_ne!(net::bits(&fast), theta0, "the inner step did not move the fast weights");
         // Second order: the fast weights depend on theta through the graph.
         assert!(fast.iter().all(Tensor::requires_grad));
-        let post = m.sample(0, &fast, 2);
+        let post = rewarded(m.sample(0, &fast, 2));
         let fast_bits = net::bits(&fast);
         let b = m.batch(&post);
         m.outer_step(&[(net::shallow(&fast), b)]);
@@ -214,7 +214,7 @@ mod tests {
             let m = Maml::new(&[key(1)], 4, &MamlConfig { first_order, ..tiny() }).unwrap();
             let mut rng = Stream::Policy.rng(9);
             let mut r = TaskRunner::new(&key(1), Stream::EnvSlot(0).rng(9)).unwrap();
-            let trajs = r.sample_episodes(&net::to_mlp(&m.params), 2, &[], &mut rng);
+            let trajs = rewarded(r.sample_episodes(&net::to_mlp(&m.params), 2, &[], &mut rng));
             let b = m.batch(&trajs);
             let fast = m.inner_step(&b);
             let loss = net::pg_loss(&net::forward(&fast, &b.obs), &b);

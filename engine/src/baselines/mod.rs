@@ -173,6 +173,15 @@ pub(crate) mod tests {
         TaskEnv { name: format!("key{k}"), env: EnvSpec::new("fetch-the-key").with("keys", k) }
     }
 
+    /// `trajs` with rewards that vary from step to step: the few episodes of a test with an
+    /// untrained policy rarely reach a key, and all-zero returns have no policy gradient.
+    pub(crate) fn rewarded(mut trajs: Vec<net::Trajectory>) -> Vec<net::Trajectory> {
+        for t in &mut trajs {
+            t.rewards.iter_mut().enumerate().for_each(|(i, r)| *r = (i % 7) as f32 * 0.1);
+        }
+        trajs
+    }
+
     /// Small networks for fast tests.
     pub(crate) fn tiny_hidden() -> Vec<usize> {
         vec![16]

@@ -8,8 +8,8 @@
 //! - [`rng`]: every random stream and sub-run seed, named; [`files`]: durable writes.
 
 pub mod algo;
-pub mod baselines;
 pub mod artifact;
+pub mod baselines;
 pub mod bench;
 pub mod env;
 pub mod error;

@@ -75,8 +75,7 @@ impl Protocol {
 
     /// Episodes of one seed over all phases and methods.
     pub fn episodes_per_seed(&self) -> u64 {
-        let acquisition =
-            if self.acquires() { self.l0_episodes + self.l11_episodes + self.l12_episodes } else { 0 };
+        let acquisition = if self.acquires() { self.l0_episodes + self.l11_episodes + self.l12_episodes } else { 0 };
         let meta = self.methods.iter().filter(|m| !matches!(m, Method::Transfer(_))).count() as u64;
         acquisition + self.methods.len() as u64 * self.transfer_episodes + meta * self.meta_episodes
     }
@@ -145,7 +144,8 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
         let s = SubRun::Transfer(method.index() as u64).seed(seed);
         let Method::Transfer(kind) = method else {
             let train = [key_task(1), key_task(2)];
-            let eps = baselines::run(method, &train, &task, p.meta_episodes, p.transfer_episodes, s, &p.baselines, tick)?;
+            let eps =
+                baselines::run(method, &train, &task, p.meta_episodes, p.transfer_episodes, s, &p.baselines, tick)?;
             steps += eps.iter().map(|e| u64::from(e.length)).sum::<u64>();
             transfer.push((method, eps, WeightHistory::new()));
             continue;

@@ -250,7 +250,10 @@ impl Maesn {
             vars.extend(net::shallow(&policy));
             let g = net::grads(&loss, &vars, false);
             let stepped = net::sgd_step(&vars[..2], &g[..2], &alpha);
-            latent = Latent { mu: stepped[0].detach().set_requires_grad(true), log_sigma: stepped[1].detach().set_requires_grad(true) };
+            latent = Latent {
+                mu: stepped[0].detach().set_requires_grad(true),
+                log_sigma: stepped[1].detach().set_requires_grad(true),
+            };
             if self.cfg.adapt_policy {
                 policy = net::leaves(&net::sgd_step(&policy, &g[2..], &[Tensor::from(self.cfg.policy_fast_lr)]));
             }

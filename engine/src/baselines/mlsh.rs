@@ -235,7 +235,9 @@ impl Mlsh {
     pub fn new(obs_size: usize, actions: usize, seed: u64, cfg: &MlshConfig) -> Self {
         tch::set_num_threads(1);
         let mut init_rng = Stream::ModuleInit.rng(seed);
-        let subs = (0..cfg.subs).map(|_| ActorCritic::new(obs_size, actions, &cfg.hidden, cfg.sub_lr, &mut init_rng)).collect();
+        let subs = (0..cfg.subs)
+            .map(|_| ActorCritic::new(obs_size, actions, &cfg.hidden, cfg.sub_lr, &mut init_rng))
+            .collect();
         let master = ActorCritic::new(obs_size, cfg.subs, &cfg.hidden, cfg.master_lr, &mut init_rng);
         Mlsh { master, subs, cfg: cfg.clone(), obs_size, init_rng, rng: Stream::Policy.rng(seed) }
     }
@@ -306,7 +308,13 @@ impl Mlsh {
 
     /// Mini-episodes on `runner` from a new master until `budget` episodes are played (or
     /// `warmup + joint` mini-episodes when `one_iteration`); returns the episodes.
-    pub fn train_master(&mut self, runner: &mut TaskRunner, budget: u64, one_iteration: bool, tick: &(dyn Fn(u64) + Sync)) -> Vec<Episode> {
+    pub fn train_master(
+        &mut self,
+        runner: &mut TaskRunner,
+        budget: u64,
+        one_iteration: bool,
+        tick: &(dyn Fn(u64) + Sync),
+    ) -> Vec<Episode> {
         self.reset_master();
         let mut out = Vec::new();
         for mini in 0.. {
@@ -361,7 +369,15 @@ mod tests {
     use crate::baselines::tests::{key, tiny_hidden};
 
     fn tiny() -> MlshConfig {
-        MlshConfig { hidden: tiny_hidden(), macro_duration: 3, warmup: 1, joint: 1, mini_episode: 2, epochs: 2, ..MlshConfig::default() }
+        MlshConfig {
+            hidden: tiny_hidden(),
+            macro_duration: 3,
+            warmup: 1,
+            joint: 1,
+            mini_episode: 2,
+            epochs: 2,
+            ..MlshConfig::default()
+        }
     }
 
     fn setup(seed: u64) -> (Mlsh, TaskRunner) {

@@ -132,7 +132,9 @@ pub fn run(
         Method::Mlsh => mlsh::run(train, test, meta_episodes, episodes, seed, &cfg.mlsh, tick),
         Method::Maml => maml::run(train, test, meta_episodes, episodes, seed, &cfg.maml, tick),
         Method::Maesn => maesn::run(train, test, meta_episodes, episodes, seed, &cfg.maesn, tick),
-        Method::Transfer(k) => Err(Error::FailedPrecondition(format!("{} is not a meta-learning baseline", k.method_name()))),
+        Method::Transfer(k) => {
+            Err(Error::FailedPrecondition(format!("{} is not a meta-learning baseline", k.method_name())))
+        }
     }
 }
 
@@ -197,7 +199,10 @@ pub(crate) mod tests {
         assert_eq!(Method::parse_list("all").unwrap(), Method::ALL);
         for (bad, why) in [("mlsh,nope", "unknown method `nope`"), ("maml,maml", "twice"), ("", "unknown method ``")] {
             let err = Method::parse_list(bad).unwrap_err();
-            assert!(matches!(&err, Error::InvalidParameter { name, reason } if name == "methods" && reason.contains(why)), "{err}");
+            assert!(
+                matches!(&err, Error::InvalidParameter { name, reason } if name == "methods" && reason.contains(why)),
+                "{err}"
+            );
         }
     }
 

@@ -363,9 +363,15 @@ pub fn write_report(p: &Protocol, results: &[SeedResult], out: &Path, wall_secs:
     write_atomic(&paths[2], summary_markdown(p, results, wall_secs).as_bytes())?;
     let curve = out.join("key3.png");
     write_png(&curve_chart(results), &curve, 900, 540)?;
-    let wplot = out.join("weights.png");
-    write_png(&weights_chart(results), &wplot, 900, 540)?;
-    Ok(vec![paths[0].clone(), paths[1].clone(), paths[2].clone(), curve, wplot])
+    let mut files = vec![paths[0].clone(), paths[1].clone(), paths[2].clone(), curve];
+    // Only the PRR methods have weight vectors: a run of baselines alone has no weights figure.
+    let wchart = weights_chart(results);
+    if !wchart.series.is_empty() {
+        let wplot = out.join("weights.png");
+        write_png(&wchart, &wplot, 900, 540)?;
+        files.push(wplot);
+    }
+    Ok(files)
 }
 
 fn push_rows(

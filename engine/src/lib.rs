@@ -9,6 +9,7 @@
 
 pub mod algo;
 pub mod artifact;
+pub mod baselines;
 pub mod bench;
 pub mod env;
 pub mod error;

@@ -265,6 +265,9 @@ pub fn job_json(j: &pb::Job) -> serde_json::Value {
         "episodes": spec.episodes, "seed": spec.seed, "model": spec.model,
         "error": j.error, "result_model": j.result_model, "result_version": j.result_version,
         "resumes": j.resumes, "final_return": j.final_return,
+        "evaluations": j.evaluations.iter().map(|e| serde_json::json!({
+            "task": e.task, "greedy_return": e.greedy_return, "sampled_return": e.sampled_return, "episodes": e.episodes,
+        })).collect::<Vec<_>>(),
         "created_unix": j.created.map(|t| t.seconds), "started_unix": j.started.map(|t| t.seconds),
         "finished_unix": j.finished.map(|t| t.seconds),
         "progress": {
@@ -323,6 +326,13 @@ fn show(out: &mut dyn Write, j: &pb::Job) -> anyhow::Result<()> {
             "  wrote {} version {} (final mean return {:.2})",
             j.result_model, j.result_version, j.final_return
         )?;
+        for e in &j.evaluations {
+            writeln!(
+                out,
+                "  {}: greedy {:.2}, sampled {:.2} (mean return over {} episodes each)",
+                e.task, e.greedy_return, e.sampled_return, e.episodes
+            )?;
+        }
     }
     Ok(())
 }

@@ -9,7 +9,8 @@ use crate::stack::Stack;
 
 /// CleanRL's `ppo.py` CartPole defaults: 4 envs x 128 steps, 4 epochs of 4 minibatches.
 pub fn cleanrl_cartpole() -> PpoConfig {
-    PpoConfig { num_envs: 4, num_steps: 128, ..PpoConfig::default() }
+    // CleanRL's entropy coefficient is constant.
+    PpoConfig { num_envs: 4, num_steps: 128, entropy_anneal: 0.0, ..PpoConfig::default() }
 }
 
 /// The CartPole task.

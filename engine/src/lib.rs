@@ -4,7 +4,8 @@
 //! - [`env`](mod@env): environments behind one trait (FetchTheKey, CartPole).
 //! - [`ppo`] and [`algo`]: PPO and the paper's Algorithms 1, 2 and 3 plus the baselines.
 //! - [`artifact`], [`onnx`], [`runtime`]: model folders, ONNX export, ONNX Runtime inference.
-//! - [`runner`]: the FetchTheKey experiment of section 4.1.
+//! - [`runner`]: the FetchTheKey experiment of section 4.1; [`evaluate`]: greedy and sampled
+//!   evaluation of a task.
 //! - [`rng`]: every random stream and sub-run seed, named; [`files`]: durable writes.
 
 pub mod algo;
@@ -12,6 +13,7 @@ pub mod artifact;
 pub mod bench;
 pub mod env;
 pub mod error;
+pub mod evaluate;
 pub mod files;
 pub mod mlp;
 pub mod onnx;

@@ -9,13 +9,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::{self, AcquireObserver, AcquireStart, MaskPhase, PhaseTraining, TransferKind};
 use crate::env::EnvSpec;
-use crate::env::fetch_the_key;
+use crate::env::fetch_the_key::{self, Layout};
 use crate::error::{Error, Result};
+use crate::evaluate::{self, Evaluation};
 use crate::files::write_atomic;
 use crate::plot::{Chart, Series, write_png};
 use crate::ppo::{Budget, Episode, Hooks, Outcome, PpoConfig, Progress, TaskEnv};
 use crate::rng::SubRun;
-use crate::stack::Stack;
+use crate::stack::{Stack, normalise};
 
 /// The experiment's protocol: episode budgets from the paper, times `scale`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -34,6 +35,8 @@ pub struct Protocol {
     pub transfer_episodes: u64,
     /// PPO hyperparameters, the same for every method.
     pub ppo: PpoConfig,
+    /// The FetchTheKey map of every task (the paper's: [`Layout::Grid`]).
+    pub layout: Layout,
     /// Worker threads (seeds run in parallel).
     pub workers: usize,
 }
@@ -56,6 +59,7 @@ impl Protocol {
             l12_episodes: s(4000.0),
             transfer_episodes: s(7000.0),
             ppo: PpoConfig::default(),
+            layout: Layout::Grid,
             workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
         })
     }
@@ -66,17 +70,22 @@ impl Protocol {
     }
 }
 
-/// A FetchTheKey task with `keys` keys: named `key{keys}`.
-pub fn key_task(keys: usize) -> TaskEnv {
-    TaskEnv { name: format!("key{keys}"), env: EnvSpec::new(fetch_the_key::ID).with("keys", keys) }
+/// A FetchTheKey task with `keys` keys on the map `layout`: named `key{keys}`.
+pub fn key_task(keys: usize, layout: Layout) -> TaskEnv {
+    let env = EnvSpec::new(fetch_the_key::ID).with("keys", keys).with("layout", layout.name());
+    TaskEnv { name: format!("key{keys}"), env }
 }
 
 /// The acquisition phases of the paper (Algorithm 2 with masks `m0 = [1, 1]`, `m11 = [1, 0]`, `m12 = [0, 1]`).
 pub fn acquisition_phases(p: &Protocol) -> Vec<MaskPhase> {
     vec![
-        MaskPhase { level: 0, tasks: vec![key_task(1), key_task(2)], budget: Budget::Episodes(p.l0_episodes) },
-        MaskPhase { level: 1, tasks: vec![key_task(1)], budget: Budget::Episodes(p.l11_episodes) },
-        MaskPhase { level: 1, tasks: vec![key_task(2)], budget: Budget::Episodes(p.l12_episodes) },
+        MaskPhase {
+            level: 0,
+            tasks: vec![key_task(1, p.layout), key_task(2, p.layout)],
+            budget: Budget::Episodes(p.l0_episodes),
+        },
+        MaskPhase { level: 1, tasks: vec![key_task(1, p.layout)], budget: Budget::Episodes(p.l11_episodes) },
+        MaskPhase { level: 1, tasks: vec![key_task(2, p.layout)], budget: Budget::Episodes(p.l12_episodes) },
     ]
 }
 
@@ -94,6 +103,11 @@ pub struct SeedResult {
     pub acquisition: Vec<(String, Vec<Episode>, WeightHistory)>,
     /// (method, episodes on key=3, weight history) per method.
     pub transfer: Vec<(TransferKind, Vec<Episode>, WeightHistory)>,
+    /// Greedy and sampled evaluation of the acquired stack's tasks (key1, key2) at the end.
+    pub acquired: Vec<(String, Evaluation)>,
+    /// Per method: greedy and sampled evaluation of key3 at the end of its training, and the
+    /// task's final normalised weight vector `w_hat`.
+    pub at_end: Vec<(TransferKind, Evaluation, Vec<f32>)>,
     /// Environment steps over all phases.
     pub steps: u64,
 }
@@ -105,18 +119,25 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
     let mut steps: u64 = outcomes.iter().map(|o| o.steps).sum();
     let names = ["L0", "L1.1", "L1.2"];
     let acquisition = names.iter().zip(ticker.runs.drain(..)).map(|(n, (e, w))| (n.to_string(), e, w)).collect();
-    let task = key_task(3);
+    let acquired = acquisition_phases(p)[0]
+        .tasks
+        .iter()
+        .map(|t| Ok((t.name.clone(), evaluate::evaluate(&stack, &t.name, &t.env, seed)?)))
+        .collect::<Result<Vec<_>>>()?;
+    let task = key_task(3, p.layout);
     let budget = Budget::Episodes(p.transfer_episodes);
-    let mut transfer = Vec::new();
+    let (mut transfer, mut at_end) = (Vec::new(), Vec::new());
     for (k, kind) in TransferKind::ALL.into_iter().enumerate() {
         let s = SubRun::Transfer(k as u64).seed(seed);
-        let (_, o) = ticker.train(|hooks| kind.run(&stack, &task, budget, s, &p.ppo, hooks))?;
+        let (new, o) = ticker.train(|hooks| kind.run(&stack, &task, budget, s, &p.ppo, hooks))?;
         ticker.finish(&o);
         steps += o.steps;
         let (episodes, weights) = ticker.runs.pop().unwrap_or_default();
         transfer.push((kind, episodes, weights));
+        let w_hat = normalise(&new.task(&task.name)?.weights);
+        at_end.push((kind, evaluate::evaluate(&new, &task.name, &task.env, seed)?, w_hat));
     }
-    Ok(SeedResult { seed, stack, acquisition, transfer, steps })
+    Ok(SeedResult { seed, stack, acquisition, transfer, acquired, at_end, steps })
 }
 
 /// Tells `tick` how many episodes finished, after every update and at the end of each run, and
@@ -234,6 +255,12 @@ pub struct MethodSummary {
     pub episodes_to_9: (f64, f64),
     /// How many seeds reached 9.
     pub reached_9: usize,
+    /// Greedy evaluation return at the end ([`evaluate::EPISODES`] episodes): (mean, std) over seeds.
+    pub greedy_at_end: (f64, f64),
+    /// Sampled evaluation return at the end: (mean, std) over seeds.
+    pub sampled_at_end: (f64, f64),
+    /// The final normalised weight vector of key3, mean over seeds.
+    pub w_hat_at_end: Vec<f64>,
     /// Number of seeds.
     pub seeds: usize,
 }
@@ -261,7 +288,16 @@ pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
                         .map(|(i, _)| (i + 1) as f64)
                 })
                 .collect();
+            let ends: Vec<(&Evaluation, &Vec<f32>)> = results
+                .iter()
+                .filter_map(|r| r.at_end.iter().find(|t| t.0 == *kind).map(|t| (&t.1, &t.2)))
+                .collect();
+            let greedy: Vec<f64> = ends.iter().map(|e| e.0.greedy).collect();
+            let sampled: Vec<f64> = ends.iter().map(|e| e.0.sampled).collect();
             MethodSummary {
+                greedy_at_end: mean_std(&greedy),
+                sampled_at_end: mean_std(&sampled),
+                w_hat_at_end: mean_vector(ends.iter().map(|e| e.1.as_slice())),
                 method: kind.method_name().to_string(),
                 first500: mean_std(&first),
                 last500: mean_std(&last),
@@ -273,34 +309,91 @@ pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
         .collect()
 }
 
+/// The element-wise mean of equally long vectors (empty if there are none or they differ).
+fn mean_vector<'a>(vs: impl Iterator<Item = &'a [f32]>) -> Vec<f64> {
+    let vs: Vec<&[f32]> = vs.collect();
+    let Some(n) = vs.first().map(|v| v.len()) else { return Vec::new() };
+    if vs.iter().any(|v| v.len() != n) {
+        return Vec::new();
+    }
+    (0..n).map(|i| vs.iter().map(|v| f64::from(v[i])).sum::<f64>() / vs.len() as f64).collect()
+}
+
+/// Greedy and sampled evaluation of the acquired stack's tasks: (task, greedy, sampled), each
+/// (mean, std) over seeds.
+pub fn acquired_summary(results: &[SeedResult]) -> Vec<(String, (f64, f64), (f64, f64))> {
+    let tasks: Vec<String> = results.first().map(|r| r.acquired.iter().map(|a| a.0.clone()).collect()).unwrap_or_default();
+    tasks
+        .into_iter()
+        .map(|t| {
+            let evals: Vec<&Evaluation> =
+                results.iter().filter_map(|r| r.acquired.iter().find(|a| a.0 == t).map(|a| &a.1)).collect();
+            let greedy: Vec<f64> = evals.iter().map(|e| e.greedy).collect();
+            let sampled: Vec<f64> = evals.iter().map(|e| e.sampled).collect();
+            (t, mean_std(&greedy), mean_std(&sampled))
+        })
+        .collect()
+}
+
 /// The summary as a Markdown table.
 pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) -> String {
     let mut s = String::new();
     let steps: u64 = results.iter().map(|r| r.steps).sum();
     let _ = writeln!(
         s,
-        "FetchTheKey key=3, {} seeds, budgets x{} (L0 {}, L1.1 {}, L1.2 {}, key=3 {} episodes); {} environment steps in {:.0} s.\n",
-        p.seeds, p.scale, p.l0_episodes, p.l11_episodes, p.l12_episodes, p.transfer_episodes, steps, wall_secs
+        "FetchTheKey key=3 (layout={}), {} seeds, budgets x{} (L0 {}, L1.1 {}, L1.2 {}, key=3 {} episodes); {} environment steps in {:.0} s.\n",
+        p.layout.name(),
+        p.seeds,
+        p.scale,
+        p.l0_episodes,
+        p.l11_episodes,
+        p.l12_episodes,
+        p.transfer_episodes,
+        steps,
+        wall_secs
     );
     let _ = writeln!(
         s,
-        "| method | first 500 episodes | last 500 episodes | episodes to moving mean 9 | seeds reaching 9 |"
+        "| method | first 500 episodes | last 500 episodes | episodes to moving mean 9 | seeds reaching 9 | greedy at the end | sampled at the end | w_hat at the end |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
     for m in summarise(results) {
         let reach = if m.reached_9 == 0 {
             "never".to_string()
         } else {
             format!("{:.0} ± {:.0}", m.episodes_to_9.0, m.episodes_to_9.1)
         };
+        let w: Vec<String> = m.w_hat_at_end.iter().map(|x| format!("{x:.2}")).collect();
         let _ = writeln!(
             s,
-            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {} | {}/{} |",
-            m.method, m.first500.0, m.first500.1, m.last500.0, m.last500.1, reach, m.reached_9, m.seeds
+            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {} | {}/{} | {:.2} ± {:.2} | {:.2} ± {:.2} | [{}] |",
+            m.method,
+            m.first500.0,
+            m.first500.1,
+            m.last500.0,
+            m.last500.1,
+            reach,
+            m.reached_9,
+            m.seeds,
+            m.greedy_at_end.0,
+            m.greedy_at_end.1,
+            m.sampled_at_end.0,
+            m.sampled_at_end.1,
+            w.join(", ")
         );
     }
-    let _ =
-        writeln!(s, "\nMean ± standard deviation over seeds; returns are scaled so that the best episode returns 10.");
+    let _ = writeln!(s, "\nThe acquired stack at the end of acquisition:\n");
+    let _ = writeln!(s, "| task | greedy | sampled |\n|---|---|---|");
+    for (t, g, sm) in acquired_summary(results) {
+        let _ = writeln!(s, "| {t} | {:.2} ± {:.2} | {:.2} ± {:.2} |", g.0, g.1, sm.0, sm.1);
+    }
+    let _ = writeln!(
+        s,
+        "\nMean ± standard deviation over seeds; returns are scaled so that the best episode returns 10. \
+         Greedy and sampled: {} evaluation episodes each per seed after training; w_hat: the task's \
+         normalised weight vector, mean over seeds.",
+        evaluate::EPISODES
+    );
     s
 }
 
@@ -469,6 +562,13 @@ mod tests {
             );
         }
         assert_ne!(a[0].stack, a[1].stack, "different seeds differ");
+        assert_eq!(a[0].acquired.iter().map(|t| t.0.as_str()).collect::<Vec<_>>(), ["key1", "key2"]);
+        assert_eq!(a[0].at_end.len(), TransferKind::ALL.len());
+        for (kind, e, w_hat) in &a[0].at_end {
+            assert!((0.0..=10.0).contains(&e.greedy) && (0.0..=10.0).contains(&e.sampled), "{kind:?}: {e:?}");
+            assert!((w_hat.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{kind:?}: {w_hat:?}");
+        }
+        assert_eq!(a[0].at_end.iter().map(|t| t.2.len()).collect::<Vec<_>>(), [4, 3, 3, 1], "modules per method");
         let dir = tempfile::tempdir().unwrap();
         let files = write_report(&tiny(1), &a, dir.path(), 1.0).unwrap();
         assert_eq!(files.len(), 5);
@@ -480,6 +580,7 @@ mod tests {
         for m in TransferKind::ALL {
             assert!(md.contains(&format!("| {} |", m.method_name())), "{md}");
         }
+        assert!(md.contains("greedy at the end") && md.contains("| key2 |") && md.contains("layout=grid"), "{md}");
     }
 
     #[test]
@@ -492,13 +593,18 @@ mod tests {
             stack: Stack::new(1, crate::space::ActionSpace::Discrete { n: 2 }),
             acquisition: vec![],
             transfer: vec![(TransferKind::Residual, eps(&rets), vec![])],
+            acquired: vec![("key1".into(), Evaluation { greedy: 9.0, sampled: 7.0, episodes: 100 })],
+            at_end: vec![(TransferKind::Residual, Evaluation { greedy: 8.5, sampled: 9.5, episodes: 100 }, vec![0.5, 0.5])],
             steps: 600,
         };
-        let s = &summarise(&[r])[0];
+        let s = &summarise(std::slice::from_ref(&r))[0];
         assert!((s.first500.0 - (400.0 * 9.5 / 500.0)).abs() < 1e-9);
         assert!((s.last500.0 - 9.5).abs() < 1e-9);
         assert_eq!(s.reached_9, 1);
         // mean over (i-99..=i) >= 9 <=> (i - 99) * 0 + ... : count of 9.5s k with 9.5 k / 100 >= 9 -> k >= 95 -> i = 194 (1-based 195).
         assert_eq!(s.episodes_to_9.0, 195.0);
+        assert_eq!((s.greedy_at_end.0, s.sampled_at_end.0, s.w_hat_at_end.clone()), (8.5, 9.5, vec![0.5, 0.5]));
+        let r = SeedResult { seed: 1, ..r };
+        assert_eq!(acquired_summary(&[r.clone(), r])[0], ("key1".into(), (9.0, 0.0), (7.0, 0.0)));
     }
 }

@@ -76,6 +76,7 @@ async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_mo
         model_version: 1,
         workers: Some(1),
         ppo: Some(serde_json::Value::Object(tiny()).to_string()),
+        layout: "grid".into(),
     };
     let code = tokio::task::spawn_blocking(move || experiment::run(args)).await.unwrap().expect("the experiment runs");
     assert_eq!(code, 0);
@@ -91,7 +92,7 @@ async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_mo
         name: format!("key{keys}"),
         environment: Some(pb::Environment {
             id: "fetch-the-key".into(),
-            params: [("keys".to_string(), keys.to_string())].into(),
+            params: [("keys".to_string(), keys.to_string()), ("layout".to_string(), "grid".to_string())].into(),
         }),
     };
     let mask = |level, tasks: &[&str], episodes| pb::MaskSpec {
@@ -146,7 +147,7 @@ async fn a_residual_transfer_job_writes_the_engines_transfer() {
     // The engine alone, saved and loaded the same way.
     let cfg = prr_server::jobs::spec::ppo_config(&tiny()).unwrap();
     let (stack, _) = tokio::task::spawn_blocking(move || {
-        let task = runner::key_task(3);
+        let task = runner::key_task(3, prr_engine::env::fetch_the_key::Layout::Row);
         TransferKind::Residual.run(&base, &task, Budget::Episodes(EPISODES), SEED, &cfg, Hooks::default())
     })
     .await

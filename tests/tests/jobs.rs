@@ -149,6 +149,16 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     assert_eq!(v2.stack.modules[3].mask, ["key3"]);
     assert!(v2.provenance.notes.contains(&format!("prrd job {}", r.id)), "{}", v2.provenance.notes);
     assert_eq!(v2.provenance.episodes.get("key3"), Some(&60));
+    // The job ends with the new task evaluated greedily and sampled, as the engine evaluates
+    // the version it wrote.
+    let spec = prr_engine::env::EnvSpec::new("fetch-the-key").with("keys", 3);
+    let expected = prr_engine::evaluate::evaluate(&v2.stack, "key3", &spec, 1).unwrap();
+    let e = last.evaluations.as_slice();
+    assert_eq!(e.len(), 1, "{e:?}");
+    assert_eq!((e[0].task.as_str(), e[0].episodes), ("key3", prr_engine::evaluate::EPISODES));
+    assert_eq!((e[0].greedy_return, e[0].sampled_return), (expected.greedy, expected.sampled));
+    let listed = training(&d).get_job(pb::GetJobRequest { id: r.id.clone() }).await.unwrap().into_inner();
+    assert_eq!(listed.evaluations, last.evaluations, "stored with the job");
     // The module bits of the base modules did not move.
     assert_eq!(module_bits(root.path(), 1)[..], module_bits(root.path(), 2)[..3]);
     let list = training(&d)
@@ -416,6 +426,9 @@ async fn acquisition_and_baselines_write_their_models() {
     assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
     assert_eq!((j.result_model.as_str(), j.result_version), ("acquired", 1));
     assert_eq!(j.progress.as_ref().unwrap().phases, 3);
+    let evaluated: Vec<&str> = j.evaluations.iter().map(|e| e.task.as_str()).collect();
+    assert_eq!(evaluated, ["key1", "key2"], "every task of an acquisition is evaluated");
+    assert!(j.evaluations.iter().all(|e| (0.0..=10.0).contains(&e.greedy_return) && e.episodes == 100));
     let m = artifact::load(&artifact::version_dir(root.path(), "acquired", 1)).unwrap();
     let ids: Vec<&str> = m.stack.modules.iter().map(|m| m.id.as_str()).collect();
     assert_eq!(ids, ["L0", "L1.1", "L1.2"]);

@@ -21,8 +21,14 @@ pub struct PpoConfig {
     pub clip: f64,
     /// Clip the value loss around the old values as CleanRL does (default true).
     pub clip_value_loss: bool,
-    /// Entropy bonus coefficient, in [0, 10] (default 0.01).
+    /// Entropy bonus coefficient at the start of a run, in [0, 10] (default 0.01).
     pub entropy_coef: f64,
+    /// Fraction of the budget over which the entropy coefficient falls linearly from
+    /// `entropy_coef` to 0, staying 0 for the rest of the run, in [0, 1] (default 0.5); 0 keeps
+    /// the coefficient constant (no annealing). The bonus keeps exploration up early; without it
+    /// at the end the policy turns nearly deterministic, so that its most likely action (greedy
+    /// play, `GetAction` with `greedy`) plays as well as sampling from it.
+    pub entropy_anneal: f64,
     /// Value loss coefficient, in [0, 100] (default 0.5).
     pub value_coef: f64,
     /// Adam learning rate, in (0, 1] (default 2.5e-4).
@@ -63,6 +69,7 @@ impl Default for PpoConfig {
             clip: 0.2,
             clip_value_loss: true,
             entropy_coef: 0.01,
+            entropy_anneal: 0.5,
             value_coef: 0.5,
             learning_rate: 2.5e-4,
             anneal_lr: true,
@@ -141,6 +148,7 @@ impl PpoConfig {
             ("gae_lambda", self.gae_lambda, 0.0, 1.0),
             ("clip", self.clip, 0.0, 10.0),
             ("entropy_coef", self.entropy_coef, 0.0, 10.0),
+            ("entropy_anneal", self.entropy_anneal, 0.0, 1.0),
             ("value_coef", self.value_coef, 0.0, 100.0),
             ("max_grad_norm", self.max_grad_norm, 0.0, 1000.0),
             ("weight_lr_scale", self.weight_lr_scale, 0.0, 100.0),
@@ -204,6 +212,19 @@ impl PpoConfig {
         let step =
             n(self.num_envs).saturating_mul(step_room.into_iter().fold(0, u64::saturating_add)).saturating_mul(F32);
         [buffer, advantages, table, graph, parameters, step].into_iter().fold(0u64, u64::saturating_add)
+    }
+}
+
+impl PpoConfig {
+    /// The entropy coefficient when `fraction` (in [0, 1]) of the budget is used: `entropy_coef`
+    /// times `1 - fraction / entropy_anneal`, at least 0; `entropy_coef` throughout when
+    /// `entropy_anneal` is 0.
+    pub fn entropy_coef_at(&self, fraction: f64) -> f64 {
+        if self.entropy_anneal > 0.0 {
+            self.entropy_coef * (1.0 - fraction / self.entropy_anneal).max(0.0)
+        } else {
+            self.entropy_coef
+        }
     }
 }
 
@@ -299,6 +320,8 @@ mod tests {
             (PpoConfig { learning_rate: f64::NAN, ..d() }, "learning_rate", "(0, 1]"),
             (PpoConfig { weight_lr_scale: 1e3, ..d() }, "weight_lr_scale", "100"),
             (PpoConfig { entropy_coef: 11.0, ..d() }, "entropy_coef", "10"),
+            (PpoConfig { entropy_anneal: 1.5, ..d() }, "entropy_anneal", "[0, 1]"),
+            (PpoConfig { entropy_anneal: f64::NAN, ..d() }, "entropy_anneal", "[0, 1]"),
             (PpoConfig { value_coef: 1e3, ..d() }, "value_coef", "100"),
             (PpoConfig { clip: f64::INFINITY, ..d() }, "clip", "10"),
             (PpoConfig { max_grad_norm: 1e9, ..d() }, "max_grad_norm", "1000"),
@@ -311,6 +334,22 @@ mod tests {
             assert_eq!(name, field, "{reason}");
             assert!(reason.contains(limit), "{field}: `{reason}` does not name {limit}");
         }
+    }
+
+    #[test]
+    fn entropy_coefficient_falls_to_zero_over_its_fraction_of_the_budget() {
+        let c = PpoConfig { entropy_coef: 0.02, entropy_anneal: 0.5, ..PpoConfig::default() };
+        assert_eq!(c.entropy_coef_at(0.0), 0.02);
+        assert!((c.entropy_coef_at(0.25) - 0.01).abs() < 1e-12);
+        assert_eq!(c.entropy_coef_at(0.5), 0.0);
+        assert_eq!(c.entropy_coef_at(1.0), 0.0, "stays 0 after its fraction");
+        let whole = PpoConfig { entropy_anneal: 1.0, ..c.clone() };
+        assert!((whole.entropy_coef_at(0.5) - 0.01).abs() < 1e-12);
+        assert_eq!(whole.entropy_coef_at(1.0), 0.0);
+        let constant = PpoConfig { entropy_anneal: 0.0, ..c };
+        assert_eq!(constant.entropy_coef_at(0.0), 0.02);
+        assert_eq!(constant.entropy_coef_at(1.0), 0.02, "0 disables the schedule");
+        assert_eq!(PpoConfig::default().entropy_anneal, 0.5);
     }
 
     #[test]

@@ -392,6 +392,7 @@ impl Trainer {
     ) -> Result<Next> {
         stop_if(cancelled)?;
         let lr = self.learning_rate();
+        let entropy_coef = self.entropy_coef();
         let w_hat = normalise(&self.params.w);
         let rollout = self.collect_rollout(&w_hat, cancelled)?;
         if let Some(cb) = hooks.episodes.as_mut() {
@@ -403,7 +404,7 @@ impl Trainer {
             return Ok(Next::Done);
         }
         let (adv, ret) = self.advantages();
-        let losses = self.update(&adv, &ret, lr, cancelled)?;
+        let losses = self.update(&adv, &ret, (lr, entropy_coef), cancelled)?;
         self.check_finite(losses)?;
         self.project_weights(&w_hat);
         self.pull_parameters();
@@ -455,6 +456,12 @@ impl Trainer {
         let cfg = &self.setup.config;
         let fraction = self.setup.budget.fraction(self.episodes.count(), self.steps);
         if cfg.anneal_lr { cfg.learning_rate * (1.0 - fraction).max(0.0) } else { cfg.learning_rate }
+    }
+
+    /// The entropy coefficient of the next update, annealed over the budget (see
+    /// [`PpoConfig::entropy_coef_at`]).
+    fn entropy_coef(&self) -> f64 {
+        self.setup.config.entropy_coef_at(self.setup.budget.fraction(self.episodes.count(), self.steps))
     }
 
     /// Advantages and returns of the rollout in the buffer.

@@ -115,7 +115,7 @@ fn cancel_inside_an_update_stops_before_the_next_minibatch() {
             polls.set(polls.get() + 1);
             polls.get() >= stop_at_poll
         };
-        let result = t.update(&adv, &ret, cfg.learning_rate, &cancelled);
+        let result = t.update(&adv, &ret, (cfg.learning_rate, cfg.entropy_coef), &cancelled);
         assert_eq!(t.opt.state().step, adam_steps, "stopped at poll {stop_at_poll}");
         let after = crate::torch::to_vec(&t.params.theta);
         if stop_at_poll == usize::MAX {

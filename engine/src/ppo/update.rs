@@ -28,10 +28,17 @@ struct Columns {
 }
 
 impl Trainer {
-    /// Epochs of minibatch updates on the rollout in the buffer at learning rate `lr`; stops
+    /// Epochs of minibatch updates on the rollout in the buffer at learning rate `lr` and
+    /// entropy coefficient `entropy_coef`; stops
     /// with [`Error::Cancelled`](crate::error::Error::Cancelled) before the next epoch or
     /// minibatch once `cancelled` says so.
-    pub(super) fn update(&mut self, adv: &[f32], ret: &[f32], lr: f64, cancelled: &dyn Fn() -> bool) -> Result<Losses> {
+    pub(super) fn update(
+        &mut self,
+        adv: &[f32],
+        ret: &[f32],
+        (lr, entropy_coef): (f64, f64),
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Losses> {
         let (table, cols) = self.sample_table(adv, ret);
         let rows = adv.len();
         // Without a learned w the normalised weights are constants.
@@ -54,7 +61,7 @@ impl Trainer {
                 super::stop_if(cancelled)?;
                 let m = shuffled.narrow(0, (k * mb) as i64, mb as i64);
                 let (pg_loss, v_loss, entropy) = self.minibatch_losses(&m, cols, &fixed_w_hat, log_std.as_ref())?;
-                let loss = &pg_loss - &entropy * cfg.entropy_coef + &v_loss * cfg.value_coef;
+                let loss = &pg_loss - &entropy * entropy_coef + &v_loss * cfg.value_coef;
                 self.opt.zero_grad();
                 loss.backward();
                 self.opt.clip_grad_norm(cfg.max_grad_norm);

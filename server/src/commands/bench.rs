@@ -51,7 +51,8 @@ pub fn train(a: BenchTrainArgs) -> anyhow::Result<i32> {
         t.steps,
         t.seconds
     );
-    let key3 = runner::key_task(3);
+    // The row layout: the shipped model version 1 was trained on it.
+    let key3 = runner::key_task(3, prr_engine::env::fetch_the_key::Layout::Row);
     let cfg = prr_engine::ppo::PpoConfig::default();
     let t = bench::time_training(&key3, &cfg, Budget::Steps(a.steps), 1)?;
     println!(

@@ -5,16 +5,12 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 use clap::Args;
-use rand::SeedableRng;
 
 use prr_client::act::PolicyTarget;
 use prr_client::{BearerToken, Remote, status_error};
-use prr_engine::artifact;
-use prr_engine::env::{EnvSpec, Rng};
-use prr_engine::rng::{Stream, SubRun};
-use prr_engine::runner;
+use prr_engine::rng::SubRun;
 use prr_engine::space::Action;
-use prr_engine::stack::Distribution;
+use prr_engine::{artifact, evaluate, runner};
 use prr_proto::v1 as pb;
 use prr_proto::v1::policy_client::PolicyClient;
 
@@ -62,14 +58,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
         // In-process, with the engine's plain-Rust forward pass.
         Some(dir) => {
             let model = artifact::load(dir)?;
-            let task = model.stack.task(&a.target.task)?.clone();
-            let mut rng = Stream::Evaluation.rng(a.seed);
-            let returns = runtime.block_on(play(&spec, &a, async |obs: &[f32], _| {
-                let out = model.stack.forward(&a.target.task, obs, 1)?;
-                let log_std = task.log_std.as_deref().unwrap_or_default();
-                let dist = Distribution::for_space(model.stack.action_space, &out, log_std);
-                Ok(if a.sample { dist.sample(&mut rng) } else { dist.mode() })
-            }))?;
+            let returns = evaluate::returns(&model.stack, &a.target.task, &spec, a.episodes, a.seed, !a.sample)?;
             (returns, format!("{} (in-process)", dir.display()))
         }
         // Served: one GetAction per step, through prrctl's client.
@@ -79,7 +68,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
             let remote = Remote::with(&addr, None, token)?;
             let mut policy = PolicyClient::new(runtime.block_on(remote.connect())?);
             let mut version = 0;
-            let returns = runtime.block_on(play(&spec, &a, async |obs: &[f32], step_seed| {
+            let returns = evaluate::play(&spec, a.episodes, a.seed, |obs: &[f32], episode, step| {
+                // A distinct seed per step: one seed for every step would draw the same number.
+                let step_seed = SubRun::EvaluationStep { episode, step }.seed(a.seed);
                 let request = pb::GetActionRequest {
                     model: a.target.model.clone(),
                     version: a.target.version,
@@ -89,14 +80,17 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
                     seed: a.sample.then_some(step_seed),
                     include_distribution: false,
                 };
-                let r = policy.get_action(request).await.map_err(|s| status_error("GetAction", s))?.into_inner();
+                let r = runtime
+                    .block_on(policy.get_action(request))
+                    .map_err(|s| status_error("GetAction", s))?
+                    .into_inner();
                 version = r.version;
                 match r.action.and_then(|x| x.kind) {
                     Some(pb::action::Kind::Discrete(i)) => Ok(Action::Discrete(i as usize)),
                     Some(pb::action::Kind::Continuous(c)) => Ok(Action::Continuous(c.values)),
                     None => bail!("GetAction returned no action"),
                 }
-            }))?;
+            })?;
             (returns, format!("{} v{version} at {addr}", a.target.model))
         }
     };
@@ -111,33 +105,4 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
         if a.sample { "sampled" } else { "greedy" }
     );
     Ok(0)
-}
-
-/// Plays `a.episodes` episodes of `spec` (resets seeded with `a.seed`), asking `act` for each
-/// step's action given the observation and a seed for that step; returns the episodes' returns.
-async fn play(
-    spec: &EnvSpec,
-    a: &EvalArgs,
-    mut act: impl AsyncFnMut(&[f32], u64) -> anyhow::Result<Action>,
-) -> anyhow::Result<Vec<f64>> {
-    let mut env = spec.make()?;
-    let mut rng = Rng::seed_from_u64(a.seed);
-    let mut obs = vec![0.0f32; env.observation_size()];
-    let mut returns = Vec::new();
-    for episode in 0..a.episodes {
-        env.reset(&mut rng, &mut obs);
-        let mut ret = 0.0f32;
-        for step in 0u64.. {
-            // A distinct seed per step: one seed for every step would draw the same number.
-            let step_seed = SubRun::EvaluationStep { episode, step }.seed(a.seed);
-            let action = act(&obs, step_seed).await?;
-            let s = env.step(&action, &mut rng, &mut obs);
-            ret += s.reward;
-            if s.terminated || s.truncated {
-                break;
-            }
-        }
-        returns.push(f64::from(ret));
-    }
-    Ok(returns)
 }

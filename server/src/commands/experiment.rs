@@ -8,6 +8,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use prr_engine::artifact::{self, Model, Provenance};
+use prr_engine::env::fetch_the_key::Layout;
 use prr_engine::runner::{self, Protocol};
 
 /// Arguments of `prrd experiment`.
@@ -30,6 +31,10 @@ pub struct ExperimentArgs {
     /// Version number for `--save-model`.
     #[arg(long, default_value_t = 1)]
     pub model_version: u32,
+    /// The FetchTheKey map of every task: `grid` (the paper's Figure 3) or `row` (all rooms in
+    /// one row, the map of models/fetch-the-key/1).
+    #[arg(long, default_value = "grid")]
+    pub layout: String,
     /// Worker threads (default: the number of cores).
     #[arg(long)]
     pub workers: Option<usize>,
@@ -44,6 +49,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
         bail!("unknown experiment `{}`; known: fetch-the-key", a.name);
     }
     let mut p = Protocol::paper(a.seeds, a.scale)?;
+    p.layout = Layout::parse(&a.layout).context("--layout")?;
     if let Some(w) = a.workers {
         p.workers = w.max(1);
     }
@@ -103,8 +109,17 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
                     .duration_since(std::time::UNIX_EPOCH)
                     .map_or(0, |d| d.as_secs()),
                 notes: format!(
-                    "prrd experiment fetch-the-key --seeds {} --scale {}: acquisition of seed {} (Algorithm 2, masks m0=[1,1], m11=[1,0], m12=[0,1])",
-                    a.seeds, a.scale, first.seed
+                    "prrd experiment fetch-the-key --seeds {} --scale {} --layout {}: acquisition of seed {} (Algorithm 2, masks m0=[1,1], m11=[1,0], m12=[0,1]); at the end {}",
+                    a.seeds,
+                    a.scale,
+                    p.layout.name(),
+                    first.seed,
+                    first
+                        .acquired
+                        .iter()
+                        .map(|(t, e)| format!("{t} greedy {:.2} sampled {:.2}", e.greedy, e.sampled))
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 ),
             },
         };

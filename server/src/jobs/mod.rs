@@ -237,6 +237,7 @@ impl Jobs {
             resumes: 0,
             final_return: None,
             restarts: 0,
+            evaluations: Vec::new(),
         };
         let (watch, _) = watch::channel(record.clone());
         inner.jobs.insert(id, Entry { record: record.clone(), watch, stop: Arc::default(), cancel_requested: false });
@@ -406,10 +407,11 @@ impl Jobs {
         .unwrap_or_else(|panic| Err(Stop::Failed(format!("the job panicked: {}", panic_message(&*panic)))));
         let cancel_requested = lock(&self.inner).jobs.get(&id).is_some_and(|e| e.cancel_requested);
         let result = match outcome {
-            Ok((version, final_return)) => self.change(id, Some("succeeded"), |r| {
+            Ok(done) => self.change(id, Some("succeeded"), |r| {
                 r.state = State::Succeeded;
-                r.result_version = version;
-                r.final_return = Some(final_return);
+                r.result_version = done.version;
+                r.final_return = Some(done.final_return);
+                r.evaluations = done.evaluations;
                 r.finished_ms = Some(now_ms());
             }),
             Err(Stop::Cancelled) if !cancel_requested && self.shutting_down.load(Ordering::SeqCst) => {

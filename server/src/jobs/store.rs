@@ -82,6 +82,21 @@ pub struct JobRecord {
     pub restarts: u32,
     /// Mean return of the last 100 episodes at the end.
     pub final_return: Option<f32>,
+    /// Greedy and sampled evaluation of each task the job trained, at its end.
+    pub evaluations: Vec<TaskEvaluation>,
+}
+
+/// The evaluation of one trained task at the end of a job ([`prr_engine::evaluate`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TaskEvaluation {
+    /// The task.
+    pub task: String,
+    /// Mean return with the most likely action.
+    pub greedy: f64,
+    /// Mean return with sampled actions.
+    pub sampled: f64,
+    /// Episodes each.
+    pub episodes: u64,
 }
 
 /// A job's checkpoint: the phase it is in, the stack built by the phases before it, and the PPO
@@ -119,7 +134,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     finished_ms INTEGER,
     resumes INTEGER NOT NULL DEFAULT 0,
     final_return REAL,
-    restarts INTEGER NOT NULL DEFAULT 0
+    restarts INTEGER NOT NULL DEFAULT 0,
+    evaluations TEXT NOT NULL DEFAULT '[]'
 );
 CREATE TABLE IF NOT EXISTS job_events (
     job_id INTEGER NOT NULL REFERENCES jobs(id),
@@ -149,7 +165,8 @@ pub fn now_ms() -> i64 {
 }
 
 /// Columns added after the first release, for stores that an older prrd created.
-const ADDED_COLUMNS: [(&str, &str); 1] = [("restarts", "INTEGER NOT NULL DEFAULT 0")];
+const ADDED_COLUMNS: [(&str, &str); 2] =
+    [("restarts", "INTEGER NOT NULL DEFAULT 0"), ("evaluations", "TEXT NOT NULL DEFAULT '[]'")];
 
 fn add_missing_columns(db: &Connection) -> anyhow::Result<()> {
     let mut q = db.prepare("SELECT name FROM pragma_table_info('jobs')")?;
@@ -201,9 +218,11 @@ impl Store {
     pub fn update(&mut self, job: &JobRecord, event: Option<&str>) -> anyhow::Result<()> {
         let tx = self.db.transaction()?;
         let progress = job.progress.as_ref().map(serde_json::to_string).transpose()?;
+        let evaluations = serde_json::to_string(&job.evaluations)?;
         let changed = tx.execute(
             "UPDATE jobs SET state = ?2, progress = ?3, error = ?4, result_model = ?5, result_version = ?6,
-             started_ms = ?7, finished_ms = ?8, resumes = ?9, final_return = ?10, restarts = ?11 WHERE id = ?1",
+             started_ms = ?7, finished_ms = ?8, resumes = ?9, final_return = ?10, restarts = ?11,
+             evaluations = ?12 WHERE id = ?1",
             params![
                 job.id as i64,
                 job.state.as_str(),
@@ -215,7 +234,8 @@ impl Store {
                 job.finished_ms,
                 job.resumes,
                 job.final_return,
-                job.restarts
+                job.restarts,
+                evaluations
             ],
         )?;
         anyhow::ensure!(changed == 1, "job {} is not in the job store", job.id);
@@ -312,7 +332,7 @@ impl Store {
     pub fn jobs(&self) -> anyhow::Result<Vec<JobRecord>> {
         let mut q = self.db.prepare(
             "SELECT id, spec, state, progress, error, result_model, result_version, created_ms, started_ms,
-             finished_ms, resumes, final_return, restarts FROM jobs ORDER BY id",
+             finished_ms, resumes, final_return, restarts, evaluations FROM jobs ORDER BY id",
         )?;
         let rows = q.query_map([], |r| {
             Ok((
@@ -329,6 +349,7 @@ impl Store {
                 r.get::<_, u32>(10)?,
                 r.get::<_, Option<f64>>(11)?,
                 r.get::<_, u32>(12)?,
+                r.get::<_, String>(13)?,
             ))
         })?;
         let mut out = Vec::new();
@@ -347,6 +368,7 @@ impl Store {
                 resumes,
                 fr,
                 restarts,
+                evaluations,
             ) = row?;
             out.push(JobRecord {
                 id: id as u64,
@@ -365,6 +387,7 @@ impl Store {
                 resumes,
                 final_return: fr.map(|x| x as f32),
                 restarts,
+                evaluations: serde_json::from_str(&evaluations).with_context(|| format!("job {id}'s evaluations"))?,
             });
         }
         Ok(out)

@@ -4,22 +4,33 @@ use std::sync::atomic::AtomicBool;
 
 use prr_engine::algo::{self, AcquireObserver, AcquireStart, PhaseTraining};
 use prr_engine::artifact::{self, Model, Provenance};
-use prr_engine::ppo::{self, Budget, PpoConfig};
+use prr_engine::evaluate;
+use prr_engine::ppo::{self, Budget, PpoConfig, TaskEnv};
 use prr_engine::stack::Stack;
 
 use super::progress::{JobProgress, RunningJob};
 use super::recovery::job_note;
 use super::spec::{JobSpec, Kind};
-use super::store::{Checkpoint, now_ms};
+use super::store::{Checkpoint, TaskEvaluation, now_ms};
 use super::{Jobs, Stop, lock};
 
 /// What a job's training returns: the stack to write and the final mean return.
 type Trained = (Stack, f32);
 
+/// What a finished job reports.
+pub(super) struct Finished {
+    /// The model version it wrote.
+    pub(super) version: u32,
+    /// Mean return of the last 100 episodes of its last phase.
+    pub(super) final_return: f32,
+    /// Greedy and sampled evaluation of its tasks ([`evaluate_tasks`]).
+    pub(super) evaluations: Vec<TaskEvaluation>,
+}
+
 impl Jobs {
-    /// Trains the job (from its checkpoint if it has one) and writes its model version; returns
-    /// the version and the final mean return.
-    pub(super) fn train(&self, id: u64, spec: &JobSpec, stop: &AtomicBool) -> Result<(u32, f32), Stop> {
+    /// Trains the job (from its checkpoint if it has one), evaluates its tasks and writes its
+    /// model version.
+    pub(super) fn train(&self, id: u64, spec: &JobSpec, stop: &AtomicBool) -> Result<Finished, Stop> {
         let cfg = spec.ppo_config().map_err(Stop::Failed)?;
         let checkpoint = lock(&self.store).checkpoint(id)?;
         let job = RunningJob { jobs: self, id, budgets: spec.phase_budgets(), stop };
@@ -43,8 +54,9 @@ impl Jobs {
         if lock(&self.inner).jobs.get(&id).is_some_and(|e| e.cancel_requested) {
             return Err(Stop::Cancelled);
         }
+        let evaluations = evaluate_tasks(id, spec, &stack);
         let version = self.write_model(id, spec, stack, &cfg)?;
-        Ok((version, final_return))
+        Ok(Finished { version, final_return, evaluations })
     }
 
     /// Algorithm 2 (the engine's [`algo::acquire`]) from the checkpoint's phase; a checkpoint is
@@ -191,6 +203,24 @@ fn merge_onto(latest: &Stack, base: &Stack, trained: &Stack) -> Result<Stack, St
     }
     merged.validate()?;
     Ok(merged)
+}
+
+/// Greedy and sampled evaluation ([`evaluate::evaluate`], seeded with the job's seed) of each
+/// task the job trained: the transfer's task, or every task of an acquisition. A task on a
+/// remote environment (stepped by games, not by the daemon) is not evaluated.
+fn evaluate_tasks(id: u64, spec: &JobSpec, stack: &Stack) -> Vec<TaskEvaluation> {
+    let tasks: Vec<&TaskEnv> = spec.task.iter().chain(&spec.tasks).collect();
+    tasks
+        .into_iter()
+        .filter(|t| t.env.id != prr_engine::env::remote::ID)
+        .filter_map(|t| match evaluate::evaluate(stack, &t.name, &t.env, spec.seed) {
+            Ok(e) => Some(TaskEvaluation { task: t.name.clone(), greedy: e.greedy, sampled: e.sampled, episodes: e.episodes }),
+            Err(e) => {
+                tracing::warn!(job = id, task = %t.name, error = %e, "cannot evaluate the task");
+                None
+            }
+        })
+        .collect()
 }
 
 /// An acquisition job as Algorithm 2 sees it: each phase runs with the job's reporter, and each

@@ -209,6 +209,19 @@ impl From<&JobRecord> for pb::Job {
             finished: r.finished_ms.map(timestamp),
             resumes: r.resumes,
             final_return: r.final_return.unwrap_or(0.0),
+            evaluations: if done {
+                r.evaluations
+                    .iter()
+                    .map(|e| pb::TaskEvaluation {
+                        task: e.task.clone(),
+                        greedy_return: e.greedy,
+                        sampled_return: e.sampled,
+                        episodes: e.episodes,
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            },
         }
     }
 }

@@ -568,7 +568,7 @@ mod tests {
             assert!((0.0..=10.0).contains(&e.greedy) && (0.0..=10.0).contains(&e.sampled), "{kind:?}: {e:?}");
             assert!((w_hat.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{kind:?}: {w_hat:?}");
         }
-        assert_eq!(a[0].at_end.iter().map(|t| t.2.len()).collect::<Vec<_>>(), [4, 3, 3, 1], "modules per method");
+        assert_eq!(a[0].at_end.iter().map(|t| t.2.len()).collect::<Vec<_>>(), [4, 3, 1, 1], "modules per method (L0-only and PPO train one module)");
         let dir = tempfile::tempdir().unwrap();
         let files = write_report(&tiny(1), &a, dir.path(), 1.0).unwrap();
         assert_eq!(files.len(), 5);

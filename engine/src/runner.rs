@@ -288,10 +288,8 @@ pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
                         .map(|(i, _)| (i + 1) as f64)
                 })
                 .collect();
-            let ends: Vec<(&Evaluation, &Vec<f32>)> = results
-                .iter()
-                .filter_map(|r| r.at_end.iter().find(|t| t.0 == *kind).map(|t| (&t.1, &t.2)))
-                .collect();
+            let ends: Vec<(&Evaluation, &Vec<f32>)> =
+                results.iter().filter_map(|r| r.at_end.iter().find(|t| t.0 == *kind).map(|t| (&t.1, &t.2))).collect();
             let greedy: Vec<f64> = ends.iter().map(|e| e.0.greedy).collect();
             let sampled: Vec<f64> = ends.iter().map(|e| e.0.sampled).collect();
             MethodSummary {
@@ -322,7 +320,8 @@ fn mean_vector<'a>(vs: impl Iterator<Item = &'a [f32]>) -> Vec<f64> {
 /// Greedy and sampled evaluation of the acquired stack's tasks: (task, greedy, sampled), each
 /// (mean, std) over seeds.
 pub fn acquired_summary(results: &[SeedResult]) -> Vec<(String, (f64, f64), (f64, f64))> {
-    let tasks: Vec<String> = results.first().map(|r| r.acquired.iter().map(|a| a.0.clone()).collect()).unwrap_or_default();
+    let tasks: Vec<String> =
+        results.first().map(|r| r.acquired.iter().map(|a| a.0.clone()).collect()).unwrap_or_default();
     tasks
         .into_iter()
         .map(|t| {
@@ -568,7 +567,11 @@ mod tests {
             assert!((0.0..=10.0).contains(&e.greedy) && (0.0..=10.0).contains(&e.sampled), "{kind:?}: {e:?}");
             assert!((w_hat.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{kind:?}: {w_hat:?}");
         }
-        assert_eq!(a[0].at_end.iter().map(|t| t.2.len()).collect::<Vec<_>>(), [4, 3, 1, 1], "modules per method (L0-only and PPO train one module)");
+        assert_eq!(
+            a[0].at_end.iter().map(|t| t.2.len()).collect::<Vec<_>>(),
+            [4, 3, 1, 1],
+            "modules per method (L0-only and PPO train one module)"
+        );
         let dir = tempfile::tempdir().unwrap();
         let files = write_report(&tiny(1), &a, dir.path(), 1.0).unwrap();
         assert_eq!(files.len(), 5);
@@ -594,7 +597,11 @@ mod tests {
             acquisition: vec![],
             transfer: vec![(TransferKind::Residual, eps(&rets), vec![])],
             acquired: vec![("key1".into(), Evaluation { greedy: 9.0, sampled: 7.0, episodes: 100 })],
-            at_end: vec![(TransferKind::Residual, Evaluation { greedy: 8.5, sampled: 9.5, episodes: 100 }, vec![0.5, 0.5])],
+            at_end: vec![(
+                TransferKind::Residual,
+                Evaluation { greedy: 8.5, sampled: 9.5, episodes: 100 },
+                vec![0.5, 0.5],
+            )],
             steps: 600,
         };
         let s = &summarise(std::slice::from_ref(&r))[0];

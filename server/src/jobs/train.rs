@@ -214,7 +214,12 @@ fn evaluate_tasks(id: u64, spec: &JobSpec, stack: &Stack) -> Vec<TaskEvaluation>
         .into_iter()
         .filter(|t| t.env.id != prr_engine::env::remote::ID)
         .filter_map(|t| match evaluate::evaluate(stack, &t.name, &t.env, spec.seed) {
-            Ok(e) => Some(TaskEvaluation { task: t.name.clone(), greedy: e.greedy, sampled: e.sampled, episodes: e.episodes }),
+            Ok(e) => Some(TaskEvaluation {
+                task: t.name.clone(),
+                greedy: e.greedy,
+                sampled: e.sampled,
+                episodes: e.episodes,
+            }),
             Err(e) => {
                 tracing::warn!(job = id, task = %t.name, error = %e, "cannot evaluate the task");
                 None

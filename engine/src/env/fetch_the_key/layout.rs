@@ -150,9 +150,10 @@ impl Layout {
 
     /// From the `layout` parameter's value.
     pub fn parse(s: &str) -> Result<Self> {
-        Layout::ALL.into_iter().find(|l| l.name() == s).ok_or_else(|| {
-            Error::param("layout", format!("must be `row` or `grid`, got `{s}`"))
-        })
+        Layout::ALL
+            .into_iter()
+            .find(|l| l.name() == s)
+            .ok_or_else(|| Error::param("layout", format!("must be `row` or `grid`, got `{s}`")))
     }
 
     /// The divisors of the agent's x and y in the observation: constants per layout, not the

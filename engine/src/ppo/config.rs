@@ -27,7 +27,10 @@ pub struct PpoConfig {
     /// `entropy_coef` to 0, staying 0 for the rest of the run, in [0, 1] (default 0.5); 0 keeps
     /// the coefficient constant (no annealing). The bonus keeps exploration up early; without it
     /// at the end the policy turns nearly deterministic, so that its most likely action (greedy
-    /// play, `GetAction` with `greedy`) plays as well as sampling from it.
+    /// play, `GetAction` with `greedy`) plays as well as sampling from it. Left out of the JSON
+    /// when 0, so that a constant coefficient has the digest it had before this field existed
+    /// (checkpoints of such runs still resume; a run with another schedule is another run).
+    #[serde(skip_serializing_if = "is_zero")]
     pub entropy_anneal: f64,
     /// Value loss coefficient, in [0, 100] (default 0.5).
     pub value_coef: f64,
@@ -84,6 +87,10 @@ impl Default for PpoConfig {
             min_trained_weight: 0.01,
         }
     }
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// The most environments a run steps ([`PpoConfig::num_envs`]): stepping is serial on one core.

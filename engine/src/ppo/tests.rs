@@ -434,7 +434,10 @@ fn format_1_checkpoints_are_converted_on_load() {
     let o = train(setup.clone(), Hooks { resume: Some(ck.clone()), ..Hooks::default() }).unwrap();
     assert_eq!(o.episodes.count(), 60);
     let annealed = residual_setup(&tiny(), Budget::Episodes(60));
-    assert!(train(annealed, Hooks { resume: Some(ck), ..Hooks::default() }).is_err(), "another schedule is another run");
+    assert!(
+        train(annealed, Hooks { resume: Some(ck), ..Hooks::default() }).is_err(),
+        "another schedule is another run"
+    );
 }
 
 #[test]

@@ -317,9 +317,12 @@ fn mean_vector<'a>(vs: impl Iterator<Item = &'a [f32]>) -> Vec<f64> {
     (0..n).map(|i| vs.iter().map(|v| f64::from(v[i])).sum::<f64>() / vs.len() as f64).collect()
 }
 
+/// (task, greedy, sampled) of one acquired task, each (mean, std) over seeds.
+pub type AcquiredSummary = (String, (f64, f64), (f64, f64));
+
 /// Greedy and sampled evaluation of the acquired stack's tasks: (task, greedy, sampled), each
 /// (mean, std) over seeds.
-pub fn acquired_summary(results: &[SeedResult]) -> Vec<(String, (f64, f64), (f64, f64))> {
+pub fn acquired_summary(results: &[SeedResult]) -> Vec<AcquiredSummary> {
     let tasks: Vec<String> =
         results.first().map(|r| r.acquired.iter().map(|a| a.0.clone()).collect()).unwrap_or_default();
     tasks

@@ -172,7 +172,7 @@ impl Layout {
             Layout::Grid => {
                 let row = r / GRID_COLUMNS;
                 let i = r % GRID_COLUMNS;
-                (if row % 2 == 0 { i } else { GRID_COLUMNS - 1 - i }, row)
+                (if row.is_multiple_of(2) { i } else { GRID_COLUMNS - 1 - i }, row)
             }
         }
     }

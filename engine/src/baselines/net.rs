@@ -52,7 +52,7 @@ pub fn to_mlp(params: &[Tensor]) -> Mlp {
             Layer { input, output, weight: to_vec(&wb[0].detach()), bias: to_vec(&wb[1].detach()) }
         })
         .collect();
-    Mlp { layers, activation: Activation::Tanh }
+    Mlp { layers, activation: Activation::Tanh, input_norm: None }
 }
 
 /// Every number of `params`, bit for bit (for tests of what changed).

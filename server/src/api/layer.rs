@@ -25,6 +25,8 @@ const WATCH_JOB: &str = "prr.v1.Training/WatchJob";
 /// A game's stream: it lasts as long as its job runs, and ends when the job stops (a shutdown
 /// stops it after the drain), so draining does not wait for it.
 const ATTACH: &str = "prr.v1.Environments/Attach";
+/// How long a refused Attach waits for the game's first message before answering.
+const REFUSAL_READ_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Every method the daemon serves, as metric labels.
 const METHODS: &[&str] = &[
@@ -247,7 +249,7 @@ where
     S: tower::Service<http::Request<B>, Response = http::Response<tonic::body::Body>> + Clone + Send + 'static,
     S::Future: Send + 'static,
     S::Error: Send + 'static,
-    B: Send + 'static,
+    B: Body + Send + Unpin + 'static,
 {
     type Response = http::Response<ObservedBody>;
     type Error = S::Error;
@@ -283,7 +285,20 @@ where
             let response = status.into_http::<tonic::body::Body>();
             let (parts, body) = response.into_parts();
             let body = ObservedBody { inner: body, recorder: Some(recorder) };
-            return Box::pin(std::future::ready(Ok(http::Response::from_parts(parts, body))));
+            let answer = http::Response::from_parts(parts, body);
+            if method != ATTACH {
+                return Box::pin(std::future::ready(Ok(answer)));
+            }
+            // A game sends its AttachRequest right after the headers. Refused before that
+            // message arrives, grpc's Python asyncio client can lose the status to a failed
+            // write and report INTERNAL ("Internal error from Core"): so wait for the first
+            // message (at most REFUSAL_READ_WAIT) and then refuse.
+            let mut incoming = req.into_body();
+            return Box::pin(async move {
+                let first = std::future::poll_fn(|cx| Pin::new(&mut incoming).poll_frame(cx));
+                let _ = tokio::time::timeout(REFUSAL_READ_WAIT, first).await;
+                Ok(answer)
+            });
         }
         if application && method != ATTACH {
             self.calls.in_flight.fetch_add(1, Ordering::SeqCst);

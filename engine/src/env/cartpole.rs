@@ -8,13 +8,10 @@
 //! after `max_steps` (500) steps. Unlike Gymnasium's `TimeLimit`, which reports both flags when
 //! the pole falls on the last allowed step, a terminating step is never also `truncated`.
 //! Stepping again after termination (without a reset) gives reward 0, as in Gymnasium.
-use std::collections::BTreeMap;
 
 use rand::Rng as _;
 
-use crate::env::{
-    Environment, Rng, Step, check_max_steps, check_param_names, check_snapshot_len, parse_param, snapshot_count,
-};
+use crate::env::{Environment, Rng, Step, StepLimit, check_snapshot_len, snapshot_count};
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -44,37 +41,8 @@ pub const RESET_BOUND: f64 = 0.05;
 /// Length of a [`snapshot`](Environment::snapshot): the 4 state variables, steps, terminated.
 pub const SNAPSHOT_SIZE: usize = 6;
 
-/// Parameters (`max_steps`).
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Config {
-    /// Steps after which an episode is truncated, 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS) (default 500, as
-    /// CartPole-v1).
-    pub max_steps: usize,
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Config { max_steps: 500 }
-    }
-}
-
-impl Config {
-    /// The parameter names `from_params` accepts.
-    pub const PARAMS: &'static [&'static str] = &["max_steps"];
-
-    /// From string parameters; rejects unknown names and bad values, naming the parameter.
-    pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
-        check_param_names(p, Self::PARAMS)?;
-        let cfg = Config { max_steps: parse_param(p, "max_steps")?.unwrap_or(Config::default().max_steps) };
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// Checks that `max_steps` is in 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS).
-    pub fn validate(&self) -> Result<()> {
-        check_max_steps(self.max_steps)
-    }
-}
+/// Parameters: `max_steps` only (default 500, as CartPole-v1).
+pub type Config = StepLimit<500>;
 
 /// The CartPole environment; see the module documentation.
 #[derive(Clone, Debug)]
@@ -258,6 +226,8 @@ impl Environment for CartPole {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::BTreeMap;
+
     use rand::SeedableRng;
 
     use super::*;

@@ -136,6 +136,39 @@ pub(crate) fn check_max_steps(max_steps: usize) -> Result<()> {
     Ok(())
 }
 
+/// Parameters of a built-in environment whose only parameter is `max_steps`, the steps after
+/// which an episode is truncated, 1..=[`MAX_EPISODE_STEPS`] (default `DEFAULT`): CartPole's
+/// and Pendulum's `Config`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StepLimit<const DEFAULT: usize> {
+    /// Steps after which an episode is truncated.
+    pub max_steps: usize,
+}
+
+impl<const DEFAULT: usize> Default for StepLimit<DEFAULT> {
+    fn default() -> Self {
+        StepLimit { max_steps: DEFAULT }
+    }
+}
+
+impl<const DEFAULT: usize> StepLimit<DEFAULT> {
+    /// The parameter names `from_params` accepts.
+    pub const PARAMS: &'static [&'static str] = &["max_steps"];
+
+    /// From string parameters; rejects unknown names and bad values, naming the parameter.
+    pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
+        check_param_names(p, Self::PARAMS)?;
+        let cfg = StepLimit { max_steps: parse_param(p, "max_steps")?.unwrap_or(DEFAULT) };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks that `max_steps` is in 1..=[`MAX_EPISODE_STEPS`].
+    pub fn validate(&self) -> Result<()> {
+        check_max_steps(self.max_steps)
+    }
+}
+
 /// Reads an optional parameter, parsing it; unknown names are the caller's check.
 pub fn parse_param<T: std::str::FromStr>(params: &BTreeMap<String, String>, name: &str) -> Result<Option<T>>
 where

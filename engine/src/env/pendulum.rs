@@ -18,14 +18,11 @@
 //! from [-1, 1) uniformly. The episode never terminates; it is truncated after `max_steps` (200,
 //! Gymnasium's `TimeLimit` for Pendulum-v1). Returns lie in about [-1,600, 0]: a random policy
 //! scores about -1,200 and a solved one about -150 to -200.
-use std::collections::BTreeMap;
 use std::f64::consts::PI;
 
 use rand::Rng as _;
 
-use crate::env::{
-    Environment, Rng, Step, check_max_steps, check_param_names, check_snapshot_len, parse_param, snapshot_count,
-};
+use crate::env::{Environment, Rng, Step, StepLimit, check_snapshot_len, snapshot_count};
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -49,37 +46,8 @@ pub const MAX_SPEED: f64 = 8.0;
 /// Length of a [`snapshot`](Environment::snapshot): theta, theta_dot, steps.
 pub const SNAPSHOT_SIZE: usize = 3;
 
-/// Parameters (`max_steps`).
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Config {
-    /// Steps after which an episode is truncated, 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS)
-    /// (default 200, as Pendulum-v1).
-    pub max_steps: usize,
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Config { max_steps: 200 }
-    }
-}
-
-impl Config {
-    /// The parameter names `from_params` accepts.
-    pub const PARAMS: &'static [&'static str] = &["max_steps"];
-
-    /// From string parameters; rejects unknown names and bad values, naming the parameter.
-    pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
-        check_param_names(p, Self::PARAMS)?;
-        let cfg = Config { max_steps: parse_param(p, "max_steps")?.unwrap_or(Config::default().max_steps) };
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// Checks that `max_steps` is in 1..=[`MAX_EPISODE_STEPS`](crate::env::MAX_EPISODE_STEPS).
-    pub fn validate(&self) -> Result<()> {
-        check_max_steps(self.max_steps)
-    }
-}
+/// Parameters: `max_steps` only (default 200, as Pendulum-v1).
+pub type Config = StepLimit<200>;
 
 /// The Pendulum environment; see the module documentation.
 #[derive(Clone, Debug)]
@@ -215,6 +183,8 @@ impl Environment for Pendulum {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::BTreeMap;
+
     use rand::SeedableRng;
 
     use super::*;

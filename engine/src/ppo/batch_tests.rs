@@ -7,9 +7,12 @@ use crate::bench::cartpole_task;
 use crate::space::Action;
 
 /// Local CartPoles of which `sizes[k]` step in rollout `k` (cycling); from step `cut` of each
-/// rollout on, environment 0 does not step (invalid, with a NaN reward that must not be used).
+/// rollout on, environment 0 does not step (invalid, with a NaN reward that must not be used,
+/// and, with `stale`, an observation of that value, as a detached game's row keeps one).
 struct Varying {
     inner: LocalEnvs,
+    stale: Option<f32>,
+    obs: Vec<f32>,
     sizes: Vec<usize>,
     n: usize,
     t: usize,
@@ -30,13 +33,14 @@ impl EnvBatch for Varying {
         ActionSpace::Discrete { n: 2 }
     }
     fn observations(&self) -> &[f32] {
-        &self.inner.observations()[..self.n * 4]
+        &self.obs[..self.n * 4]
     }
     fn begin_rollout(&mut self, updates: u64, _: &dyn Fn() -> bool) -> Result<()> {
         let mut seen = self.seen.lock().unwrap();
         seen.1.push(updates);
         self.n = self.sizes[seen.1.len() % self.sizes.len()];
         self.t = 0;
+        self.obs = self.inner.observations().to_vec();
         Ok(())
     }
     fn fixed_size(&self) -> bool {
@@ -53,9 +57,13 @@ impl EnvBatch for Varying {
         out.truncated.copy_from_slice(&step.truncated[..self.n]);
         out.final_observations.copy_from_slice(&step.final_observations[..self.n * 4]);
         out.finished = step.finished.clone();
+        self.obs = self.inner.observations().to_vec();
         if self.t >= self.cut {
             out.valid[0] = false;
             out.rewards[0] = f32::NAN;
+            if let Some(v) = self.stale {
+                self.obs[..4].fill(v);
+            }
         }
         self.seen.lock().unwrap().0 += out.valid.iter().filter(|v| **v).count() as u64;
         self.t += 1;
@@ -70,11 +78,9 @@ impl EnvBatch for Varying {
     }
 }
 
-#[test]
-fn a_batch_may_change_size_and_lose_environments_mid_rollout() {
-    let cfg =
-        PpoConfig { num_envs: 3, num_steps: 16, epochs: 2, minibatches: 4, hidden: vec![8], ..PpoConfig::default() };
-    let setup = Setup {
+/// A run's setup on CartPole over 3 environments, of `cfg`, for 300 steps.
+fn setup(cfg: &PpoConfig) -> Setup {
+    Setup {
         frozen: vec![],
         trainable: Some(Mlp::orthogonal(&[4, 8, 2], 0.01, cfg.activation, &mut Stream::ModuleInit.rng(1))),
         weights: vec![1.0],
@@ -84,11 +90,23 @@ fn a_batch_may_change_size_and_lose_environments_mid_rollout() {
         budget: Budget::Steps(300),
         seed: 1,
         config: cfg.clone(),
-    };
+    }
+}
+
+/// Environments of `setup` of which 2, 3, 1 step in turn, environment 0 stopping at step 5.
+fn varying(setup: &Setup, stale: Option<f32>) -> (Varying, Arc<std::sync::Mutex<(u64, Vec<u64>)>>) {
     let inner = LocalEnvs::new(&setup.tasks, 3, 1).unwrap();
-    let seen = std::sync::Arc::default();
-    let sizes = vec![2, 3, 1];
-    let envs = Varying { inner, sizes, n: 0, t: 0, cut: 5, out: StepBatch::default(), seen: Arc::clone(&seen) };
+    let seen: Arc<std::sync::Mutex<(u64, Vec<u64>)>> = Arc::default();
+    let (sizes, obs, out) = (vec![2, 3, 1], Vec::new(), StepBatch::default());
+    (Varying { inner, stale, obs, sizes, n: 0, t: 0, cut: 5, out, seen: Arc::clone(&seen) }, seen)
+}
+
+#[test]
+fn a_batch_may_change_size_and_lose_environments_mid_rollout() {
+    let cfg =
+        PpoConfig { num_envs: 3, num_steps: 16, epochs: 2, minibatches: 4, hidden: vec![8], ..PpoConfig::default() };
+    let setup = setup(&cfg);
+    let (envs, seen) = varying(&setup, None);
     let mut checkpoints = Vec::new();
     let mut on_checkpoint = |c: &Checkpoint| checkpoints.push(c.clone());
     let hooks = Hooks { checkpoint: Some(&mut on_checkpoint), ..Hooks::default() };
@@ -105,4 +123,24 @@ fn a_batch_may_change_size_and_lose_environments_mid_rollout() {
     // A batch of changing size checkpoints no slot and no observation.
     assert!(!checkpoints.is_empty());
     assert!(checkpoints.iter().all(|c| c.slots.is_empty() && c.obs.is_empty()));
+}
+
+#[test]
+fn the_stale_observations_of_environments_that_stopped_stay_out_of_the_normalisation() {
+    let cfg = PpoConfig {
+        num_envs: 3,
+        num_steps: 16,
+        epochs: 2,
+        minibatches: 4,
+        hidden: vec![8],
+        normalize_observations: Some(true),
+        ..PpoConfig::default()
+    };
+    let setup = setup(&cfg);
+    // A detached game's rows keep its last observation; here a value no CartPole reaches.
+    let (envs, _) = varying(&setup, Some(1.0e6));
+    let outcome = Trainer::with_envs(setup, Box::new(envs)).unwrap().run(Hooks::default()).unwrap();
+    let norm = outcome.trainable.and_then(|m| m.input_norm).expect("observations are normalised");
+    assert!(norm.mean.iter().all(|m| m.abs() < 10.0), "stale rows entered the statistics: mean {:?}", norm.mean);
+    assert!(norm.std.iter().all(|s| *s < 10.0), "stale rows entered the statistics: std {:?}", norm.std);
 }

@@ -311,7 +311,10 @@ impl Trainer {
         // normalisation); the trained module and the critic see them through the run's.
         work.normed.clear();
         work.normed.extend_from_slice(obs);
-        self.norm.observe(&mut work.normed, |_| true);
+        // A row whose last step did not happen (its game detached) repeats a stale observation:
+        // it stays out of the running statistics. A rollout's first step has only live rows.
+        let last = t.checked_sub(1).map(|p| &buf.valid[p * n..(p + 1) * n]);
+        self.norm.observe(&mut work.normed, |e| last.is_none_or(|v| v[e]));
         buf.obs[base * obs_size..(base + n) * obs_size].copy_from_slice(&work.normed);
         work.outs.resize(kf + usize::from(policy.module.is_some()), Vec::new());
         for (k, m) in self.setup.frozen.iter().enumerate() {

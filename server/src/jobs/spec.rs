@@ -139,9 +139,10 @@ impl JobSpec {
 }
 
 /// The defaults of [`PpoConfig`] for `space` ([`PpoConfig::defaults_for`]: CleanRL's
-/// continuous ones for a continuous space; the discrete ones when the job does not name its
-/// space, a transfer on a remote environment that takes the base model's) with `overrides`
-/// applied; names the bad field.
+/// continuous ones for a continuous space; the discrete ones when `space` is `None`, which only
+/// the first check of a submission's field names passes: a validated job always knows its
+/// space, a remote environment's from its parameters or, on a transfer, from the base model,
+/// written into the spec by `remote_spaces`) with `overrides` applied; names the bad field.
 pub fn ppo_config(
     overrides: &serde_json::Map<String, serde_json::Value>,
     space: Option<ActionSpace>,
@@ -553,6 +554,44 @@ mod tests {
         assert_eq!((cfg.scale_rewards, cfg.normalize_observations), (Some(false), Some(true)));
         o.insert("normalize_observations".into(), serde_json::json!(3));
         assert!(ppo_config(&o, discrete).unwrap_err().contains("invalid type"));
+    }
+
+    #[test]
+    fn a_transfer_on_a_remote_environment_takes_the_base_models_spaces_and_their_defaults() {
+        let mut base = Stack::new(3, ActionSpace::Continuous { dim: 2 });
+        base.tasks.push(prr_engine::stack::Task { name: "a".into(), weights: vec![], log_std: None });
+        let mut rng = <prr_engine::env::Rng as rand::SeedableRng>::seed_from_u64(1);
+        base.push_module(prr_engine::stack::Module {
+            level: 0,
+            id: "L0".into(),
+            mask: vec!["a".into()],
+            mlp: prr_engine::mlp::Mlp::orthogonal(&[3, 4, 2], 1.0, prr_engine::mlp::Activation::Tanh, &mut rng),
+        });
+        // The game's environment names no spaces: the base model's are written in.
+        let env = EnvSpec::new(remote::ID).with("name", "arena");
+        let env = remote_spaces("environment", env, Some(&base)).unwrap();
+        assert_eq!(env.spaces().unwrap(), (3, ActionSpace::Continuous { dim: 2 }));
+        let spec = JobSpec {
+            kind: Kind::Transfer(TransferKind::Residual),
+            base_model: "m".into(),
+            base_version: 1,
+            task: Some(TaskEnv { name: "b".into(), env }),
+            episodes: 10,
+            seed: 1,
+            hyperparameters: Default::default(),
+            model: "m".into(),
+            tasks: vec![],
+            masks: vec![],
+        };
+        assert_eq!(spec.ppo_config().unwrap(), PpoConfig::continuous());
+        // Spaces that differ from the base model's are refused, naming both.
+        let wrong = EnvSpec::new(remote::ID).with("name", "arena").with("action_dim", 3);
+        match remote_spaces("environment", wrong, Some(&base)) {
+            Err(Error::FailedPrecondition(m)) => {
+                assert!(m.contains("Continuous { dim: 3 }") && m.contains("dim: 2"), "{m}")
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

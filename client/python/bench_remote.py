@@ -2,7 +2,8 @@
 """Benchmark of remote environments: Gymnasium CartPole-v1 feeding a prrd job from Python.
 
 Shapes (default `1x8,4x8`): C connections of N instances each, every connection in its own
-process, all feeding one PPO_SCRATCH job on `remote:NAME` that this script submits (and cancels
+process, each shape run with each `--gym` mode (default both: `sync`, one Python CartPoleEnv per
+instance as any Gymnasium environment runs; `vector`, Gymnasium's numpy CartPoleVectorEnv), all feeding one PPO_SCRATCH job on `remote:NAME` that this script submits (and cancels
 after the shape) unless `--job` names one. Prints, per shape, the whole-loop environment steps/s
 (instance steps over the measured wall time, summed over connections) and where a Python game's
 time goes per batch: inside `env.step` (its own stepping), the client's work (conversion,
@@ -37,18 +38,33 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[2]
 
 
-def worker(addr: str, job: str, token: str | None, instances: int, seconds: float, out: Any) -> None:
-    """One game process: CartPole-v1 x `instances` attached for `seconds`; its stats to `out`."""
+#: `--gym` modes: how the game process holds its CartPole-v1 instances.
+GYM_MODES = {
+    # One Python CartPole per instance (gymnasium's SyncVectorEnv): how any Gymnasium
+    # environment runs, and the issue's shape.
+    "sync": "one CartPoleEnv per instance (SyncVectorEnv)",
+    # Gymnasium's own numpy CartPoleVectorEnv, what `gymnasium.make_vec("CartPole-v1", n)`
+    # gives by default: all instances in one array step.
+    "vector": "gymnasium's CartPoleVectorEnv (make_vec's default for CartPole-v1)",
+}
+
+
+def worker(addr: str, job: str, token: str | None, instances: int, seconds: float, gym: str, out: Any) -> None:
+    """One game process: CartPole-v1 x `instances` (held as `gym` says) attached for `seconds`;
+    its stats to `out`."""
     import gymnasium
 
     from prr_client import attach
 
-    env = gymnasium.make_vec(
-        "CartPole-v1",
-        num_envs=instances,
-        vectorization_mode="sync",
-        vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.SAME_STEP},
-    )
+    if gym == "vector":
+        env = gymnasium.make_vec("CartPole-v1", num_envs=instances, vectorization_mode="vector_entry_point")
+    else:
+        env = gymnasium.make_vec(
+            "CartPole-v1",
+            num_envs=instances,
+            vectorization_mode="sync",
+            vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.SAME_STEP},
+        )
     try:
         before = resource.getrusage(resource.RUSAGE_SELF)
         stats = attach(addr, env, job=job, token=token, max_seconds=seconds, client_name="bench_remote", max_reconnects=2)
@@ -87,14 +103,21 @@ def cpu_seconds(pid: int | None) -> float | None:
 
 
 def run_shape(
-    addr: str, job: str, token: str | None, connections: int, instances: int, seconds: float, daemon_pid: int | None
+    addr: str,
+    job: str,
+    token: str | None,
+    shape: tuple[int, int, str],
+    seconds: float,
+    daemon_pid: int | None,
 ) -> dict[str, Any]:
-    """Runs one shape; the aggregated figures (the daemon's CPU time too, given its pid)."""
+    """Runs one shape (connections, instances, gym mode); the aggregated figures (the daemon's
+    CPU time too, given its pid)."""
+    connections, instances, gym = shape
     ctx = mp.get_context("spawn")
     daemon_cpu = cpu_seconds(daemon_pid)
     out = ctx.Queue()
     started = time.perf_counter()
-    procs = [ctx.Process(target=worker, args=(addr, job, token, instances, seconds, out)) for _ in range(connections)]
+    procs = [ctx.Process(target=worker, args=(addr, job, token, instances, seconds, gym, out)) for _ in range(connections)]
     for p in procs:
         p.start()
     results = [out.get(timeout=seconds + 120) for _ in procs]
@@ -116,6 +139,7 @@ def run_shape(
     rate = sum(r["steps"] / r["total_seconds"] for r in results if r["total_seconds"] > 0)
     return {
         "shape": f"{connections}x{instances}",
+        "gym": gym,
         "steps": steps,
         "batches": batches,
         "episodes": sum(r["episodes"] for r in results),
@@ -259,7 +283,7 @@ def rust_figures(prrd: str, episodes: int, steps: int) -> dict[tuple[int, int], 
 def print_table(rows: list[dict[str, Any]], rust: dict[tuple[int, int], dict[str, Any]]) -> None:
     """The issue's table: in-process, Rust and Python games with ratios; then where a Python
     game's batch goes (wall time) and the CPU each side spends per instance step."""
-    print(f"{'shape':>5} {'in-process':>10} {'Rust game':>16} {'Python game':>16} {'Python env.step alone':>22}")
+    print(f"{'shape':>5} {'gym':>6} {'in-process':>10} {'Rust game':>16} {'Python game':>16} {'Python env.step alone':>22}")
     for f in rows:
         key = (f["connections"], f["instances"])
         local = rust.get(key, {}).get("in_process_steps_per_second", 0.0)
@@ -269,12 +293,12 @@ def print_table(rows: list[dict[str, Any]], rust: dict[tuple[int, int], dict[str
 
         remote = rust.get(key, {}).get("remote_steps_per_second", 0.0)
         print(
-            f"{f['shape']:>5} {local:>10,.0f} {rate(remote):>16} {rate(f['steps_per_second']):>16} "
+            f"{f['shape']:>5} {f['gym']:>6} {local:>10,.0f} {rate(remote):>16} {rate(f['steps_per_second']):>16} "
             f"{f['env_step_only_steps_per_second']:>16,.0f} st/s",
             flush=True,
         )
     print(
-        f"\n{'shape':>5} | Python game, us per batch: {'env.step':>8} {'client':>6} {'round trips':>11} "
+        f"\n{'shape':>5} {'gym':>6} | Python game, us per batch: {'env.step':>8} {'client':>6} {'round trips':>11} "
         f"{'updates':>7} | CPU us per step: {'in-process':>10} {'daemon':>6} {'Python':>6} | ctx switches/batch"
     )
     for f in rows:
@@ -282,7 +306,7 @@ def print_table(rows: list[dict[str, Any]], rust: dict[tuple[int, int], dict[str
         local_cpu = rust.get((f["connections"], f["instances"]), {}).get("in_process_cpu_us_per_step")
         daemon_cpu = f.get("daemon_cpu_us_per_step")
         print(
-            f"{f['shape']:>5} | {'':>26} {b['env_step']:>8.0f} {b['client']:>6.0f} {b['round_trip_wait']:>11.0f} "
+            f"{f['shape']:>5} {f['gym']:>6} | {'':>26} {b['env_step']:>8.0f} {b['client']:>6.0f} {b['round_trip_wait']:>11.0f} "
             f"{b['update_wait']:>7.0f} | {'':>16} {local_cpu or 0:>10.1f} {daemon_cpu or 0:>6.1f} "
             f"{f['python_cpu_us_per_step']:>6.1f} | {f['python_context_switches_per_batch']:>6.1f}",
             flush=True,
@@ -297,6 +321,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--token-file", help="the admin (or environment) token; --prrd uses its own")
     parser.add_argument("--job", help="attach to this job instead of submitting one per shape")
     parser.add_argument("--shapes", default="1x8,4x8", help="CONNECTIONSxINSTANCES, comma-separated (default 1x8,4x8)")
+    parser.add_argument(
+        "--gym",
+        default="sync,vector",
+        help="how a game holds its CartPoles, comma-separated: "
+        + "; ".join(f"{k}: {v}" for k, v in GYM_MODES.items())
+        + " (default sync,vector)",
+    )
     parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per shape (default 20)")
     parser.add_argument("--rust-episodes", type=int, default=1000, help="--episodes of `prrd bench remote` (1000)")
     parser.add_argument("--rust-steps", type=int, default=100_000, help="--steps of `prrd bench remote` (100000)")
@@ -308,18 +339,21 @@ def main(argv: list[str] | None = None) -> int:
         c, _, n = shape.partition("x")
         if not (c.isdigit() and n.isdigit() and int(c) > 0 and int(n) > 0):
             parser.error(f"--shapes: {shape!r} is not CONNECTIONSxINSTANCES")
-        shapes.append((int(c), int(n)))
+        for gym in args.gym.split(","):
+            if gym not in GYM_MODES:
+                parser.error(f"--gym: {gym!r} is not one of {', '.join(GYM_MODES)}")
+            shapes.append((int(c), int(n), gym))
     rust = {} if args.no_rust or not args.prrd else rust_figures(args.prrd, args.rust_episodes, args.rust_steps)
     daemon = Daemon(args.prrd) if args.prrd else None
     rows = []
     try:
         addr = daemon.addr if daemon else args.addr
         token = daemon.token if daemon else (Path(args.token_file).read_text().strip() if args.token_file else None)
-        for k, (connections, instances) in enumerate(shapes):
+        for k, (connections, instances, gym) in enumerate(shapes):
             job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}")
             try:
                 pid = daemon.process.pid if daemon else None
-                figures = run_shape(addr, job, token, connections, instances, args.seconds, pid)
+                figures = run_shape(addr, job, token, (connections, instances, gym), args.seconds, pid)
             finally:
                 if not args.job:
                     cancel(addr, token, job)

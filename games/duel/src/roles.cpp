@@ -35,7 +35,7 @@ const RoleSpec kHX = {
 };
 
 const RoleSpec kTY = {
-    "TY", 90.0f, 2.6f, 8.0f, 7.0f, 14.0f, 0.45f,
+    "TY", 90.0f, 2.6f, 8.0f, 7.0f, 8.0f, 0.45f,
     {"staff", M, 6, 3, 10, 1.2f, 4, 10, 3, 0, 0, 10, false, false, 0, 0, 0},
     {"staff sweep", M, 14, 4, 18, 1.6f, 10, 20, 8, 0, 0, 40, false, false, 0, 0, 0},
     {"seal", M, 8, 2, 22, 0.8f, 6, 30, 5, 0, 0, 60, true, false, 0, 0, 0},

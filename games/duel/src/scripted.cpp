@@ -79,7 +79,7 @@ int ty_rules(const View& v) {
   if (v.dist < 12.0f) {
     const int a = first_ready(v.me, {kSkill0 + 7, kSkill0 + 1, kSkill0 + 2, kSkill0 + 5, kSkill0});
     if (a != kIdle) return a;
-    return v.dist < 8.0f ? v.away : kIdle;
+    return v.dist < 4.0f ? v.away : kIdle;
   }
   return v.toward;
 }

@@ -11,7 +11,7 @@
 //       throw when the opponent blocks, heavy when it recovers; distance < 3: thrust when ready;
 //       opponent in the air and close: rising slash; distance > 6: sword wave when ready, else
 //       walk in.
-//   TY  keeps its distance (8 to 12): closer than 2.5: repel, else blink away when ready, else dash
+//   TY  keeps its distance (4 to 12): closer than 2.5: repel, else blink away when ready, else dash
 //       back; within 12: fire bolt, heavy orb, ice spike, mine, meteor when ready and energy
 //       allows; out of energy: meditate when ready; farther than 12: walk in.
 //   SM  farther than 5: shadow step when ready, else dash in; close: opponent attacking: dodge

@@ -2,7 +2,8 @@
 `duel-game attach` per task, ACQUIRE of L0 (mask [1,1]: HX vs TY and HX vs SM), L1.1 ([1,0]) and
 L1.2 ([0,1]), then HX vs HX with PRR (TRANSFER_RESIDUAL), weights only (TRANSFER_WEIGHTS) and PPO
 from scratch, each with the same episode budget. Writes returns.csv (method, task, episode,
-return, win) and summary.md into --out.
+return, win), config.json (the arguments), weights.csv (method, episodes, module, weight: each job's weight vector of its task
+as GetJob reported it about once a second) and summary.md into --out.
 
     $PRR_CACHE/venv/bin/python games/duel/experiment.py --prrd target/debug/prrd --out runs/duel
 """
@@ -11,12 +12,14 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import cast
 
 import grpc
 from google.protobuf import struct_pb2
@@ -37,12 +40,16 @@ class Run:
         self.args = args
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.json").write_text(json.dumps(vars(args), indent=1, sort_keys=True) + "\n")
         os.environ["PRR_PRRD"] = args.prrd
         self.daemon = Daemon(self.out / "daemon", "--max-concurrent-jobs", "1", copy_models=True)
         self.meta = (("authorization", f"Bearer {self.daemon.admin_token}"),)
         channel = grpc.insecure_channel(self.daemon.addr)
-        self.training = training_pb2_grpc.TrainingStub(channel)
-        self.models = models_pb2_grpc.ModelsStub(channel)
+        # The generated service stubs carry no annotations (client/python/pyproject.toml).
+        self.training = training_pb2_grpc.TrainingStub(channel)  # type: ignore[no-untyped-call]
+        self.models = models_pb2_grpc.ModelsStub(channel)  # type: ignore[no-untyped-call]
+        # (method, episodes, module index, weight) for weights.csv.
+        self.weights: list[tuple[str, int, int, float]] = []
 
     def game(self, env: str, task: str, csv_name: str, opponent: str) -> subprocess.Popen[bytes]:
         a = self.args
@@ -54,11 +61,13 @@ class Run:
         log = open(self.out / (csv_name + ".log"), "w")
         return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
 
-    def wait(self, job: str, games: list[subprocess.Popen[bytes]]) -> training_pb2.Job:
+    def wait(self, method: str, job: str, games: list[subprocess.Popen[bytes]]) -> training_pb2.Job:
         start = time.monotonic()
         last_print = 0.0
         while True:
-            j = self.training.GetJob(training_pb2.GetJobRequest(id=job), metadata=self.meta, timeout=30)
+            j = cast(training_pb2.Job,
+                     self.training.GetJob(training_pb2.GetJobRequest(id=job), metadata=self.meta, timeout=30))
+            self.weights += [(method, j.progress.episodes, k, w) for k, w in enumerate(j.progress.weights)]
             if time.monotonic() - last_print > 10:
                 last_print = time.monotonic()
                 p = j.progress
@@ -82,7 +91,7 @@ class Run:
     def acquire(self) -> training_pb2.Job:
         a = self.args
         request = training_pb2.SubmitJobRequest(
-            kind=training_pb2.ACQUIRE, model="duel", seed=a.seed,
+            kind=training_pb2.ACQUIRE, model="duel", seed=a.seed, hyperparameters=overrides(a.acquire_hp),
             tasks=[training_pb2.TaskSpec(name=t, environment=remote("duel-" + t[:2] + "-" + t[-2:]))
                    for t in ("hx-vs-ty", "hx-vs-sm")],
             masks=[
@@ -95,9 +104,9 @@ class Run:
         print(f"ACQUIRE job {job}: L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12} episodes", flush=True)
         games = [self.game("duel-hx-ty", "hx-vs-ty", "acquire-hx-vs-ty.csv", "TY"),
                  self.game("duel-hx-sm", "hx-vs-sm", "acquire-hx-vs-sm.csv", "SM")]
-        return self.wait(job, games)
+        return self.wait("acquire", job, games)
 
-    def transfer(self, method: str, kind: int, task: str, base_version: int) -> training_pb2.Job:
+    def transfer(self, method: str, kind: training_pb2.JobKind, task: str, base_version: int) -> training_pb2.Job:
         """A job on HX vs HX; the transfers build on the acquired version (`base_version`), each
         under its own task name, since a model holds a task once."""
         a = self.args
@@ -107,15 +116,20 @@ class Run:
         if kind != training_pb2.PPO_SCRATCH:
             request.base_model = "duel"
             request.base_version = base_version
-            if a.transfer_hp:  # e.g. weight_lr_scale=10: PPO overrides for the PRR transfers only
-                hp = struct_pb2.Struct()
-                for pair in a.transfer_hp:
-                    name, value = pair.split("=", 1)
-                    hp.update({name: float(value)})
-                request.hyperparameters.CopyFrom(hp)
+            # e.g. weight_lr_scale=10: PPO overrides for the PRR transfers only
+            request.hyperparameters.CopyFrom(overrides(a.transfer_hp))
         job = self.training.SubmitJob(request, metadata=self.meta, timeout=30).id
         print(f"{method} job {job}: {a.transfer} episodes of HX vs HX (task {task})", flush=True)
-        return self.wait(job, [self.game(env, task, f"{method}-hx-vs-hx.csv", "HX")])
+        return self.wait(method, job, [self.game(env, task, f"{method}-hx-vs-hx.csv", "HX")])
+
+
+def overrides(pairs: list[str]) -> struct_pb2.Struct:
+    """PPO hyperparameter overrides from NAME=VALUE pairs."""
+    hp = struct_pb2.Struct()
+    for pair in pairs:
+        name, value = pair.split("=", 1)
+        hp.update({name: float(value)})
+    return hp
 
 
 def returns(path: Path) -> list[tuple[float, int]]:
@@ -139,8 +153,13 @@ def summary(run: Run, jobs: dict[str, training_pb2.Job]) -> None:
             first, last = rs[:n], rs[-n:]
             rows.append((method, task, len(rs), statistics.mean(r for r, _ in first),
                          statistics.mean(r for r, _ in last), statistics.mean(x for _, x in last)))
+    with open(out / "weights.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "episodes", "module", "weight"])
+        w.writerows(run.weights)
     lines = [
-        f"# Duel: one seed ({a.seed}), opponents' difficulty {a.difficulty}, transfer overrides {a.transfer_hp}, budgets L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12}, hx-vs-hx {a.transfer} episodes",
+        f"# Duel: one seed ({a.seed}), opponents' difficulty {a.difficulty}, ACQUIRE overrides {a.acquire_hp}, "
+        f"transfer overrides {a.transfer_hp}, budgets L0 {a.l0}, L1.1 {a.l11}, L1.2 {a.l12}, hx-vs-hx {a.transfer} episodes",
         "",
         f"Episodes as the games counted them (all instances, in the order they ended); first and last {n}.",
         "",
@@ -150,8 +169,8 @@ def summary(run: Run, jobs: dict[str, training_pb2.Job]) -> None:
     lines += [f"| {m} | {t} | {e} | {f:.2f} | {l:.2f} | {wr:.2f} |" for m, t, e, f, l, wr in rows]
     lines += ["", "Final weight vectors (normalised, module order):", ""]
     for method, job in jobs.items():
-        model = run.models.GetModel(models_pb2.GetModelRequest(name=job.result_model, version=job.result_version),
-                                    timeout=30)
+        model = cast(models_pb2.GetModelResponse, run.models.GetModel(
+            models_pb2.GetModelRequest(name=job.result_model, version=job.result_version), timeout=30))
         for t in model.tasks:
             lines.append(f"- {method} `{job.result_model}` v{job.result_version} task `{t.name}`: "
                          f"{[round(x, 3) for x in t.normalised_weights]} over {list(model.module_order)}")
@@ -160,7 +179,7 @@ def summary(run: Run, jobs: dict[str, training_pb2.Job]) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     p.add_argument("--prrd", required=True)
     p.add_argument("--game", default=str(HERE / "build" / "duel-game"))
     p.add_argument("--out", default=str(REPO / "runs" / "duel"))
@@ -172,6 +191,8 @@ def main() -> None:
     p.add_argument("--transfer", type=int, default=2000)
     p.add_argument("--window", type=int, default=200)
     p.add_argument("--difficulty", type=float, default=0.6, help="the scripted opponents' difficulty")
+    p.add_argument("--acquire-hp", action="append", default=[], metavar="NAME=VALUE",
+                   help="a PPO hyperparameter of the ACQUIRE")
     p.add_argument("--transfer-hp", action="append", default=[], metavar="NAME=VALUE",
                    help="a PPO hyperparameter of the two transfers (not of PPO from scratch)")
     args = p.parse_args()

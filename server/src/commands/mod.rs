@@ -1,5 +1,5 @@
 //! `prrd` subcommands that run engine work locally (no daemon): `experiment`, `env`, `bench`,
-//! and `eval` (which asks a daemon through `prr_client`, or runs in-process).
+//! `plot`, and `eval` (which asks a daemon through `prr_client`, or runs in-process).
 use anyhow::Context;
 use clap::Subcommand;
 
@@ -10,6 +10,7 @@ pub mod bench_remote;
 pub mod env;
 pub mod eval;
 pub mod experiment;
+pub mod plot;
 
 use bench::BenchCommand;
 
@@ -28,6 +29,9 @@ pub enum EngineCommand {
     /// Plays episodes of an environment with a served task's actions (GetAction over gRPC) and
     /// prints the mean return: `prrd eval --model fetch-the-key --task key3 --param keys=3`.
     Eval(eval::EvalArgs),
+    /// Draws a PNG line chart from a CSV of series (`series,x,mean,spread`):
+    /// `prrd plot --csv curves.csv --out curves.png --title T --x-label X --y-label Y`.
+    Plot(plot::PlotArgs),
 }
 
 /// Runs an engine subcommand; the returned code is the process exit code.
@@ -39,6 +43,7 @@ pub fn run(cmd: EngineCommand) -> anyhow::Result<i32> {
         EngineCommand::Bench(BenchCommand::Remote(a)) => bench_remote::remote(a),
         EngineCommand::Bench(BenchCommand::Pendulum(a)) => bench::pendulum(a),
         EngineCommand::Eval(a) => eval::run(a),
+        EngineCommand::Plot(a) => plot::run(a),
     }
 }
 

@@ -14,6 +14,7 @@ import argparse
 import csv
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -28,6 +29,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 sys.path.insert(0, str(REPO / "client" / "python" / "tests"))
 
+import daemon  # noqa: E402
 from daemon import Daemon  # noqa: E402
 from prr_client._proto.prr.v1 import models_pb2, models_pb2_grpc, training_pb2, training_pb2_grpc  # noqa: E402
 
@@ -42,6 +44,12 @@ class Run:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(vars(args), indent=1, sort_keys=True) + "\n")
         os.environ["PRR_PRRD"] = args.prrd
+        # The daemon serves a copy of models/ without the shipped `duel` (its tasks are not the
+        # ACQUIRE's, which would then be refused), so that the run writes `duel` v1, v2, v3 anew.
+        source = self.out / "models-source"
+        shutil.rmtree(source, ignore_errors=True)
+        shutil.copytree(daemon.MODELS, source, ignore=lambda d, names: ["duel"] if Path(d) == daemon.MODELS else [])
+        daemon.MODELS = source
         self.daemon = Daemon(self.out / "daemon", "--max-concurrent-jobs", "1", copy_models=True)
         self.meta = (("authorization", f"Bearer {self.daemon.admin_token}"),)
         channel = grpc.insecure_channel(self.daemon.addr)

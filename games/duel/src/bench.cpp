@@ -30,8 +30,9 @@ int run_render(int argc, char** argv) {
 }
 
 // Environment steps (4 frames, the scripted opponent and the 101-number observation each) per
-// second on one thread; the agent's actions are uniformly random (`--agent random`), idle, or the
-// scripted AI of its role at difficulty 0.9 (`--agent scripted`), with the episodes' mean return.
+// second on one thread; the agent's actions are uniformly random (`--agent random`), idle, the
+// scripted AI of its role at difficulty 0.9 (`--agent scripted`) or the two-rule walk-in fighter
+// (`--agent walk-in`), with the episodes' mean return.
 int run_bench(int argc, char** argv) {
   const Options o(argc, argv, 2, {"seconds", "instances", "me", "opponent", "agent", "difficulty"}, {});
   Role me = Role::HX, opp = Role::TY;
@@ -40,8 +41,8 @@ int run_bench(int argc, char** argv) {
   const double seconds = o.real("seconds", 3.0, 0.1, 3600.0);
   const int n = static_cast<int>(o.integer("instances", 64, 1, 4096));
   const std::string agent = o.str("agent", "random");
-  if (agent != "random" && agent != "scripted" && agent != "idle") {
-    throw UsageError("--agent must be random, idle or scripted, got `" + agent + "`");
+  if (agent != "random" && agent != "scripted" && agent != "idle" && agent != "walk-in") {
+    throw UsageError("--agent must be random, idle, scripted or walk-in, got `" + agent + "`");
   }
   MatchConfig config;
   config.me = me;
@@ -62,6 +63,7 @@ int run_bench(int argc, char** argv) {
       const int before = m.state().frame;
       const int action = agent == "random" ? rng.below(kActions)
                          : agent == "idle"   ? kIdle
+                         : agent == "walk-in" ? walk_in_action(m.state(), 0)
                                              : scripted_action(m.state(), 0, agent_difficulty, rng);
       const StepResult r = m.step(action);
       frames += m.state().frame - before;

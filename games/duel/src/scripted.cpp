@@ -104,6 +104,12 @@ int sm_rules(const View& v) {
 
 }  // namespace
 
+int walk_in_action(const State& state, int me) {
+  const View v = view_of(state, me);
+  if (v.dist < role_spec(v.me.role).light.reach) return ready(v.me, kLight) ? kLight : kIdle;
+  return v.toward;
+}
+
 int scripted_action(const State& state, int me, float difficulty, Rng& rng) {
   if (rng.uniform() >= difficulty) return rng.uniform() < 0.6f ? kIdle : rng.below(kActions);
   const View v = view_of(state, me);

@@ -216,37 +216,28 @@ static void test_matchups_differ() {
   CHECK(mean_gap[static_cast<int>(Role::TY)] > 2.0f * mean_gap[static_cast<int>(Role::SM)]);
 }
 
-// A hand-written HX: walk toward the opponent, slash when within reach.
-static int walk_in_and_slash(const State& s) {
-  const Fighter& me = s.fighters[0];
-  const Fighter& opp = s.fighters[1];
-  const float gap = std::fabs(opp.x - me.x) - role_spec(me.role).width - role_spec(opp.role).width;
-  if (gap < role_spec(me.role).light.reach) return can_start(me, kLight) ? kLight : kIdle;
-  return opp.x >= me.x ? kRight : kLeft;
-}
-
-// HX's mean damage dealt and win rate over `n` matches at difficulty 0.6 with `policy` (-1: a
-// uniformly random action).
+// HX's mean damage dealt and win rate over `n` matches at difficulty 0.6, played by the walk-in
+// fighter or (`random`) by uniformly random actions.
 static void play_out(Role opp, bool random, int n, double* dealt, double* wins) {
   *dealt = *wins = 0;
   for (int ep = 0; ep < n; ++ep) {
     Match m(MatchConfig{Role::HX, opp, 20.0f, 4, 0.6f}, 100 + ep);
     Rng rng(ep);
-    while (!m.state().over()) m.step(random ? rng.below(kActions) : walk_in_and_slash(m.state()));
+    while (!m.state().over()) m.step(random ? rng.below(kActions) : walk_in_action(m.state(), 0));
     *dealt += m.state().damage_dealt[0] / n;
     *wins += (m.state().winner() == 0 ? 1.0 : 0.0) / n;
   }
 }
 
-// The balance at the default difficulty: every matchup can be won (a two-rule HX beats each
-// scripted role), and a random HX, as a policy starts, deals TY some damage, so that learning
-// has a signal. With TY's former balance (keeping 8 to 12 away, 14 energy a second) the random
-// HX dealt TY 3.2 of its 90 health on average and no policy learned to approach it.
+// The balance at the default difficulty: TY and SM can be beaten (the two-rule walk-in HX beats
+// them), and a random HX, as a policy starts, deals TY some damage, so that learning has a
+// signal. With TY's former balance (keeping 8 to 12 away, 14 energy a second) the random HX
+// dealt TY 2.3 of its 90 health here and no job learned to approach it.
 static void test_balance() {
   for (Role opp : {Role::HX, Role::TY, Role::SM}) {
     double dealt, wins;
     play_out(opp, false, 50, &dealt, &wins);
-    std::printf("walk in and slash vs %s: win rate %.2f\n", role_name(opp), wins);
+    std::printf("walk-in HX vs %s: win rate %.2f, damage dealt %.1f\n", role_name(opp), wins, dealt);
     if (opp != Role::HX) CHECK(wins >= 0.9);
   }
   double dealt, wins;

@@ -26,4 +26,8 @@ namespace duel {
 // The scripted AI's action for fighter `me` in `state`.
 int scripted_action(const State& state, int me, float difficulty, Rng& rng);
 
+// A two-rule fighter, the game's measure of a matchup's balance: walk toward the opponent, light
+// attack when it is within reach (idle while the attack cools down).
+int walk_in_action(const State& state, int me);
+
 }  // namespace duel

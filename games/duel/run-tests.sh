@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Builds the duel game (CMake, Debian's gRPC), runs its rule tests (ctest), then its tests against
+# Builds the duel game (CMake, Debian's gRPC), runs its rule tests (ctest), mypy --strict on the
+# experiment's scripts, then its tests against
 # a real prrd (tests/test_duel_prrd.py, with the Python client's venv): $PRRD or
 # $CARGO_TARGET_DIR/debug/prrd or target/debug/prrd. DUEL_BUILD_DIR chooses the build folder.
 set -euo pipefail
@@ -20,4 +21,7 @@ if [ ! -x "$python" ]; then
   echo "run-tests: no venv at $python: run client/python/run-tests.sh first (it makes the venv)" >&2
   exit 1
 fi
+# The experiment's scripts, typed (mypy comes with the venv of client/python/run-tests.sh).
+MYPYPATH="$repo/client/python/tests" "$python" -m mypy --strict --cache-dir "$build/mypy-cache" \
+  "$here/experiment.py" "$here/report.py" "$here/ship.py"
 DUEL_GAME="$build/duel-game" PRR_PRRD="$prrd" "$python" -m pytest -q -p no:cacheprovider "$here/tests/test_duel_prrd.py" "$@"

@@ -110,16 +110,22 @@ def curve_rows(seeds: list[Seed], series: list[tuple[str, str, str]], width: int
 
 
 def weight_rows(seeds: list[Seed], budget: int, step: int) -> list[tuple[str, float, float, float]]:
+    """Each transfer's weight of each module over its episodes; a module whose mean weight stays
+    below 0.005 throughout is left out of the chart (the report's text gives every final one)."""
     rows = []
     for method, label in (("prr", "prr"), ("weights", "weights-only")):
         for k, module in enumerate(MODULES):
+            line = []
             for x in range(0, budget + 1, step):
                 values = [weights_at(s.weights[method], x).get(k, 0.0) for s in seeds]
-                rows.append((f"{label} {module}", float(x), *mean_sd(values)))
+                line.append((f"{label} {module}", float(x), *mean_sd(values)))
+            if max(m for _, _, m, _ in line) >= 0.005:
+                rows += line
     return rows
 
 
 def tables(seeds: list[Seed], window: int, width: int, level: float) -> list[str]:
+    """The report's three tables; `width` episodes per row of the last."""
     n = len(seeds)
     lines = [f"| method on HX vs HX | first {window} episodes | last {window} episodes | last {window} win rate "
              f"| episodes until the {window}-episode mean reaches {level:g} |", "|---|---|---|---|---|"]
@@ -180,7 +186,8 @@ def main() -> None:
     p.add_argument("--prrd", required=True, help="a prrd binary (for `prrd plot`)")
     p.add_argument("--out", default="docs")
     p.add_argument("--window", type=int, default=200)
-    p.add_argument("--bin", type=int, default=250, help="episodes per point of the learning curves")
+    p.add_argument("--bin", type=int, default=100, help="episodes per point of the learning curves")
+    p.add_argument("--table-bin", type=int, default=500, help="episodes per row of the curves' table")
     p.add_argument("--level", type=float, default=5.0, help="the return level the episodes-until column uses")
     args = p.parse_args()
     seeds = [Seed(Path(r)) for r in args.runs]
@@ -206,7 +213,7 @@ def main() -> None:
              "Settings: " + ", ".join(f"{k} {v}" for k, v in sorted(settings.items())), "",
              "Episodes as the games counted them (all instances, in the order they ended), sampled actions; "
              "mean ± standard deviation over seeds.", ""]
-    lines += tables(seeds, args.window, args.bin, args.level)
+    lines += tables(seeds, args.window, args.table_bin, args.level)
     lines += ["", "Final normalised weight vectors of task `hx-vs-hx` (GetJob's progress at the job's end):", ""]
     lines += final_weights(seeds)
     lines += ["", "![HX vs HX](duel-hx-vs-hx.png)", "", "![ACQUIRE](duel-acquire.png)", "",

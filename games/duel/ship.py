@@ -59,6 +59,7 @@ def main() -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     # Into a temporary sibling, then one rename: a version folder is complete or absent.
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{args.version}-", dir=target.parent))
+    tmp.chmod(0o755)  # mkdtemp makes it 0700
     for f in source.iterdir():
         if f.is_file() and f.name != "prr.json":
             shutil.copyfile(f, tmp / f.name)

@@ -108,6 +108,33 @@ mod tests {
         assert_eq!((s[1].name.as_str(), s[1].spread.clone()), ("ppo", None));
     }
 
+    fn args(csv: PathBuf, out: PathBuf) -> PlotArgs {
+        let (title, x_label, y_label) = ("t".to_string(), "x".to_string(), "y".to_string());
+        PlotArgs { csv, out, title, x_label, y_label, y_range: Some("-1,2".into()), width: 300, height: 200 }
+    }
+
+    #[test]
+    fn writes_a_png_and_refuses_a_bad_range_without_a_file() {
+        let dir = std::env::temp_dir().join(format!("prrd-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let csv = dir.join("points.csv");
+        std::fs::write(&csv, "series,x,mean,spread\na,0,0,0.1\na,1,1,0.2\nb,0,1,\nb,1,0,\n").unwrap();
+        let png = dir.join("chart.png");
+        assert_eq!(run(args(csv.clone(), png.clone())).unwrap(), 0);
+        let bytes = std::fs::read(&png).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+        // A reversed range is refused by the engine's checks, and nothing is written.
+        let other = dir.join("other.png");
+        let mut bad = args(csv, other.clone());
+        bad.y_range = Some("2,-1".into());
+        assert!(run(bad).is_err());
+        assert!(!other.exists());
+        let mut bad = args(dir.join("points.csv"), other.clone());
+        bad.y_range = Some("2".into());
+        assert!(format!("{:#}", run(bad).unwrap_err()).contains("expected MIN,MAX"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn bad_csv_is_refused_with_the_line() {
         let err = |text: &str| format!("{:#}", parse_series(text).unwrap_err());

@@ -79,7 +79,7 @@ int ty_rules(const View& v) {
   if (v.dist < 12.0f) {
     const int a = first_ready(v.me, {kSkill0 + 7, kSkill0 + 1, kSkill0 + 2, kSkill0 + 5, kSkill0});
     if (a != kIdle) return a;
-    return v.dist < 8.0f ? v.away : kIdle;
+    return v.dist < 4.0f ? v.away : kIdle;
   }
   return v.toward;
 }
@@ -103,6 +103,12 @@ int sm_rules(const View& v) {
 }
 
 }  // namespace
+
+int walk_in_action(const State& state, int me) {
+  const View v = view_of(state, me);
+  if (v.dist < role_spec(v.me.role).light.reach) return ready(v.me, kLight) ? kLight : kIdle;
+  return v.toward;
+}
 
 int scripted_action(const State& state, int me, float difficulty, Rng& rng) {
   if (rng.uniform() >= difficulty) return rng.uniform() < 0.6f ? kIdle : rng.below(kActions);

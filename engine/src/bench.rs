@@ -9,8 +9,15 @@ use crate::stack::Stack;
 
 /// CleanRL's `ppo.py` CartPole defaults: 4 envs x 128 steps, 4 epochs of 4 minibatches.
 pub fn cleanrl_cartpole() -> PpoConfig {
-    // CleanRL's entropy coefficient is constant.
-    PpoConfig { num_envs: 4, num_steps: 128, entropy_anneal: 0.0, ..PpoConfig::default() }
+    // CleanRL's entropy coefficient is constant, and its learning rate is ours / 4.
+    PpoConfig {
+        num_envs: 4,
+        num_steps: 128,
+        entropy_anneal: 0.0,
+        learning_rate: crate::ppo::CLEANRL_LEARNING_RATE,
+        weight_lr_scale: 1.0,
+        ..PpoConfig::default()
+    }
 }
 
 /// The CartPole task.

@@ -146,7 +146,7 @@ async fn a_residual_transfer_job_writes_the_engines_transfer() {
     let from_job = load(root.path(), SHIPPED, 2);
 
     // The engine alone, saved and loaded the same way.
-    let cfg = prr_server::jobs::spec::ppo_config(&tiny(), None).unwrap();
+    let cfg = prr_server::jobs::hyperparameters::ppo_config(&tiny(), None).unwrap();
     let (stack, _) = tokio::task::spawn_blocking(move || {
         let task = runner::key_task(3, prr_engine::env::fetch_the_key::Layout::Row);
         TransferKind::Residual.run(&base, &task, Budget::Episodes(EPISODES), SEED, &cfg, Hooks::default())

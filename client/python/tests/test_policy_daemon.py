@@ -1,4 +1,4 @@
-"""`Policy` against the real daemon serving the shipped model (models/fetch-the-key/1)."""
+"""`Policy` against the real daemon serving the shipped model (models/fetch-the-key, latest version)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import grpc
 import numpy as np
 import pytest
 
-from daemon import Daemon
+from daemon import MODELS, Daemon
 from prr_client import InputError, Policy, StatusError
 
 MODEL = "fetch-the-key"
@@ -20,6 +20,8 @@ ACTIONS = 4
 # The README's example observation: position, keys held, then the 24 cells around the agent.
 OBS = [0.1, 0.1, 0, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
 POLICY_TOKEN = "policy-token-for-the-python-tests"
+# The latest shipped version, which the daemon serves when asked for version 0.
+LATEST = max(int(p.name) for p in (MODELS / MODEL).iterdir() if p.name.isdigit())
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +53,7 @@ def test_act_gives_a_valid_action(policy: Policy) -> None:
         r = policy.act(MODEL, task, OBS)
         assert isinstance(r.action, int) and 0 <= r.action < ACTIONS
         assert r.log_prob <= 0 and np.isfinite(r.log_prob)
-        assert r.version == 1
+        assert r.version == LATEST
         assert len(r.weights) == 3 and sum(r.weights) == pytest.approx(1.0, abs=1e-5)
     assert policy.observation_size(MODEL) == OBS_SIZE
 

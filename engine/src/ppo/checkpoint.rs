@@ -9,7 +9,7 @@ use sha2::{Digest, Sha256};
 use super::normalisers::Normalisers;
 use super::packed;
 use super::record::{Curve, EpisodeRecord};
-use super::{Budget, Episode, Setup};
+use super::{Budget, Episode, PpoConfig, Setup};
 use crate::env::Rng;
 use crate::error::{Error, Result};
 
@@ -122,6 +122,12 @@ impl Checkpoint {
     /// Training time (rollouts and updates, over every resumed part) when it was taken.
     pub fn elapsed(&self) -> Duration {
         self.elapsed
+    }
+
+    /// Whether the run it was taken of had the hyperparameters `config` (by their digest): a
+    /// caller that does not know them (a job stored without them) can find them among candidates.
+    pub fn was_taken_with(&self, config: &PpoConfig) -> bool {
+        self.fingerprint.config == digest(config)
     }
 
     /// The format version and that the parts agree with each other and with the fingerprint.

@@ -5,7 +5,9 @@ use crate::error::{Error, Result};
 use crate::mlp::Activation;
 use crate::space::ActionSpace;
 
-/// PPO hyperparameters. Defaults follow CleanRL's `ppo.py` where it has one.
+/// PPO hyperparameters. Defaults follow CleanRL's `ppo.py` where it has one, except the learning
+/// rates ([`learning_rate`](Self::learning_rate), [`weight_lr_scale`](Self::weight_lr_scale)):
+/// chosen so that PRR's policies play well greedily (README, "Greedy play").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
@@ -30,16 +32,19 @@ pub struct PpoConfig {
     /// at the end the policy turns nearly deterministic, so that its most likely action (greedy
     /// play, `GetAction` with `greedy`) plays as well as sampling from it. Left out of the JSON
     /// when 0, so that a constant coefficient has the digest it had before this field existed
-    /// (checkpoints of such runs still resume; a run with another schedule is another run).
-    #[serde(skip_serializing_if = "is_zero")]
+    /// (checkpoints of such runs still resume; a run with another schedule is another run); read
+    /// as 0 when missing, so that the JSON form reads back as it was written.
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub entropy_anneal: f64,
     /// Value loss coefficient, in [0, 100] (default 0.5).
     pub value_coef: f64,
-    /// Adam learning rate, in (0, 1] (default 2.5e-4).
+    /// Adam learning rate, in (0, 1] (default 1e-3, [`DEFAULT_LEARNING_RATE`]; CleanRL's
+    /// 2.5e-4, [`CLEANRL_LEARNING_RATE`], is what the CartPole benchmark keeps).
     pub learning_rate: f64,
     /// Anneal the learning rate linearly to 0 over the budget (default true).
     pub anneal_lr: bool,
-    /// Learning-rate multiplier for the weight vector `w`, in [0, 100] (default 1.0).
+    /// Learning-rate multiplier for the weight vector `w`, in [0, 100] (default 0.25,
+    /// [`DEFAULT_WEIGHT_LR_SCALE`]; 1.0 in [`continuous`](Self::continuous)).
     pub weight_lr_scale: f64,
     /// Passes over each rollout, 1..=[`MAX_EPOCHS`] (default 4).
     pub epochs: usize,
@@ -88,9 +93,9 @@ impl Default for PpoConfig {
             entropy_coef: 0.01,
             entropy_anneal: 0.5,
             value_coef: 0.5,
-            learning_rate: 2.5e-4,
+            learning_rate: DEFAULT_LEARNING_RATE,
             anneal_lr: true,
-            weight_lr_scale: 1.0,
+            weight_lr_scale: DEFAULT_WEIGHT_LR_SCALE,
             epochs: 4,
             minibatches: 4,
             max_grad_norm: 0.5,
@@ -104,6 +109,24 @@ impl Default for PpoConfig {
         }
     }
 }
+
+/// The default learning rate, 4x CleanRL's. Why: the entropy bonus anneals to 0 by half of a
+/// run ([`entropy_anneal`](PpoConfig::entropy_anneal)) so that the policy ends nearly
+/// deterministic and its most likely action (greedy play, what a game asking `GetAction` with
+/// `greedy` gets) plays as well as sampling; but CleanRL's 2.5e-4, itself annealed to 0 with
+/// the budget, leaves too little step size once the bonus is gone. Measured on FetchTheKey
+/// (README, "Greedy play"): a residual transfer to key=3 played greedily 8.20 +- 1.38 over 5
+/// seeds at 2.5e-4, 9.95 +- 0.08 at 1e-3 (with the weight learning rate below).
+pub const DEFAULT_LEARNING_RATE: f64 = 1e-3;
+
+/// CleanRL's `ppo.py` learning rate (the CartPole benchmark's, [`crate::bench::cleanrl_cartpole`]).
+pub const CLEANRL_LEARNING_RATE: f64 = 2.5e-4;
+
+/// The default [`weight_lr_scale`](PpoConfig::weight_lr_scale): `w` learns at a quarter of the
+/// module's rate. Why: at 1e-3 for both, a residual transfer's weight vector collapsed onto the
+/// new residual ([0, 0, 0.03-0.05, 0.95-0.98], README), so the base modules were no longer
+/// reused; at a quarter it kept them (`w_hat` about [0.5, 0, 0.1, 0.4]) and played as well.
+pub const DEFAULT_WEIGHT_LR_SCALE: f64 = 0.25;
 
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
@@ -142,13 +165,16 @@ impl PpoConfig {
     /// The defaults for continuous action spaces: CleanRL's `ppo_continuous_action` (its
     /// MuJoCo defaults: rollouts of 2048 rows, 32 minibatches, 10 epochs, learning rate 3e-4
     /// annealed, gamma 0.99, GAE lambda 0.95, no entropy bonus, log-std starting at 0), the
-    /// 2048 rows as 8 environments x 256 steps; observations normalised and rewards scaled.
+    /// 2048 rows as 8 environments x 256 steps; observations normalised and rewards scaled; the
+    /// weight vector at the module's learning rate (the discrete default's quarter was measured
+    /// on FetchTheKey only).
     /// [`default`](Self::default) is CleanRL's `ppo.py` (discrete): on Pendulum it does not
     /// learn (README, "Continuous actions").
     pub fn continuous() -> Self {
         PpoConfig {
             num_steps: 256,
             learning_rate: 3e-4,
+            weight_lr_scale: 1.0,
             minibatches: 32,
             epochs: 10,
             entropy_coef: 0.0,
@@ -162,6 +188,24 @@ impl PpoConfig {
             ActionSpace::Continuous { .. } => Self::continuous(),
             ActionSpace::Discrete { .. } => Self::default(),
         }
+    }
+
+    /// The defaults of earlier releases for `space`, newest first, each different from
+    /// [`defaults_for`](Self::defaults_for): what a run that did not store its resolved
+    /// hyperparameters may have started from. Discrete: CleanRL's learning rate with `w` at the
+    /// module's rate, with the entropy schedule, then without it (a constant bonus); continuous:
+    /// without the entropy schedule (whose field then was not in the JSON either).
+    pub fn earlier_defaults_for(space: ActionSpace) -> Vec<Self> {
+        let today = Self::defaults_for(space);
+        let mut earlier = match space {
+            ActionSpace::Continuous { .. } => vec![],
+            ActionSpace::Discrete { .. } => {
+                vec![PpoConfig { learning_rate: CLEANRL_LEARNING_RATE, weight_lr_scale: 1.0, ..today.clone() }]
+            }
+        };
+        let constant_bonus = PpoConfig { entropy_anneal: 0.0, ..earlier.last().unwrap_or(&today).clone() };
+        earlier.push(constant_bonus);
+        earlier
     }
 
     /// Whether a run on `space` normalises observations ([`normalize_observations`](Self::normalize_observations)).
@@ -413,6 +457,29 @@ mod tests {
         assert_eq!(constant.entropy_coef_at(0.0), 0.02);
         assert_eq!(constant.entropy_coef_at(1.0), 0.02, "0 disables the schedule");
         assert_eq!(PpoConfig::default().entropy_anneal, 0.5);
+    }
+
+    #[test]
+    fn earlier_defaults_differ_from_todays_and_read_back_as_written() {
+        let discrete = ActionSpace::Discrete { n: 4 };
+        for space in [discrete, ActionSpace::Continuous { dim: 1 }] {
+            let today = PpoConfig::defaults_for(space);
+            let earlier = PpoConfig::earlier_defaults_for(space);
+            assert!(!earlier.is_empty());
+            for e in &earlier {
+                assert_ne!(e, &today);
+                e.validate().unwrap();
+                let back: PpoConfig = serde_json::from_value(serde_json::to_value(e).unwrap()).unwrap();
+                assert_eq!(&back, e, "the JSON form reads back as written");
+            }
+        }
+        // The release before: CleanRL's learning rate, `w` at the module's; before it, a
+        // constant entropy bonus.
+        let d = PpoConfig::earlier_defaults_for(discrete);
+        assert_eq!((d[0].learning_rate, d[0].weight_lr_scale, d[0].entropy_anneal), (2.5e-4, 1.0, 0.5));
+        assert_eq!((d[1].learning_rate, d[1].entropy_anneal), (2.5e-4, 0.0));
+        let today = PpoConfig::default();
+        assert_eq!((today.learning_rate, today.weight_lr_scale), (DEFAULT_LEARNING_RATE, DEFAULT_WEIGHT_LR_SCALE));
     }
 
     #[test]

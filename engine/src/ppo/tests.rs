@@ -238,6 +238,8 @@ fn checkpoint_of_another_setup_is_refused() {
     let cfg = tiny();
     let setup = residual_setup(&cfg, Budget::Episodes(60));
     let ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 2)).unwrap();
+    assert!(ck.was_taken_with(&cfg));
+    assert!(!ck.was_taken_with(&PpoConfig { learning_rate: 7e-4, ..cfg.clone() }));
     let refused = |other: Setup, needle: &str| {
         let hooks = Hooks { resume: Some(ck.clone()), ..Hooks::default() };
         match train(other, hooks) {
@@ -255,7 +257,7 @@ fn checkpoint_of_another_setup_is_refused() {
     );
     refused(residual_setup(&PpoConfig { num_steps: 16, ..cfg.clone() }, Budget::Episodes(60)), "num_steps");
     refused(residual_setup(&cfg, Budget::Episodes(61)), "budget");
-    refused(residual_setup(&PpoConfig { learning_rate: 1e-3, ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
+    refused(residual_setup(&PpoConfig { learning_rate: 7e-4, ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
     refused(residual_setup(&PpoConfig { hidden: vec![8], ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
     refused(Setup { seed: 12, ..setup.clone() }, "seed");
     refused(Setup { tasks: vec![key_task(1)], ..setup.clone() }, "tasks: 2 in the checkpoint, 1 in the setup");

@@ -9,7 +9,8 @@
 //! is stored first, so that a restart between the rename and the final state change finds the
 //! version and marks the job done instead of training it again.
 //!
-//! Modules: [`spec`] (what a job is asked, validated), [`store`] (SQLite), [`progress`] (reports
+//! Modules: [`spec`] (what a job is asked, validated), [`hyperparameters`] (resolved at
+//! submission and stored with the job), [`store`] (SQLite), [`progress`] (reports
 //! and checkpoints of a running phase), `train` (running the engine's algorithms, writing the
 //! version), [`recovery`] (after a restart), `retention` (deleting old finished jobs),
 //! [`config`] and [`error`]. No gRPC type appears
@@ -26,6 +27,7 @@ use tokio::sync::watch;
 pub mod config;
 pub mod error;
 mod finite;
+pub mod hyperparameters;
 pub mod progress;
 pub mod recovery;
 mod remote;

@@ -7,12 +7,13 @@ use prr_engine::algo::{self, MaskPhase, TransferKind};
 use prr_engine::artifact;
 use prr_engine::env::EnvSpec;
 use prr_engine::env::remote::{self, RemoteSpec};
-use prr_engine::ppo::{Budget, PpoConfig, TaskEnv};
+use prr_engine::ppo::{self, Budget, PpoConfig, TaskEnv};
 use prr_engine::space::ActionSpace;
 use prr_engine::stack::Stack;
 use serde::{Deserialize, Serialize};
 
 use super::error::{Error, Result};
+use super::hyperparameters::{self, ppo_config};
 
 /// The kinds of job, as the engine names them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -95,6 +96,12 @@ pub struct JobSpec {
     pub seed: u64,
     /// The hyperparameter overrides as given (names checked).
     pub hyperparameters: serde_json::Map<String, serde_json::Value>,
+    /// The PPO hyperparameters resolved at submission (the defaults of the job's action space
+    /// with the overrides, every field; [`hyperparameters::to_stored`]): the job runs and
+    /// resumes with them whatever the defaults of a later prrd. Missing in jobs that a prrd
+    /// before this field stored (see [`JobSpec::ppo_config_resuming`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ppo: Option<serde_json::Value>,
     /// The model written.
     pub model: String,
     /// The task set (ACQUIRE).
@@ -104,12 +111,27 @@ pub struct JobSpec {
 }
 
 impl JobSpec {
-    /// The PPO hyperparameters: the defaults of the job's action space (see [`ppo_config`])
-    /// with the overrides applied.
+    /// The PPO hyperparameters the job runs with: those stored at submission, or, for a job
+    /// stored without them, today's defaults of its action space with its overrides.
     pub fn ppo_config(&self) -> Result<PpoConfig, String> {
+        self.ppo_config_resuming(None)
+    }
+
+    /// [`ppo_config`](Self::ppo_config) for a run that resumes from `resume`: a job stored
+    /// without its hyperparameters takes the defaults (today's or an earlier release's) its
+    /// checkpoint was taken with, or is refused with the reason
+    /// ([`hyperparameters::for_unstored`]).
+    pub fn ppo_config_resuming(&self, resume: Option<&ppo::Checkpoint>) -> Result<PpoConfig, String> {
+        match &self.ppo {
+            Some(stored) => hyperparameters::from_stored(stored),
+            None => hyperparameters::for_unstored(&self.hyperparameters, self.action_space(), resume),
+        }
+    }
+
+    /// The action space of the job's (first) task, when it names one.
+    fn action_space(&self) -> Option<ActionSpace> {
         let first = self.task.as_ref().or(self.tasks.first());
-        let space = first.and_then(|t| t.env.spaces().ok()).map(|(_, space)| space);
-        ppo_config(&self.hyperparameters, space)
+        first.and_then(|t| t.env.spaces().ok()).map(|(_, space)| space)
     }
 
     /// The acquisition phases (Algorithm 2), one per mask.
@@ -136,34 +158,6 @@ impl JobSpec {
             Kind::Transfer(_) => vec![self.episodes],
         }
     }
-}
-
-/// The defaults of [`PpoConfig`] for `space` ([`PpoConfig::defaults_for`]: CleanRL's
-/// continuous ones for a continuous space; the discrete ones when the job does not name its
-/// space, a transfer on a remote environment that takes the base model's) with `overrides`
-/// applied; names the bad field.
-pub fn ppo_config(
-    overrides: &serde_json::Map<String, serde_json::Value>,
-    space: Option<ActionSpace>,
-) -> Result<PpoConfig, String> {
-    let defaults = space.map_or_else(PpoConfig::default, PpoConfig::defaults_for);
-    let mut base = match serde_json::to_value(defaults) {
-        Ok(serde_json::Value::Object(o)) => o,
-        _ => return Err("the default hyperparameters do not serialise".into()),
-    };
-    for (k, v) in overrides {
-        if !base.contains_key(k) && !PpoConfig::UNSET_FIELDS.contains(&k.as_str()) {
-            let known: Vec<&str> = base.keys().map(String::as_str).chain(PpoConfig::UNSET_FIELDS).collect();
-            return Err(format!("{k}: unknown hyperparameter; known: {}", known.join(", ")));
-        }
-        base.insert(k.clone(), v.clone());
-    }
-    let cfg: PpoConfig = serde_json::from_value(serde_json::Value::Object(base)).map_err(|e| e.to_string())?;
-    cfg.validate().map_err(|e| match e {
-        prr_engine::Error::InvalidParameter { name, reason } => format!("{name}: {reason}"),
-        other => other.to_string(),
-    })?;
-    Ok(cfg)
 }
 
 /// Limits that validation applies.
@@ -289,6 +283,7 @@ pub fn validate(r: &Submission, models: &dyn Models, limits: Limits) -> Result<J
         episodes: 0,
         seed: r.seed,
         hyperparameters: r.hyperparameters.clone(),
+        ppo: None,
         model: String::new(),
         tasks: vec![],
         masks: vec![],
@@ -301,6 +296,8 @@ pub fn validate(r: &Submission, models: &dyn Models, limits: Limits) -> Result<J
         Kind::Transfer(t) => validate_transfer(r, t, models, limits, &mut spec)?,
     };
     fits_in_memory(&spec, modules, limits)?;
+    let resolved = spec.ppo_config().map_err(|e| Error::invalid("hyperparameters", e))?;
+    spec.ppo = Some(hyperparameters::to_stored(&resolved).map_err(|e| Error::invalid("hyperparameters", e))?);
     Ok(spec)
 }
 
@@ -527,33 +524,6 @@ fn transfer_model_name(r: &Submission, t: TransferKind, task: &TaskEnv, spec: &J
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn overrides_are_checked_by_name_and_value() {
-        let mut o = serde_json::Map::new();
-        o.insert("num_envs".into(), serde_json::json!(4));
-        assert_eq!(ppo_config(&o, None).unwrap().num_envs, 4);
-        o.insert("learning_rat".into(), serde_json::json!(0.1));
-        assert!(ppo_config(&o, None).unwrap_err().starts_with("learning_rat: unknown"));
-        let mut o = serde_json::Map::new();
-        o.insert("gamma".into(), serde_json::json!(2.0));
-        assert!(ppo_config(&o, None).unwrap_err().starts_with("gamma:"));
-    }
-
-    #[test]
-    fn continuous_jobs_start_from_the_continuous_defaults_and_may_set_the_normalisers() {
-        let continuous = Some(prr_engine::space::ActionSpace::Continuous { dim: 1 });
-        let discrete = Some(prr_engine::space::ActionSpace::Discrete { n: 2 });
-        let mut o = serde_json::Map::new();
-        assert_eq!(ppo_config(&o, continuous).unwrap(), PpoConfig::continuous());
-        assert_eq!(ppo_config(&o, discrete).unwrap(), PpoConfig::default());
-        o.insert("scale_rewards".into(), serde_json::json!(false));
-        o.insert("normalize_observations".into(), serde_json::json!(true));
-        let cfg = ppo_config(&o, discrete).unwrap();
-        assert_eq!((cfg.scale_rewards, cfg.normalize_observations), (Some(false), Some(true)));
-        o.insert("normalize_observations".into(), serde_json::json!(3));
-        assert!(ppo_config(&o, discrete).unwrap_err().contains("invalid type"));
-    }
 
     #[test]
     fn acquisition_task_names_follow_the_model_name_rules() {

@@ -241,3 +241,103 @@ fn scratch_dir(name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
+
+/// A CartPole job with `overrides` on the tiny ones, interrupted by a shutdown after its first
+/// checkpoint (so it stays RUNNING with one); its stored spec is then changed by `edit`, as an
+/// older or another prrd would have stored it. Returns the folder and the job's id.
+fn interrupted_job(name: &str, overrides: serde_json::Value, edit: impl Fn(&mut serde_json::Value)) -> (PathBuf, u64) {
+    let dir = scratch_dir(name);
+    let (models, data) = (dir.join("models"), dir.join("data"));
+    std::fs::create_dir_all(&models).unwrap();
+    std::fs::create_dir_all(&data).unwrap();
+    let metrics = Metrics::new();
+    let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
+    let config = JobsConfig { checkpoint_every: Duration::from_millis(20), ..JobsConfig::default() };
+    let jobs = Jobs::open(&data, registry, metrics, config, crate::remote::Hub::new(Default::default())).unwrap();
+    // Job 1 may be made to panic by the test that runs in parallel: ours is job 2.
+    let first = jobs.submit(jobs.validate(&scratch(&format!("{name}-first"))).unwrap()).unwrap();
+    wait_final(&jobs, first.id);
+    let mut s = Submission { episodes: 1500, ..scratch(name) };
+    s.hyperparameters.extend(overrides.as_object().cloned().unwrap_or_default());
+    let id = jobs.submit(jobs.validate(&s).unwrap()).unwrap().id;
+    let until = Instant::now() + Duration::from_secs(60);
+    while !lock(&jobs.store).checkpoint(id).unwrap().is_some_and(|c| c.ppo.is_some()) {
+        assert!(Instant::now() < until, "no checkpoint");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    jobs.shutdown(Duration::from_secs(10));
+    drop(jobs);
+    let db = rusqlite::Connection::open(data.join(STORE_FILE)).unwrap();
+    let (spec, state): (String, String) = db
+        .query_row("SELECT spec, state FROM jobs WHERE id = ?1", [id as i64], |r| Ok((r.get(0)?, r.get(1)?)))
+        .unwrap();
+    assert_eq!(state, "running", "interrupted with its checkpoint");
+    let mut spec: serde_json::Value = serde_json::from_str(&spec).unwrap();
+    edit(&mut spec);
+    db.execute("UPDATE jobs SET spec = ?2 WHERE id = ?1", rusqlite::params![id as i64, spec.to_string()]).unwrap();
+    (dir, id)
+}
+
+/// Reopens the jobs of `dir` (the interrupted job resumes) and returns the job once it ended,
+/// with the learning rate its model's provenance records.
+fn reopened(dir: &Path, id: u64) -> (JobRecord, Option<f64>) {
+    let (models, data) = (dir.join("models"), dir.join("data"));
+    let metrics = Metrics::new();
+    let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
+    let jobs =
+        Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default())).unwrap();
+    let record = wait_final(&jobs, id);
+    jobs.shutdown(Duration::from_secs(10));
+    let lr = (record.state == State::Succeeded).then(|| {
+        let dir = prr_engine::artifact::version_dir(&models, &record.result_model, record.result_version);
+        let manifest = prr_engine::artifact::read_manifest(&dir).unwrap();
+        manifest.provenance.hyperparameters["learning_rate"].as_f64().unwrap()
+    });
+    (record, lr)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_resumes_with_the_hyperparameters_it_was_stored_with_whatever_todays_defaults() {
+    prr_engine::runtime::init().unwrap();
+    tokio::task::block_in_place(resumes_with_the_stored_hyperparameters);
+}
+
+fn resumes_with_the_stored_hyperparameters() {
+    let default_lr = prr_engine::ppo::DEFAULT_LEARNING_RATE;
+    let earlier = serde_json::json!({"learning_rate": prr_engine::ppo::CLEANRL_LEARNING_RATE, "weight_lr_scale": 1.0});
+    let drop_overrides = |spec: &mut serde_json::Value, stored: bool| {
+        for k in ["learning_rate", "weight_lr_scale"] {
+            spec["hyperparameters"].as_object_mut().unwrap().remove(k);
+        }
+        if !stored {
+            spec.as_object_mut().unwrap().remove("ppo");
+        }
+    };
+    // Stored with a learning rate that today's defaults do not have (the override gone from
+    // the spec, as if the defaults had changed under it): resumes with the stored one.
+    let (dir, id) = interrupted_job("resume-stored", serde_json::json!({"learning_rate": 7e-4}), |s| drop_overrides(s, true));
+    let (job, lr) = reopened(&dir, id);
+    assert_eq!((job.state, job.resumes, lr), (State::Succeeded, 1, Some(7e-4)), "{}", job.error);
+    std::fs::remove_dir_all(dir).unwrap();
+    // Stored by an older prrd (no `ppo`) under the previous release's defaults: found by the
+    // checkpoint's digest, resumed with them.
+    let (dir, id) = interrupted_job("resume-earlier", earlier, |s| drop_overrides(s, false));
+    let (job, lr) = reopened(&dir, id);
+    assert_eq!((job.state, job.resumes, lr), (State::Succeeded, 1, Some(2.5e-4)), "{}", job.error);
+    assert_ne!(lr, Some(default_lr));
+    std::fs::remove_dir_all(dir).unwrap();
+    // Stored without them, under hyperparameters that no defaults explain: refused, saying why.
+    let (dir, id) = interrupted_job("resume-unknown", serde_json::json!({"learning_rate": 7e-4}), |s| drop_overrides(s, false));
+    let (job, _) = reopened(&dir, id);
+    assert_eq!(job.state, State::Failed);
+    assert!(job.error.contains("without its resolved hyperparameters (`ppo`)"), "{}", job.error);
+    std::fs::remove_dir_all(dir).unwrap();
+    // A corrupt stored form: refused, naming the field and what is wrong.
+    let (dir, id) = interrupted_job("resume-corrupt", serde_json::json!({}), |s| {
+        s["ppo"].as_object_mut().unwrap().remove("gamma");
+    });
+    let (job, _) = reopened(&dir, id);
+    assert_eq!(job.state, State::Failed);
+    assert!(job.error.contains("(`ppo`) lack the field `gamma`"), "{}", job.error);
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -31,8 +31,16 @@ impl Jobs {
     /// Trains the job (from its checkpoint if it has one), evaluates its tasks and writes its
     /// model version.
     pub(super) fn train(&self, id: u64, spec: &JobSpec, stop: &AtomicBool) -> Result<Finished, Stop> {
-        let cfg = spec.ppo_config().map_err(Stop::Failed)?;
         let checkpoint = lock(&self.store).checkpoint(id)?;
+        let cfg = match &spec.ppo {
+            Some(_) => spec.ppo_config(),
+            // Stored without its hyperparameters: its checkpoint says which defaults it had.
+            None => {
+                let resume = checkpoint.as_ref().and_then(|c| c.ppo.as_deref());
+                spec.ppo_config_resuming(resume.map(ppo::Checkpoint::from_bytes).transpose()?.as_ref())
+            }
+        }
+        .map_err(Stop::Failed)?;
         let job = RunningJob { jobs: self, id, budgets: spec.phase_budgets(), stop };
         let (stack, final_return) = match spec.kind {
             Kind::Acquire => self.acquire(&job, spec, &cfg, checkpoint)?,

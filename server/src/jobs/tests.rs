@@ -284,8 +284,8 @@ fn reopened(dir: &Path, id: u64) -> (JobRecord, Option<f64>) {
     let (models, data) = (dir.join("models"), dir.join("data"));
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
-    let jobs =
-        Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default())).unwrap();
+    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()))
+        .unwrap();
     let record = wait_final(&jobs, id);
     jobs.shutdown(Duration::from_secs(10));
     let lr = (record.state == State::Succeeded).then(|| {
@@ -315,7 +315,8 @@ fn resumes_with_the_stored_hyperparameters() {
     };
     // Stored with a learning rate that today's defaults do not have (the override gone from
     // the spec, as if the defaults had changed under it): resumes with the stored one.
-    let (dir, id) = interrupted_job("resume-stored", serde_json::json!({"learning_rate": 7e-4}), |s| drop_overrides(s, true));
+    let (dir, id) =
+        interrupted_job("resume-stored", serde_json::json!({"learning_rate": 7e-4}), |s| drop_overrides(s, true));
     let (job, lr) = reopened(&dir, id);
     assert_eq!((job.state, job.resumes, lr), (State::Succeeded, 1, Some(7e-4)), "{}", job.error);
     std::fs::remove_dir_all(dir).unwrap();
@@ -327,7 +328,8 @@ fn resumes_with_the_stored_hyperparameters() {
     assert_ne!(lr, Some(default_lr));
     std::fs::remove_dir_all(dir).unwrap();
     // Stored without them, under hyperparameters that no defaults explain: refused, saying why.
-    let (dir, id) = interrupted_job("resume-unknown", serde_json::json!({"learning_rate": 7e-4}), |s| drop_overrides(s, false));
+    let (dir, id) =
+        interrupted_job("resume-unknown", serde_json::json!({"learning_rate": 7e-4}), |s| drop_overrides(s, false));
     let (job, _) = reopened(&dir, id);
     assert_eq!(job.state, State::Failed);
     assert!(job.error.contains("without its resolved hyperparameters (`ppo`)"), "{}", job.error);

@@ -261,7 +261,7 @@ fn interrupted_job(name: &str, overrides: serde_json::Value, edit: impl Fn(&mut 
     s.hyperparameters.extend(overrides.as_object().cloned().unwrap_or_default());
     let id = jobs.submit(jobs.validate(&s).unwrap()).unwrap().id;
     let until = Instant::now() + Duration::from_secs(60);
-    while !lock(&jobs.store).checkpoint(id).unwrap().is_some_and(|c| c.ppo.is_some()) {
+    while lock(&jobs.store).checkpoint(id).unwrap().is_none_or(|c| c.ppo.is_none()) {
         assert!(Instant::now() < until, "no checkpoint");
         std::thread::sleep(Duration::from_millis(10));
     }

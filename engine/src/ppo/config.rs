@@ -116,7 +116,8 @@ impl Default for PpoConfig {
 /// `greedy` gets) plays as well as sampling; but CleanRL's 2.5e-4, itself annealed to 0 with
 /// the budget, leaves too little step size once the bonus is gone. Measured on FetchTheKey
 /// (README, "Greedy play"): a residual transfer to key=3 played greedily 8.20 +- 1.38 over 5
-/// seeds at 2.5e-4, 9.95 +- 0.08 at 1e-3 (with the weight learning rate below).
+/// seeds at 2.5e-4, 9.95 +- 0.08 at 1e-3 (with the weight learning rate below). An acquisition
+/// (Algorithm 2) with these defaults plays key1 and key2 greedily at about 8, not yet 9.
 pub const DEFAULT_LEARNING_RATE: f64 = 1e-3;
 
 /// CleanRL's `ppo.py` learning rate (the CartPole benchmark's, [`crate::bench::cleanrl_cartpole`]).
@@ -168,8 +169,8 @@ impl PpoConfig {
     /// 2048 rows as 8 environments x 256 steps; observations normalised and rewards scaled; the
     /// weight vector at the module's learning rate (the discrete default's quarter was measured
     /// on FetchTheKey only).
-    /// [`default`](Self::default) is CleanRL's `ppo.py` (discrete): on Pendulum it does not
-    /// learn (README, "Continuous actions").
+    /// [`default`](Self::default) is CleanRL's `ppo.py` (discrete) with our learning rates: on
+    /// Pendulum CleanRL's discrete shape does not learn (README, "Continuous actions").
     pub fn continuous() -> Self {
         PpoConfig {
             num_steps: 256,

@@ -439,12 +439,15 @@ fn format_1_checkpoints_are_converted_on_load() {
     // Converted, it is a format-2 checkpoint, and it resumes.
     assert_eq!(&ck.to_bytes()[8..12], &CHECKPOINT_FORMAT.to_le_bytes());
     assert_eq!(Checkpoint::from_bytes(&ck.to_bytes()).unwrap(), ck);
-    // It was written before the entropy schedule existed, by a run with a constant coefficient.
-    let constant = PpoConfig { entropy_anneal: 0.0, ..tiny() };
+    // It was written before the entropy schedule existed, by a run with a constant coefficient,
+    // and with the learning rates of the defaults then (CleanRL's, `w` at the module's rate).
+    let then = PpoConfig { learning_rate: super::CLEANRL_LEARNING_RATE, weight_lr_scale: 1.0, ..tiny() };
+    let constant = PpoConfig { entropy_anneal: 0.0, ..then.clone() };
+    assert!(ck.was_taken_with(&constant) && !ck.was_taken_with(&tiny()));
     let setup = residual_setup(&constant, Budget::Episodes(60));
     let o = train(setup.clone(), Hooks { resume: Some(ck.clone()), ..Hooks::default() }).unwrap();
     assert_eq!(o.episodes.count(), 60);
-    let annealed = residual_setup(&tiny(), Budget::Episodes(60));
+    let annealed = residual_setup(&then, Budget::Episodes(60));
     assert!(
         train(annealed, Hooks { resume: Some(ck), ..Hooks::default() }).is_err(),
         "another schedule is another run"

@@ -238,6 +238,8 @@ fn checkpoint_of_another_setup_is_refused() {
     let cfg = tiny();
     let setup = residual_setup(&cfg, Budget::Episodes(60));
     let ck = Checkpoint::from_bytes(&interrupt_at(&setup, None, 2)).unwrap();
+    assert!(ck.was_taken_with(&cfg));
+    assert!(!ck.was_taken_with(&PpoConfig { learning_rate: 7e-4, ..cfg.clone() }));
     let refused = |other: Setup, needle: &str| {
         let hooks = Hooks { resume: Some(ck.clone()), ..Hooks::default() };
         match train(other, hooks) {
@@ -255,7 +257,7 @@ fn checkpoint_of_another_setup_is_refused() {
     );
     refused(residual_setup(&PpoConfig { num_steps: 16, ..cfg.clone() }, Budget::Episodes(60)), "num_steps");
     refused(residual_setup(&cfg, Budget::Episodes(61)), "budget");
-    refused(residual_setup(&PpoConfig { learning_rate: 1e-3, ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
+    refused(residual_setup(&PpoConfig { learning_rate: 7e-4, ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
     refused(residual_setup(&PpoConfig { hidden: vec![8], ..cfg.clone() }, Budget::Episodes(60)), "hyperparameters");
     refused(Setup { seed: 12, ..setup.clone() }, "seed");
     refused(Setup { tasks: vec![key_task(1)], ..setup.clone() }, "tasks: 2 in the checkpoint, 1 in the setup");
@@ -437,12 +439,15 @@ fn format_1_checkpoints_are_converted_on_load() {
     // Converted, it is a format-2 checkpoint, and it resumes.
     assert_eq!(&ck.to_bytes()[8..12], &CHECKPOINT_FORMAT.to_le_bytes());
     assert_eq!(Checkpoint::from_bytes(&ck.to_bytes()).unwrap(), ck);
-    // It was written before the entropy schedule existed, by a run with a constant coefficient.
-    let constant = PpoConfig { entropy_anneal: 0.0, ..tiny() };
+    // It was written before the entropy schedule existed, by a run with a constant coefficient,
+    // and with the learning rates of the defaults then (CleanRL's, `w` at the module's rate).
+    let then = PpoConfig { learning_rate: super::CLEANRL_LEARNING_RATE, weight_lr_scale: 1.0, ..tiny() };
+    let constant = PpoConfig { entropy_anneal: 0.0, ..then.clone() };
+    assert!(ck.was_taken_with(&constant) && !ck.was_taken_with(&tiny()));
     let setup = residual_setup(&constant, Budget::Episodes(60));
     let o = train(setup.clone(), Hooks { resume: Some(ck.clone()), ..Hooks::default() }).unwrap();
     assert_eq!(o.episodes.count(), 60);
-    let annealed = residual_setup(&tiny(), Budget::Episodes(60));
+    let annealed = residual_setup(&then, Budget::Episodes(60));
     assert!(
         train(annealed, Hooks { resume: Some(ck), ..Hooks::default() }).is_err(),
         "another schedule is another run"

@@ -67,11 +67,16 @@ pub struct Evaluation {
 
 /// Both evaluations of `task` over [`EPISODES`] episodes each (the same resets for both).
 pub fn evaluate(stack: &Stack, task: &str, spec: &EnvSpec, seed: u64) -> Result<Evaluation> {
+    evaluate_episodes(stack, task, spec, seed, EPISODES)
+}
+
+/// Both evaluations of `task` over `episodes` episodes each (the same resets for both).
+pub fn evaluate_episodes(stack: &Stack, task: &str, spec: &EnvSpec, seed: u64, episodes: u64) -> Result<Evaluation> {
     let mean = |greedy| -> Result<f64> {
-        let r = returns(stack, task, spec, EPISODES, seed, greedy)?;
+        let r = returns(stack, task, spec, episodes, seed, greedy)?;
         Ok(r.iter().sum::<f64>() / r.len().max(1) as f64)
     };
-    Ok(Evaluation { greedy: mean(true)?, sampled: mean(false)?, episodes: EPISODES })
+    Ok(Evaluation { greedy: mean(true)?, sampled: mean(false)?, episodes })
 }
 
 #[cfg(test)]

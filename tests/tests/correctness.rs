@@ -153,3 +153,60 @@ async fn served_gaussian_means_with_input_normalisation_equal_the_engine() {
         }
     }
 }
+
+/// `models/swimmer-gather/1`, what `make run` serves next to FetchTheKey: every task's served
+/// means, on observations the environment of its provenance produces, equal the engine's within
+/// 1e-5, and are 2 continuous numbers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shipped_swimmer_gather_serves_continuous_means_equal_to_the_engine() {
+    let root = prr_tests::workspace().join("models");
+    let model = artifact::load(&root.join("swimmer-gather").join("1")).expect("models/swimmer-gather/1 ships");
+    let stack = &model.stack;
+    let tasks: Vec<&str> = stack.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(tasks, ["g22-r0", "g20-r3", "g18-r5"]);
+    assert_eq!(
+        (stack.observation_size, stack.action_space),
+        (33, prr_engine::space::ActionSpace::Continuous { dim: 2 })
+    );
+    let d = TestDaemon::start(&root, |_| {}).await;
+    let mut p = d.policy();
+    for task in &stack.tasks {
+        let spec = &model.provenance.environments[&task.name];
+        assert_eq!(spec.params.get("torque_scale").map(String::as_str), Some("50"), "{}", task.name);
+        // 20 observations of the task's own environment, stepped with the engine's means.
+        let mut env = spec.make().unwrap();
+        let mut rng = <prr_engine::env::Rng as rand::SeedableRng>::seed_from_u64(5);
+        let mut o = vec![0.0f32; 33];
+        env.reset(&mut rng, &mut o);
+        let mut obs = Vec::new();
+        for _ in 0..20 {
+            obs.extend_from_slice(&o);
+            let mean = stack.forward(&task.name, &o, 1).unwrap();
+            env.step(&Action::Continuous(mean), &mut rng, &mut o);
+        }
+        let n = obs.len() / 33;
+        assert_eq!(n, 20);
+        let want = stack.forward(&task.name, &obs, n).unwrap();
+        let r = p
+            .get_actions(pb::GetActionsRequest {
+                model: "swimmer-gather".into(),
+                version: 0,
+                task: task.name.clone(),
+                observations: obs.clone(),
+                include_distribution: false,
+                seed: None,
+                greedy: true,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        for (row, a) in r.actions.iter().enumerate() {
+            let Some(pb::action::Kind::Continuous(c)) = &a.kind else { panic!("{}: not continuous: {a:?}", task.name) };
+            assert_eq!(c.values.len(), 2);
+            for (j, v) in c.values.iter().enumerate() {
+                let w = want[row * 2 + j];
+                assert!((v - w).abs() < 1e-5, "{} row {row}: served {v}, engine {w}", task.name);
+            }
+        }
+    }
+}

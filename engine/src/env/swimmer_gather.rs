@@ -6,9 +6,12 @@
 //! (-1) on a 14 x 14 arena. One environment step holds the two motor torques for [`FRAME_SKIP`]
 //! (50) MuJoCo steps, 0.05 s, then recomputes the positions (`mj_forward`), as rllab does.
 //!
-//! - **Action**: 2 numbers, the torques of the two segment hinges, clipped to
-//!   [-[`CONTROL_LIMIT`], [`CONTROL_LIMIT`]] = [-50, 50]. An action outside the action space (not
-//!   2 finite numbers) is an idle move: both torques 0.
+//! - **Action**: 2 numbers, the torques of the two segment hinges divided by `torque_scale`
+//!   (default 1: the action is the torque), clipped to [-[`CONTROL_LIMIT`], [`CONTROL_LIMIT`]] =
+//!   [-50, 50] after scaling. `torque_scale=50` is rllab's `normalize` wrapper (the action's
+//!   unit range [-1, 1] spans the motors' range), what the experiment trains with: a Gaussian
+//!   policy starts with std 1, which in torques would barely move the swimmer. An action outside
+//!   the action space (not 2 finite numbers) is an idle move: both torques 0.
 //! - **Observation** (33 numbers): `qpos` (5: x, y, heading, hinge 1, hinge 2), `qvel` (5), the
 //!   swimmer's centre of mass (3: MuJoCo's `subtree_com` of the torso, the root body, as rllab's
 //!   `get_body_com("torso")` reads it), then 10 green and 10 red sensor bins. The bins split the
@@ -73,8 +76,8 @@ pub const fn snapshot_size(balls: usize) -> usize {
     2 + 2 * NQ + 3 * balls
 }
 
-/// Parameters (`green`, `red`, `max_steps`).
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// Parameters (`green`, `red`, `max_steps`, `torque_scale`).
+#[derive(Clone, Debug, PartialEq)]
 pub struct Config {
     /// Green balls (+1 each).
     pub green: usize,
@@ -82,18 +85,20 @@ pub struct Config {
     pub red: usize,
     /// Steps after which an episode is truncated.
     pub max_steps: usize,
+    /// Torque per action unit: the torque applied is `action * torque_scale`, clipped to +-50.
+    pub torque_scale: f64,
 }
 
 impl Default for Config {
-    /// The paper's first task: 22 green, 0 red; 5000 steps.
+    /// The paper's first task: 22 green, 0 red; 5000 steps; the action is the torque.
     fn default() -> Self {
-        Config { green: 22, red: 0, max_steps: 5000 }
+        Config { green: 22, red: 0, max_steps: 5000, torque_scale: 1.0 }
     }
 }
 
 impl Config {
     /// The parameter names `from_params` accepts.
-    pub const PARAMS: &'static [&'static str] = &["green", "red", "max_steps"];
+    pub const PARAMS: &'static [&'static str] = &["green", "red", "max_steps", "torque_scale"];
 
     /// From string parameters; rejects unknown names and bad values, naming the parameter.
     pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
@@ -103,14 +108,21 @@ impl Config {
             green: parse_param(p, "green")?.unwrap_or(d.green),
             red: parse_param(p, "red")?.unwrap_or(d.red),
             max_steps: parse_param(p, "max_steps")?.unwrap_or(d.max_steps),
+            torque_scale: parse_param(p, "torque_scale")?.unwrap_or(d.torque_scale),
         };
         cfg.validate()?;
         Ok(cfg)
     }
 
-    /// Checks `max_steps` and that there are 1..=[`CELLS`] balls in all.
+    /// Checks `max_steps`, `torque_scale` (in (0, 50]) and that there are 1..=[`CELLS`] balls.
     pub fn validate(&self) -> Result<()> {
         check_max_steps(self.max_steps)?;
+        if !(self.torque_scale > 0.0 && self.torque_scale <= CONTROL_LIMIT) {
+            return Err(Error::param(
+                "torque_scale",
+                format!("must be in (0, {CONTROL_LIMIT}] (torque per action unit), got {}", self.torque_scale),
+            ));
+        }
         let n = self.green.saturating_add(self.red);
         if n == 0 || n > CELLS {
             let name = if self.red > self.green { "red" } else { "green" };
@@ -301,12 +313,12 @@ impl SwimmerGather {
         }
     }
 
-    /// The torques an action asks for: clipped to the control range; 0 for an action outside
-    /// the action space.
-    pub fn controls(action: &Action) -> [f64; ACTION_DIM] {
+    /// The torques an action asks for: times `torque_scale`, clipped to the control range; 0
+    /// for an action outside the action space.
+    pub fn controls(&self, action: &Action) -> [f64; ACTION_DIM] {
         match action {
             Action::Continuous(a) if a.len() == ACTION_DIM && a.iter().all(|v| v.is_finite()) => {
-                [0, 1].map(|i| f64::from(a[i]).clamp(-CONTROL_LIMIT, CONTROL_LIMIT))
+                [0, 1].map(|i| (f64::from(a[i]) * self.cfg.torque_scale).clamp(-CONTROL_LIMIT, CONTROL_LIMIT))
             }
             _ => [0.0; ACTION_DIM],
         }
@@ -353,14 +365,14 @@ impl Environment for SwimmerGather {
         self.observe(obs);
     }
 
-    /// Torques beyond +-50 are clipped; an action that is not 2 finite numbers is an idle move
+    /// Torques (the action times `torque_scale`) beyond +-50 are clipped; an action that is not 2 finite numbers is an idle move
     /// (no torque: the swimmer drifts on). Stepping on after every ball is caught swims on with
     /// reward 0, terminating again.
     ///
     /// # Panics
     /// If `obs` is not 33 long.
     fn step(&mut self, action: &Action, _rng: &mut Rng, obs: &mut [f32]) -> Step {
-        self.simulate(Self::controls(action));
+        self.simulate(self.controls(action));
         self.steps += 1;
         let reward = self.catch();
         let terminated = self.balls.iter().all(|b| b.caught);
@@ -484,7 +496,7 @@ mod tests {
     }
 
     fn env(green: usize, red: usize) -> SwimmerGather {
-        SwimmerGather::new(Config { green, red, max_steps: 5000 }).unwrap()
+        SwimmerGather::new(Config { green, red, max_steps: 5000, ..Config::default() }).unwrap()
     }
 
     fn ball(x: f64, y: f64, green: bool) -> Ball {
@@ -669,7 +681,7 @@ mod tests {
     #[test]
     fn a_seed_fixes_the_episode_and_balls_sit_on_the_grid() {
         let run = |seed: u64| {
-            let mut e = SwimmerGather::new(Config { green: 18, red: 5, max_steps: 40 }).unwrap();
+            let mut e = SwimmerGather::new(Config { green: 18, red: 5, max_steps: 40, ..Config::default() }).unwrap();
             let mut r = rng(seed);
             let mut obs = [0.0; OBS_SIZE];
             e.reset(&mut r, &mut obs);
@@ -693,7 +705,7 @@ mod tests {
             assert!(balls[..i].iter().all(|o| (o.x, o.y) != (b.x, b.y)), "two balls on one cell");
         }
         // All 35 cells, every coordinate value of the grid used.
-        let mut e = SwimmerGather::new(Config { green: 30, red: 5, max_steps: 5 }).unwrap();
+        let mut e = SwimmerGather::new(Config { green: 30, red: 5, max_steps: 5, ..Config::default() }).unwrap();
         let mut obs = [0.0; OBS_SIZE];
         e.reset(&mut rng(1), &mut obs);
         let mut cells: Vec<_> = e.balls().iter().map(|b| (b.x as i32, b.y as i32)).collect();
@@ -706,7 +718,7 @@ mod tests {
     #[test]
     fn snapshot_restore_continues_exactly() {
         for warmup in [0, 1, 37] {
-            let cfg = Config { green: 20, red: 3, max_steps: 30 };
+            let cfg = Config { green: 20, red: 3, max_steps: 30, ..Config::default() };
             let mut e = SwimmerGather::new(cfg.clone()).unwrap();
             let mut r = rng(50 + warmup as u64);
             let mut obs = [0.0; OBS_SIZE];
@@ -787,19 +799,34 @@ mod tests {
             assert_eq!(trace(&a), idle, "{a:?}");
         }
         env(1, 0).check_action(&act(-80.0, 3.0)).unwrap();
-        assert_eq!(SwimmerGather::controls(&act(-80.0, 3.0)), [-50.0, 3.0]);
+        assert_eq!(env(1, 0).controls(&act(-80.0, 3.0)), [-50.0, 3.0]);
+        let unit = SwimmerGather::new(Config { torque_scale: 50.0, ..Config::default() }).unwrap();
+        assert_eq!(unit.controls(&act(-0.5, 1.5)), [-25.0, 50.0], "action units of 50 torque, clipped after");
+        let trace_scaled = |scale: f64, a: &Action| {
+            let mut e =
+                SwimmerGather::new(Config { green: 1, red: 0, torque_scale: scale, ..Config::default() }).unwrap();
+            let mut obs = [0.0; OBS_SIZE];
+            e.set_state([0.0, 0.0, 0.1, 0.2, -0.3], [0.1, 0.0, 0.0, 0.5, 0.0], &[ball(6.0, 6.0, true)]);
+            e.step(a, &mut rng(0), &mut obs);
+            e.snapshot()
+        };
+        assert_eq!(trace_scaled(50.0, &act(0.5, -1.0)), trace(&act(25.0, -50.0)));
     }
 
     #[test]
     fn truncates_at_max_steps_and_checks_params() {
-        let mut e = SwimmerGather::new(Config { green: 22, red: 0, max_steps: 3 }).unwrap();
+        let mut e = SwimmerGather::new(Config { green: 22, red: 0, max_steps: 3, ..Config::default() }).unwrap();
         let mut obs = [0.0; OBS_SIZE];
         e.reset(&mut rng(4), &mut obs);
         let flags: Vec<_> = (0..3).map(|_| e.step(&act(10.0, 10.0), &mut rng(0), &mut obs).truncated).collect();
         assert_eq!(flags, [false, false, true]);
         let p =
             |kv: &[(&str, &str)]| kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<BTreeMap<_, _>>();
-        assert_eq!(Config::from_params(&p(&[])).unwrap(), Config { green: 22, red: 0, max_steps: 5000 });
+        assert_eq!(
+            Config::from_params(&p(&[])).unwrap(),
+            Config { green: 22, red: 0, max_steps: 5000, torque_scale: 1.0 }
+        );
+        assert_eq!(Config::from_params(&p(&[("torque_scale", "50")])).unwrap().torque_scale, 50.0);
         assert_eq!(Config::from_params(&p(&[("green", "18"), ("red", "5")])).unwrap().balls(), 23);
         for (kv, name) in [
             (&[("green", "30"), ("red", "6")][..], "green"),
@@ -807,6 +834,9 @@ mod tests {
             (&[("green", "1"), ("red", "40")], "red"),
             (&[("red", "x")], "red"),
             (&[("max_steps", "0")], "max_steps"),
+            (&[("torque_scale", "0")], "torque_scale"),
+            (&[("torque_scale", "51")], "torque_scale"),
+            (&[("torque_scale", "NaN")], "torque_scale"),
             (&[("keys", "3")], "keys"),
         ] {
             match Config::from_params(&p(kv)) {
@@ -872,6 +902,34 @@ mod tests {
         for e in &t.episodes {
             assert_eq!(e.length, 64);
             assert!(e.ret.fract() == 0.0 && (-5.0..=18.0).contains(&e.ret), "{e:?}");
+        }
+    }
+
+    /// The action scale, measured: PPO from scratch (`PpoConfig::continuous()`) on 22/0 with
+    /// 500-step episodes, the action as the torque (`torque_scale=1`) and in units of 50
+    /// (`torque_scale=50`, the experiment's), seeds 1 and 2: `PRR_SWIM_STEPS=102400 cargo test
+    /// -p prr-engine --lib swimmer_gather::tests::action_scale -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a measurement: run with --ignored --nocapture"]
+    fn action_scale() {
+        let steps = std::env::var("PRR_SWIM_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(102_400);
+        for scale in [1.0, 50.0] {
+            for seed in [1, 2] {
+                let env = crate::env::EnvSpec::new(ID).with("max_steps", 500).with("torque_scale", scale);
+                let task = crate::ppo::TaskEnv { name: "g22-r0".into(), env };
+                let cfg = crate::ppo::PpoConfig::continuous();
+                let t = crate::bench::time_training(&task, &cfg, crate::ppo::Budget::Steps(steps), seed).unwrap();
+                let rets: Vec<f32> = t.episodes.iter().map(|e| e.ret).collect();
+                let mean = |xs: &[f32]| xs.iter().sum::<f32>() / xs.len().max(1) as f32;
+                let half = rets.len() / 2;
+                println!(
+                    "torque_scale={scale} seed={seed}: {} episodes, mean return {:.2}, first half {:.2}, second half {:.2}",
+                    rets.len(),
+                    mean(&rets),
+                    mean(&rets[..half]),
+                    mean(&rets[half..])
+                );
+            }
         }
     }
 

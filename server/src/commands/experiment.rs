@@ -1,5 +1,5 @@
-//! `prrd experiment fetch-the-key`: the paper's section 4.1 protocol over seeds, its report,
-//! and optionally seed 0's acquired stack saved as a model.
+//! `prrd experiment fetch-the-key` and `prrd experiment swimmer-gather`: the paper's section 4.1
+//! and 4.2 protocols over seeds, their reports, and optionally seed 0's stack saved as a model.
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -7,15 +7,16 @@ use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use prr_engine::algo::TransferKind;
 use prr_engine::artifact::{self, Model, Provenance};
 use prr_engine::baselines::Method;
 use prr_engine::env::fetch_the_key::Layout;
-use prr_engine::runner::{self, Protocol};
+use prr_engine::runner::{self, Experiment, Protocol, SeedResult};
 
 /// Arguments of `prrd experiment`.
 #[derive(Debug, Args)]
 pub struct ExperimentArgs {
-    /// The experiment: `fetch-the-key`.
+    /// The experiment: `fetch-the-key` (section 4.1) or `swimmer-gather` (section 4.2).
     pub name: String,
     /// Number of seeds (0..seeds).
     #[arg(long, default_value_t = 10)]
@@ -23,10 +24,12 @@ pub struct ExperimentArgs {
     /// Multiplies every episode budget (1.0 = the paper's; 0.05 for a smoke run).
     #[arg(long, default_value_t = 1.0)]
     pub scale: f64,
-    /// Output folder for CSVs, plots and the summary.
-    #[arg(long, default_value = "runs/fetch-the-key")]
-    pub out: PathBuf,
-    /// Also save seed 0's acquired stack (tasks key1, key2) as a model under this models folder.
+    /// Output folder for CSVs, plots and the summary (default: runs/<experiment>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also save seed 0's stack as a model under this models folder: on FetchTheKey the acquired
+    /// stack (tasks key1, key2); on SwimmerGather PRR's stack after the residual transfer (tasks
+    /// g22-r0, g20-r3, g18-r5).
     #[arg(long)]
     pub save_model: Option<PathBuf>,
     /// Version number for `--save-model`.
@@ -36,11 +39,20 @@ pub struct ExperimentArgs {
     /// one row, the map of models/fetch-the-key/1).
     #[arg(long, default_value = "grid")]
     pub layout: String,
+    /// An environment parameter of every task, NAME=VALUE, repeatable: e.g. `max_steps=1000` for
+    /// shorter SwimmerGather episodes (its default `torque_scale=50` can be overridden too).
+    #[arg(long = "param", value_name = "NAME=VALUE")]
+    pub params: Vec<String>,
+    /// Greedy and sampled evaluation episodes of each task at the end (default: 100 on
+    /// FetchTheKey, 10 on SwimmerGather).
+    #[arg(long)]
+    pub eval_episodes: Option<u64>,
     /// Worker threads (default: the number of cores).
     #[arg(long)]
     pub workers: Option<usize>,
-    /// The methods to run on key=3, comma-separated, in report order: prr, prr-weights-only,
-    /// prr-l0-only, ppo-scratch, mlsh, maml, maesn, or `all`.
+    /// The methods to run on task 3, comma-separated, in report order: prr, prr-weights-only,
+    /// prr-l0-only, ppo-scratch, mlsh, maml, maesn, or `all` (SwimmerGather: the baselines have
+    /// discrete actions only, so `all` is its four PRR and PPO methods).
     #[arg(long, default_value = "all")]
     pub methods: String,
     /// PPO hyperparameter overrides as JSON, e.g. '{"weight_lr_scale": 10}' (names as in PpoConfig).
@@ -48,17 +60,65 @@ pub struct ExperimentArgs {
     pub ppo: Option<String>,
 }
 
-/// `prrd experiment fetch-the-key`.
+/// `prrd experiment NAME`.
 pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
-    if a.name != "fetch-the-key" {
-        bail!("unknown experiment `{}`; known: fetch-the-key", a.name);
+    let p = protocol(&a)?;
+    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(p.experiment.name()));
+    let total = p.seeds * p.episodes_per_seed();
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} episodes, ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    eprintln!(
+        "{}: {} seeds x {} episodes on {} workers -> {}",
+        p.experiment.name(),
+        p.seeds,
+        p.episodes_per_seed(),
+        p.workers,
+        out.display()
+    );
+    let t0 = Instant::now();
+    let results = runner::run_all(&p, &|n| bar.inc(n))?;
+    bar.finish();
+    let wall = t0.elapsed().as_secs_f64();
+    let files = runner::write_report(&p, &results, &out, wall)?;
+    println!("{}", runner::summary_markdown(&p, &results, wall));
+    for f in files {
+        println!("wrote {}", f.display());
     }
-    let mut p = Protocol::paper(a.seeds, a.scale)?;
-    p.methods = Method::parse_list(&a.methods).context("--methods")?;
+    if let (Some(root), Some(first)) = (&a.save_model, results.first()) {
+        let dir = artifact::save(&model(&a, &p, first)?, root)?;
+        println!("saved model {}", dir.display());
+    }
+    Ok(0)
+}
+
+/// The protocol the arguments ask for, checked.
+fn protocol(a: &ExperimentArgs) -> anyhow::Result<Protocol> {
+    let experiment = Experiment::parse(&a.name)?;
+    let mut p = Protocol::for_experiment(experiment, a.seeds, a.scale)?;
+    if a.methods != "all" || experiment == Experiment::FetchTheKey {
+        p.methods = Method::parse_list(&a.methods).context("--methods")?;
+    }
     if a.save_model.is_some() && !p.acquires() {
         bail!("--save-model: no method of --methods reuses the acquired stack, so none is acquired");
     }
+    if a.save_model.is_some()
+        && experiment == Experiment::SwimmerGather
+        && !p.methods.contains(&Method::Transfer(TransferKind::Residual))
+    {
+        bail!("--save-model: the SwimmerGather model is PRR's stack after the residual transfer; add prr to --methods");
+    }
     p.layout = Layout::parse(&a.layout).context("--layout")?;
+    for kv in &a.params {
+        let (k, v) = kv.split_once('=').with_context(|| format!("--param {kv}: expected NAME=VALUE"))?;
+        p.env_params.insert(k.to_string(), v.to_string());
+    }
+    if let Some(n) = a.eval_episodes {
+        p.eval_episodes = n;
+    }
     if let Some(w) = a.workers {
         p.workers = w.max(1);
     }
@@ -74,66 +134,61 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
         p.ppo = serde_json::from_value(v).context("--ppo")?;
         p.ppo.validate()?;
     }
-    let total = p.seeds * p.episodes_per_seed();
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} episodes, ETA {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+    p.check()?;
+    Ok(p)
+}
+
+/// Seed 0's model: the acquired stack (FetchTheKey) or PRR's after the residual (SwimmerGather).
+fn model(a: &ExperimentArgs, p: &Protocol, first: &SeedResult) -> anyhow::Result<Model> {
+    let (stack, mut tasks, mut episodes) = (
+        first.stack.clone(),
+        vec![p.task(1), p.task(2)],
+        vec![("L0", p.l0_episodes), ("L1.1", p.l11_episodes), ("L1.2", p.l12_episodes)],
     );
-    eprintln!(
-        "FetchTheKey: {} seeds x {} episodes on {} workers -> {}",
-        p.seeds,
-        p.episodes_per_seed(),
-        p.workers,
-        a.out.display()
+    let mut evaluations: Vec<(String, f64, f64)> =
+        first.acquired.iter().map(|(t, e)| (t.clone(), e.greedy, e.sampled)).collect();
+    let stack = match (p.experiment, &first.residual) {
+        (Experiment::FetchTheKey, _) => stack,
+        (Experiment::SwimmerGather, Some(residual)) => {
+            let t3 = p.task(3);
+            let prr = Method::Transfer(TransferKind::Residual);
+            if let Some((_, e, _)) = first.at_end.iter().find(|t| t.0 == prr) {
+                evaluations.push((t3.name.clone(), e.greedy, e.sampled));
+            }
+            tasks.push(t3);
+            episodes.push(("L1.3", p.transfer_episodes));
+            residual.clone()
+        }
+        (Experiment::SwimmerGather, None) => bail!("--save-model: seed {} has no PRR stack", first.seed),
+    };
+    let params: Vec<String> = a.params.iter().map(|kv| format!(" --param {kv}")).collect();
+    let notes = format!(
+        "prrd experiment {} --seeds {} --scale {}{}: seed {}, acquisition by Algorithm 2 (masks m0=[1,1], m11=[1,0], m12=[0,1]){}; at the end {}",
+        p.experiment.name(),
+        a.seeds,
+        a.scale,
+        if p.experiment == Experiment::FetchTheKey {
+            format!(" --layout {}", p.layout.name())
+        } else {
+            params.concat()
+        },
+        first.seed,
+        if tasks.len() == 3 { ", then the residual L1.3 (mask [0,0,1]) on the third task" } else { "" },
+        evaluations.iter().map(|(t, g, s)| format!("{t} greedy {g:.2} sampled {s:.2}")).collect::<Vec<_>>().join(", ")
     );
-    let t0 = Instant::now();
-    let results = runner::run_all(&p, &|n| bar.inc(n))?;
-    bar.finish();
-    let wall = t0.elapsed().as_secs_f64();
-    let files = runner::write_report(&p, &results, &a.out, wall)?;
-    println!("{}", runner::summary_markdown(&p, &results, wall));
-    for f in files {
-        println!("wrote {}", f.display());
-    }
-    if let (Some(root), Some(first)) = (a.save_model, results.first()) {
-        let model = Model {
-            name: "fetch-the-key".into(),
-            version: a.model_version,
-            stack: first.stack.clone(),
-            provenance: Provenance {
-                environments: runner::acquisition_phases(&p)
-                    .iter()
-                    .flat_map(|ph| ph.tasks.iter().map(|t| (t.name.clone(), t.env.clone())))
-                    .collect(),
-                episodes: [("L0", p.l0_episodes), ("L1.1", p.l11_episodes), ("L1.2", p.l12_episodes)]
-                    .into_iter()
-                    .map(|(k, v)| (k.to_string(), v))
-                    .collect(),
-                seeds: vec![first.seed],
-                hyperparameters: serde_json::to_value(&p.ppo)?,
-                git_revision: artifact::git_revision(),
-                created_unix: std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs()),
-                notes: format!(
-                    "prrd experiment fetch-the-key --seeds {} --scale {} --layout {}: acquisition of seed {} (Algorithm 2, masks m0=[1,1], m11=[1,0], m12=[0,1]); at the end {}",
-                    a.seeds,
-                    a.scale,
-                    p.layout.name(),
-                    first.seed,
-                    first
-                        .acquired
-                        .iter()
-                        .map(|(t, e)| format!("{t} greedy {:.2} sampled {:.2}", e.greedy, e.sampled))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
-            },
-        };
-        let dir = artifact::save(&model, &root)?;
-        println!("saved model {}", dir.display());
-    }
-    Ok(0)
+    tasks.truncate(stack.tasks.len());
+    Ok(Model {
+        name: p.experiment.name().into(),
+        version: a.model_version,
+        stack,
+        provenance: Provenance {
+            environments: tasks.into_iter().map(|t| (t.name, t.env)).collect(),
+            episodes: episodes.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+            seeds: vec![first.seed],
+            hyperparameters: serde_json::to_value(&p.ppo)?,
+            git_revision: artifact::git_revision(),
+            created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
+            notes,
+        },
+    })
 }

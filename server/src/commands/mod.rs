@@ -16,7 +16,8 @@ use bench::BenchCommand;
 /// Engine subcommands of `prrd`.
 #[derive(Debug, Subcommand)]
 pub enum EngineCommand {
-    /// Runs the paper's FetchTheKey experiment (section 4.1): `prrd experiment fetch-the-key`.
+    /// Runs one of the paper's experiments: `prrd experiment fetch-the-key` (section 4.1) or
+    /// `prrd experiment swimmer-gather` (section 4.2).
     Experiment(experiment::ExperimentArgs),
     /// Environment tools: `prrd env render fetch-the-key --keys 3 --seed 1`.
     #[command(subcommand)]

@@ -1,7 +1,8 @@
-//! The FetchTheKey experiment of the paper's section 4.1: acquisition on key=1 and key=2
-//! (L0 on both, L1.1 on key=1, L1.2 on key=2), then key=3 with each method, over many seeds.
-use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+//! The paper's transfer experiments over many seeds: FetchTheKey (section 4.1: acquisition on
+//! key=1 and key=2, then key=3) and SwimmerGather (section 4.2: acquisition on 22/0 and 20/3
+//! green/red balls, then 18/5). Both follow one protocol: L0 on tasks 1 and 2 (mask `[1, 1]`),
+//! L1.1 on task 1, L1.2 on task 2, then task 3 with each method.
+use std::collections::BTreeMap;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -9,35 +10,84 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::{self, AcquireObserver, AcquireStart, MaskPhase, PhaseTraining, TransferKind};
 use crate::baselines::{self, BaselineConfig, Method};
-use crate::env::EnvSpec;
 use crate::env::fetch_the_key::{self, Layout};
+use crate::env::{EnvSpec, swimmer_gather};
 use crate::error::{Error, Result};
 use crate::evaluate::{self, Evaluation};
-use crate::files::write_atomic;
-use crate::plot::{Chart, Series, write_png};
 use crate::ppo::{Budget, Episode, Hooks, Outcome, PpoConfig, Progress, TaskEnv};
 use crate::rng::SubRun;
 use crate::stack::{Stack, normalise};
 
+mod report;
+
+pub use report::{AcquiredSummary, MethodSummary, acquired_summary, summarise, summary_markdown, write_report};
+
+/// Which of the paper's experiments a protocol runs: its three tasks and its report.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Experiment {
+    /// Section 4.1: FetchTheKey with 1, 2, then 3 keys, on [`Protocol::layout`].
+    #[default]
+    FetchTheKey,
+    /// Section 4.2: SwimmerGather with 22/0, 20/3, then 18/5 green/red balls.
+    SwimmerGather,
+}
+
+/// SwimmerGather's three tasks, (green, red): the paper's section 4.2.
+pub const GATHER_TASKS: [(usize, usize); 3] = [(22, 0), (20, 3), (18, 5)];
+
+impl Experiment {
+    /// Every experiment, in `prrd experiment`'s order.
+    pub const ALL: [Experiment; 2] = [Experiment::FetchTheKey, Experiment::SwimmerGather];
+
+    /// Its name on the command line and in model folders.
+    pub fn name(self) -> &'static str {
+        match self {
+            Experiment::FetchTheKey => "fetch-the-key",
+            Experiment::SwimmerGather => "swimmer-gather",
+        }
+    }
+
+    /// The experiment named `name`; the error lists the known ones.
+    pub fn parse(name: &str) -> Result<Self> {
+        Self::ALL.into_iter().find(|e| e.name() == name).ok_or_else(|| {
+            let known: Vec<&str> = Self::ALL.iter().map(|e| e.name()).collect();
+            Error::param("experiment", format!("unknown experiment `{name}`; known: {}", known.join(", ")))
+        })
+    }
+
+    /// The return whose first reach by the 100-episode moving mean the report counts: 9 of
+    /// FetchTheKey's 10; 4 on SwimmerGather, PPO's return after 25,000 episodes in the paper.
+    pub fn threshold(self) -> f64 {
+        match self {
+            Experiment::FetchTheKey => 9.0,
+            Experiment::SwimmerGather => 4.0,
+        }
+    }
+}
+
 /// The experiment's protocol: episode budgets from the paper, times `scale`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Protocol {
+    /// The experiment (its tasks); FetchTheKey when absent.
+    #[serde(default)]
+    pub experiment: Experiment,
     /// Number of seeds (0, 1, ..., seeds-1).
     pub seeds: u64,
     /// Multiplies every episode budget (1.0 = the paper's).
     pub scale: f64,
-    /// L0 on key=1 and key=2 (paper: 3000).
+    /// L0 on tasks 1 and 2 (paper: 3000 on FetchTheKey, 20,000 on SwimmerGather).
     pub l0_episodes: u64,
-    /// L1.1 on key=1 (paper: 1500).
+    /// L1.1 on task 1 (paper: 1500; 2000).
     pub l11_episodes: u64,
-    /// L1.2 on key=2 (paper: 4000).
+    /// L1.2 on task 2 (paper: 4000; 2000).
     pub l12_episodes: u64,
-    /// Each method on key=3 (paper: 7000).
+    /// Each method on task 3 (paper: 7000; SwimmerGather's curves run to 25,000).
     pub transfer_episodes: u64,
-    /// Meta-training of each baseline (MLSH, MAML, MAESN) on key=1 and key=2 (paper: 8500).
+    /// Meta-training of each baseline (MLSH, MAML, MAESN) on tasks 1 and 2 (paper: 8500).
     #[serde(default = "paper_meta_episodes")]
     pub meta_episodes: u64,
-    /// The methods to run on key=3, in report order (default: every one).
+    /// The methods to run on task 3, in report order (default: every one).
     #[serde(default = "all_methods")]
     pub methods: Vec<Method>,
     /// The baselines' hyperparameters.
@@ -45,14 +95,21 @@ pub struct Protocol {
     pub baselines: BaselineConfig,
     /// PPO hyperparameters, the same for every method.
     pub ppo: PpoConfig,
-    /// The FetchTheKey map of every task (the paper's: [`Layout::Grid`]).
+    /// The FetchTheKey map of every task (the paper's: [`Layout::Grid`]); unused by SwimmerGather.
     pub layout: Layout,
+    /// Environment parameters given to every task on top of its own (e.g. SwimmerGather's
+    /// `max_steps`, `torque_scale`).
+    #[serde(default)]
+    pub env_params: BTreeMap<String, String>,
+    /// Greedy and sampled evaluation episodes of each task at the end (each).
+    #[serde(default = "eval_episodes")]
+    pub eval_episodes: u64,
     /// Worker threads (seeds run in parallel).
     pub workers: usize,
 }
 
 impl Protocol {
-    /// The paper's protocol with `seeds` seeds and budgets times `scale`.
+    /// The paper's FetchTheKey protocol with `seeds` seeds and budgets times `scale`.
     pub fn paper(seeds: u64, scale: f64) -> Result<Self> {
         if seeds == 0 {
             return Err(Error::param("seeds", "must be at least 1"));
@@ -62,6 +119,7 @@ impl Protocol {
         }
         let s = |e: f64| ((e * scale).round() as u64).max(1);
         Ok(Protocol {
+            experiment: Experiment::FetchTheKey,
             seeds,
             scale,
             l0_episodes: s(3000.0),
@@ -73,8 +131,60 @@ impl Protocol {
             baselines: BaselineConfig::default(),
             ppo: PpoConfig::default(),
             layout: Layout::Grid,
+            env_params: BTreeMap::new(),
+            eval_episodes: evaluate::EPISODES,
             workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
         })
+    }
+
+    /// The paper's SwimmerGather protocol (L0 20,000 episodes, L1.1 and L1.2 2000 each, 25,000
+    /// on 18/5) times `scale`, with the PRR and PPO methods (the baselines have discrete actions
+    /// only), `PpoConfig::continuous()`, actions in units of 50 (`torque_scale=50`) and 10
+    /// evaluation episodes (each up to 5000 steps).
+    pub fn swimmer_gather(seeds: u64, scale: f64) -> Result<Self> {
+        let s = |e: f64| ((e * scale).round() as u64).max(1);
+        let base = Protocol::paper(seeds, scale)?;
+        Ok(Protocol {
+            experiment: Experiment::SwimmerGather,
+            l0_episodes: s(20_000.0),
+            l11_episodes: s(2000.0),
+            l12_episodes: s(2000.0),
+            transfer_episodes: s(25_000.0),
+            // MLSH has "the same number of learning episodes as PRR".
+            meta_episodes: s(24_000.0),
+            methods: TransferKind::ALL.iter().map(|k| Method::Transfer(*k)).collect(),
+            ppo: PpoConfig::continuous(),
+            env_params: [("torque_scale".to_string(), "50".to_string())].into(),
+            eval_episodes: 10,
+            ..base
+        })
+    }
+
+    /// The protocol of `experiment`.
+    pub fn for_experiment(experiment: Experiment, seeds: u64, scale: f64) -> Result<Self> {
+        match experiment {
+            Experiment::FetchTheKey => Self::paper(seeds, scale),
+            Experiment::SwimmerGather => Self::swimmer_gather(seeds, scale),
+        }
+    }
+
+    /// Checks what a run would only find out later: the tasks' parameters and that every
+    /// method can act in the tasks' action space.
+    pub fn check(&self) -> Result<()> {
+        for i in 1..=3 {
+            self.task(i).env.make()?;
+        }
+        let continuous = self.experiment == Experiment::SwimmerGather;
+        if let Some(m) = self.methods.iter().find(|m| continuous && !matches!(m, Method::Transfer(_))) {
+            return Err(Error::param(
+                "methods",
+                format!(
+                    "{m}: the meta-learning baselines have discrete actions only; {} has continuous ones",
+                    self.experiment.name()
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// Episodes of one seed over all phases and methods.
@@ -88,10 +198,31 @@ impl Protocol {
     pub fn acquires(&self) -> bool {
         self.methods.iter().any(|m| matches!(m, Method::Transfer(k) if *k != TransferKind::Scratch))
     }
+
+    /// Task `i` (1, 2: acquisition; 3: transfer) with [`env_params`](Self::env_params):
+    /// `key{i}` on FetchTheKey, `g{green}-r{red}` on SwimmerGather.
+    pub fn task(&self, i: usize) -> TaskEnv {
+        let mut t = match self.experiment {
+            Experiment::FetchTheKey => key_task(i, self.layout),
+            Experiment::SwimmerGather => {
+                let (green, red) = GATHER_TASKS[i.clamp(1, 3) - 1];
+                let env = EnvSpec::new(swimmer_gather::ID).with("green", green).with("red", red);
+                TaskEnv { name: format!("g{green}-r{red}"), env }
+            }
+        };
+        for (k, v) in &self.env_params {
+            t.env = t.env.with(k, v);
+        }
+        t
+    }
 }
 
 fn paper_meta_episodes() -> u64 {
     8500
+}
+
+fn eval_episodes() -> u64 {
+    evaluate::EPISODES
 }
 
 fn all_methods() -> Vec<Method> {
@@ -107,13 +238,9 @@ pub fn key_task(keys: usize, layout: Layout) -> TaskEnv {
 /// The acquisition phases of the paper (Algorithm 2 with masks `m0 = [1, 1]`, `m11 = [1, 0]`, `m12 = [0, 1]`).
 pub fn acquisition_phases(p: &Protocol) -> Vec<MaskPhase> {
     vec![
-        MaskPhase {
-            level: 0,
-            tasks: vec![key_task(1, p.layout), key_task(2, p.layout)],
-            budget: Budget::Episodes(p.l0_episodes),
-        },
-        MaskPhase { level: 1, tasks: vec![key_task(1, p.layout)], budget: Budget::Episodes(p.l11_episodes) },
-        MaskPhase { level: 1, tasks: vec![key_task(2, p.layout)], budget: Budget::Episodes(p.l12_episodes) },
+        MaskPhase { level: 0, tasks: vec![p.task(1), p.task(2)], budget: Budget::Episodes(p.l0_episodes) },
+        MaskPhase { level: 1, tasks: vec![p.task(1)], budget: Budget::Episodes(p.l11_episodes) },
+        MaskPhase { level: 1, tasks: vec![p.task(2)], budget: Budget::Episodes(p.l12_episodes) },
     ]
 }
 
@@ -125,15 +252,17 @@ pub type WeightHistory = Vec<(u64, Vec<f32>)>;
 pub struct SeedResult {
     /// The seed.
     pub seed: u64,
-    /// The acquired stack (tasks key1 and key2).
+    /// The acquired stack (tasks 1 and 2).
     pub stack: Stack,
+    /// The stack PRR (the residual transfer) ended with: tasks 1, 2 and 3; `None` if not run.
+    pub residual: Option<Stack>,
     /// (phase name, episodes, weight history) of the acquisition phases.
     pub acquisition: Vec<(String, Vec<Episode>, WeightHistory)>,
-    /// (method, episodes on key=3, weight history: empty for the baselines) per method.
+    /// (method, episodes on task 3, weight history: empty for the baselines) per method.
     pub transfer: Vec<(Method, Vec<Episode>, WeightHistory)>,
-    /// Greedy and sampled evaluation of the acquired stack's tasks (key1, key2) at the end.
+    /// Greedy and sampled evaluation of the acquired stack's tasks (1 and 2) at the end.
     pub acquired: Vec<(String, Evaluation)>,
-    /// Per PRR or PPO method (not the baselines): greedy and sampled evaluation of key3 at the
+    /// Per PRR or PPO method (not the baselines): greedy and sampled evaluation of task 3 at the
     /// end of its training, and the task's final normalised weight vector `w_hat`.
     pub at_end: Vec<(Method, Evaluation, Vec<f32>)>,
     /// Environment steps over all phases.
@@ -153,15 +282,15 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
     let acquisition = names.iter().zip(ticker.runs.drain(..)).map(|(n, (e, w))| (n.to_string(), e, w)).collect();
     let acquired = if p.acquires() { acquisition_phases(p)[0].tasks.clone() } else { Vec::new() }
         .iter()
-        .map(|t| Ok((t.name.clone(), evaluate::evaluate(&stack, &t.name, &t.env, seed)?)))
+        .map(|t| Ok((t.name.clone(), evaluate::evaluate_episodes(&stack, &t.name, &t.env, seed, p.eval_episodes)?)))
         .collect::<Result<Vec<_>>>()?;
-    let task = key_task(3, p.layout);
+    let task = p.task(3);
     let budget = Budget::Episodes(p.transfer_episodes);
-    let (mut transfer, mut at_end) = (Vec::new(), Vec::new());
+    let (mut transfer, mut at_end, mut residual) = (Vec::new(), Vec::new(), None);
     for &method in &p.methods {
         let s = SubRun::Transfer(method.index() as u64).seed(seed);
         let Method::Transfer(kind) = method else {
-            let train = [key_task(1, p.layout), key_task(2, p.layout)];
+            let train = [p.task(1), p.task(2)];
             let eps =
                 baselines::run(method, &train, &task, p.meta_episodes, p.transfer_episodes, s, &p.baselines, tick)?;
             steps += eps.iter().map(|e| u64::from(e.length)).sum::<u64>();
@@ -174,9 +303,12 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
         let (episodes, weights) = ticker.runs.pop().unwrap_or_default();
         transfer.push((method, episodes, weights));
         let w_hat = normalise(&new.task(&task.name)?.weights);
-        at_end.push((method, evaluate::evaluate(&new, &task.name, &task.env, seed)?, w_hat));
+        at_end.push((method, evaluate::evaluate_episodes(&new, &task.name, &task.env, seed, p.eval_episodes)?, w_hat));
+        if kind == TransferKind::Residual {
+            residual = Some(new);
+        }
     }
-    Ok(SeedResult { seed, stack, acquisition, transfer, acquired, at_end, steps })
+    Ok(SeedResult { seed, stack, residual, acquisition, transfer, acquired, at_end, steps })
 }
 
 /// Tells `tick` how many episodes finished, after every update and at the end of each run, and
@@ -231,7 +363,9 @@ impl AcquireObserver for EpisodeTicker<'_> {
 }
 
 /// Runs every seed, `p.workers` at a time; `tick` gets finished-episode counts from all threads.
+/// The protocol is [checked](Protocol::check) first.
 pub fn run_all(p: &Protocol, tick: &(dyn Fn(u64) + Sync)) -> Result<Vec<SeedResult>> {
+    p.check()?;
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Result<SeedResult>>> = Mutex::new(Vec::new());
     std::thread::scope(|scope| {
@@ -279,291 +413,6 @@ pub fn moving_mean(xs: &[f32], window: usize) -> Vec<f64> {
         out.push(sum / (i + 1).min(window) as f64);
     }
     out
-}
-
-/// The figures of one method on key=3, over seeds.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct MethodSummary {
-    /// Method name.
-    pub method: String,
-    /// Mean return over the first 500 episodes: (mean, std) over seeds.
-    pub first500: (f64, f64),
-    /// Mean return over the last 500 episodes: (mean, std) over seeds.
-    pub last500: (f64, f64),
-    /// Episodes until the 100-episode moving mean first reaches 9, over the seeds that reached it.
-    pub episodes_to_9: (f64, f64),
-    /// How many seeds reached 9.
-    pub reached_9: usize,
-    /// Greedy evaluation return at the end ([`evaluate::EPISODES`] episodes): (mean, std) over seeds.
-    pub greedy_at_end: (f64, f64),
-    /// Sampled evaluation return at the end: (mean, std) over seeds.
-    pub sampled_at_end: (f64, f64),
-    /// The final normalised weight vector of key3, mean over seeds.
-    pub w_hat_at_end: Vec<f64>,
-    /// Number of seeds.
-    pub seeds: usize,
-}
-
-/// Per-method summary of the key=3 phase.
-pub fn summarise(results: &[SeedResult]) -> Vec<MethodSummary> {
-    methods_of(results)
-        .iter()
-        .map(|kind| {
-            let runs: Vec<&Vec<Episode>> =
-                results.iter().filter_map(|r| r.transfer.iter().find(|t| t.0 == *kind).map(|t| &t.1)).collect();
-            let window_mean = |eps: &[Episode]| eps.iter().map(|e| e.ret as f64).sum::<f64>() / eps.len().max(1) as f64;
-            let first: Vec<f64> = runs.iter().map(|e| window_mean(&e[..e.len().min(500)])).collect();
-            let last: Vec<f64> = runs.iter().map(|e| window_mean(&e[e.len().saturating_sub(500)..])).collect();
-            let reach: Vec<f64> = runs
-                .iter()
-                .filter_map(|e| {
-                    let rets: Vec<f32> = e.iter().map(|x| x.ret).collect();
-                    // A full window of 100 is required before the moving mean counts.
-                    moving_mean(&rets, 100)
-                        .iter()
-                        .enumerate()
-                        .skip(99)
-                        .find(|(_, m)| **m >= 9.0)
-                        .map(|(i, _)| (i + 1) as f64)
-                })
-                .collect();
-            let ends: Vec<(&Evaluation, &Vec<f32>)> =
-                results.iter().filter_map(|r| r.at_end.iter().find(|t| t.0 == *kind).map(|t| (&t.1, &t.2))).collect();
-            let greedy: Vec<f64> = ends.iter().map(|e| e.0.greedy).collect();
-            let sampled: Vec<f64> = ends.iter().map(|e| e.0.sampled).collect();
-            MethodSummary {
-                greedy_at_end: mean_std(&greedy),
-                sampled_at_end: mean_std(&sampled),
-                w_hat_at_end: mean_vector(ends.iter().map(|e| e.1.as_slice())),
-                method: kind.name().to_string(),
-                first500: mean_std(&first),
-                last500: mean_std(&last),
-                episodes_to_9: mean_std(&reach),
-                reached_9: reach.len(),
-                seeds: runs.len(),
-            }
-        })
-        .collect()
-}
-
-/// The element-wise mean of equally long vectors (empty if there are none or they differ).
-fn mean_vector<'a>(vs: impl Iterator<Item = &'a [f32]>) -> Vec<f64> {
-    let vs: Vec<&[f32]> = vs.collect();
-    let Some(n) = vs.first().map(|v| v.len()) else { return Vec::new() };
-    if vs.iter().any(|v| v.len() != n) {
-        return Vec::new();
-    }
-    (0..n).map(|i| vs.iter().map(|v| f64::from(v[i])).sum::<f64>() / vs.len() as f64).collect()
-}
-
-/// (task, greedy, sampled) of one acquired task, each (mean, std) over seeds.
-pub type AcquiredSummary = (String, (f64, f64), (f64, f64));
-
-/// Greedy and sampled evaluation of the acquired stack's tasks: (task, greedy, sampled), each
-/// (mean, std) over seeds.
-pub fn acquired_summary(results: &[SeedResult]) -> Vec<AcquiredSummary> {
-    let tasks: Vec<String> =
-        results.first().map(|r| r.acquired.iter().map(|a| a.0.clone()).collect()).unwrap_or_default();
-    tasks
-        .into_iter()
-        .map(|t| {
-            let evals: Vec<&Evaluation> =
-                results.iter().filter_map(|r| r.acquired.iter().find(|a| a.0 == t).map(|a| &a.1)).collect();
-            let greedy: Vec<f64> = evals.iter().map(|e| e.greedy).collect();
-            let sampled: Vec<f64> = evals.iter().map(|e| e.sampled).collect();
-            (t, mean_std(&greedy), mean_std(&sampled))
-        })
-        .collect()
-}
-
-/// The summary as a Markdown table.
-pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) -> String {
-    let mut s = String::new();
-    let steps: u64 = results.iter().map(|r| r.steps).sum();
-    let _ = writeln!(
-        s,
-        "FetchTheKey key=3 (layout={}), {} seeds, budgets x{} (L0 {}, L1.1 {}, L1.2 {}, key=3 {} episodes); {} environment steps in {:.0} s.\n",
-        p.layout.name(),
-        p.seeds,
-        p.scale,
-        p.l0_episodes,
-        p.l11_episodes,
-        p.l12_episodes,
-        p.transfer_episodes,
-        steps,
-        wall_secs
-    );
-    let _ = writeln!(
-        s,
-        "| method | first 500 episodes | last 500 episodes | episodes to moving mean 9 | seeds reaching 9 | greedy at the end | sampled at the end | w_hat at the end |"
-    );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
-    for m in summarise(results) {
-        let reach = if m.reached_9 == 0 {
-            "never".to_string()
-        } else {
-            format!("{:.0} ± {:.0}", m.episodes_to_9.0, m.episodes_to_9.1)
-        };
-        let w: Vec<String> = m.w_hat_at_end.iter().map(|x| format!("{x:.2}")).collect();
-        // The baselines have no stack to evaluate at the end: their columns say so.
-        let at_end = |v: (f64, f64)| if v.0.is_finite() { format!("{:.2} ± {:.2}", v.0, v.1) } else { "–".into() };
-        let _ = writeln!(
-            s,
-            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {} | {}/{} | {} | {} | [{}] |",
-            m.method,
-            m.first500.0,
-            m.first500.1,
-            m.last500.0,
-            m.last500.1,
-            reach,
-            m.reached_9,
-            m.seeds,
-            at_end(m.greedy_at_end),
-            at_end(m.sampled_at_end),
-            w.join(", ")
-        );
-    }
-    let _ = writeln!(s, "\nThe acquired stack at the end of acquisition:\n");
-    let _ = writeln!(s, "| task | greedy | sampled |\n|---|---|---|");
-    for (t, g, sm) in acquired_summary(results) {
-        let _ = writeln!(s, "| {t} | {:.2} ± {:.2} | {:.2} ± {:.2} |", g.0, g.1, sm.0, sm.1);
-    }
-    let _ = writeln!(
-        s,
-        "\nMean ± standard deviation over seeds; returns are scaled so that the best episode returns 10. \
-         Greedy and sampled: {} evaluation episodes each per seed after training; w_hat: the task's \
-         normalised weight vector, mean over seeds.",
-        evaluate::EPISODES
-    );
-    s
-}
-
-/// Writes `returns.csv`, `weights.csv`, `summary.md`, `key3.png` and `weights.png` into `out`.
-pub fn write_report(p: &Protocol, results: &[SeedResult], out: &Path, wall_secs: f64) -> Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    let mut returns = String::from("method,seed,phase,episode,return\n");
-    let mut weights = String::from("method,seed,phase,episode,weights\n");
-    for r in results {
-        for (phase, eps, wh) in &r.acquisition {
-            push_rows(&mut returns, &mut weights, "acquire", r.seed, phase, eps, wh);
-        }
-        for (kind, eps, wh) in &r.transfer {
-            push_rows(&mut returns, &mut weights, kind.name(), r.seed, "key3", eps, wh);
-        }
-    }
-    let paths = [out.join("returns.csv"), out.join("weights.csv"), out.join("summary.md")];
-    write_atomic(&paths[0], returns.as_bytes())?;
-    write_atomic(&paths[1], weights.as_bytes())?;
-    write_atomic(&paths[2], summary_markdown(p, results, wall_secs).as_bytes())?;
-    let curve = out.join("key3.png");
-    write_png(&curve_chart(results), &curve, 900, 540)?;
-    let mut files = vec![paths[0].clone(), paths[1].clone(), paths[2].clone(), curve];
-    // Only the PRR methods have weight vectors: a run of baselines alone has no weights figure.
-    let wchart = weights_chart(results);
-    if !wchart.series.is_empty() {
-        let wplot = out.join("weights.png");
-        write_png(&wchart, &wplot, 900, 540)?;
-        files.push(wplot);
-    }
-    Ok(files)
-}
-
-fn push_rows(
-    returns: &mut String,
-    weights: &mut String,
-    method: &str,
-    seed: u64,
-    phase: &str,
-    eps: &[Episode],
-    wh: &WeightHistory,
-) {
-    for (i, e) in eps.iter().enumerate() {
-        let _ = writeln!(returns, "{method},{seed},{phase},{},{}", i + 1, e.ret);
-    }
-    for (ep, w) in wh {
-        let ws: Vec<String> = w.iter().map(|x| format!("{x:.5}")).collect();
-        let _ = writeln!(weights, "{method},{seed},{phase},{ep},{}", ws.join(" "));
-    }
-}
-
-/// The methods the results have, in their order (the seeds all ran the same ones).
-fn methods_of(results: &[SeedResult]) -> Vec<Method> {
-    results.first().map(|r| r.transfer.iter().map(|t| t.0).collect()).unwrap_or_default()
-}
-
-/// Key=3 learning curves: 100-episode moving mean per seed, then mean and spread over seeds.
-fn curve_chart(results: &[SeedResult]) -> Chart {
-    let series = methods_of(results)
-        .iter()
-        .map(|kind| {
-            let curves: Vec<Vec<f64>> = results
-                .iter()
-                .filter_map(|r| r.transfer.iter().find(|t| t.0 == *kind))
-                .map(|t| moving_mean(&t.1.iter().map(|e| e.ret).collect::<Vec<_>>(), 100))
-                .collect();
-            let len = curves.iter().map(Vec::len).min().unwrap_or(0);
-            let stride = (len / 300).max(1);
-            let (mut x, mut mean, mut spread) = (Vec::new(), Vec::new(), Vec::new());
-            for i in (0..len).step_by(stride) {
-                let col: Vec<f64> = curves.iter().map(|c| c[i]).collect();
-                let (m, s) = mean_std(&col);
-                x.push((i + 1) as f64);
-                mean.push(m);
-                spread.push(s);
-            }
-            Series { name: kind.name().to_string(), x, mean, spread: Some(spread) }
-        })
-        .collect();
-    Chart {
-        title: "FetchTheKey key=3 (mean ± std over seeds)".into(),
-        x_label: "episode on key=3".into(),
-        y_label: "100-episode moving mean return".into(),
-        series,
-        y_range: Some((0.0, 10.5)),
-    }
-}
-
-/// The paper's figure 6: normalised weights over L1.1, L1.2 and weights-only key=3 training,
-/// mean over seeds, on one episode axis.
-fn weights_chart(results: &[SeedResult]) -> Chart {
-    let module_names = ["w0 (L0)", "w1.1 (L1.1)", "w1.2 (L1.2)"];
-    let mut series: Vec<Series> =
-        module_names.iter().map(|n| Series { name: n.to_string(), x: vec![], mean: vec![], spread: None }).collect();
-    let mut offset = 0.0;
-    let segments: Vec<Vec<&WeightHistory>> = vec![
-        results.iter().filter_map(|r| r.acquisition.get(1).map(|a| &a.2)).collect(),
-        results.iter().filter_map(|r| r.acquisition.get(2).map(|a| &a.2)).collect(),
-        results
-            .iter()
-            .filter_map(|r| {
-                r.transfer.iter().find(|t| t.0 == Method::Transfer(TransferKind::WeightsOnly)).map(|t| &t.2)
-            })
-            .collect(),
-    ];
-    for seg in segments {
-        let len = seg.iter().map(|h| h.len()).min().unwrap_or(0);
-        let mut last_ep = 0.0;
-        for i in 0..len {
-            let ep = seg.iter().map(|h| h[i].0 as f64).sum::<f64>() / seg.len() as f64;
-            for (k, s) in series.iter_mut().enumerate() {
-                let vals: Vec<f64> = seg.iter().filter_map(|h| h[i].1.get(k).map(|x| *x as f64)).collect();
-                if vals.len() == seg.len() {
-                    s.x.push(offset + ep);
-                    s.mean.push(mean_std(&vals).0);
-                }
-            }
-            last_ep = ep;
-        }
-        offset += last_ep;
-    }
-    series.retain(|s| !s.x.is_empty());
-    Chart {
-        title: "Weights: L1.1, L1.2, then weights-only key=3".into(),
-        x_label: "episode (phases in sequence)".into(),
-        y_label: "normalised weight".into(),
-        series,
-        y_range: Some((0.0, 1.0)),
-    }
 }
 
 #[cfg(test)]
@@ -650,6 +499,80 @@ mod tests {
         assert!(md.contains("greedy at the end") && md.contains("| key2 |") && md.contains("layout=grid"), "{md}");
     }
 
+    /// SwimmerGather at a tiny scale: 16-step episodes, 2 evaluation episodes.
+    fn tiny_swimmer(workers: usize) -> Protocol {
+        let mut p = Protocol::swimmer_gather(2, 0.001).unwrap();
+        p.ppo = PpoConfig { num_envs: 2, num_steps: 16, epochs: 1, minibatches: 2, hidden: vec![8], ..p.ppo };
+        p.env_params.insert("max_steps".into(), "16".into());
+        p.eval_episodes = 2;
+        p.workers = workers;
+        p
+    }
+
+    #[test]
+    fn swimmer_gather_protocol_is_the_papers() {
+        let p = Protocol::swimmer_gather(3, 1.0).unwrap();
+        assert_eq!((p.l0_episodes, p.l11_episodes, p.l12_episodes, p.transfer_episodes), (20_000, 2000, 2000, 25_000));
+        assert_eq!(p.episodes_per_seed(), 24_000 + 4 * 25_000);
+        assert_eq!(p.ppo, PpoConfig::continuous());
+        let names: Vec<String> = (1..=3).map(|i| p.task(i).name).collect();
+        assert_eq!(names, ["g22-r0", "g20-r3", "g18-r5"]);
+        let t3 = p.task(3).env;
+        assert_eq!((t3.params["green"].as_str(), t3.params["red"].as_str()), ("18", "5"));
+        assert_eq!(t3.params["torque_scale"], "50");
+        p.check().unwrap();
+        let with_mlsh = Protocol { methods: vec![Method::Transfer(TransferKind::Residual), Method::Mlsh], ..p.clone() };
+        assert!(matches!(with_mlsh.check(), Err(Error::InvalidParameter { ref name, .. }) if name == "methods"));
+        let mut bad = p.clone();
+        bad.env_params.insert("max_steps".into(), "0".into());
+        assert!(matches!(run_all(&bad, &|_| {}), Err(Error::InvalidParameter { ref name, .. }) if name == "max_steps"));
+        assert_eq!(Experiment::parse("swimmer-gather").unwrap(), Experiment::SwimmerGather);
+        assert!(Experiment::parse("swimmer").is_err());
+    }
+
+    #[test]
+    fn swimmer_gather_runs_deterministically_and_reports_every_method() {
+        let a = run_all(&tiny_swimmer(2), &|_| {}).unwrap();
+        let b = run_all(&tiny_swimmer(1), &|_| {}).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!((x.seed, &x.stack, &x.residual), (y.seed, &y.stack, &y.residual));
+            assert_eq!(
+                x.transfer.iter().map(|t| &t.1).collect::<Vec<_>>(),
+                y.transfer.iter().map(|t| &t.1).collect::<Vec<_>>()
+            );
+        }
+        assert_ne!(a[0].stack, a[1].stack, "different seeds differ");
+        let residual = a[0].residual.as_ref().unwrap();
+        let tasks: Vec<&str> = residual.tasks.iter().map(|t| t.name.as_str()).collect();
+        assert_eq!(tasks, ["g22-r0", "g20-r3", "g18-r5"], "PRR's stack serves all three tasks");
+        assert_eq!(residual.modules.len(), 4);
+        for (kind, e, _) in &a[0].at_end {
+            assert!((-5.0..=18.0).contains(&e.greedy) && e.episodes == 2, "{kind:?}: {e:?}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = tiny_swimmer(1);
+        let files = write_report(&p, &a, dir.path(), 1.0).unwrap();
+        let names: Vec<String> = files.iter().map(|f| f.file_name().unwrap().to_string_lossy().into_owned()).collect();
+        assert_eq!(names, ["returns.csv", "weights.csv", "summary.md", "g18-r5.png", "weights.png"]);
+        for f in &files[3..] {
+            assert!(std::fs::read(f).unwrap().starts_with(b"\x89PNG"), "{f:?}");
+        }
+        let csv = std::fs::read_to_string(dir.path().join("returns.csv")).unwrap();
+        for line in csv.lines().skip(1) {
+            let cols: Vec<&str> = line.split(',').collect();
+            let ret: f32 = cols[4].parse().unwrap();
+            assert!(cols.len() == 5 && ret.fract() == 0.0 && (-5.0..=22.0).contains(&ret), "{line}");
+        }
+        let md = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
+        assert!(md.starts_with("SwimmerGather g18-r5 (max_steps=16 torque_scale=50), 2 seeds"), "{md}");
+        for m in &p.methods {
+            assert!(md.contains(&format!("| {} |", m.name())), "{md}");
+            let rows = csv.lines().filter(|l| l.starts_with(&format!("{m},1,g18-r5,"))).count() as u64;
+            assert_eq!(rows, p.transfer_episodes, "{m}");
+        }
+        assert!(md.contains("| g22-r0 |") && md.contains("| g20-r3 |") && md.contains("moving mean 4 |"), "{md}");
+    }
+
     #[test]
     fn summary_figures_match_a_hand_computation() {
         let eps = |rets: &[f32]| rets.iter().map(|r| Episode { task: 0, ret: *r, length: 1 }).collect::<Vec<_>>();
@@ -658,6 +581,7 @@ mod tests {
         let r = SeedResult {
             seed: 0,
             stack: Stack::new(1, crate::space::ActionSpace::Discrete { n: 2 }),
+            residual: None,
             acquisition: vec![],
             transfer: vec![(Method::Transfer(TransferKind::Residual), eps(&rets), vec![])],
             acquired: vec![("key1".into(), Evaluation { greedy: 9.0, sampled: 7.0, episodes: 100 })],
@@ -668,12 +592,13 @@ mod tests {
             )],
             steps: 600,
         };
-        let s = &summarise(std::slice::from_ref(&r))[0];
+        let s = &summarise(std::slice::from_ref(&r), 9.0)[0];
         assert!((s.first500.0 - (400.0 * 9.5 / 500.0)).abs() < 1e-9);
         assert!((s.last500.0 - 9.5).abs() < 1e-9);
-        assert_eq!(s.reached_9, 1);
+        assert_eq!(s.reached_threshold, 1);
         // mean over (i-99..=i) >= 9 <=> (i - 99) * 0 + ... : count of 9.5s k with 9.5 k / 100 >= 9 -> k >= 95 -> i = 194 (1-based 195).
-        assert_eq!(s.episodes_to_9.0, 195.0);
+        assert_eq!(s.episodes_to_threshold.0, 195.0);
+        assert_eq!(summarise(std::slice::from_ref(&r), 9.6)[0].reached_threshold, 0, "9.5 never reaches 9.6");
         assert_eq!((s.greedy_at_end.0, s.sampled_at_end.0, s.w_hat_at_end.clone()), (8.5, 9.5, vec![0.5, 0.5]));
         let r = SeedResult { seed: 1, ..r };
         assert_eq!(acquired_summary(&[r.clone(), r])[0], ("key1".into(), (9.0, 0.0), (7.0, 0.0)));

@@ -813,6 +813,34 @@ mod tests {
         assert_eq!(trace_scaled(50.0, &act(0.5, -1.0)), trace(&act(25.0, -50.0)));
     }
 
+    /// Why the experiment's actions are in units of 50 torque: a fresh Gaussian policy (mean 0,
+    /// std 1) with the action as the torque bends the hinges by a fraction of what it does in
+    /// units of 50 (`--nocapture` prints both).
+    #[test]
+    fn a_unit_gaussian_bends_the_swimmer_only_in_units_of_50() {
+        let reach = |torque_scale: f64| {
+            let mut e = SwimmerGather::new(Config { green: 1, red: 0, max_steps: 500, torque_scale }).unwrap();
+            let (mut r, mut obs) = (rng(3), [0.0; OBS_SIZE]);
+            let (mut moved, mut bend) = (0.0f64, 0.0f64);
+            for _ in 0..4 {
+                e.reset(&mut r, &mut obs);
+                let start = e.com();
+                for _ in 0..500 {
+                    let a = Action::Continuous(vec![standard_normal(&mut r), standard_normal(&mut r)]);
+                    e.step(&a, &mut r, &mut obs);
+                    bend = bend.max(e.qpos()[3].abs()).max(e.qpos()[4].abs());
+                    moved = moved.max((e.com()[0] - start[0]).hypot(e.com()[1] - start[1]));
+                }
+            }
+            (moved, bend)
+        };
+        let ((moved1, bend1), (moved50, bend50)) = (reach(1.0), reach(50.0));
+        println!(
+            "std-1 Gaussian actions, 4 x 500 steps: torque_scale=1 moves {moved1:.3}, bends {bend1:.3} rad; torque_scale=50 moves {moved50:.3}, bends {bend50:.3} rad"
+        );
+        assert!(bend50 > 5.0 * bend1 && moved50 > moved1, "{bend1} {bend50} {moved1} {moved50}");
+    }
+
     #[test]
     fn truncates_at_max_steps_and_checks_params() {
         let mut e = SwimmerGather::new(Config { green: 22, red: 0, max_steps: 3, ..Config::default() }).unwrap();
@@ -902,34 +930,6 @@ mod tests {
         for e in &t.episodes {
             assert_eq!(e.length, 64);
             assert!(e.ret.fract() == 0.0 && (-5.0..=18.0).contains(&e.ret), "{e:?}");
-        }
-    }
-
-    /// The action scale, measured: PPO from scratch (`PpoConfig::continuous()`) on 22/0 with
-    /// 500-step episodes, the action as the torque (`torque_scale=1`) and in units of 50
-    /// (`torque_scale=50`, the experiment's), seeds 1 and 2: `PRR_SWIM_STEPS=102400 cargo test
-    /// -p prr-engine --lib swimmer_gather::tests::action_scale -- --ignored --nocapture`.
-    #[test]
-    #[ignore = "a measurement: run with --ignored --nocapture"]
-    fn action_scale() {
-        let steps = std::env::var("PRR_SWIM_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(102_400);
-        for scale in [1.0, 50.0] {
-            for seed in [1, 2] {
-                let env = crate::env::EnvSpec::new(ID).with("max_steps", 500).with("torque_scale", scale);
-                let task = crate::ppo::TaskEnv { name: "g22-r0".into(), env };
-                let cfg = crate::ppo::PpoConfig::continuous();
-                let t = crate::bench::time_training(&task, &cfg, crate::ppo::Budget::Steps(steps), seed).unwrap();
-                let rets: Vec<f32> = t.episodes.iter().map(|e| e.ret).collect();
-                let mean = |xs: &[f32]| xs.iter().sum::<f32>() / xs.len().max(1) as f32;
-                let half = rets.len() / 2;
-                println!(
-                    "torque_scale={scale} seed={seed}: {} episodes, mean return {:.2}, first half {:.2}, second half {:.2}",
-                    rets.len(),
-                    mean(&rets),
-                    mean(&rets[..half]),
-                    mean(&rets[half..])
-                );
-            }
         }
     }
 

@@ -9,8 +9,8 @@
 //! - **Action**: 2 numbers, the torques of the two segment hinges divided by `torque_scale`
 //!   (default 1: the action is the torque), clipped to [-[`CONTROL_LIMIT`], [`CONTROL_LIMIT`]] =
 //!   [-50, 50] after scaling. `torque_scale=50` is rllab's `normalize` wrapper (the action's
-//!   unit range [-1, 1] spans the motors' range), what the experiment trains with: a Gaussian
-//!   policy starts with std 1, which in torques would barely move the swimmer. An action outside
+//!   unit range [-1, 1] spans the motors' range); the experiment keeps 1, since torques of about
+//!   1 already bend the hinges to their limits (tested). An action outside
 //!   the action space (not 2 finite numbers) is an idle move: both torques 0.
 //! - **Observation** (33 numbers): `qpos` (5: x, y, heading, hinge 1, hinge 2), `qvel` (5), the
 //!   swimmer's centre of mass (3: MuJoCo's `subtree_com` of the torso, the root body, as rllab's
@@ -813,11 +813,11 @@ mod tests {
         assert_eq!(trace_scaled(50.0, &act(0.5, -1.0)), trace(&act(25.0, -50.0)));
     }
 
-    /// Why the experiment's actions are in units of 50 torque: a fresh Gaussian policy (mean 0,
-    /// std 1) with the action as the torque bends the hinges by a fraction of what it does in
-    /// units of 50 (`--nocapture` prints both).
+    /// Why the experiment's action is the torque (`torque_scale=1`): a fresh Gaussian policy
+    /// (mean 0, std 1) bends the hinges to their limits either way, and swims further as torques
+    /// than in units of 50, whose clipped +-50 jitter goes nowhere (`--nocapture` prints both).
     #[test]
-    fn a_unit_gaussian_bends_the_swimmer_only_in_units_of_50() {
+    fn a_unit_gaussian_swims_further_as_torques_than_in_units_of_50() {
         let reach = |torque_scale: f64| {
             let mut e = SwimmerGather::new(Config { green: 1, red: 0, max_steps: 500, torque_scale }).unwrap();
             let (mut r, mut obs) = (rng(3), [0.0; OBS_SIZE]);
@@ -838,7 +838,8 @@ mod tests {
         println!(
             "std-1 Gaussian actions, 4 x 500 steps: torque_scale=1 moves {moved1:.3}, bends {bend1:.3} rad; torque_scale=50 moves {moved50:.3}, bends {bend50:.3} rad"
         );
-        assert!(bend50 > 5.0 * bend1 && moved50 > moved1, "{bend1} {bend50} {moved1} {moved50}");
+        assert!(bend1 > 1.7 && bend50 > 1.7, "both reach the 100-degree limits: {bend1} {bend50}");
+        assert!(moved1 > 2.0 * moved50, "{moved1} {moved50}");
     }
 
     #[test]

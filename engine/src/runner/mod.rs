@@ -139,7 +139,8 @@ impl Protocol {
 
     /// The paper's SwimmerGather protocol (L0 20,000 episodes, L1.1 and L1.2 2000 each, 25,000
     /// on 18/5) times `scale`, with the PRR and PPO methods (the baselines have discrete actions
-    /// only), `PpoConfig::continuous()`, actions in units of 50 (`torque_scale=50`) and 10
+    /// only), `PpoConfig::continuous()`, the action as the torque (the environment's default
+    /// `torque_scale=1`: a std-1 Gaussian already bends the hinges to their limits) and 10
     /// evaluation episodes (each up to 5000 steps).
     pub fn swimmer_gather(seeds: u64, scale: f64) -> Result<Self> {
         let s = |e: f64| ((e * scale).round() as u64).max(1);
@@ -154,7 +155,6 @@ impl Protocol {
             meta_episodes: s(24_000.0),
             methods: TransferKind::ALL.iter().map(|k| Method::Transfer(*k)).collect(),
             ppo: PpoConfig::continuous(),
-            env_params: [("torque_scale".to_string(), "50".to_string())].into(),
             eval_episodes: 10,
             ..base
         })
@@ -519,7 +519,7 @@ mod tests {
         assert_eq!(names, ["g22-r0", "g20-r3", "g18-r5"]);
         let t3 = p.task(3).env;
         assert_eq!((t3.params["green"].as_str(), t3.params["red"].as_str()), ("18", "5"));
-        assert_eq!(t3.params["torque_scale"], "50");
+        assert!(!t3.params.contains_key("torque_scale"), "the action is the torque");
         p.check().unwrap();
         let with_mlsh = Protocol { methods: vec![Method::Transfer(TransferKind::Residual), Method::Mlsh], ..p.clone() };
         assert!(matches!(with_mlsh.check(), Err(Error::InvalidParameter { ref name, .. }) if name == "methods"));
@@ -564,7 +564,7 @@ mod tests {
             assert!(cols.len() == 5 && ret.fract() == 0.0 && (-5.0..=22.0).contains(&ret), "{line}");
         }
         let md = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
-        assert!(md.starts_with("SwimmerGather g18-r5 (max_steps=16 torque_scale=50), 2 seeds"), "{md}");
+        assert!(md.starts_with("SwimmerGather g18-r5 (max_steps=16), 2 seeds"), "{md}");
         for m in &p.methods {
             assert!(md.contains(&format!("| {} |", m.name())), "{md}");
             let rows = csv.lines().filter(|l| l.starts_with(&format!("{m},1,g18-r5,"))).count() as u64;

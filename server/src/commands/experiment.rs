@@ -40,7 +40,7 @@ pub struct ExperimentArgs {
     #[arg(long, default_value = "grid")]
     pub layout: String,
     /// An environment parameter of every task, NAME=VALUE, repeatable: e.g. `max_steps=1000` for
-    /// shorter SwimmerGather episodes (its default `torque_scale=50` can be overridden too).
+    /// shorter SwimmerGather episodes, `torque_scale=50` for actions in units of 50 torque.
     #[arg(long = "param", value_name = "NAME=VALUE")]
     pub params: Vec<String>,
     /// Greedy and sampled evaluation episodes of each task at the end (default: 100 on

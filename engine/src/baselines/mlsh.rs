@@ -10,18 +10,16 @@
 //! A mini-episode here is `mini_episode` whole episodes rather than the reference's fixed
 //! number of steps, so that the budgets count episodes as the paper's do. An episode's end (goal
 //! or step limit) ends its GAE trace.
-use rand::Rng as _;
-use rand::seq::SliceRandom;
-use serde::{Deserialize, Serialize};
-use tch::{Kind, Tensor};
-
-use super::net::{self, Params, TaskRunner};
+use super::net::{self, TaskRunner};
+use super::stacked::{ActorCritics, MemberBatch, PpoStep};
 use crate::env::Rng;
 use crate::error::Result;
 use crate::mlp::Mlp;
-use crate::ppo::adam::Adam;
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
+use rand::Rng as _;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
 
 /// MLSH's hyperparameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -85,61 +83,34 @@ impl Default for MlshConfig {
     }
 }
 
-/// A policy, its critic and their optimiser.
-pub struct ActorCritic {
-    /// The policy's logits.
-    pub actor: Params,
-    /// The state value.
-    pub critic: Params,
-    opt: Adam,
-    lr: f64,
-}
-
-impl ActorCritic {
-    fn new(obs: usize, outputs: usize, hidden: &[usize], lr: f64, rng: &mut Rng) -> Self {
-        let actor = net::init(&[&[obs][..], hidden, &[outputs]].concat(), 0.01, rng);
-        let critic = net::init(&[&[obs][..], hidden, &[1]].concat(), 1.0, rng);
-        let opt = Adam::new(&actor.iter().chain(&critic).map(|p| (p, 1.0)).collect::<Vec<_>>());
-        ActorCritic { actor, critic, opt, lr }
-    }
-
-    /// Every number of the policy and the critic, bit for bit.
-    pub fn bits(&self) -> Vec<u32> {
-        [net::bits(&self.actor), net::bits(&self.critic)].concat()
-    }
-
-    /// PPO on `s` with its advantages `adv` and returns `ret` (clipped surrogate, clipped value
-    /// loss, no entropy bonus).
-    fn update(&mut self, s: &Samples, (adv, ret): (&[f32], &[f32]), cfg: &MlshConfig, minibatch: usize, rng: &mut Rng) {
-        let n = s.actions.len();
-        if n == 0 {
-            return;
-        }
-        let obs_size = s.obs.len() / n;
-        let t = |v: &[f32]| Tensor::from_slice(v);
-        let (obs, acts) = (t(&s.obs).view([n as i64, obs_size as i64]), Tensor::from_slice(&s.actions));
-        let (old_logp, old_v, adv, ret) = (t(&s.logp), t(&s.values), t(&normalised(adv)), t(ret));
-        let mut idx: Vec<i64> = (0..n as i64).collect();
-        for _ in 0..cfg.epochs {
+/// The PPO samples of one network, its advantages and returns, as one member of an update;
+/// the rows' order per epoch is drawn from `rng` as a shuffle of the previous epoch's (none
+/// for no rows).
+fn member_batch(
+    s: &Samples,
+    (adv, ret): (&[f32], &[f32]),
+    minibatch: usize,
+    epochs: usize,
+    rng: &mut Rng,
+) -> MemberBatch {
+    let n = s.actions.len();
+    let mut orders = Vec::new();
+    if n > 0 {
+        let mut idx: Vec<usize> = (0..n).collect();
+        for _ in 0..epochs {
             idx.shuffle(rng);
-            for chunk in idx.chunks(minibatch.max(1)) {
-                let i = Tensor::from_slice(chunk);
-                let x = obs.index_select(0, &i);
-                let logp = net::log_probs(&net::forward(&self.actor, &x), &acts.index_select(0, &i));
-                let ratio = (logp - old_logp.index_select(0, &i)).exp();
-                let a = adv.index_select(0, &i);
-                let pg = -(&ratio * &a).min_other(&(ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip) * &a));
-                let v = net::forward(&self.critic, &x).squeeze_dim(1);
-                let (r, v_old) = (ret.index_select(0, &i), old_v.index_select(0, &i));
-                let v_clipped = &v_old + (&v - &v_old).clamp(-cfg.clip, cfg.clip);
-                let v_loss = (&v - &r).square().max_other(&(v_clipped - &r).square());
-                let loss = pg.mean(Kind::Float) + v_loss.mean(Kind::Float) * 0.25;
-                self.opt.zero_grad();
-                loss.backward();
-                self.opt.clip_grad_norm(cfg.max_grad_norm);
-                self.opt.step(self.lr);
-            }
+            orders.push(idx.clone());
         }
+    }
+    MemberBatch {
+        obs: s.obs.clone(),
+        actions: s.actions.clone(),
+        logp: s.logp.clone(),
+        values: s.values.clone(),
+        adv: normalised(adv),
+        ret: ret.to_vec(),
+        minibatch,
+        orders,
     }
 }
 
@@ -220,10 +191,10 @@ pub struct Rollout {
 
 /// An MLSH learner: the master and the shared sub-policies.
 pub struct Mlsh {
-    /// The master policy over sub-policies.
-    pub master: ActorCritic,
-    /// The sub-policies over actions.
-    pub subs: Vec<ActorCritic>,
+    /// The master policy over sub-policies (one member).
+    pub master: ActorCritics,
+    /// The sub-policies over actions, one member each, updated together.
+    pub subs: ActorCritics,
     cfg: MlshConfig,
     obs_size: usize,
     init_rng: Rng,
@@ -235,24 +206,21 @@ impl Mlsh {
     pub fn new(obs_size: usize, actions: usize, seed: u64, cfg: &MlshConfig) -> Self {
         tch::set_num_threads(1);
         let mut init_rng = Stream::ModuleInit.rng(seed);
-        let subs = (0..cfg.subs)
-            .map(|_| ActorCritic::new(obs_size, actions, &cfg.hidden, cfg.sub_lr, &mut init_rng))
-            .collect();
-        let master = ActorCritic::new(obs_size, cfg.subs, &cfg.hidden, cfg.master_lr, &mut init_rng);
+        let subs = actor_critics(cfg.subs, obs_size, actions, &cfg.hidden, &mut init_rng);
+        let master = actor_critics(1, obs_size, cfg.subs, &cfg.hidden, &mut init_rng);
         Mlsh { master, subs, cfg: cfg.clone(), obs_size, init_rng, rng: Stream::Policy.rng(seed) }
     }
 
     /// A new master (fresh parameters and optimiser), as at the start of every meta-iteration.
     pub fn reset_master(&mut self) {
         let c = &self.cfg;
-        self.master = ActorCritic::new(self.obs_size, c.subs, &c.hidden, c.master_lr, &mut self.init_rng);
+        self.master = actor_critics(1, self.obs_size, c.subs, &c.hidden, &mut self.init_rng);
     }
 
     /// Plays `n` episodes on `runner`: the master picks every `macro_duration` steps.
     pub fn play(&mut self, runner: &mut TaskRunner, n: usize) -> Rollout {
-        let policies = |ac: &ActorCritic| (net::to_mlp(&ac.actor), net::to_mlp(&ac.critic));
-        let master = policies(&self.master);
-        let subs: Vec<(Mlp, Mlp)> = self.subs.iter().map(policies).collect();
+        let master = self.master.member(0);
+        let subs: Vec<(Mlp, Mlp)> = (0..self.subs.len()).map(|k| self.subs.member(k)).collect();
         let (cfg, rng) = (&self.cfg, &mut self.rng);
         let mut r = Rollout::default();
         for _ in 0..n {
@@ -286,22 +254,27 @@ impl Mlsh {
         r
     }
 
-    /// One mini-episode of `n` episodes: the master is updated, the sub-policies too when `joint`.
+    /// One mini-episode of `n` episodes: the master is updated, the sub-policies too when
+    /// `joint` (all of them in one batched update, each on the steps it acted in).
     pub fn mini_episode(&mut self, runner: &mut TaskRunner, n: usize, joint: bool) -> Rollout {
         let r = self.play(runner, n);
         let (cfg, obs) = (self.cfg.clone(), self.obs_size);
         let (adv, ret) = r.master.gae(cfg.gamma, cfg.gae_lambda);
-        self.master.update(&r.master, (&adv, &ret), &cfg, cfg.master_minibatch, &mut self.rng);
+        let batch = member_batch(&r.master, (&adv, &ret), cfg.master_minibatch, cfg.epochs, &mut self.rng);
+        self.master.update(&[batch], &ppo_step(&cfg, cfg.master_lr));
         if joint {
             // Advantages are traced along each episode, whichever sub-policy acted.
             let (adv, ret) = r.steps.gae(cfg.gamma, cfg.gae_lambda);
-            for k in 0..self.subs.len() {
-                let rows: Vec<usize> = (0..r.acting.len()).filter(|&i| r.acting[i] == k).collect();
-                let s = r.steps.select(&rows, obs);
-                let (a, g): (Vec<f32>, Vec<f32>) = rows.iter().map(|&i| (adv[i], ret[i])).unzip();
-                let minibatch = rows.len().div_ceil(cfg.sub_minibatches.max(1));
-                self.subs[k].update(&s, (&a, &g), &cfg, minibatch, &mut self.rng);
-            }
+            let batches: Vec<MemberBatch> = (0..self.subs.len())
+                .map(|k| {
+                    let rows: Vec<usize> = (0..r.acting.len()).filter(|&i| r.acting[i] == k).collect();
+                    let s = r.steps.select(&rows, obs);
+                    let (a, g): (Vec<f32>, Vec<f32>) = rows.iter().map(|&i| (adv[i], ret[i])).unzip();
+                    let minibatch = rows.len().div_ceil(cfg.sub_minibatches.max(1));
+                    member_batch(&s, (&a, &g), minibatch, cfg.epochs, &mut self.rng)
+                })
+                .collect();
+            self.subs.update(&batches, &ppo_step(&cfg, cfg.sub_lr));
         }
         r
     }
@@ -327,6 +300,17 @@ impl Mlsh {
         }
         out
     }
+}
+
+/// `k` actor-critics over `obs_size` observations with `outputs` logits.
+fn actor_critics(k: usize, obs_size: usize, outputs: usize, hidden: &[usize], rng: &mut Rng) -> ActorCritics {
+    let sizes = |out: usize| [&[obs_size][..], hidden, &[out]].concat();
+    ActorCritics::new(k, &sizes(outputs), &sizes(1), rng)
+}
+
+/// The PPO settings of an update with learning rate `lr`.
+fn ppo_step(cfg: &MlshConfig, lr: f64) -> PpoStep {
+    PpoStep { clip: cfg.clip, epochs: cfg.epochs, max_grad_norm: cfg.max_grad_norm, lr }
 }
 
 /// log pi(sub | obs) of the master `mlp`.
@@ -413,24 +397,25 @@ mod tests {
     #[test]
     fn warm_up_updates_only_the_master_and_the_joint_phase_the_sub_policies() {
         let (mut m, mut runner) = setup(2);
-        let subs0: Vec<Vec<u32>> = m.subs.iter().map(ActorCritic::bits).collect();
-        let master0 = m.master.bits();
+        let subs_bits = |m: &Mlsh| (0..m.subs.len()).map(|k| m.subs.bits(k)).collect::<Vec<_>>();
+        let subs0 = subs_bits(&m);
+        let master0 = m.master.bits(0);
         let r = m.mini_episode(&mut runner, 2, false);
-        assert_ne!(m.master.bits(), master0, "warm-up did not update the master");
-        assert_eq!(m.subs.iter().map(ActorCritic::bits).collect::<Vec<_>>(), subs0, "warm-up changed a sub-policy");
-        let master1 = m.master.bits();
+        assert_ne!(m.master.bits(0), master0, "warm-up did not update the master");
+        assert_eq!(subs_bits(&m), subs0, "warm-up changed a sub-policy");
+        let master1 = m.master.bits(0);
         let r2 = m.mini_episode(&mut runner, 2, true);
-        assert_ne!(m.master.bits(), master1, "the joint phase updates the master too");
+        assert_ne!(m.master.bits(0), master1, "the joint phase updates the master too");
         for (k, before) in subs0.iter().enumerate() {
             let acted = r2.acting.contains(&k);
-            assert_eq!(&m.subs[k].bits() != before, acted, "sub-policy {k} (acted: {acted})");
+            assert_eq!(&m.subs.bits(k) != before, acted, "sub-policy {k} (acted: {acted})");
         }
         assert_eq!(r.episodes.len(), 2);
         // A reset master is new; the sub-policies stay.
-        let subs2: Vec<Vec<u32>> = m.subs.iter().map(ActorCritic::bits).collect();
+        let subs2 = subs_bits(&m);
         m.reset_master();
-        assert_ne!(m.master.bits(), master1);
-        assert_eq!(m.subs.iter().map(ActorCritic::bits).collect::<Vec<_>>(), subs2);
+        assert_ne!(m.master.bits(0), master1);
+        assert_eq!(subs_bits(&m), subs2);
     }
 
     #[test]

@@ -17,6 +17,7 @@ pub mod maesn;
 pub mod maml;
 pub mod mlsh;
 pub mod net;
+pub mod stacked;
 
 use net::TaskRunner;
 

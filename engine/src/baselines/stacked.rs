@@ -1,0 +1,428 @@
+//! `K` actor-critic networks of one shape, stacked along a leading dimension so that MLSH's
+//! sub-policies (and its master, `K = 1`) take their PPO steps together: one batched forward,
+//! backward and Adam step for all `K` instead of `K` rounds of small tensor operations, whose
+//! per-call overhead was most of MLSH's time. Each member still computes what it did alone: its
+//! own minibatches (padded, with zero weight on the padding), the mean of its own loss, its own
+//! gradient-norm clip and its own Adam step count; a member with no minibatch at a step is left
+//! bitwise unchanged.
+use tch::{Kind, Tensor};
+
+use super::net;
+use crate::env::Rng;
+use crate::mlp::{Activation, Layer, Mlp};
+use crate::torch::to_vec;
+
+/// Adam's decay rates and denominator term, as [`crate::ppo::adam`]'s.
+const BETAS: (f64, f64) = (0.9, 0.999);
+const EPS: f64 = 1e-5;
+
+/// The PPO settings of one update.
+#[derive(Clone, Copy, Debug)]
+pub struct PpoStep {
+    /// Clip range of the ratio and of the value.
+    pub clip: f64,
+    /// Epochs over the samples.
+    pub epochs: usize,
+    /// Global gradient-norm clip, per member.
+    pub max_grad_norm: f64,
+    /// Adam's learning rate.
+    pub lr: f64,
+}
+
+/// One member's samples for an update: observations `[rows * obs_size]`, actions, the
+/// log-probabilities and values they were taken with, advantages, returns, the minibatch size
+/// and, per epoch, the order of the rows.
+#[derive(Clone, Debug, Default)]
+pub struct MemberBatch {
+    /// Observations, row after row.
+    pub obs: Vec<f32>,
+    /// Actions.
+    pub actions: Vec<i64>,
+    /// log pi_old(a | s).
+    pub logp: Vec<f32>,
+    /// V_old(s).
+    pub values: Vec<f32>,
+    /// Advantages (already normalised).
+    pub adv: Vec<f32>,
+    /// Returns (the value targets).
+    pub ret: Vec<f32>,
+    /// Rows per minibatch.
+    pub minibatch: usize,
+    /// One permutation of the rows per epoch.
+    pub orders: Vec<Vec<usize>>,
+}
+
+/// `K` actor-critics: every member's policy and critic parameters in one row of a `[K, P]`
+/// leaf tensor (the actor's layers first, then the critic's), with Adam's moments alongside.
+pub struct ActorCritics {
+    actor_sizes: Vec<usize>,
+    critic_sizes: Vec<usize>,
+    /// `[K, P]`, trainable.
+    flat: Tensor,
+    m: Tensor,
+    v: Tensor,
+    /// Adam steps taken by each member.
+    steps: Vec<u64>,
+}
+
+impl ActorCritics {
+    /// `k` members initialised as [`net::init`] does, member after member, actor before critic.
+    pub fn new(k: usize, actor_sizes: &[usize], critic_sizes: &[usize], rng: &mut Rng) -> Self {
+        let rows: Vec<Tensor> = (0..k)
+            .map(|_| {
+                let actor = net::init(actor_sizes, 0.01, rng);
+                let critic = net::init(critic_sizes, 1.0, rng);
+                Tensor::cat(&actor.iter().chain(&critic).map(|p| p.detach().flatten(0, -1)).collect::<Vec<_>>(), 0)
+            })
+            .collect();
+        let flat = Tensor::stack(&rows, 0).set_requires_grad(true);
+        let (m, v) = (flat.zeros_like().detach(), flat.zeros_like().detach());
+        ActorCritics {
+            actor_sizes: actor_sizes.to_vec(),
+            critic_sizes: critic_sizes.to_vec(),
+            flat,
+            m,
+            v,
+            steps: vec![0; k],
+        }
+    }
+
+    /// Number of members.
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// Whether there is no member.
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    /// `(weights [K, out, in], biases [K, out])` of every layer of the actor (`critic` false) or
+    /// the critic, views of the flat parameters (gradients flow into them).
+    fn layers(&self, critic: bool) -> Vec<(Tensor, Tensor)> {
+        let k = self.len() as i64;
+        let mut at = if critic { count(&self.actor_sizes) } else { 0 } as i64;
+        let sizes = if critic { &self.critic_sizes } else { &self.actor_sizes };
+        sizes
+            .windows(2)
+            .map(|io| {
+                let (i, o) = (io[0] as i64, io[1] as i64);
+                let w = self.flat.narrow(1, at, o * i).view([k, o, i]);
+                let b = self.flat.narrow(1, at + o * i, o);
+                at += o * i + o;
+                (w, b)
+            })
+            .collect()
+    }
+
+    /// Forward pass of `x` (`[K, B, input]`, member `k`'s rows in `x[k]`) through every
+    /// member's actor or critic, tanh between layers: `[K, B, output]`.
+    fn forward(&self, critic: bool, x: &Tensor) -> Tensor {
+        let layers = self.layers(critic);
+        let mut h = x.shallow_clone();
+        for (i, (w, b)) in layers.iter().enumerate() {
+            h = b.unsqueeze(1).baddbmm(&h, &w.transpose(1, 2), 1.0, 1.0);
+            if i + 1 < layers.len() {
+                h = h.tanh();
+            }
+        }
+        h
+    }
+
+    /// Member `k`'s actor and critic as plain-Rust networks (the fast path for rollouts).
+    pub fn member(&self, k: usize) -> (Mlp, Mlp) {
+        let row = to_vec(&self.flat.get(k as i64).detach());
+        let actor = mlp_of(&row, &self.actor_sizes);
+        let critic = mlp_of(&row[count(&self.actor_sizes)..], &self.critic_sizes);
+        (actor, critic)
+    }
+
+    /// Every number of member `k` (actor and critic), bit for bit.
+    pub fn bits(&self, k: usize) -> Vec<u32> {
+        to_vec(&self.flat.get(k as i64).detach()).into_iter().map(f32::to_bits).collect()
+    }
+
+    /// PPO on every member's `batches[k]` at once (clipped surrogate, clipped value loss with
+    /// weight 0.25, no entropy bonus): per epoch, minibatch `j` of every member together.
+    pub fn update(&mut self, batches: &[MemberBatch], s: &PpoStep) {
+        assert_eq!(batches.len(), self.len(), "one batch per member");
+        let chunks = |b: &MemberBatch| b.actions.len().div_ceil(b.minibatch.max(1));
+        let max_chunks = batches.iter().map(chunks).max().unwrap_or(0);
+        if max_chunks == 0 {
+            return;
+        }
+        let data = Padded::new(batches);
+        for epoch in 0..s.epochs {
+            for j in 0..max_chunks {
+                let (index, weight, active) = data.minibatch(batches, epoch, j);
+                if active.iter().any(|a| *a) {
+                    self.minibatch_step(&data, &index, &weight, &active, s);
+                }
+            }
+        }
+    }
+
+    /// One PPO step on the rows `index` (`[K * B]` into the padded samples), each member's loss
+    /// the sum of its rows' losses times `weight` (`1 / rows` of its minibatch, 0 on padding).
+    fn minibatch_step(&mut self, d: &Padded, index: &Tensor, weight: &Tensor, active: &[bool], s: &PpoStep) {
+        let k = self.len() as i64;
+        let pick = |t: &Tensor| t.index_select(0, index).view([k, -1]);
+        let x = d.obs.index_select(0, index).view([k, -1, d.obs_size]);
+        let logits = self.forward(false, &x);
+        let acts = pick(&d.actions);
+        let logp = logits.log_softmax(-1, Kind::Float).gather(2, &acts.unsqueeze(2), false).squeeze_dim(2);
+        let ratio = (logp - pick(&d.logp)).exp();
+        let adv = pick(&d.adv);
+        let pg = -(&ratio * &adv).min_other(&(ratio.clamp(1.0 - s.clip, 1.0 + s.clip) * &adv));
+        let value = self.forward(true, &x).squeeze_dim(2);
+        let (ret, v_old) = (pick(&d.ret), pick(&d.values));
+        let v_clipped = &v_old + (&value - &v_old).clamp(-s.clip, s.clip);
+        let v_loss = (&value - &ret).square().max_other(&(v_clipped - &ret).square());
+        let loss = ((pg + v_loss * 0.25) * weight).sum(Kind::Float);
+        self.flat.zero_grad();
+        loss.backward();
+        self.adam_step(active, s);
+    }
+
+    /// Each active member's gradient clipped to norm `max_grad_norm` (as PyTorch's
+    /// `clip_grad_norm_`), then its Adam step (PyTorch's, with [`crate::ppo::adam`]'s eps);
+    /// inactive members keep their parameters, moments and step count.
+    fn adam_step(&mut self, active: &[bool], s: &PpoStep) {
+        let (b1, b2) = BETAS;
+        let mut step_size = Vec::with_capacity(active.len());
+        let mut bc2_sqrt = Vec::with_capacity(active.len());
+        for (steps, &on) in self.steps.iter_mut().zip(active) {
+            *steps += u64::from(on);
+            let t = *steps as f64;
+            step_size.push(if on { (s.lr / (1.0 - b1.powf(t))) as f32 } else { 0.0 });
+            bc2_sqrt.push(if on { (1.0 - b2.powf(t)).sqrt() as f32 } else { 1.0 });
+        }
+        let column = |v: &[f32]| Tensor::from_slice(v).unsqueeze(1);
+        let on: Vec<f32> = active.iter().map(|a| f32::from(u8::from(*a))).collect();
+        let (on, step_size, bc2_sqrt) = (column(&on), column(&step_size), column(&bc2_sqrt));
+        let mask = on.gt(0.5);
+        tch::no_grad(|| {
+            let mut g = self.flat.grad();
+            let norm = g.square().sum_dim_intlist(1, true, Kind::Float).sqrt();
+            let coef = ((norm + 1e-6).reciprocal() * s.max_grad_norm).clamp_max(1.0);
+            let _ = g.g_mul_(&coef);
+            let _ = self.m.lerp_tensor_(&g, &(&on * (1.0 - b1)));
+            let v_new = &self.v * b2 + (&g * (1.0 - b2)) * &g;
+            self.v = v_new.where_self(&mask, &self.v);
+            let denom = self.v.sqrt() / &bc2_sqrt + EPS;
+            let stepped = self.flat.detach() - &self.m * &step_size / denom;
+            let _ = self.flat.detach().copy_(&stepped.where_self(&mask, &self.flat.detach()));
+        });
+    }
+}
+
+/// Number of parameters of an MLP of `sizes`.
+fn count(sizes: &[usize]) -> usize {
+    sizes.windows(2).map(|io| io[0] * io[1] + io[1]).sum()
+}
+
+/// The MLP of `sizes` whose parameters start at `flat[0]`, layer after layer (weight, bias).
+fn mlp_of(flat: &[f32], sizes: &[usize]) -> Mlp {
+    let mut at = 0;
+    let layers = sizes
+        .windows(2)
+        .map(|io| {
+            let (input, output) = (io[0], io[1]);
+            let weight = flat[at..at + input * output].to_vec();
+            let bias = flat[at + input * output..at + input * output + output].to_vec();
+            at += input * output + output;
+            Layer { input, output, weight, bias }
+        })
+        .collect();
+    Mlp { layers, activation: Activation::Tanh, input_norm: None }
+}
+
+/// Every member's samples padded to the longest (`rows` each), as flat `[K * rows, ...]`
+/// tensors that a minibatch selects from.
+struct Padded {
+    rows: usize,
+    obs_size: i64,
+    obs: Tensor,
+    actions: Tensor,
+    logp: Tensor,
+    values: Tensor,
+    adv: Tensor,
+    ret: Tensor,
+}
+
+impl Padded {
+    fn new(batches: &[MemberBatch]) -> Self {
+        let rows = batches.iter().map(|b| b.actions.len()).max().unwrap_or(0).max(1);
+        let obs_size = batches.iter().find(|b| !b.actions.is_empty()).map_or(1, |b| b.obs.len() / b.actions.len());
+        let pad = |f: &dyn Fn(&MemberBatch) -> &[f32], width: usize| {
+            let mut out = vec![0.0f32; batches.len() * rows * width];
+            for (k, b) in batches.iter().enumerate() {
+                let v = f(b);
+                out[k * rows * width..k * rows * width + v.len()].copy_from_slice(v);
+            }
+            Tensor::from_slice(&out)
+        };
+        let mut actions = vec![0i64; batches.len() * rows];
+        for (k, b) in batches.iter().enumerate() {
+            actions[k * rows..k * rows + b.actions.len()].copy_from_slice(&b.actions);
+        }
+        Padded {
+            rows,
+            obs_size: obs_size as i64,
+            obs: pad(&|b| &b.obs, obs_size).view([-1, obs_size as i64]),
+            actions: Tensor::from_slice(&actions),
+            logp: pad(&|b| &b.logp, 1),
+            values: pad(&|b| &b.values, 1),
+            adv: pad(&|b| &b.adv, 1),
+            ret: pad(&|b| &b.ret, 1),
+        }
+    }
+
+    /// Minibatch `j` of epoch `epoch` of every member: the rows (`[K * B]`, `B` the largest
+    /// minibatch; padding points at the member's row 0), their weights (`[K, B]`) and which
+    /// members have such a minibatch.
+    fn minibatch(&self, batches: &[MemberBatch], epoch: usize, j: usize) -> (Tensor, Tensor, Vec<bool>) {
+        let width = batches.iter().map(|b| b.minibatch.max(1)).max().unwrap_or(1);
+        let mut index = vec![0i64; batches.len() * width];
+        let mut weight = vec![0.0f32; batches.len() * width];
+        let mut active = vec![false; batches.len()];
+        for (k, b) in batches.iter().enumerate() {
+            let mb = b.minibatch.max(1);
+            let rows = b.orders.get(epoch).map_or(&[][..], |o| &o[(j * mb).min(o.len())..((j + 1) * mb).min(o.len())]);
+            active[k] = !rows.is_empty();
+            let base = (k * self.rows) as i64;
+            for i in 0..width {
+                index[k * width + i] = base + rows.get(i).copied().unwrap_or(0) as i64;
+                if i < rows.len() {
+                    weight[k * width + i] = 1.0 / rows.len() as f32;
+                }
+            }
+        }
+        let weight = Tensor::from_slice(&weight).view([batches.len() as i64, width as i64]);
+        (Tensor::from_slice(&index), weight, active)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::Rng as _;
+    use rand::SeedableRng;
+    use rand::seq::SliceRandom;
+
+    use super::*;
+    use crate::ppo::adam::Adam;
+
+    const SIZES: [usize; 3] = [5, 8, 3];
+    const CRITIC: [usize; 3] = [5, 8, 1];
+
+    fn step() -> PpoStep {
+        PpoStep { clip: 0.2, epochs: 3, max_grad_norm: 0.5, lr: 0.01 }
+    }
+
+    /// `rows` random samples with minibatches of `minibatch` rows.
+    fn batch(rows: usize, minibatch: usize, rng: &mut Rng) -> MemberBatch {
+        let mut f = |n: usize, scale: f32| (0..n).map(|_| rng.random_range(-scale..scale)).collect::<Vec<f32>>();
+        let (obs, logp, values, adv, ret) = (f(rows * 5, 1.0), f(rows, 1.0), f(rows, 1.0), f(rows, 2.0), f(rows, 2.0));
+        let logp = logp.iter().map(|x| x - 1.5).collect();
+        let actions = (0..rows).map(|_| rng.random_range(0..3)).collect();
+        let orders = (0..if rows > 0 { step().epochs } else { 0 })
+            .map(|_| {
+                let mut o: Vec<usize> = (0..rows).collect();
+                o.shuffle(rng);
+                o
+            })
+            .collect();
+        MemberBatch { obs, actions, logp, values, adv, ret, minibatch, orders }
+    }
+
+    /// The update of one member alone, written as the unbatched PPO step of one network
+    /// (`net::forward` on its own tensors, the engine's [`Adam`]): the reference the batched
+    /// update must reproduce.
+    fn reference(actor: &Mlp, critic: &Mlp, b: &MemberBatch, s: &PpoStep) -> Vec<f32> {
+        let (actor, critic) = (net::from_mlp(actor), net::from_mlp(critic));
+        let mut opt = Adam::new(&actor.iter().chain(&critic).map(|p| (p, 1.0)).collect::<Vec<_>>());
+        let n = b.actions.len() as i64;
+        let obs = Tensor::from_slice(&b.obs).view([n, 5]);
+        let col = |v: &[f32], i: &Tensor| Tensor::from_slice(v).index_select(0, i);
+        for order in &b.orders {
+            for chunk in order.chunks(b.minibatch) {
+                let i = Tensor::from_slice(&chunk.iter().map(|&r| r as i64).collect::<Vec<_>>());
+                let x = obs.index_select(0, &i);
+                let logp =
+                    net::log_probs(&net::forward(&actor, &x), &Tensor::from_slice(&b.actions).index_select(0, &i));
+                let ratio = (logp - col(&b.logp, &i)).exp();
+                let a = col(&b.adv, &i);
+                let pg = -(&ratio * &a).min_other(&(ratio.clamp(1.0 - s.clip, 1.0 + s.clip) * &a));
+                let v = net::forward(&critic, &x).squeeze_dim(1);
+                let (r, v_old) = (col(&b.ret, &i), col(&b.values, &i));
+                let v_clipped = &v_old + (&v - &v_old).clamp(-s.clip, s.clip);
+                let v_loss = (&v - &r).square().max_other(&(v_clipped - &r).square());
+                let loss = pg.mean(Kind::Float) + v_loss.mean(Kind::Float) * 0.25;
+                opt.zero_grad();
+                loss.backward();
+                opt.clip_grad_norm(s.max_grad_norm);
+                opt.step(s.lr);
+            }
+        }
+        actor.iter().chain(&critic).flat_map(|p| to_vec(&p.detach().flatten(0, -1))).collect()
+    }
+
+    #[test]
+    fn members_updated_together_match_each_updated_alone() {
+        let mut rng = Rng::seed_from_u64(7);
+        let mut acs = ActorCritics::new(4, &SIZES, &CRITIC, &mut rng);
+        let before: Vec<(Mlp, Mlp)> = (0..4).map(|k| acs.member(k)).collect();
+        let bits0 = acs.bits(3);
+        // Different row counts and minibatch sizes (so different numbers of minibatches, a
+        // short last one), and a member with no rows.
+        let batches = [batch(23, 2, &mut rng), batch(7, 3, &mut rng), batch(40, 17, &mut rng), batch(0, 1, &mut rng)];
+        acs.update(&batches, &step());
+        for k in 0..3 {
+            let want = reference(&before[k].0, &before[k].1, &batches[k], &step());
+            let got: Vec<f32> = acs.bits(k).into_iter().map(f32::from_bits).collect();
+            let worst = want.iter().zip(&got).map(|(w, g)| (w - g).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 2e-5, "member {k}: largest difference {worst}");
+            assert_ne!(acs.bits(k), before_bits(&before[k]), "member {k} did not move");
+        }
+        assert_eq!(acs.bits(3), bits0, "the member without rows changed");
+        // Adam's step counts are each member's own: the member that has not stepped yet takes
+        // its first step (bias corrections of step 1) while the others are at their tenth or more.
+        let late = batch(9, 4, &mut rng);
+        let none = || MemberBatch { minibatch: 1, ..MemberBatch::default() };
+        let after_first: Vec<Vec<u32>> = (0..3).map(|k| acs.bits(k)).collect();
+        acs.update(&[none(), none(), none(), late.clone()], &step());
+        let want = reference(&before[3].0, &before[3].1, &late, &step());
+        let got: Vec<f32> = acs.bits(3).into_iter().map(f32::from_bits).collect();
+        let worst = want.iter().zip(&got).map(|(w, g)| (w - g).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 2e-5, "the late member: largest difference {worst}");
+        assert_eq!((0..3).map(|k| acs.bits(k)).collect::<Vec<_>>(), after_first, "members without rows changed");
+    }
+
+    fn before_bits((actor, critic): &(Mlp, Mlp)) -> Vec<u32> {
+        actor
+            .layers
+            .iter()
+            .chain(&critic.layers)
+            .flat_map(|l| l.weight.iter().chain(&l.bias))
+            .map(|x| x.to_bits())
+            .collect()
+    }
+
+    #[test]
+    fn the_stacked_forward_is_each_members_network() {
+        let mut rng = Rng::seed_from_u64(3);
+        let acs = ActorCritics::new(3, &SIZES, &CRITIC, &mut rng);
+        let x: Vec<f32> = (0..3 * 2 * 5).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for critic in [false, true] {
+            let out = to_vec(&acs.forward(critic, &Tensor::from_slice(&x).view([3, 2, 5])));
+            let width = if critic { 1 } else { 3 };
+            for k in 0..3 {
+                let (a, c) = acs.member(k);
+                let want = (if critic { c } else { a }).forward_vec(&x[k * 10..(k + 1) * 10], 2);
+                for (w, g) in want.iter().zip(&out[k * 2 * width..(k + 1) * 2 * width]) {
+                    assert!((w - g).abs() < 1e-5, "member {k}: {w} against {g}");
+                }
+            }
+        }
+    }
+}

@@ -97,9 +97,10 @@ impl ActorCritics {
         self.steps.is_empty()
     }
 
-    /// `(weights [K, out, in], biases [K, out])` of every layer of the actor (`critic` false) or
-    /// the critic, views of the flat parameters (gradients flow into them).
-    fn layers(&self, critic: bool) -> Vec<(Tensor, Tensor)> {
+    /// `(biases [K, 1, out], transposed weights [K, in, out])` of every layer of the actor
+    /// (`critic` false) or the critic: views of the flat parameters that gradients flow into.
+    /// They hold no saved tensor, so an update builds them once for all its steps.
+    fn layers(&self, critic: bool) -> Layers {
         let k = self.len() as i64;
         let mut at = if critic { count(&self.actor_sizes) } else { 0 } as i64;
         let sizes = if critic { &self.critic_sizes } else { &self.actor_sizes };
@@ -107,26 +108,12 @@ impl ActorCritics {
             .windows(2)
             .map(|io| {
                 let (i, o) = (io[0] as i64, io[1] as i64);
-                let w = self.flat.narrow(1, at, o * i).view([k, o, i]);
-                let b = self.flat.narrow(1, at + o * i, o);
+                let w = self.flat.narrow(1, at, o * i).view([k, o, i]).transpose(1, 2);
+                let b = self.flat.narrow(1, at + o * i, o).unsqueeze(1);
                 at += o * i + o;
-                (w, b)
+                (b, w)
             })
             .collect()
-    }
-
-    /// Forward pass of `x` (`[K, B, input]`, member `k`'s rows in `x[k]`) through every
-    /// member's actor or critic, tanh between layers: `[K, B, output]`.
-    fn forward(&self, critic: bool, x: &Tensor) -> Tensor {
-        let layers = self.layers(critic);
-        let mut h = x.shallow_clone();
-        for (i, (w, b)) in layers.iter().enumerate() {
-            h = b.unsqueeze(1).baddbmm(&h, &w.transpose(1, 2), 1.0, 1.0);
-            if i + 1 < layers.len() {
-                h = h.tanh();
-            }
-        }
-        h
     }
 
     /// Member `k`'s actor and critic as plain-Rust networks (the fast path for rollouts).
@@ -152,30 +139,39 @@ impl ActorCritics {
             return;
         }
         let data = Padded::new(batches);
+        let nets = [self.layers(false), self.layers(true)];
         for epoch in 0..s.epochs {
             for j in 0..max_chunks {
                 let (index, weight, active) = data.minibatch(batches, epoch, j);
                 if active.iter().any(|a| *a) {
-                    self.minibatch_step(&data, &index, &weight, &active, s);
+                    self.minibatch_step(&nets, &data, (&index, &weight), &active, s);
                 }
             }
         }
     }
 
-    /// One PPO step on the rows `index` (`[K * B]` into the padded samples), each member's loss
-    /// the sum of its rows' losses times `weight` (`1 / rows` of its minibatch, 0 on padding).
-    fn minibatch_step(&mut self, d: &Padded, index: &Tensor, weight: &Tensor, active: &[bool], s: &PpoStep) {
+    /// One PPO step of the actors and critics `nets` on the rows `index` (`[K * B]` into the
+    /// padded samples), each member's loss the sum of its rows' losses times `weight` (`1 / rows`
+    /// of its minibatch, 0 on padding).
+    fn minibatch_step(
+        &mut self,
+        nets: &[Layers; 2],
+        d: &Padded,
+        (index, weight): (&Tensor, &Tensor),
+        active: &[bool],
+        s: &PpoStep,
+    ) {
         let k = self.len() as i64;
-        let pick = |t: &Tensor| t.index_select(0, index).view([k, -1]);
-        let x = d.obs.index_select(0, index).view([k, -1, d.obs_size]);
-        let logits = self.forward(false, &x);
-        let acts = pick(&d.actions);
-        let logp = logits.log_softmax(-1, Kind::Float).gather(2, &acts.unsqueeze(2), false).squeeze_dim(2);
-        let ratio = (logp - pick(&d.logp)).exp();
-        let adv = pick(&d.adv);
+        let rows = d.table.index_select(0, index).view([k, -1, d.obs_size + COLUMNS]);
+        let col = |c: i64| rows.select(2, d.obs_size + c);
+        let x = rows.narrow(2, 0, d.obs_size);
+        let acts = col(ACTION).to_kind(Kind::Int64).unsqueeze(2);
+        let logp = forward(&nets[0], &x).log_softmax(-1, Kind::Float).gather(2, &acts, false).squeeze_dim(2);
+        let ratio = (logp - col(LOGP)).exp();
+        let adv = col(ADV);
         let pg = -(&ratio * &adv).min_other(&(ratio.clamp(1.0 - s.clip, 1.0 + s.clip) * &adv));
-        let value = self.forward(true, &x).squeeze_dim(2);
-        let (ret, v_old) = (pick(&d.ret), pick(&d.values));
+        let value = forward(&nets[1], &x).squeeze_dim(2);
+        let (ret, v_old) = (col(RET), col(VALUE));
         let v_clipped = &v_old + (&value - &v_old).clamp(-s.clip, s.clip);
         let v_loss = (&value - &ret).square().max_other(&(v_clipped - &ret).square());
         let loss = ((pg + v_loss * 0.25) * weight).sum(Kind::Float);
@@ -206,6 +202,14 @@ impl ActorCritics {
             let norm = g.square().sum_dim_intlist(1, true, Kind::Float).sqrt();
             let coef = ((norm + 1e-6).reciprocal() * s.max_grad_norm).clamp_max(1.0);
             let _ = g.g_mul_(&coef);
+            if active.iter().all(|a| *a) {
+                // Every member steps: in place, as PyTorch's Adam does.
+                let _ = self.m.lerp_(&g, 1.0 - b1);
+                let _ = self.v.g_mul_scalar_(b2).addcmul_(&(&g * (1.0 - b2)), &g);
+                let denom = self.v.sqrt() / &bc2_sqrt + EPS;
+                let _ = self.flat.detach().addcdiv_(&(&self.m * -&step_size), &denom);
+                return;
+            }
             let _ = self.m.lerp_tensor_(&g, &(&on * (1.0 - b1)));
             let v_new = &self.v * b2 + (&g * (1.0 - b2)) * &g;
             self.v = v_new.where_self(&mask, &self.v);
@@ -214,6 +218,22 @@ impl ActorCritics {
             let _ = self.flat.detach().copy_(&stepped.where_self(&mask, &self.flat.detach()));
         });
     }
+}
+
+/// A stacked network's layers, as [`ActorCritics::layers`] gives them.
+type Layers = Vec<(Tensor, Tensor)>;
+
+/// Forward pass of `x` (`[K, B, input]`, member `k`'s rows in `x[k]`) through every member's
+/// network `layers`, tanh between layers: `[K, B, output]`.
+fn forward(layers: &Layers, x: &Tensor) -> Tensor {
+    let mut h = x.shallow_clone();
+    for (i, (b, w)) in layers.iter().enumerate() {
+        h = b.baddbmm(&h, w, 1.0, 1.0);
+        if i + 1 < layers.len() {
+            h = h.tanh();
+        }
+    }
+    h
 }
 
 /// Number of parameters of an MLP of `sizes`.
@@ -237,45 +257,37 @@ fn mlp_of(flat: &[f32], sizes: &[usize]) -> Mlp {
     Mlp { layers, activation: Activation::Tanh, input_norm: None }
 }
 
-/// Every member's samples padded to the longest (`rows` each), as flat `[K * rows, ...]`
-/// tensors that a minibatch selects from.
+/// The columns after the observation in a row of [`Padded::table`].
+const ACTION: i64 = 0;
+const LOGP: i64 = 1;
+const VALUE: i64 = 2;
+const ADV: i64 = 3;
+const RET: i64 = 4;
+const COLUMNS: i64 = 5;
+
+/// Every member's samples padded to the longest (`rows` each), as one `[K * rows, obs_size +
+/// 5]` table (observation, action, log-probability, value, advantage, return) that a
+/// minibatch gathers its rows from.
 struct Padded {
     rows: usize,
     obs_size: i64,
-    obs: Tensor,
-    actions: Tensor,
-    logp: Tensor,
-    values: Tensor,
-    adv: Tensor,
-    ret: Tensor,
+    table: Tensor,
 }
 
 impl Padded {
     fn new(batches: &[MemberBatch]) -> Self {
         let rows = batches.iter().map(|b| b.actions.len()).max().unwrap_or(0).max(1);
         let obs_size = batches.iter().find(|b| !b.actions.is_empty()).map_or(1, |b| b.obs.len() / b.actions.len());
-        let pad = |f: &dyn Fn(&MemberBatch) -> &[f32], width: usize| {
-            let mut out = vec![0.0f32; batches.len() * rows * width];
-            for (k, b) in batches.iter().enumerate() {
-                let v = f(b);
-                out[k * rows * width..k * rows * width + v.len()].copy_from_slice(v);
-            }
-            Tensor::from_slice(&out)
-        };
-        let mut actions = vec![0i64; batches.len() * rows];
+        let width = obs_size + COLUMNS as usize;
+        let mut table = vec![0.0f32; batches.len() * rows * width];
         for (k, b) in batches.iter().enumerate() {
-            actions[k * rows..k * rows + b.actions.len()].copy_from_slice(&b.actions);
+            for (i, row) in table[k * rows * width..].chunks_exact_mut(width).take(b.actions.len()).enumerate() {
+                row[..obs_size].copy_from_slice(&b.obs[i * obs_size..(i + 1) * obs_size]);
+                row[obs_size..].copy_from_slice(&[b.actions[i] as f32, b.logp[i], b.values[i], b.adv[i], b.ret[i]]);
+            }
         }
-        Padded {
-            rows,
-            obs_size: obs_size as i64,
-            obs: pad(&|b| &b.obs, obs_size).view([-1, obs_size as i64]),
-            actions: Tensor::from_slice(&actions),
-            logp: pad(&|b| &b.logp, 1),
-            values: pad(&|b| &b.values, 1),
-            adv: pad(&|b| &b.adv, 1),
-            ret: pad(&|b| &b.ret, 1),
-        }
+        let table = Tensor::from_slice(&table).view([-1, width as i64]);
+        Padded { rows, obs_size: obs_size as i64, table }
     }
 
     /// Minibatch `j` of epoch `epoch` of every member: the rows (`[K * B]`, `B` the largest
@@ -414,7 +426,7 @@ mod tests {
         let acs = ActorCritics::new(3, &SIZES, &CRITIC, &mut rng);
         let x: Vec<f32> = (0..3 * 2 * 5).map(|_| rng.random_range(-1.0..1.0)).collect();
         for critic in [false, true] {
-            let out = to_vec(&acs.forward(critic, &Tensor::from_slice(&x).view([3, 2, 5])));
+            let out = to_vec(&forward(&acs.layers(critic), &Tensor::from_slice(&x).view([3, 2, 5])));
             let width = if critic { 1 } else { 3 };
             for k in 0..3 {
                 let (a, c) = acs.member(k);

@@ -57,7 +57,7 @@ pub struct MemberBatch {
 pub struct ActorCritics {
     actor_sizes: Vec<usize>,
     critic_sizes: Vec<usize>,
-    /// `[K, P]`, trainable.
+    /// `[K, P]`, the parameters (the layers' trainable leaves are views of it).
     flat: Tensor,
     m: Tensor,
     v: Tensor,
@@ -75,7 +75,7 @@ impl ActorCritics {
                 Tensor::cat(&actor.iter().chain(&critic).map(|p| p.detach().flatten(0, -1)).collect::<Vec<_>>(), 0)
             })
             .collect();
-        let flat = Tensor::stack(&rows, 0).set_requires_grad(true);
+        let flat = Tensor::stack(&rows, 0);
         let (m, v) = (flat.zeros_like().detach(), flat.zeros_like().detach());
         ActorCritics {
             actor_sizes: actor_sizes.to_vec(),
@@ -98,8 +98,10 @@ impl ActorCritics {
     }
 
     /// `(biases [K, 1, out], transposed weights [K, in, out])` of every layer of the actor
-    /// (`critic` false) or the critic: views of the flat parameters that gradients flow into.
-    /// They hold no saved tensor, so an update builds them once for all its steps.
+    /// (`critic` false) or the critic: trainable leaves that are views of the flat parameters,
+    /// so that Adam's in-place steps on those are what the next forward pass sees, and a
+    /// gradient is only its layer's size (a view of a trainable flat tensor would instead
+    /// give every layer a zero-filled gradient of all parameters in the backward pass).
     fn layers(&self, critic: bool) -> Layers {
         let k = self.len() as i64;
         let mut at = if critic { count(&self.actor_sizes) } else { 0 } as i64;
@@ -108,8 +110,8 @@ impl ActorCritics {
             .windows(2)
             .map(|io| {
                 let (i, o) = (io[0] as i64, io[1] as i64);
-                let w = self.flat.narrow(1, at, o * i).view([k, o, i]).transpose(1, 2);
-                let b = self.flat.narrow(1, at + o * i, o).unsqueeze(1);
+                let w = self.flat.narrow(1, at, o * i).view([k, o, i]).transpose(1, 2).set_requires_grad(true);
+                let b = self.flat.narrow(1, at + o * i, o).unsqueeze(1).set_requires_grad(true);
                 at += o * i + o;
                 (b, w)
             })
@@ -118,7 +120,7 @@ impl ActorCritics {
 
     /// Member `k`'s actor and critic as plain-Rust networks (the fast path for rollouts).
     pub fn member(&self, k: usize) -> (Mlp, Mlp) {
-        let row = to_vec(&self.flat.get(k as i64).detach());
+        let row = to_vec(&self.flat.get(k as i64));
         let actor = mlp_of(&row, &self.actor_sizes);
         let critic = mlp_of(&row[count(&self.actor_sizes)..], &self.critic_sizes);
         (actor, critic)
@@ -126,7 +128,7 @@ impl ActorCritics {
 
     /// Every number of member `k` (actor and critic), bit for bit.
     pub fn bits(&self, k: usize) -> Vec<u32> {
-        to_vec(&self.flat.get(k as i64).detach()).into_iter().map(f32::to_bits).collect()
+        to_vec(&self.flat.get(k as i64)).into_iter().map(f32::to_bits).collect()
     }
 
     /// PPO on every member's `batches[k]` at once (clipped surrogate, clipped value loss with
@@ -175,15 +177,22 @@ impl ActorCritics {
         let v_clipped = &v_old + (&value - &v_old).clamp(-s.clip, s.clip);
         let v_loss = (&value - &ret).square().max_other(&(v_clipped - &ret).square());
         let loss = ((pg + v_loss * 0.25) * weight).sum(Kind::Float);
-        self.flat.zero_grad();
-        loss.backward();
-        self.adam_step(active, s);
+        let leaves: Vec<Tensor> =
+            nets.iter().flatten().flat_map(|(b, w)| [w.shallow_clone(), b.shallow_clone()]).collect();
+        let grads = Tensor::run_backward(&[loss], &leaves, false, false);
+        // The gradient in the flat layout: per layer the weight `[out, in]`, then the bias.
+        let k = self.len() as i64;
+        let flat_grad: Vec<Tensor> = grads
+            .chunks_exact(2)
+            .flat_map(|wb| [wb[0].transpose(1, 2).reshape([k, -1]), wb[1].reshape([k, -1])])
+            .collect();
+        self.adam_step(Tensor::cat(&flat_grad, 1), active, s);
     }
 
     /// Each active member's gradient clipped to norm `max_grad_norm` (as PyTorch's
     /// `clip_grad_norm_`), then its Adam step (PyTorch's, with [`crate::ppo::adam`]'s eps);
     /// inactive members keep their parameters, moments and step count.
-    fn adam_step(&mut self, active: &[bool], s: &PpoStep) {
+    fn adam_step(&mut self, mut g: Tensor, active: &[bool], s: &PpoStep) {
         let (b1, b2) = BETAS;
         let mut step_size = Vec::with_capacity(active.len());
         let mut bc2_sqrt = Vec::with_capacity(active.len());
@@ -198,7 +207,6 @@ impl ActorCritics {
         let (on, step_size, bc2_sqrt) = (column(&on), column(&step_size), column(&bc2_sqrt));
         let mask = on.gt(0.5);
         tch::no_grad(|| {
-            let mut g = self.flat.grad();
             let norm = g.square().sum_dim_intlist(1, true, Kind::Float).sqrt();
             let coef = ((norm + 1e-6).reciprocal() * s.max_grad_norm).clamp_max(1.0);
             let _ = g.g_mul_(&coef);
@@ -207,15 +215,15 @@ impl ActorCritics {
                 let _ = self.m.lerp_(&g, 1.0 - b1);
                 let _ = self.v.g_mul_scalar_(b2).addcmul_(&(&g * (1.0 - b2)), &g);
                 let denom = self.v.sqrt() / &bc2_sqrt + EPS;
-                let _ = self.flat.detach().addcdiv_(&(&self.m * -&step_size), &denom);
+                let _ = self.flat.addcdiv_(&(&self.m * -&step_size), &denom);
                 return;
             }
             let _ = self.m.lerp_tensor_(&g, &(&on * (1.0 - b1)));
             let v_new = &self.v * b2 + (&g * (1.0 - b2)) * &g;
             self.v = v_new.where_self(&mask, &self.v);
             let denom = self.v.sqrt() / &bc2_sqrt + EPS;
-            let stepped = self.flat.detach() - &self.m * &step_size / denom;
-            let _ = self.flat.detach().copy_(&stepped.where_self(&mask, &self.flat.detach()));
+            let stepped = &self.flat - &self.m * &step_size / denom;
+            let _ = self.flat.copy_(&stepped.where_self(&mask, &self.flat));
         });
     }
 }

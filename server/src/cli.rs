@@ -20,6 +20,9 @@ pub struct Cli {
 }
 
 /// prrd's subcommands.
+// The engine commands' arguments (the experiments') are larger than `Serve`'s box: one value,
+// parsed once per process, so its size does not matter (clap cannot flatten a boxed enum).
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Serves PRR models over gRPC (prr.v1.Policy, prr.v1.Models, health, reflection) and

@@ -71,12 +71,14 @@ async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_mo
         name: "fetch-the-key".into(),
         seeds: 1,
         scale: SCALE,
-        out: out.path().to_path_buf(),
+        out: Some(out.path().to_path_buf()),
         save_model: Some(experiment_root.path().to_path_buf()),
         model_version: 1,
         workers: Some(1),
         ppo: Some(serde_json::Value::Object(tiny()).to_string()),
         layout: "grid".into(),
+        params: vec![],
+        eval_episodes: None,
         methods: "prr".into(),
     };
     let code = tokio::task::spawn_blocking(move || experiment::run(args)).await.unwrap().expect("the experiment runs");

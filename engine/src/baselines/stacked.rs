@@ -223,7 +223,7 @@ impl ActorCritics {
             self.v = v_new.where_self(&mask, &self.v);
             let denom = self.v.sqrt() / &bc2_sqrt + EPS;
             let stepped = &self.flat - &self.m * &step_size / denom;
-            let _ = self.flat.copy_(&stepped.where_self(&mask, &self.flat));
+            self.flat.copy_(&stepped.where_self(&mask, &self.flat));
         });
     }
 }

@@ -6,6 +6,9 @@ use super::*;
 use crate::bench::cartpole_task;
 use crate::space::Action;
 
+/// What a [`Varying`] batch saw: (valid steps, the `updates` of each `begin_rollout`).
+type Seen = Arc<std::sync::Mutex<(u64, Vec<u64>)>>;
+
 /// Local CartPoles of which `sizes[k]` step in rollout `k` (cycling); from step `cut` of each
 /// rollout on, environment 0 does not step (invalid, with a NaN reward that must not be used,
 /// and, with `stale`, an observation of that value, as a detached game's row keeps one).
@@ -19,7 +22,7 @@ struct Varying {
     cut: usize,
     out: StepBatch,
     /// (valid steps, the `updates` of each `begin_rollout`), for the test to read.
-    seen: std::sync::Arc<std::sync::Mutex<(u64, Vec<u64>)>>,
+    seen: Seen,
 }
 
 impl EnvBatch for Varying {
@@ -94,9 +97,9 @@ fn setup(cfg: &PpoConfig) -> Setup {
 }
 
 /// Environments of `setup` of which 2, 3, 1 step in turn, environment 0 stopping at step 5.
-fn varying(setup: &Setup, stale: Option<f32>) -> (Varying, Arc<std::sync::Mutex<(u64, Vec<u64>)>>) {
+fn varying(setup: &Setup, stale: Option<f32>) -> (Varying, Seen) {
     let inner = LocalEnvs::new(&setup.tasks, 3, 1).unwrap();
-    let seen: Arc<std::sync::Mutex<(u64, Vec<u64>)>> = Arc::default();
+    let seen: Seen = Arc::default();
     let (sizes, obs, out) = (vec![2, 3, 1], Vec::new(), StepBatch::default());
     (Varying { inner, stale, obs, sizes, n: 0, t: 0, cut: 5, out, seen: Arc::clone(&seen) }, seen)
 }

@@ -99,7 +99,7 @@ class Run:
     def acquire(self) -> training_pb2.Job:
         a = self.args
         request = training_pb2.SubmitJobRequest(
-            kind=training_pb2.ACQUIRE, model="duel", seed=a.seed, hyperparameters=overrides(a.acquire_hp),
+            kind=training_pb2.ACQUIRE, model="duel", seed=a.seed, hyperparameters=overrides(a.hp + a.acquire_hp),
             tasks=[training_pb2.TaskSpec(name=t, environment=remote("duel-" + t[:2] + "-" + t[-2:]))
                    for t in ("hx-vs-ty", "hx-vs-sm")],
             masks=[
@@ -121,11 +121,12 @@ class Run:
         env = f"duel-hx-hx-{method}"
         request = training_pb2.SubmitJobRequest(kind=kind, environment=remote(env), task=task,
                                                 episodes=a.transfer, seed=a.seed)
+        request.hyperparameters.CopyFrom(overrides(a.hp))
         if kind != training_pb2.PPO_SCRATCH:
             request.base_model = "duel"
             request.base_version = base_version
             # e.g. weight_lr_scale=10: PPO overrides for the PRR transfers only
-            request.hyperparameters.CopyFrom(overrides(a.transfer_hp))
+            request.hyperparameters.CopyFrom(overrides(a.hp + a.transfer_hp))
         job = self.training.SubmitJob(request, metadata=self.meta, timeout=30).id
         print(f"{method} job {job}: {a.transfer} episodes of HX vs HX (task {task})", flush=True)
         return self.wait(method, job, [self.game(env, task, f"{method}-hx-vs-hx.csv", "HX")])
@@ -199,6 +200,8 @@ def main() -> None:
     p.add_argument("--transfer", type=int, default=2000)
     p.add_argument("--window", type=int, default=200)
     p.add_argument("--difficulty", type=float, default=0.6, help="the scripted opponents' difficulty")
+    p.add_argument("--hp", action="append", default=[], metavar="NAME=VALUE",
+                   help="a PPO hyperparameter of every job (the method's own --*-hp come after it)")
     p.add_argument("--acquire-hp", action="append", default=[], metavar="NAME=VALUE",
                    help="a PPO hyperparameter of the ACQUIRE")
     p.add_argument("--transfer-hp", action="append", default=[], metavar="NAME=VALUE",

@@ -31,8 +31,8 @@ def endless(conn: Conn) -> None:
         batch += 1
 
 
-def test_bench_loop_runs_each_shape() -> None:
-    server = Server([endless] * 3)
+def test_bench_loop_runs_each_shape_with_each_gym_mode() -> None:
+    server = Server([endless] * 6)
     try:
         result = subprocess.run(
             [sys.executable, str(HERE / "bench_remote.py"), "--addr", server.addr, "--job", "bench-job",
@@ -43,12 +43,14 @@ def test_bench_loop_runs_each_shape() -> None:
         server.stop()
     assert result.returncode == 0, result.stderr
     lines = [json.loads(line) for line in result.stdout.splitlines()]
-    assert [f["shape"] for f in lines] == ["1x2", "2x2"]
+    assert [(f["shape"], f["gym"]) for f in lines] == [
+        ("1x2", "sync"), ("1x2", "vector"), ("2x2", "sync"), ("2x2", "vector")
+    ]
     for figures in lines:
         assert figures["steps"] > 0 and figures["steps_per_second"] > 0
         assert 0 < figures["env_share"] < 1 and 0 < figures["wait_share"] < 1
         assert figures["episodes"] >= 0
-    assert len(server.fake.connections) == 3
+    assert len(server.fake.connections) == 6
     assert not server.fake.failures, server.fake.failures
 
 

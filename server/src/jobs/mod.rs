@@ -360,6 +360,15 @@ impl Jobs {
                         return;
                     }
                     if let Some(id) = inner.queue.pop_front() {
+                        // Taken under the lock `cancel` takes: a job cancelled before this point
+                        // is final and skipped; one cancelled after it is RUNNING to `cancel`,
+                        // which then stops it (before, a cancel in between was lost and the job
+                        // ran to its budget).
+                        let Some(entry) = inner.jobs.get_mut(&id) else { continue };
+                        if entry.record.state.is_final() {
+                            continue;
+                        }
+                        entry.record.state = State::Running;
                         break id;
                     }
                     inner = self.wake.wait(inner).unwrap_or_else(|e| e.into_inner());

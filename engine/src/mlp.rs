@@ -20,7 +20,7 @@ impl Activation {
     /// Applies the nonlinearity in place.
     pub fn apply(self, xs: &mut [f32]) {
         match self {
-            Activation::Tanh => xs.iter_mut().for_each(|x| *x = x.tanh()),
+            Activation::Tanh => tanh_in_place(xs),
             Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
         }
     }
@@ -166,10 +166,31 @@ pub struct Scratch {
     b: Vec<f32>,
 }
 
-/// `dst = x W^T + b` for `batch` rows.
+/// `dst = x W^T + b` for `batch` rows: with AVX2 and FMA where the CPU has them (checked
+/// once per call; the rollout's forward pass is a third of a training run's time).
 fn affine(layer: &Layer, x: &[f32], batch: usize, dst: &mut Vec<f32>) {
     dst.clear();
     dst.resize(batch * layer.output, 0.0);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for (checked above).
+        #[allow(unsafe_code)]
+        unsafe {
+            affine_avx2(layer, x, batch, dst)
+        };
+        return;
+    }
+    affine_rows(layer, x, batch, dst);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn affine_avx2(layer: &Layer, x: &[f32], batch: usize, dst: &mut [f32]) {
+    affine_rows(layer, x, batch, dst);
+}
+
+#[inline(always)]
+fn affine_rows(layer: &Layer, x: &[f32], batch: usize, dst: &mut [f32]) {
     for (row, y) in x.chunks_exact(layer.input).zip(dst.chunks_exact_mut(layer.output)).take(batch) {
         for (o, yo) in y.iter_mut().enumerate() {
             *yo = layer.bias[o] + dot(&layer.weight[o * layer.input..(o + 1) * layer.input], row);
@@ -178,21 +199,73 @@ fn affine(layer: &Layer, x: &[f32], batch: usize, dst: &mut Vec<f32>) {
 }
 
 /// Dot product with eight independent accumulators, so that the compiler vectorises it.
-#[inline]
+#[inline(always)]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let (ra, rb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
         for k in 0..8 {
-            acc[k] += x[k] * y[k];
+            acc[k] = x[k].mul_add(y[k], acc[k]);
         }
     }
     let mut s: f32 = acc.iter().sum();
     for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
+        s = x.mul_add(*y, s);
     }
     s
+}
+
+/// `tanh` of every number, in place: [`tanh`] vectorised (AVX2 and FMA where the CPU has them).
+fn tanh_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for (checked above).
+        #[allow(unsafe_code)]
+        unsafe {
+            tanh_avx2(xs)
+        };
+        return;
+    }
+    xs.iter_mut().for_each(|x| *x = tanh(*x));
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tanh_avx2(xs: &mut [f32]) {
+    xs.iter_mut().for_each(|x| *x = tanh(*x));
+}
+
+/// The hyperbolic tangent as a branch-free rational function of odd degree 13 over even degree
+/// 6 (the approximation Eigen and XNNPACK use for f32), so that loops over it vectorise; libm's
+/// `tanhf` goes through `expm1f` and took a quarter of a FetchTheKey run. Within 3e-7 of
+/// `f64::tanh` everywhere (tested); exact 0 at 0, 0.9999998 in size beyond ±7.9, NaN stays NaN.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    // Beyond this bound the rational function leaves [-1, 1]; tanh there is 1 to f32 precision.
+    const BOUND: f32 = 7.905_311;
+    const ALPHA: [f32; 7] = [
+        4.893_524_6e-3,
+        6.372_619_3e-4,
+        1.485_722_4e-5,
+        5.122_297_1e-8,
+        -8.604_671_5e-11,
+        2.000_187_9e-13,
+        -2.760_768_5e-16,
+    ];
+    const BETA: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    let c = x.clamp(-BOUND, BOUND);
+    let x2 = c * c;
+    let mut p = ALPHA[6];
+    for a in ALPHA[..6].iter().rev() {
+        p = p.mul_add(x2, *a);
+    }
+    let mut q = BETA[3];
+    for b in BETA[..3].iter().rev() {
+        q = q.mul_add(x2, *b);
+    }
+    // Tiny inputs: tanh(x) = x to f32 precision, and the rational form would lose x's bits.
+    if x.abs() < 4e-4 { x } else { (c * p) / q }
 }
 
 /// A standard normal sample (Box-Muller), from our own seeded RNG.
@@ -244,6 +317,55 @@ mod tests {
                 let d = dot(&w[i * 9..i * 9 + 9], &w[j * 9..j * 9 + 9]);
                 let want = if i == j { 1.0 } else { 0.0 };
                 assert!((d - want).abs() < 1e-5, "row {i}.{j} = {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn tanh_is_within_3e_7_of_f64_tanh() {
+        // Every f32 from -10 to 10 at a step of 2^-12, and the edges and specials.
+        let mut worst = (0.0f64, 0.0f32);
+        for i in -40_960..=40_960 {
+            let x = i as f32 / 4096.0;
+            for x in [x, x + 1e-5, x * 1e-3] {
+                let err = (f64::from(tanh(x)) - f64::from(x).tanh()).abs();
+                if err > worst.0 {
+                    worst = (err, x);
+                }
+            }
+        }
+        assert!(worst.0 <= 3e-7, "error {} at {}", worst.0, worst.1);
+        assert_eq!(tanh(0.0), 0.0);
+        for (x, want) in [(1e30, 1.0f32), (-1e30, -1.0), (f32::INFINITY, 1.0), (f32::NEG_INFINITY, -1.0)] {
+            assert!((tanh(x) - want).abs() <= 3e-7, "tanh({x}) = {}", tanh(x));
+        }
+        assert!(tanh(f32::NAN).is_nan());
+        // The vectorised slice form computes the same numbers as the scalar one.
+        let mut xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) / 37.0).collect();
+        let want: Vec<f32> = xs.iter().map(|x| tanh(*x)).collect();
+        Activation::Tanh.apply(&mut xs);
+        assert_eq!(xs, want);
+    }
+
+    #[test]
+    fn affine_matches_a_plain_sum_for_every_width() {
+        let mut rng = Rng::seed_from_u64(5);
+        for (input, output) in [(1, 1), (3, 2), (8, 5), (27, 64), (64, 64), (65, 4), (33, 7)] {
+            let weight: Vec<f32> = (0..input * output).map(|_| rng.random::<f32>() - 0.5).collect();
+            let bias: Vec<f32> = (0..output).map(|_| rng.random::<f32>()).collect();
+            let layer = Layer { input, output, weight, bias };
+            let batch = 3;
+            let x: Vec<f32> = (0..batch * input).map(|_| rng.random::<f32>() * 4.0 - 2.0).collect();
+            let mut y = Vec::new();
+            affine(&layer, &x, batch, &mut y);
+            for b in 0..batch {
+                for o in 0..output {
+                    let want: f64 = f64::from(layer.bias[o])
+                        + (0..input)
+                            .map(|i| f64::from(layer.weight[o * input + i]) * f64::from(x[b * input + i]))
+                            .sum::<f64>();
+                    assert!((f64::from(y[b * output + o]) - want).abs() < 1e-5, "{input}x{output} row {b} output {o}");
+                }
             }
         }
     }

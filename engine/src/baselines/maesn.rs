@@ -14,10 +14,12 @@ use tch::{Kind, Tensor};
 use super::net::{self, Params, PgBatch, TaskRunner, Trajectory};
 use crate::env::Rng;
 use crate::error::Result;
-use crate::mlp::standard_normal;
+use crate::evaluate::Evaluation;
+use crate::mlp::{Mlp, standard_normal};
 use crate::ppo::adam::Adam;
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
+use crate::torch::to_vec;
 
 /// MAESN's hyperparameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -233,8 +235,14 @@ impl Maesn {
 
     /// Meta-testing on `test`: a fresh latent from the prior, adapted after every `fast_batch`
     /// episodes with the learned step sizes (and the policy with `policy_fast_lr` when
-    /// `adapt_policy`), for `episodes` episodes; returns each episode.
-    pub fn adapt(&mut self, test: &mut TaskRunner, episodes: u64, tick: &(dyn Fn(u64) + Sync)) -> Vec<Episode> {
+    /// `adapt_policy`), for `episodes` episodes; returns each episode, the adapted policy and
+    /// the adapted latent's mean and standard deviation.
+    pub fn adapt(
+        &mut self,
+        test: &mut TaskRunner,
+        episodes: u64,
+        tick: &(dyn Fn(u64) + Sync),
+    ) -> (Vec<Episode>, Mlp, (Vec<f32>, Vec<f32>)) {
         let mut policy = net::leaves(&self.policy);
         let mut latent = Latent::prior(self.cfg.latent_dim);
         let alpha = [self.alpha[0].detach(), self.alpha[1].detach()];
@@ -258,24 +266,42 @@ impl Maesn {
                 policy = net::leaves(&net::sgd_step(&policy, &g[2..], &[Tensor::from(self.cfg.policy_fast_lr)]));
             }
         }
-        out
+        let (mu, sigma) = (to_vec(&latent.mu.detach()), to_vec(&latent.log_sigma.detach().exp()));
+        (out, net::to_mlp(&policy), (mu, sigma))
     }
 }
 
 /// MAESN meta-trained on `train` for `meta_episodes`, then adapted on `test` for `episodes`.
+/// The adapted policy is evaluated for `eval` episodes: greedy with the latent's mean and the
+/// most likely action, sampled with one latent drawn per episode (as in training) and sampled
+/// actions.
 pub fn run(
     train: &[TaskEnv],
     test: &TaskEnv,
-    meta_episodes: u64,
-    episodes: u64,
+    (meta_episodes, episodes, eval): (u64, u64, u64),
     seed: u64,
     cfg: &MaesnConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<Vec<Episode>> {
+) -> Result<(Vec<Episode>, Evaluation)> {
     let mut maesn = Maesn::new(train, seed, cfg)?;
-    let mut test = super::test_runner(test, train.len(), seed, maesn.obs_size)?;
+    let mut runner = super::test_runner(test, train.len(), seed, maesn.obs_size)?;
     maesn.meta_train(meta_episodes, tick);
-    Ok(maesn.adapt(&mut test, episodes, tick))
+    let (out, policy, (mu, sigma)) = maesn.adapt(&mut runner, episodes, tick);
+    let (mut z, mut episode, mut input) = (mu.clone(), None, Vec::new());
+    let evaluation = super::evaluate_policy(&test.env, seed, eval, |obs, e, _, greedy, rng| {
+        if !greedy && episode != Some(e) {
+            z = mu.iter().zip(&sigma).map(|(m, s)| m + s * standard_normal(rng)).collect();
+        }
+        if greedy {
+            z.clone_from(&mu);
+        }
+        episode = Some(e);
+        input.clear();
+        input.extend_from_slice(obs);
+        input.extend_from_slice(&z);
+        super::pick(&policy.forward_vec(&input, 1), greedy, rng)
+    })?;
+    Ok((out, evaluation))
 }
 
 #[cfg(test)]
@@ -318,10 +344,13 @@ mod tests {
         let tick = |n: u64| {
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
         };
-        let a = run(&[key(1), key(2)], &key(3), 9, 5, 5, &tiny(), &tick).unwrap();
-        assert_eq!(a.len(), 5);
+        let a = run(&[key(1), key(2)], &key(3), (9, 5, 3), 5, &tiny(), &tick).unwrap();
+        assert_eq!(a.0.len(), 5);
+        // The final policy's evaluation: 3 episodes each, plays no training episode (no tick).
+        assert_eq!(a.1.episodes, 3);
+        assert!((0.0..=10.0).contains(&a.1.greedy) && (0.0..=10.0).contains(&a.1.sampled), "{:?}", a.1);
         assert_eq!(count.load(std::sync::atomic::Ordering::Relaxed), 14);
-        assert_eq!(a, run(&[key(1), key(2)], &key(3), 9, 5, 5, &tiny(), &|_| {}).unwrap());
-        assert_ne!(a, run(&[key(1), key(2)], &key(3), 9, 5, 6, &tiny(), &|_| {}).unwrap());
+        assert_eq!(a, run(&[key(1), key(2)], &key(3), (9, 5, 3), 5, &tiny(), &|_| {}).unwrap());
+        assert_ne!(a, run(&[key(1), key(2)], &key(3), (9, 5, 3), 6, &tiny(), &|_| {}).unwrap());
     }
 }

@@ -14,6 +14,8 @@ use tch::Tensor;
 use super::net::{self, Params, PgBatch, TaskRunner, Trajectory};
 use crate::env::Rng;
 use crate::error::Result;
+use crate::evaluate::Evaluation;
+use crate::mlp::Mlp;
 use crate::ppo::adam::Adam;
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
@@ -142,8 +144,9 @@ impl Maml {
     }
 
     /// Meta-testing on `test`: from the meta-parameters, a policy-gradient step with `fast_lr`
-    /// after every `fast_batch` episodes, for `episodes` episodes; returns each episode.
-    pub fn adapt(&mut self, test: &mut TaskRunner, episodes: u64, tick: &(dyn Fn(u64) + Sync)) -> Vec<Episode> {
+    /// after every `fast_batch` episodes, for `episodes` episodes; returns each episode and the
+    /// adapted policy.
+    pub fn adapt(&mut self, test: &mut TaskRunner, episodes: u64, tick: &(dyn Fn(u64) + Sync)) -> (Vec<Episode>, Mlp) {
         let mut params = net::leaves(&self.params);
         let mut out = Vec::new();
         while (out.len() as u64) < episodes {
@@ -156,24 +159,28 @@ impl Maml {
             let g = net::grads(&loss, &params, false);
             params = net::leaves(&net::sgd_step(&params, &g, &[Tensor::from(self.cfg.fast_lr)]));
         }
-        out
+        (out, net::to_mlp(&params))
     }
 }
 
-/// MAML meta-trained on `train` for `meta_episodes`, then adapted on `test` for `episodes`.
+/// MAML meta-trained on `train` for `meta_episodes`, then adapted on `test` for `episodes`, its
+/// adapted policy evaluated for `eval` episodes.
 pub fn run(
     train: &[TaskEnv],
     test: &TaskEnv,
-    meta_episodes: u64,
-    episodes: u64,
+    (meta_episodes, episodes, eval): (u64, u64, u64),
     seed: u64,
     cfg: &MamlConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<Vec<Episode>> {
+) -> Result<(Vec<Episode>, Evaluation)> {
     let mut maml = Maml::new(train, seed, cfg)?;
-    let mut test = super::test_runner(test, train.len(), seed, maml.obs_size)?;
+    let mut runner = super::test_runner(test, train.len(), seed, maml.obs_size)?;
     maml.meta_train(meta_episodes, tick);
-    Ok(maml.adapt(&mut test, episodes, tick))
+    let (out, policy) = maml.adapt(&mut runner, episodes, tick);
+    let evaluation = super::evaluate_policy(&test.env, seed, eval, |obs, _, _, greedy, rng| {
+        super::pick(&policy.forward_vec(obs, 1), greedy, rng)
+    })?;
+    Ok((out, evaluation))
 }
 
 #[cfg(test)]
@@ -229,10 +236,13 @@ mod tests {
         let tick = |n: u64| {
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
         };
-        let a = run(&[key(1), key(2)], &key(3), 10, 7, 5, &tiny(), &tick).unwrap();
-        assert_eq!(a.len(), 7);
+        let a = run(&[key(1), key(2)], &key(3), (10, 7, 3), 5, &tiny(), &tick).unwrap();
+        assert_eq!(a.0.len(), 7);
+        // The final policy's evaluation: 3 episodes each, plays no training episode (no tick).
+        assert_eq!(a.1.episodes, 3);
+        assert!((0.0..=10.0).contains(&a.1.greedy) && (0.0..=10.0).contains(&a.1.sampled), "{:?}", a.1);
         assert_eq!(count.load(std::sync::atomic::Ordering::Relaxed), 17);
-        assert_eq!(a, run(&[key(1), key(2)], &key(3), 10, 7, 5, &tiny(), &|_| {}).unwrap());
-        assert_ne!(a, run(&[key(1), key(2)], &key(3), 10, 7, 6, &tiny(), &|_| {}).unwrap());
+        assert_eq!(a, run(&[key(1), key(2)], &key(3), (10, 7, 3), 5, &tiny(), &|_| {}).unwrap());
+        assert_ne!(a, run(&[key(1), key(2)], &key(3), (10, 7, 3), 6, &tiny(), &|_| {}).unwrap());
     }
 }

@@ -14,6 +14,7 @@ use super::net::{self, TaskRunner};
 use super::stacked::{ActorCritics, MemberBatch, PpoStep};
 use crate::env::Rng;
 use crate::error::Result;
+use crate::evaluate::Evaluation;
 use crate::mlp::Mlp;
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
@@ -320,23 +321,25 @@ fn log_prob_of(mlp: &Mlp, obs: &[f32], sub: usize) -> f32 {
 }
 
 /// MLSH meta-trained on `train` (a task sampled per meta-iteration) for `meta_episodes`, then
-/// a new master with the sub-policies kept on `test` for `episodes`.
+/// a new master with the sub-policies kept on `test` for `episodes`. The final master and
+/// sub-policies are evaluated for `eval` episodes: the master picks every `macro_duration`
+/// steps as in training, without the uniform picks (those are exploration); greedy takes the
+/// most likely pick and action, sampled samples both.
 pub fn run(
     train: &[TaskEnv],
-    test: &TaskEnv,
-    meta_episodes: u64,
-    episodes: u64,
+    test_task: &TaskEnv,
+    (meta_episodes, episodes, eval): (u64, u64, u64),
     seed: u64,
     cfg: &MlshConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<Vec<Episode>> {
+) -> Result<(Vec<Episode>, Evaluation)> {
     let mut runners = train
         .iter()
         .enumerate()
         .map(|(i, t)| TaskRunner::new(t, Stream::EnvSlot(i as u64).rng(seed)))
         .collect::<Result<Vec<_>>>()?;
     let (obs_size, actions) = super::spaces(&runners)?;
-    let mut test = super::test_runner(test, train.len(), seed, obs_size)?;
+    let mut test = super::test_runner(test_task, train.len(), seed, obs_size)?;
     let mut mlsh = Mlsh::new(obs_size, actions, seed, cfg);
     let mut task_rng = Stream::EnvSlot(train.len() as u64 + 1).rng(seed);
     let mut done = 0u64;
@@ -344,7 +347,17 @@ pub fn run(
         let i = task_rng.random_range(0..runners.len());
         done += mlsh.train_master(&mut runners[i], meta_episodes - done, true, tick).len() as u64;
     }
-    Ok(mlsh.train_master(&mut test, episodes, false, tick))
+    let out = mlsh.train_master(&mut test, episodes, false, tick);
+    let master = mlsh.master.member(0).0;
+    let subs: Vec<Mlp> = (0..mlsh.subs.len()).map(|k| mlsh.subs.member(k).0).collect();
+    let mut sub = 0;
+    let evaluation = super::evaluate_policy(&test_task.env, seed, eval, |obs, _, t, greedy, rng| {
+        if t % cfg.macro_duration as u64 == 0 {
+            sub = super::pick(&master.forward_vec(obs, 1), greedy, rng);
+        }
+        super::pick(&subs[sub].forward_vec(obs, 1), greedy, rng)
+    })?;
+    Ok((out, evaluation))
 }
 
 #[cfg(test)]
@@ -424,10 +437,13 @@ mod tests {
         let tick = |n: u64| {
             count.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
         };
-        let a = run(&[key(1), key(2)], &key(3), 9, 5, 5, &tiny(), &tick).unwrap();
-        assert_eq!(a.len(), 5);
+        let a = run(&[key(1), key(2)], &key(3), (9, 5, 3), 5, &tiny(), &tick).unwrap();
+        assert_eq!(a.0.len(), 5);
+        // The final policy's evaluation: 3 episodes each, plays no training episode (no tick).
+        assert_eq!(a.1.episodes, 3);
+        assert!((0.0..=10.0).contains(&a.1.greedy) && (0.0..=10.0).contains(&a.1.sampled), "{:?}", a.1);
         assert_eq!(count.load(std::sync::atomic::Ordering::Relaxed), 14);
-        assert_eq!(a, run(&[key(1), key(2)], &key(3), 9, 5, 5, &tiny(), &|_| {}).unwrap());
-        assert_ne!(a, run(&[key(1), key(2)], &key(3), 9, 5, 6, &tiny(), &|_| {}).unwrap());
+        assert_eq!(a, run(&[key(1), key(2)], &key(3), (9, 5, 3), 5, &tiny(), &|_| {}).unwrap());
+        assert_ne!(a, run(&[key(1), key(2)], &key(3), (9, 5, 3), 6, &tiny(), &|_| {}).unwrap());
     }
 }

@@ -1,17 +1,22 @@
 //! The meta-learning baselines the paper compares PRR with in figure 4: MLSH ([`mlsh`], Frans
 //! et al. 2018), MAML ([`maml`], Finn et al. 2017) and MAESN ([`maesn`], Gupta et al. 2018).
 //! Each meta-trains on the training tasks (key=1 and key=2) for its own budget, then learns the
-//! new task (key=3), and returns every episode of that phase: the learning curve the
-//! experiment's table and plot use. [`Method`] names every method of the experiment.
+//! new task (key=3), and returns every episode of that phase (the learning curve the
+//! experiment's table and plot use) and the greedy and sampled evaluation of its final policy,
+//! as the PRR methods have. [`Method`] names every method of the experiment.
 use std::fmt;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
 use crate::algo::TransferKind;
+use crate::env::{EnvSpec, Rng};
 use crate::error::{Error, Result};
+use crate::evaluate::{self, Evaluation};
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
+use crate::space::Action;
+use crate::stack::Distribution;
 
 pub mod maesn;
 pub mod maml;
@@ -109,20 +114,32 @@ pub struct BaselineConfig {
     pub maesn: maesn::MaesnConfig,
 }
 
-/// Runs baseline `method` (MLSH, MAML or MAESN): meta-training on `train` for `meta_episodes`,
-/// then `episodes` on `test`, whose episodes it returns; `tick` hears of every episode played.
-/// A transfer method is refused (the experiment runs those through [`TransferKind::run`]).
-#[allow(clippy::too_many_arguments)]
+/// The budgets of a baseline's run: meta-training episodes, episodes on the new task, and
+/// evaluation episodes (greedy and sampled each) of the final policy.
+#[derive(Clone, Copy, Debug)]
+pub struct Budgets {
+    /// Meta-training episodes on the training tasks.
+    pub meta: u64,
+    /// Episodes on the new task (the learning curve).
+    pub test: u64,
+    /// Greedy and sampled evaluation episodes each at the end.
+    pub eval: u64,
+}
+
+/// Runs baseline `method` (MLSH, MAML or MAESN): meta-training on `train` for `budgets.meta`
+/// episodes, then `budgets.test` on `test`; returns those episodes and the evaluation of the
+/// final policy on `test` ([`evaluate_policy`]). `tick` hears of every episode played. A
+/// transfer method is refused (the experiment runs those through [`TransferKind::run`]).
 pub fn run(
     method: Method,
     train: &[TaskEnv],
     test: &TaskEnv,
-    meta_episodes: u64,
-    episodes: u64,
+    budgets: Budgets,
     seed: u64,
     cfg: &BaselineConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<Vec<Episode>> {
+) -> Result<(Vec<Episode>, Evaluation)> {
+    let Budgets { meta: meta_episodes, test: episodes, eval } = budgets;
     if train.is_empty() {
         return Err(Error::param("tasks", "a baseline needs at least one training task"));
     }
@@ -130,12 +147,41 @@ pub fn run(
         return Err(Error::param("budget", "must be at least 1 episode on the new task"));
     }
     match method {
-        Method::Mlsh => mlsh::run(train, test, meta_episodes, episodes, seed, &cfg.mlsh, tick),
-        Method::Maml => maml::run(train, test, meta_episodes, episodes, seed, &cfg.maml, tick),
-        Method::Maesn => maesn::run(train, test, meta_episodes, episodes, seed, &cfg.maesn, tick),
+        Method::Mlsh => mlsh::run(train, test, (meta_episodes, episodes, eval), seed, &cfg.mlsh, tick),
+        Method::Maml => maml::run(train, test, (meta_episodes, episodes, eval), seed, &cfg.maml, tick),
+        Method::Maesn => maesn::run(train, test, (meta_episodes, episodes, eval), seed, &cfg.maesn, tick),
         Method::Transfer(k) => {
             Err(Error::FailedPrecondition(format!("{} is not a meta-learning baseline", k.method_name())))
         }
+    }
+}
+
+/// Greedy and sampled mean returns of a baseline's final policy on `spec`, over `episodes`
+/// episodes each, with the resets and the sampling streams the PRR methods' evaluation uses
+/// ([`evaluate::returns`]): `act(observation, episode, step, greedy, rng)` gives the action.
+pub fn evaluate_policy(
+    spec: &EnvSpec,
+    seed: u64,
+    episodes: u64,
+    mut act: impl FnMut(&[f32], u64, u64, bool, &mut Rng) -> usize,
+) -> Result<Evaluation> {
+    let mut mean = [0.0; 2];
+    for (greedy, m) in [true, false].into_iter().zip(&mut mean) {
+        let mut rng = Stream::Evaluation.rng(seed);
+        let r = evaluate::play(spec, episodes, seed, |obs, e, t| {
+            Ok::<_, Error>(Action::Discrete(act(obs, e, t, greedy, &mut rng)))
+        })?;
+        *m = r.iter().sum::<f64>() / r.len().max(1) as f64;
+    }
+    Ok(Evaluation { greedy: mean[0], sampled: mean[1], episodes })
+}
+
+/// The most likely index of `logits` when `greedy`, else one sampled from them.
+pub fn pick(logits: &[f32], greedy: bool, rng: &mut Rng) -> usize {
+    let d = Distribution::Categorical { logits };
+    match if greedy { d.mode() } else { d.sample(rng) } {
+        Action::Discrete(i) => i,
+        Action::Continuous(_) => 0,
     }
 }
 
@@ -211,15 +257,25 @@ pub(crate) mod tests {
     fn baselines_refuse_what_they_cannot_run() {
         let cfg = BaselineConfig::default();
         let tick = |_: u64| {};
-        let err = run(Method::Transfer(TransferKind::Residual), &[key(1)], &key(3), 1, 1, 0, &cfg, &tick).unwrap_err();
+        let err = run(
+            Method::Transfer(TransferKind::Residual),
+            &[key(1)],
+            &key(3),
+            Budgets { meta: 1, test: 1, eval: 1 },
+            0,
+            &cfg,
+            &tick,
+        )
+        .unwrap_err();
         assert!(matches!(err, Error::FailedPrecondition(_)), "{err}");
-        let err = run(Method::Maml, &[], &key(3), 1, 1, 0, &cfg, &tick).unwrap_err();
+        let err = run(Method::Maml, &[], &key(3), Budgets { meta: 1, test: 1, eval: 1 }, 0, &cfg, &tick).unwrap_err();
         assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "tasks"), "{err}");
-        let err = run(Method::Mlsh, &[key(1)], &key(3), 1, 0, 0, &cfg, &tick).unwrap_err();
+        let err =
+            run(Method::Mlsh, &[key(1)], &key(3), Budgets { meta: 1, test: 0, eval: 1 }, 0, &cfg, &tick).unwrap_err();
         assert!(matches!(err, Error::InvalidParameter { ref name, .. } if name == "budget"), "{err}");
         let cart = TaskEnv { name: "cart".into(), env: EnvSpec::new("cartpole") };
         for m in [Method::Mlsh, Method::Maml, Method::Maesn] {
-            let err = run(m, &[key(1)], &cart, 1, 1, 0, &cfg, &tick).unwrap_err();
+            let err = run(m, &[key(1)], &cart, Budgets { meta: 1, test: 1, eval: 1 }, 0, &cfg, &tick).unwrap_err();
             assert!(matches!(err, Error::FailedPrecondition(ref r) if r.contains("observation")), "{m}: {err}");
         }
     }

@@ -262,8 +262,8 @@ pub struct SeedResult {
     pub transfer: Vec<(Method, Vec<Episode>, WeightHistory)>,
     /// Greedy and sampled evaluation of the acquired stack's tasks (1 and 2) at the end.
     pub acquired: Vec<(String, Evaluation)>,
-    /// Per PRR or PPO method (not the baselines): greedy and sampled evaluation of task 3 at the
-    /// end of its training, and the task's final normalised weight vector `w_hat`.
+    /// Per method: greedy and sampled evaluation of task 3 at the end of its training, and the
+    /// task's final normalised weight vector `w_hat` (empty for the baselines, which have none).
     pub at_end: Vec<(Method, Evaluation, Vec<f32>)>,
     /// Environment steps over all phases.
     pub steps: u64,
@@ -291,10 +291,12 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
         let s = SubRun::Transfer(method.index() as u64).seed(seed);
         let Method::Transfer(kind) = method else {
             let train = [p.task(1), p.task(2)];
-            let eps =
-                baselines::run(method, &train, &task, p.meta_episodes, p.transfer_episodes, s, &p.baselines, tick)?;
+            let budgets =
+                baselines::Budgets { meta: p.meta_episodes, test: p.transfer_episodes, eval: p.eval_episodes };
+            let (eps, evaluation) = baselines::run(method, &train, &task, budgets, s, &p.baselines, tick)?;
             steps += eps.iter().map(|e| u64::from(e.length)).sum::<u64>();
             transfer.push((method, eps, WeightHistory::new()));
+            at_end.push((method, evaluation, Vec::new()));
             continue;
         };
         let (new, o) = ticker.train(|hooks| kind.run(&stack, &task, budget, s, &p.ppo, hooks))?;
@@ -473,14 +475,18 @@ mod tests {
         }
         assert_ne!(a[0].stack, a[1].stack, "different seeds differ");
         assert_eq!(a[0].acquired.iter().map(|t| t.0.as_str()).collect::<Vec<_>>(), ["key1", "key2"]);
-        assert_eq!(a[0].at_end.len(), TransferKind::ALL.len());
+        // Every method is evaluated at the end, the baselines too; only the PRR methods have a w_hat.
+        assert_eq!(a[0].at_end.iter().map(|t| t.0).collect::<Vec<_>>(), Method::ALL);
+        assert_eq!(a[0].at_end, b[0].at_end, "the evaluations depend on the workers");
         for (kind, e, w_hat) in &a[0].at_end {
             assert!((0.0..=10.0).contains(&e.greedy) && (0.0..=10.0).contains(&e.sampled), "{kind:?}: {e:?}");
-            assert!((w_hat.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{kind:?}: {w_hat:?}");
+            if matches!(kind, Method::Transfer(_)) {
+                assert!((w_hat.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{kind:?}: {w_hat:?}");
+            }
         }
         assert_eq!(
             a[0].at_end.iter().map(|t| t.2.len()).collect::<Vec<_>>(),
-            [4, 3, 1, 1],
+            [4, 3, 1, 1, 0, 0, 0],
             "modules per method (L0-only and PPO train one module)"
         );
         let dir = tempfile::tempdir().unwrap();

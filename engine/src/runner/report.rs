@@ -146,12 +146,14 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
         } else {
             format!("{:.0} ± {:.0}", m.episodes_to_threshold.0, m.episodes_to_threshold.1)
         };
+        // The baselines have no weight vector (and, run before their evaluation existed, no
+        // evaluation either): their columns say so.
         let w: Vec<String> = m.w_hat_at_end.iter().map(|x| format!("{x:.2}")).collect();
-        // The baselines have no stack to evaluate at the end: their columns say so.
+        let w = if w.is_empty() { "–".to_string() } else { format!("[{}]", w.join(", ")) };
         let at_end = |v: (f64, f64)| if v.0.is_finite() { format!("{:.2} ± {:.2}", v.0, v.1) } else { "–".into() };
         let _ = writeln!(
             s,
-            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {} | {}/{} | {} | {} | [{}] |",
+            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {} | {}/{} | {} | {} | {} |",
             m.method,
             m.first500.0,
             m.first500.1,
@@ -162,7 +164,7 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
             m.seeds,
             at_end(m.greedy_at_end),
             at_end(m.sampled_at_end),
-            w.join(", ")
+            w
         );
     }
     let _ = writeln!(s, "\nThe acquired stack at the end of acquisition:\n");

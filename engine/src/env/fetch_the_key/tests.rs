@@ -340,6 +340,10 @@ fn scripted_episode(e: &mut FetchTheKey, seed: u64) -> (f32, usize, bool) {
 fn scripted_optimal_episode_returns_exactly_ten() {
     for k in 1..=MAX_KEYS {
         for seed in 0..50 {
+            let mut e = grid_env(k);
+            let (ret, steps, terminated) = scripted_episode(&mut e, seed);
+            assert!(terminated && ret == 10.0, "grid k={k} seed={seed}: the expert returns {ret}");
+            assert!(steps < e.config().max_steps, "grid k={k}: {steps} steps");
             let mut e = env(k, true);
             let (ret, steps, terminated) = scripted_episode(&mut e, seed);
             assert!(terminated, "k={k} seed={seed}: the expert reaches the goal");

@@ -17,10 +17,11 @@ pub enum Activation {
 }
 
 impl Activation {
-    /// Applies the nonlinearity in place.
+    /// Applies the nonlinearity in place ([`tanh`] for `Tanh`).
+    #[inline(always)]
     pub fn apply(self, xs: &mut [f32]) {
         match self {
-            Activation::Tanh => tanh_in_place(xs),
+            Activation::Tanh => xs.iter_mut().for_each(|x| *x = tanh(*x)),
             Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
         }
     }
@@ -131,7 +132,30 @@ impl Mlp {
 
     /// Forward pass of `batch` rows of `x` (row-major `[batch][input]`) into `out`
     /// (`[batch][output]`, resized). `scratch` is reused between calls to avoid allocation.
+    /// Compiled a second time for AVX2 and FMA, taken where the CPU has them (checked at run
+    /// time; the same numbers either way): the rollout's forward pass is a third of a training
+    /// run's time.
     pub fn forward(&self, x: &[f32], batch: usize, out: &mut Vec<f32>, scratch: &mut Scratch) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features the function is compiled for (checked above).
+            #[allow(unsafe_code)]
+            unsafe {
+                self.forward_avx2(x, batch, out, scratch)
+            };
+            return;
+        }
+        self.forward_body(x, batch, out, scratch);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn forward_avx2(&self, x: &[f32], batch: usize, out: &mut Vec<f32>, scratch: &mut Scratch) {
+        self.forward_body(x, batch, out, scratch);
+    }
+
+    #[inline(always)]
+    fn forward_body(&self, x: &[f32], batch: usize, out: &mut Vec<f32>, scratch: &mut Scratch) {
         debug_assert_eq!(x.len(), batch * self.input_size());
         let Some((last, hidden)) = self.layers.split_last() else {
             return;
@@ -166,31 +190,11 @@ pub struct Scratch {
     b: Vec<f32>,
 }
 
-/// `dst = x W^T + b` for `batch` rows: with AVX2 and FMA where the CPU has them (checked
-/// once per call; the rollout's forward pass is a third of a training run's time).
+/// `dst = x W^T + b` for `batch` rows.
+#[inline(always)]
 fn affine(layer: &Layer, x: &[f32], batch: usize, dst: &mut Vec<f32>) {
     dst.clear();
     dst.resize(batch * layer.output, 0.0);
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has the features the function is compiled for (checked above).
-        #[allow(unsafe_code)]
-        unsafe {
-            affine_avx2(layer, x, batch, dst)
-        };
-        return;
-    }
-    affine_rows(layer, x, batch, dst);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn affine_avx2(layer: &Layer, x: &[f32], batch: usize, dst: &mut [f32]) {
-    affine_rows(layer, x, batch, dst);
-}
-
-#[inline(always)]
-fn affine_rows(layer: &Layer, x: &[f32], batch: usize, dst: &mut [f32]) {
     for (row, y) in x.chunks_exact(layer.input).zip(dst.chunks_exact_mut(layer.output)).take(batch) {
         for (o, yo) in y.iter_mut().enumerate() {
             *yo = layer.bias[o] + dot(&layer.weight[o * layer.input..(o + 1) * layer.input], row);
@@ -214,26 +218,6 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
         s = x.mul_add(*y, s);
     }
     s
-}
-
-/// `tanh` of every number, in place: [`tanh`] vectorised (AVX2 and FMA where the CPU has them).
-fn tanh_in_place(xs: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has the features the function is compiled for (checked above).
-        #[allow(unsafe_code)]
-        unsafe {
-            tanh_avx2(xs)
-        };
-        return;
-    }
-    xs.iter_mut().for_each(|x| *x = tanh(*x));
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn tanh_avx2(xs: &mut [f32]) {
-    xs.iter_mut().for_each(|x| *x = tanh(*x));
 }
 
 /// The hyperbolic tangent as a branch-free rational function of odd degree 13 over even degree
@@ -340,7 +324,7 @@ mod tests {
             assert!((tanh(x) - want).abs() <= 3e-7, "tanh({x}) = {}", tanh(x));
         }
         assert!(tanh(f32::NAN).is_nan());
-        // The vectorised slice form computes the same numbers as the scalar one.
+        // The slice form computes the same numbers as the scalar one.
         let mut xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) / 37.0).collect();
         let want: Vec<f32> = xs.iter().map(|x| tanh(*x)).collect();
         Activation::Tanh.apply(&mut xs);

@@ -45,13 +45,40 @@ pub fn play<E: From<Error>>(
 /// The returns of `episodes` episodes of `task` of `stack` on `spec` with the engine's forward
 /// pass: greedy, or sampled (from [`Stream::Evaluation`] of `seed`).
 pub fn returns(stack: &Stack, task: &str, spec: &EnvSpec, episodes: u64, seed: u64, greedy: bool) -> Result<Vec<f64>> {
+    policy_returns(spec, episodes, seed, greedy, &mut stack_policy(stack, task)?)
+}
+
+/// A policy's step: `act(observation, episode, step, greedy, rng)` gives the action, the most
+/// likely one when `greedy`, else one sampled with `rng`.
+pub trait Policy: FnMut(&[f32], u64, u64, bool, &mut Rng) -> Result<Action> {}
+impl<F: FnMut(&[f32], u64, u64, bool, &mut Rng) -> Result<Action>> Policy for F {}
+
+/// `task` of `stack` with the engine's forward pass, as a [`Policy`].
+fn stack_policy<'a>(stack: &'a Stack, task: &'a str) -> Result<impl Policy + 'a> {
     let log_std = stack.task(task)?.log_std.clone().unwrap_or_default();
-    let mut rng = Stream::Evaluation.rng(seed);
-    play(spec, episodes, seed, |obs, _, _| {
+    Ok(move |obs: &[f32], _: u64, _: u64, greedy: bool, rng: &mut Rng| {
         let out = stack.forward(task, obs, 1)?;
         let dist = Distribution::for_space(stack.action_space, &out, &log_std);
-        Ok(if greedy { dist.mode() } else { dist.sample(&mut rng) })
+        Ok(if greedy { dist.mode() } else { dist.sample(rng) })
     })
+}
+
+/// The returns of `episodes` episodes of `spec` played by `act`, greedy or sampled (from
+/// [`Stream::Evaluation`] of `seed`).
+fn policy_returns(spec: &EnvSpec, episodes: u64, seed: u64, greedy: bool, act: &mut impl Policy) -> Result<Vec<f64>> {
+    let mut rng = Stream::Evaluation.rng(seed);
+    play(spec, episodes, seed, |obs, e, t| act(obs, e, t, greedy, &mut rng))
+}
+
+/// Greedy and sampled mean returns of any policy `act` over `episodes` episodes each (the
+/// same resets for both): what [`evaluate_episodes`] does for a stack's task, and the
+/// experiment for the baselines' final policies.
+pub fn evaluate_policy(spec: &EnvSpec, seed: u64, episodes: u64, mut act: impl Policy) -> Result<Evaluation> {
+    let mut mean = |greedy| -> Result<f64> {
+        let r = policy_returns(spec, episodes, seed, greedy, &mut act)?;
+        Ok(r.iter().sum::<f64>() / r.len().max(1) as f64)
+    };
+    Ok(Evaluation { greedy: mean(true)?, sampled: mean(false)?, episodes })
 }
 
 /// Greedy and sampled mean returns of one task.
@@ -72,11 +99,7 @@ pub fn evaluate(stack: &Stack, task: &str, spec: &EnvSpec, seed: u64) -> Result<
 
 /// Both evaluations of `task` over `episodes` episodes each (the same resets for both).
 pub fn evaluate_episodes(stack: &Stack, task: &str, spec: &EnvSpec, seed: u64, episodes: u64) -> Result<Evaluation> {
-    let mean = |greedy| -> Result<f64> {
-        let r = returns(stack, task, spec, episodes, seed, greedy)?;
-        Ok(r.iter().sum::<f64>() / r.len().max(1) as f64)
-    };
-    Ok(Evaluation { greedy: mean(true)?, sampled: mean(false)?, episodes })
+    evaluate_policy(spec, seed, episodes, stack_policy(stack, task)?)
 }
 
 #[cfg(test)]

@@ -156,24 +156,18 @@ pub fn run(
     }
 }
 
-/// Greedy and sampled mean returns of a baseline's final policy on `spec`, over `episodes`
-/// episodes each, with the resets and the sampling streams the PRR methods' evaluation uses
-/// ([`evaluate::returns`]): `act(observation, episode, step, greedy, rng)` gives the action.
+/// Greedy and sampled evaluation of a baseline's final policy on `spec`, as the PRR methods'
+/// ([`evaluate::evaluate_policy`]): `act(observation, episode, step, greedy, rng)` gives the
+/// action's index.
 pub fn evaluate_policy(
     spec: &EnvSpec,
     seed: u64,
     episodes: u64,
     mut act: impl FnMut(&[f32], u64, u64, bool, &mut Rng) -> usize,
 ) -> Result<Evaluation> {
-    let mut mean = [0.0; 2];
-    for (greedy, m) in [true, false].into_iter().zip(&mut mean) {
-        let mut rng = Stream::Evaluation.rng(seed);
-        let r = evaluate::play(spec, episodes, seed, |obs, e, t| {
-            Ok::<_, Error>(Action::Discrete(act(obs, e, t, greedy, &mut rng)))
-        })?;
-        *m = r.iter().sum::<f64>() / r.len().max(1) as f64;
-    }
-    Ok(Evaluation { greedy: mean[0], sampled: mean[1], episodes })
+    evaluate::evaluate_policy(spec, seed, episodes, |obs: &[f32], e, t, greedy, rng: &mut Rng| {
+        Ok(Action::Discrete(act(obs, e, t, greedy, rng)))
+    })
 }
 
 /// The most likely index of `logits` when `greedy`, else one sampled from them.

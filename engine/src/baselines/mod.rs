@@ -67,11 +67,14 @@ impl Method {
         Method::ALL.iter().position(|m| *m == self).unwrap_or(0)
     }
 
-    /// Parses a comma-separated list of names (`all` for every method), refusing an unknown
-    /// name, a repeated one or an empty list with [`Error::InvalidParameter`] (`methods`).
+    /// Parses a comma-separated list of names (`all` for every method, `none` for no method:
+    /// an experiment's acquisition alone), refusing an unknown name, a repeated one or an empty
+    /// list with [`Error::InvalidParameter`] (`methods`).
     pub fn parse_list(s: &str) -> Result<Vec<Method>> {
-        if s.trim() == "all" {
-            return Ok(Method::ALL.to_vec());
+        match s.trim() {
+            "all" => return Ok(Method::ALL.to_vec()),
+            "none" => return Ok(Vec::new()),
+            _ => {}
         }
         let mut out: Vec<Method> = Vec::new();
         for name in s.split(',').map(str::trim) {
@@ -238,6 +241,7 @@ pub(crate) mod tests {
         }
         assert_eq!(Method::parse_list("mlsh, maml,maesn").unwrap(), [Method::Mlsh, Method::Maml, Method::Maesn]);
         assert_eq!(Method::parse_list("all").unwrap(), Method::ALL);
+        assert_eq!(Method::parse_list("none").unwrap(), []);
         for (bad, why) in [("mlsh,nope", "unknown method `nope`"), ("maml,maml", "twice"), ("", "unknown method ``")] {
             let err = Method::parse_list(bad).unwrap_err();
             assert!(

@@ -87,7 +87,8 @@ pub struct Protocol {
     /// Meta-training of each baseline (MLSH, MAML, MAESN) on tasks 1 and 2 (paper: 8500).
     #[serde(default = "paper_meta_episodes")]
     pub meta_episodes: u64,
-    /// The methods to run on task 3, in report order (default: every one).
+    /// The methods to run on task 3, in report order (default: every one; none: the acquisition
+    /// alone).
     #[serde(default = "all_methods")]
     pub methods: Vec<Method>,
     /// The baselines' hyperparameters.
@@ -194,9 +195,11 @@ impl Protocol {
         acquisition + self.methods.len() as u64 * self.transfer_episodes + meta * self.meta_episodes
     }
 
-    /// Whether a method reuses the acquired stack (else the acquisition is skipped).
+    /// Whether the acquisition runs: a method reuses the acquired stack, or there is no method
+    /// (a run of the acquisition alone); else it is skipped.
     pub fn acquires(&self) -> bool {
-        self.methods.iter().any(|m| matches!(m, Method::Transfer(k) if *k != TransferKind::Scratch))
+        self.methods.is_empty()
+            || self.methods.iter().any(|m| matches!(m, Method::Transfer(k) if *k != TransferKind::Scratch))
     }
 
     /// Task `i` (1, 2: acquisition; 3: transfer) with [`env_params`](Self::env_params):
@@ -503,6 +506,27 @@ mod tests {
             assert_eq!(rows, tiny(1).transfer_episodes, "{m}");
         }
         assert!(md.contains("greedy at the end") && md.contains("| key2 |") && md.contains("layout=grid"), "{md}");
+    }
+
+    #[test]
+    fn no_method_runs_the_acquisition_alone_and_reports_its_stack_by_seed() {
+        let p = Protocol { methods: Vec::new(), ..tiny(1) };
+        assert!(p.acquires());
+        assert_eq!(p.episodes_per_seed(), p.l0_episodes + p.l11_episodes + p.l12_episodes);
+        let r = run_all(&p, &|_| {}).unwrap();
+        assert_eq!(r[0].acquisition.len(), 3, "L0, L1.1 and L1.2 trained");
+        assert!(r[0].transfer.is_empty() && r[0].at_end.is_empty() && r[0].residual.is_none());
+        let dir = tempfile::tempdir().unwrap();
+        let files = write_report(&p, &r, dir.path(), 1.0).unwrap();
+        let names: Vec<_> = files.iter().map(|f| f.file_name().unwrap().to_string_lossy().into_owned()).collect();
+        assert_eq!(names, ["returns.csv", "weights.csv", "summary.md", "weights.png"], "no key3 curve");
+        let md = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
+        assert!(md.contains("| seed | key1 | key2 |") && md.contains("the acquisition alone"), "{md}");
+        assert!(!md.contains("| method |") && !md.contains("key=3"), "no method table: {md}");
+        for seed in r {
+            let (g, s) = (seed.acquired[0].1.greedy, seed.acquired[0].1.sampled);
+            assert!(md.contains(&format!("| {} | {g:.2} / {s:.2} |", seed.seed)), "{md}");
+        }
     }
 
     /// SwimmerGather at a tiny scale: 16-step episodes, 2 evaluation episodes.

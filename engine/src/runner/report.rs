@@ -115,18 +115,21 @@ fn heading(p: &Protocol, results: &[SeedResult], wall_secs: f64) -> String {
     let steps: u64 = results.iter().map(|r| r.steps).sum();
     let (task, params) = (p.task(3).name, p.env_params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>());
     let what = match p.experiment {
+        Experiment::FetchTheKey if p.methods.is_empty() => {
+            format!("FetchTheKey key=1 and key=2 (layout={})", p.layout.name())
+        }
         Experiment::FetchTheKey => format!("FetchTheKey key=3 (layout={})", p.layout.name()),
         Experiment::SwimmerGather => format!("SwimmerGather {task} ({})", params.join(" ")),
     };
+    let transfer = if p.methods.is_empty() {
+        " episodes; the acquisition alone".to_string()
+    } else {
+        let task = if p.experiment == Experiment::FetchTheKey { "key=3".to_string() } else { task };
+        format!(", {task} {} episodes", p.transfer_episodes)
+    };
     format!(
-        "{what}, {} seeds, budgets x{} (L0 {}, L1.1 {}, L1.2 {}, {} {} episodes); {steps} environment steps in {wall_secs:.0} s.\n",
-        p.seeds,
-        p.scale,
-        p.l0_episodes,
-        p.l11_episodes,
-        p.l12_episodes,
-        if p.experiment == Experiment::FetchTheKey { "key=3".to_string() } else { task },
-        p.transfer_episodes,
+        "{what}, {} seeds, budgets x{} (L0 {}, L1.1 {}, L1.2 {}{transfer}); {steps} environment steps in {wall_secs:.0} s.\n",
+        p.seeds, p.scale, p.l0_episodes, p.l11_episodes, p.l12_episodes,
     )
 }
 
@@ -135,12 +138,16 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
     let mut s = String::new();
     let _ = writeln!(s, "{}", heading(p, results, wall_secs));
     let t = p.experiment.threshold();
+    let methods = summarise(results, t);
+    if methods.is_empty() {
+        return acquired_markdown(p, results, s);
+    }
     let _ = writeln!(
         s,
         "| method | first 500 episodes | last 500 episodes | episodes to moving mean {t} | seeds reaching {t} | greedy at the end | sampled at the end | w_hat at the end |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
-    for m in summarise(results, t) {
+    for m in methods {
         let reach = if m.reached_threshold == 0 {
             "never".to_string()
         } else {
@@ -167,11 +174,17 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
             w
         );
     }
+    acquired_markdown(p, results, s)
+}
+
+/// The acquired stack's tables and the closing notes, after the methods' table in `s`.
+fn acquired_markdown(p: &Protocol, results: &[SeedResult], mut s: String) -> String {
     let _ = writeln!(s, "\nThe acquired stack at the end of acquisition:\n");
     let _ = writeln!(s, "| task | greedy | sampled |\n|---|---|---|");
     for (t, g, sm) in acquired_summary(results) {
         let _ = writeln!(s, "| {t} | {:.2} ± {:.2} | {:.2} ± {:.2} |", g.0, g.1, sm.0, sm.1);
     }
+    acquired_per_seed(&mut s, results);
     let returns = match p.experiment {
         Experiment::FetchTheKey => "returns are scaled so that the best episode returns 10",
         Experiment::SwimmerGather => "returns are +1 per green ball and -1 per red one caught",
@@ -186,8 +199,22 @@ pub fn summary_markdown(p: &Protocol, results: &[SeedResult], wall_secs: f64) ->
     s
 }
 
+/// The acquired stack's evaluation seed by seed (greedy / sampled per task), when there is one.
+fn acquired_per_seed(s: &mut String, results: &[SeedResult]) {
+    let Some(first) = results.first().filter(|r| !r.acquired.is_empty()) else { return };
+    let tasks: Vec<&str> = first.acquired.iter().map(|a| a.0.as_str()).collect();
+    let _ = writeln!(s, "\nBy seed, greedy / sampled:\n\n| seed | {} |", tasks.join(" | "));
+    let _ = writeln!(s, "|---|{}", "---|".repeat(tasks.len()));
+    for r in results {
+        let cells: Vec<String> =
+            r.acquired.iter().map(|(_, e)| format!("{:.2} / {:.2}", e.greedy, e.sampled)).collect();
+        let _ = writeln!(s, "| {} | {} |", r.seed, cells.join(" | "));
+    }
+}
+
 /// Writes `returns.csv`, `weights.csv`, `summary.md`, the task-3 curves (`key3.png` on
-/// FetchTheKey, `g18-r5.png` on SwimmerGather) and `weights.png` into `out`.
+/// FetchTheKey, `g18-r5.png` on SwimmerGather; none without a method) and `weights.png` into
+/// `out`.
 pub fn write_report(p: &Protocol, results: &[SeedResult], out: &Path, wall_secs: f64) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let task = p.task(3).name;
@@ -205,9 +232,13 @@ pub fn write_report(p: &Protocol, results: &[SeedResult], out: &Path, wall_secs:
     write_atomic(&paths[0], returns.as_bytes())?;
     write_atomic(&paths[1], weights.as_bytes())?;
     write_atomic(&paths[2], summary_markdown(p, results, wall_secs).as_bytes())?;
-    let curve = out.join(format!("{task}.png"));
-    write_png(&curve_chart(p, results), &curve, 900, 540)?;
-    let mut files = vec![paths[0].clone(), paths[1].clone(), paths[2].clone(), curve];
+    let mut files = paths.to_vec();
+    // A run of the acquisition alone (`--methods none`) has no task-3 curve.
+    if !methods_of(results).is_empty() {
+        let curve = out.join(format!("{task}.png"));
+        write_png(&curve_chart(p, results), &curve, 900, 540)?;
+        files.push(curve);
+    }
     // Only the PRR methods have weight vectors: a run of baselines alone has no weights figure.
     let wchart = weights_chart(&task, results);
     if !wchart.series.is_empty() {

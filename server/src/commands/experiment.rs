@@ -51,8 +51,9 @@ pub struct ExperimentArgs {
     #[arg(long)]
     pub workers: Option<usize>,
     /// The methods to run on task 3, comma-separated, in report order: prr, prr-weights-only,
-    /// prr-l0-only, ppo-scratch, mlsh, maml, maesn, or `all` (SwimmerGather: the baselines have
-    /// discrete actions only, so `all` is its four PRR and PPO methods).
+    /// prr-l0-only, ppo-scratch, mlsh, maml, maesn, `all` (SwimmerGather: the baselines have
+    /// discrete actions only, so `all` is its four PRR and PPO methods), or `none` (the
+    /// acquisition alone, with its stack's evaluation).
     #[arg(long, default_value = "all")]
     pub methods: String,
     /// PPO hyperparameter overrides as JSON, e.g. '{"weight_lr_scale": 10}' (names as in PpoConfig).

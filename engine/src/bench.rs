@@ -9,13 +9,14 @@ use crate::stack::Stack;
 
 /// CleanRL's `ppo.py` CartPole defaults: 4 envs x 128 steps, 4 epochs of 4 minibatches.
 pub fn cleanrl_cartpole() -> PpoConfig {
-    // CleanRL's entropy coefficient is constant, and its learning rate is ours / 4.
+    // CleanRL's entropy coefficient is constant; its learning rate and epochs are not ours.
     PpoConfig {
         num_envs: 4,
         num_steps: 128,
         entropy_anneal: 0.0,
         learning_rate: crate::ppo::CLEANRL_LEARNING_RATE,
         weight_lr_scale: 1.0,
+        epochs: 4,
         ..PpoConfig::default()
     }
 }

@@ -64,22 +64,24 @@ async fn run_job(d: &TestDaemon, r: pb::SubmitJobRequest) -> (String, u32) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_model() {
-    // `prrd experiment fetch-the-key --seeds 1 --scale 0.01 --ppo TINY --save-model DIR`: seed 0.
+    // `prrd experiment fetch-the-key --seeds 2 --scale 0.01 --ppo TINY --methods none
+    // --save-model DIR --save-seed 1`: the acquisition alone, seed 1's stack saved.
     let experiment_root = tempfile::tempdir().unwrap();
     let out = tempfile::tempdir().unwrap();
     let args = ExperimentArgs {
         name: "fetch-the-key".into(),
-        seeds: 1,
+        seeds: 2,
         scale: SCALE,
         out: Some(out.path().to_path_buf()),
         save_model: Some(experiment_root.path().to_path_buf()),
+        save_seed: 1,
         model_version: 1,
         workers: Some(1),
         ppo: Some(serde_json::Value::Object(tiny()).to_string()),
         layout: "grid".into(),
         params: vec![],
         eval_episodes: None,
-        methods: "prr".into(),
+        methods: "none".into(),
     };
     let code = tokio::task::spawn_blocking(move || experiment::run(args)).await.unwrap().expect("the experiment runs");
     assert_eq!(code, 0);
@@ -88,7 +90,7 @@ async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_mo
     let from_experiment = load(experiment_root.path(), SHIPPED, 1);
 
     // The same acquisition as a job: tasks key1 and key2, masks L0 [key1, key2], L1.1 [key1],
-    // L1.2 [key2], seed 0.
+    // L1.2 [key2], seed 1.
     let root = root_with_test_model();
     let d = TestDaemon::start(root.path(), |_| {}).await;
     let task = |keys: u32| pb::TaskSpec {
@@ -112,7 +114,7 @@ async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_mo
             mask(1, &["key1"], BUDGETS[1]),
             mask(1, &["key2"], BUDGETS[2]),
         ],
-        seed: 0,
+        seed: 1,
         hyperparameters: Some(prr_proto::json::to_struct(&tiny())),
         ..Default::default()
     };

@@ -6,8 +6,9 @@ use crate::mlp::Activation;
 use crate::space::ActionSpace;
 
 /// PPO hyperparameters. Defaults follow CleanRL's `ppo.py` where it has one, except the learning
-/// rates ([`learning_rate`](Self::learning_rate), [`weight_lr_scale`](Self::weight_lr_scale)):
-/// chosen so that PRR's policies play well greedily (README, "Greedy play").
+/// rates ([`learning_rate`](Self::learning_rate), [`weight_lr_scale`](Self::weight_lr_scale)) and
+/// the passes over each rollout ([`epochs`](Self::epochs)): chosen so that PRR's policies play
+/// well greedily (README, "Greedy play").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
@@ -38,7 +39,7 @@ pub struct PpoConfig {
     pub entropy_anneal: f64,
     /// Value loss coefficient, in [0, 100] (default 0.5).
     pub value_coef: f64,
-    /// Adam learning rate, in (0, 1] (default 1e-3, [`DEFAULT_LEARNING_RATE`]; CleanRL's
+    /// Adam learning rate, in (0, 1] (default 2e-3, [`DEFAULT_LEARNING_RATE`]; CleanRL's
     /// 2.5e-4, [`CLEANRL_LEARNING_RATE`], is what the CartPole benchmark keeps).
     pub learning_rate: f64,
     /// Anneal the learning rate linearly to 0 over the budget (default true).
@@ -46,7 +47,8 @@ pub struct PpoConfig {
     /// Learning-rate multiplier for the weight vector `w`, in [0, 100] (default 0.25,
     /// [`DEFAULT_WEIGHT_LR_SCALE`]; 1.0 in [`continuous`](Self::continuous)).
     pub weight_lr_scale: f64,
-    /// Passes over each rollout, 1..=[`MAX_EPOCHS`] (default 4).
+    /// Passes over each rollout, 1..=[`MAX_EPOCHS`] (default 10, [`DEFAULT_EPOCHS`]; CleanRL's
+    /// `ppo.py` 4).
     pub epochs: usize,
     /// Minibatches per pass, 1..=[`MAX_MINIBATCHES`] and at most the rows of a rollout
     /// (default 4).
@@ -96,7 +98,7 @@ impl Default for PpoConfig {
             learning_rate: DEFAULT_LEARNING_RATE,
             anneal_lr: true,
             weight_lr_scale: DEFAULT_WEIGHT_LR_SCALE,
-            epochs: 4,
+            epochs: DEFAULT_EPOCHS,
             minibatches: 4,
             max_grad_norm: 0.5,
             normalize_advantages: true,
@@ -110,15 +112,20 @@ impl Default for PpoConfig {
     }
 }
 
-/// The default learning rate, 4x CleanRL's. Why: the entropy bonus anneals to 0 by half of a
-/// run ([`entropy_anneal`](PpoConfig::entropy_anneal)) so that the policy ends nearly
-/// deterministic and its most likely action (greedy play, what a game asking `GetAction` with
-/// `greedy` gets) plays as well as sampling; but CleanRL's 2.5e-4, itself annealed to 0 with
-/// the budget, leaves too little step size once the bonus is gone. Measured on FetchTheKey
-/// (README, "Greedy play"): a residual transfer to key=3 played greedily 8.20 +- 1.38 over 5
-/// seeds at 2.5e-4, 9.95 +- 0.08 at 1e-3 (with the weight learning rate below). An acquisition
-/// (Algorithm 2) with these defaults plays key1 and key2 greedily at about 8, not yet 9.
-pub const DEFAULT_LEARNING_RATE: f64 = 1e-3;
+/// The default learning rate, 8x CleanRL's, with [`DEFAULT_EPOCHS`] passes over each rollout.
+/// Why: a game asks for the most likely action (greedy play, `GetAction` with `greedy`), and
+/// that action must play as well as sampling. The entropy bonus anneals to 0 by half of a run
+/// ([`entropy_anneal`](PpoConfig::entropy_anneal)), but with CleanRL's 2.5e-4 and 4 epochs the
+/// policy is still under-fitted where the reward is sparse: on FetchTheKey's grid it circles the
+/// key room and passes by a key it sees, which sampling escapes and argmax does not. Measured on
+/// the acquisition (Algorithm 2, the paper's budgets, 8 seeds; README, "Greedy play"): key1
+/// greedy 4.26 +- 3.46 at 1e-3 and 4 epochs (the defaults before), 7.33 +- 1.55 at 2e-3,
+/// 8.10 +- 1.06 at 10 epochs, 8.98 +- 0.85 at both (sampled 9.78 +- 0.26).
+pub const DEFAULT_LEARNING_RATE: f64 = 2e-3;
+
+/// The default passes over each rollout ([`PpoConfig::epochs`]): 10, CleanRL's MuJoCo value
+/// (its `ppo.py` has 4); why, with the measurements: [`DEFAULT_LEARNING_RATE`].
+pub const DEFAULT_EPOCHS: usize = 10;
 
 /// CleanRL's `ppo.py` learning rate (the CartPole benchmark's, [`crate::bench::cleanrl_cartpole`]).
 pub const CLEANRL_LEARNING_RATE: f64 = 2.5e-4;
@@ -193,15 +200,19 @@ impl PpoConfig {
 
     /// The defaults of earlier releases for `space`, newest first, each different from
     /// [`defaults_for`](Self::defaults_for): what a run that did not store its resolved
-    /// hyperparameters may have started from. Discrete: CleanRL's learning rate with `w` at the
-    /// module's rate, with the entropy schedule, then without it (a constant bonus); continuous:
+    /// hyperparameters may have started from. Discrete: learning rate 1e-3 with 4 epochs; then
+    /// CleanRL's learning rate with `w` at the module's rate, with the entropy schedule, then
+    /// without it (a constant bonus); continuous:
     /// without the entropy schedule (whose field then was not in the JSON either).
     pub fn earlier_defaults_for(space: ActionSpace) -> Vec<Self> {
         let today = Self::defaults_for(space);
         let mut earlier = match space {
             ActionSpace::Continuous { .. } => vec![],
             ActionSpace::Discrete { .. } => {
-                vec![PpoConfig { learning_rate: CLEANRL_LEARNING_RATE, weight_lr_scale: 1.0, ..today.clone() }]
+                let before = PpoConfig { learning_rate: 1e-3, epochs: 4, ..today.clone() };
+                let cleanrl =
+                    PpoConfig { learning_rate: CLEANRL_LEARNING_RATE, weight_lr_scale: 1.0, ..before.clone() };
+                vec![before, cleanrl]
             }
         };
         let constant_bonus = PpoConfig { entropy_anneal: 0.0, ..earlier.last().unwrap_or(&today).clone() };
@@ -474,11 +485,12 @@ mod tests {
                 assert_eq!(&back, e, "the JSON form reads back as written");
             }
         }
-        // The release before: CleanRL's learning rate, `w` at the module's; before it, a
-        // constant entropy bonus.
+        // The release before: 1e-3 and 4 epochs; before it CleanRL's learning rate, `w` at the
+        // module's; before that, a constant entropy bonus.
         let d = PpoConfig::earlier_defaults_for(discrete);
-        assert_eq!((d[0].learning_rate, d[0].weight_lr_scale, d[0].entropy_anneal), (2.5e-4, 1.0, 0.5));
-        assert_eq!((d[1].learning_rate, d[1].entropy_anneal), (2.5e-4, 0.0));
+        assert_eq!((d[0].learning_rate, d[0].epochs, d[0].weight_lr_scale), (1e-3, 4, 0.25));
+        assert_eq!((d[1].learning_rate, d[1].weight_lr_scale, d[1].entropy_anneal, d[1].epochs), (2.5e-4, 1.0, 0.5, 4));
+        assert_eq!((d[2].learning_rate, d[2].entropy_anneal), (2.5e-4, 0.0));
         let today = PpoConfig::default();
         assert_eq!((today.learning_rate, today.weight_lr_scale), (DEFAULT_LEARNING_RATE, DEFAULT_WEIGHT_LR_SCALE));
     }

@@ -52,8 +52,9 @@ use checkpoint::Fingerprint;
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, EnvState, SlotState};
 use checks::{check_setup, check_spaces};
 pub use config::{
-    Budget, CLEANRL_LEARNING_RATE, DEFAULT_LEARNING_RATE, DEFAULT_WEIGHT_LR_SCALE, MAX_EPOCHS, MAX_HIDDEN_LAYERS,
-    MAX_HIDDEN_SIZE, MAX_MINIBATCHES, MAX_NUM_ENVS, MAX_NUM_STEPS, MAX_ROLLOUT_ROWS, MAX_RUN_BYTES, PpoConfig,
+    Budget, CLEANRL_LEARNING_RATE, DEFAULT_EPOCHS, DEFAULT_LEARNING_RATE, DEFAULT_WEIGHT_LR_SCALE, MAX_EPOCHS,
+    MAX_HIDDEN_LAYERS, MAX_HIDDEN_SIZE, MAX_MINIBATCHES, MAX_NUM_ENVS, MAX_NUM_STEPS, MAX_ROLLOUT_ROWS, MAX_RUN_BYTES,
+    PpoConfig,
 };
 use normalisers::{Normalisers, ObsNorm, RunningMeanStd};
 pub use record::{Curve, CurvePoint, EpisodeRecord, MAX_CURVE_POINTS, RECENT_EPISODES};

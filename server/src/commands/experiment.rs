@@ -1,6 +1,7 @@
 //! `prrd experiment fetch-the-key` and `prrd experiment swimmer-gather`: the paper's section 4.1
-//! and 4.2 protocols over seeds, their reports, and optionally seed 0's stack saved as a model.
+//! and 4.2 protocols over seeds, their reports, and optionally one seed's stack saved as a model.
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
@@ -27,11 +28,14 @@ pub struct ExperimentArgs {
     /// Output folder for CSVs, plots and the summary (default: runs/<experiment>).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Also save seed 0's stack as a model under this models folder: on FetchTheKey the acquired
-    /// stack (tasks key1, key2); on SwimmerGather PRR's stack after the residual transfer (tasks
-    /// g22-r0, g20-r3, g18-r5).
+    /// Also save one seed's stack (`--save-seed`) as a model under this models folder: on
+    /// FetchTheKey the acquired stack (tasks key1, key2); on SwimmerGather PRR's stack after the
+    /// residual transfer (tasks g22-r0, g20-r3, g18-r5).
     #[arg(long)]
     pub save_model: Option<PathBuf>,
+    /// The seed whose stack `--save-model` saves, one of 0..seeds.
+    #[arg(long, default_value_t = 0)]
+    pub save_seed: u64,
     /// Version number for `--save-model`.
     #[arg(long, default_value_t = 1)]
     pub model_version: u32,
@@ -81,7 +85,20 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
         out.display()
     );
     let t0 = Instant::now();
-    let results = runner::run_all(&p, &|n| bar.inc(n))?;
+    // The bar draws only on a terminal; elsewhere (a log file, `nohup`) a line every 5%.
+    let plain = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let (done, printed) = (AtomicU64::new(0), AtomicU64::new(0));
+    let tick = |n: u64| {
+        bar.inc(n);
+        if plain {
+            let d = done.fetch_add(n, Ordering::Relaxed) + n;
+            let step = d.min(total) * 20 / total.max(1);
+            if step > printed.fetch_max(step, Ordering::Relaxed) {
+                eprintln!("{d}/{total} episodes ({}%) in {:.0} s", step * 5, t0.elapsed().as_secs_f64());
+            }
+        }
+    };
+    let results = runner::run_all(&p, &tick)?;
     bar.finish();
     let wall = t0.elapsed().as_secs_f64();
     let files = runner::write_report(&p, &results, &out, wall)?;
@@ -89,7 +106,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
     for f in files {
         println!("wrote {}", f.display());
     }
-    if let (Some(root), Some(first)) = (&a.save_model, results.first()) {
+    if let (Some(root), Some(first)) = (&a.save_model, results.iter().find(|r| r.seed == a.save_seed)) {
         let dir = artifact::save(&model(&a, &p, first)?, root)?;
         println!("saved model {}", dir.display());
     }
@@ -102,6 +119,9 @@ fn protocol(a: &ExperimentArgs) -> anyhow::Result<Protocol> {
     let mut p = Protocol::for_experiment(experiment, a.seeds, a.scale)?;
     if a.methods != "all" || experiment == Experiment::FetchTheKey {
         p.methods = Method::parse_list(&a.methods).context("--methods")?;
+    }
+    if a.save_seed >= p.seeds {
+        bail!("--save-seed {}: not one of the seeds 0..{} that run", a.save_seed, p.seeds);
     }
     if a.save_model.is_some() && !p.acquires() {
         bail!("--save-model: no method of --methods reuses the acquired stack, so none is acquired");

@@ -87,11 +87,12 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
     let t0 = Instant::now();
     // The bar draws only on a terminal; elsewhere (a log file, `nohup`) a line every 5%.
     let plain = !std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let (done, printed) = (AtomicU64::new(0), AtomicU64::new(0));
+    let printed = AtomicU64::new(0);
     let tick = |n: u64| {
         bar.inc(n);
         if plain {
-            let d = done.fetch_add(n, Ordering::Relaxed) + n;
+            // The bar keeps the count whether it draws or not.
+            let d = bar.position();
             let step = d.min(total) * 20 / total.max(1);
             if step > printed.fetch_max(step, Ordering::Relaxed) {
                 eprintln!("{d}/{total} episodes ({}%) in {:.0} s", step * 5, t0.elapsed().as_secs_f64());
@@ -106,8 +107,8 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<i32> {
     for f in files {
         println!("wrote {}", f.display());
     }
-    if let (Some(root), Some(first)) = (&a.save_model, results.iter().find(|r| r.seed == a.save_seed)) {
-        let dir = artifact::save(&model(&a, &p, first)?, root)?;
+    if let (Some(root), Some(saved)) = (&a.save_model, results.iter().find(|r| r.seed == a.save_seed)) {
+        let dir = artifact::save(&model(&a, &p, saved)?, root)?;
         println!("saved model {}", dir.display());
     }
     Ok(0)

@@ -266,14 +266,28 @@ impl FlatBuilder {
 }
 
 impl FlatMlp {
-    /// Forward pass of `[batch, input]` with the parameters in `flat`.
-    pub fn forward(&self, flat: &Tensor, x: &Tensor) -> Tensor {
-        let n = self.layers.len();
+    /// This MLP's layers as trainable leaves over the storage of `flat` (which must not require
+    /// gradients itself: pass a `detach`ed copy): `(offset, weight [out, in], bias)` per layer.
+    /// An in-place change of `flat` is what the leaves hold next, and each leaf's gradient has
+    /// its own size (narrow views of a trainable `flat` would each give a zero-filled gradient
+    /// of all of `flat` in the backward pass, to be summed).
+    pub fn leaves(&self, flat: &Tensor) -> Vec<(usize, Tensor, Tensor)> {
+        self.layers
+            .iter()
+            .map(|&(off, out, inp)| {
+                let w = flat.narrow(0, off as i64, (out * inp) as i64).view([out as i64, inp as i64]);
+                let b = flat.narrow(0, (off + out * inp) as i64, out as i64);
+                (off, w.set_requires_grad(true), b.set_requires_grad(true))
+            })
+            .collect()
+    }
+
+    /// Forward pass of `[batch, input]` through `layers` (as [`leaves`](Self::leaves) gives them).
+    pub fn forward(&self, layers: &[(usize, Tensor, Tensor)], x: &Tensor) -> Tensor {
+        let n = layers.len();
         let mut h = x.shallow_clone();
-        for (i, &(off, out, inp)) in self.layers.iter().enumerate() {
-            let w = flat.narrow(0, off as i64, (out * inp) as i64).view([out as i64, inp as i64]);
-            let b = flat.narrow(0, (off + out * inp) as i64, out as i64);
-            h = h.linear(&w, Some(&b));
+        for (i, (_, w, b)) in layers.iter().enumerate() {
+            h = h.linear(w, Some(b));
             if i + 1 < n {
                 h = match self.activation {
                     Activation::Tanh => h.tanh(),
@@ -347,8 +361,9 @@ mod tests {
         let fbm = fb.push_mlp(&b);
         let theta = Tensor::from_slice(&fb.values);
         let x = Tensor::from_slice(&vec![0.3f32; 2 * 27]).view([2, 27]);
-        let ya = to_vec(&fa.forward(&theta, &x));
-        let yb = to_vec(&fbm.forward(&theta, &x));
+        let (la, lb) = (fa.leaves(&theta), fbm.leaves(&theta));
+        let ya = to_vec(&fa.forward(&la, &x));
+        let yb = to_vec(&fbm.forward(&lb, &x));
         assert_eq!(ya.len(), 8);
         let (pa, pb) = (a.forward_vec(&[0.3; 54], 2), b.forward_vec(&[0.3; 54], 2));
         assert!(ya.iter().zip(&pa).all(|(u, v)| (u - v).abs() < 1e-5));
@@ -357,6 +372,11 @@ mod tests {
         back.layers.iter_mut().for_each(|l| l.weight.iter_mut().for_each(|w| *w = 0.0));
         fbm.copy_into(&fb.values, &mut back);
         assert_eq!(back, b);
+        // The leaves are views of `theta`: an in-place change of it is what they hold.
+        assert_eq!(lb[0].0, a.layers.iter().map(|l| l.weight.len() + l.bias.len()).sum::<usize>());
+        let _ = tch::no_grad(|| theta.shallow_clone().fill_(0.5));
+        assert_eq!(to_vec(&lb[2].2), vec![0.5; 4]);
+        assert!(lb.iter().all(|(_, w, b)| w.requires_grad() && b.requires_grad()));
     }
 
     #[test]

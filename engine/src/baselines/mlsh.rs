@@ -26,7 +26,10 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct MlshConfig {
-    /// Hidden layers of the master, the sub-policies and their critics.
+    /// Hidden layers of the master, the sub-policies and their critics (the reference's 2x32:
+    /// on FetchTheKey the master and four sub-policies, critics included, then have 20,345
+    /// numbers, about the acquired PRR stack's three 64x64 modules, 18,636; at 2x64 they had
+    /// 61,145, and MLSH took 40% of the experiment's time).
     pub hidden: Vec<usize>,
     /// Number of sub-policies (the paper: four skills).
     pub subs: usize,
@@ -64,7 +67,7 @@ pub struct MlshConfig {
 impl Default for MlshConfig {
     fn default() -> Self {
         MlshConfig {
-            hidden: vec![64, 64],
+            hidden: vec![32, 32],
             subs: 4,
             macro_duration: 10,
             random_pick: 0.1,

@@ -270,11 +270,20 @@ pub struct SeedResult {
     pub at_end: Vec<(Method, Evaluation, Vec<f32>)>,
     /// Environment steps over all phases.
     pub steps: u64,
+    /// Wall seconds of this seed's parts on its worker: `acquisition` (with the acquired
+    /// stack's evaluation; absent when skipped), then each method (with its evaluation).
+    pub seconds: Vec<(String, f64)>,
 }
 
 /// Runs one seed of the protocol; `tick` is called with the number of episodes just finished.
 pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<SeedResult> {
     let mut ticker = EpisodeTicker { tick, done: 0, episodes: Vec::new(), weights: Vec::new(), runs: Vec::new() };
+    let mut clock = std::time::Instant::now();
+    let mut seconds = Vec::new();
+    let mut lap = |name: &str| {
+        seconds.push((name.to_string(), clock.elapsed().as_secs_f64()));
+        clock = std::time::Instant::now();
+    };
     let (stack, outcomes) = if p.acquires() {
         algo::acquire(&acquisition_phases(p), seed, &p.ppo, AcquireStart::default(), &mut ticker)?
     } else {
@@ -287,6 +296,9 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
         .iter()
         .map(|t| Ok((t.name.clone(), evaluate::evaluate_episodes(&stack, &t.name, &t.env, seed, p.eval_episodes)?)))
         .collect::<Result<Vec<_>>>()?;
+    if p.acquires() {
+        lap("acquisition");
+    }
     let task = p.task(3);
     let budget = Budget::Episodes(p.transfer_episodes);
     let (mut transfer, mut at_end, mut residual) = (Vec::new(), Vec::new(), None);
@@ -300,6 +312,7 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
             steps += eps.iter().map(|e| u64::from(e.length)).sum::<u64>();
             transfer.push((method, eps, WeightHistory::new()));
             at_end.push((method, evaluation, Vec::new()));
+            lap(method.name());
             continue;
         };
         let (new, o) = ticker.train(|hooks| kind.run(&stack, &task, budget, s, &p.ppo, hooks))?;
@@ -312,8 +325,9 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
         if kind == TransferKind::Residual {
             residual = Some(new);
         }
+        lap(method.name());
     }
-    Ok(SeedResult { seed, stack, residual, acquisition, transfer, acquired, at_end, steps })
+    Ok(SeedResult { seed, stack, residual, acquisition, transfer, acquired, at_end, steps, seconds })
 }
 
 /// Tells `tick` how many episodes finished, after every update and at the end of each run, and
@@ -506,6 +520,12 @@ mod tests {
             assert_eq!(rows, tiny(1).transfer_episodes, "{m}");
         }
         assert!(md.contains("greedy at the end") && md.contains("| key2 |") && md.contains("layout=grid"), "{md}");
+        // Where the time went: the acquisition, then each method, in order.
+        let parts: Vec<&str> = a[0].seconds.iter().map(|t| t.0.as_str()).collect();
+        let want: Vec<&str> = std::iter::once("acquisition").chain(Method::ALL.iter().map(|m| m.name())).collect();
+        assert_eq!(parts, want);
+        assert!(a[0].seconds.iter().all(|t| t.1 > 0.0), "{:?}", a[0].seconds);
+        assert!(md.contains("| acquisition | ") && md.contains("| maesn | "), "{md}");
     }
 
     #[test]
@@ -621,6 +641,7 @@ mod tests {
                 vec![0.5, 0.5],
             )],
             steps: 600,
+            seconds: vec![("prr".into(), 2.0)],
         };
         let s = &summarise(std::slice::from_ref(&r), 9.0)[0];
         assert!((s.first500.0 - (400.0 * 9.5 / 500.0)).abs() < 1e-9);

@@ -185,6 +185,7 @@ fn acquired_markdown(p: &Protocol, results: &[SeedResult], mut s: String) -> Str
         let _ = writeln!(s, "| {t} | {:.2} ± {:.2} | {:.2} ± {:.2} |", g.0, g.1, sm.0, sm.1);
     }
     acquired_per_seed(&mut s, results);
+    seconds_markdown(&mut s, results);
     let returns = match p.experiment {
         Experiment::FetchTheKey => "returns are scaled so that the best episode returns 10",
         Experiment::SwimmerGather => "returns are +1 per green ball and -1 per red one caught",
@@ -209,6 +210,19 @@ fn acquired_per_seed(s: &mut String, results: &[SeedResult]) {
         let cells: Vec<String> =
             r.acquired.iter().map(|(_, e)| format!("{:.2} / {:.2}", e.greedy, e.sampled)).collect();
         let _ = writeln!(s, "| {} | {} |", r.seed, cells.join(" | "));
+    }
+}
+
+/// Where the time went: each part's wall seconds per seed on its worker, mean ± std over seeds
+/// and the total over seeds.
+fn seconds_markdown(s: &mut String, results: &[SeedResult]) {
+    let Some(first) = results.first().filter(|r| !r.seconds.is_empty()) else { return };
+    let _ = writeln!(s, "\nWall seconds per seed (on its worker; the seeds share the cores):\n");
+    let _ = writeln!(s, "| part | per seed | over all seeds |\n|---|---|---|");
+    for (i, (name, _)) in first.seconds.iter().enumerate() {
+        let xs: Vec<f64> = results.iter().filter_map(|r| r.seconds.get(i).map(|t| t.1)).collect();
+        let (m, sd) = mean_std(&xs);
+        let _ = writeln!(s, "| {name} | {m:.0} ± {sd:.0} | {:.0} |", xs.iter().sum::<f64>());
     }
 }
 

@@ -88,6 +88,14 @@ async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_mo
     let p = runner::Protocol::paper(1, SCALE).unwrap();
     assert_eq!([p.l0_episodes, p.l11_episodes, p.l12_episodes], BUDGETS, "the budgets the job is given");
     let from_experiment = load(experiment_root.path(), SHIPPED, 1);
+    // Its provenance gives the command that saved it, with the flags that chose what was saved.
+    let manifest = artifact::read_manifest(&artifact::version_dir(experiment_root.path(), SHIPPED, 1)).unwrap();
+    let notes = manifest.provenance.notes;
+    let command = format!(
+        "prrd experiment fetch-the-key --seeds 2 --scale {SCALE} --layout grid --methods none --ppo '{}' --save-seed 1: seed 1,",
+        serde_json::Value::Object(tiny())
+    );
+    assert!(notes.starts_with(&command), "{notes}");
 
     // The same acquisition as a job: tasks key1 and key2, masks L0 [key1, key2], L1.1 [key1],
     // L1.2 [key2], seed 1.

@@ -184,16 +184,24 @@ fn model(a: &ExperimentArgs, p: &Protocol, first: &SeedResult) -> anyhow::Result
         (Experiment::SwimmerGather, None) => bail!("--save-model: seed {} has no PRR stack", first.seed),
     };
     let params: Vec<String> = a.params.iter().map(|kv| format!(" --param {kv}")).collect();
+    // The flags that change what is saved, so that the command reproduces the model.
+    let mut flags = if p.experiment == Experiment::FetchTheKey {
+        format!(" --layout {}", p.layout.name())
+    } else {
+        params.concat()
+    };
+    if a.methods.trim() != "all" {
+        flags += &format!(" --methods {}", a.methods.trim());
+    }
+    if let Some(json) = &a.ppo {
+        flags += &format!(" --ppo '{json}'");
+    }
+    flags += &format!(" --save-seed {}", first.seed);
     let notes = format!(
-        "prrd experiment {} --seeds {} --scale {}{}: seed {}, acquisition by Algorithm 2 (masks m0=[1,1], m11=[1,0], m12=[0,1]){}; at the end {}",
+        "prrd experiment {} --seeds {} --scale {}{flags}: seed {}, acquisition by Algorithm 2 (masks m0=[1,1], m11=[1,0], m12=[0,1]){}; at the end {}",
         p.experiment.name(),
         a.seeds,
         a.scale,
-        if p.experiment == Experiment::FetchTheKey {
-            format!(" --layout {}", p.layout.name())
-        } else {
-            params.concat()
-        },
         first.seed,
         if tasks.len() == 3 { ", then the residual L1.3 (mask [0,0,1]) on the third task" } else { "" },
         evaluations.iter().map(|(t, g, s)| format!("{t} greedy {g:.2} sampled {s:.2}")).collect::<Vec<_>>().join(", ")

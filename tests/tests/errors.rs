@@ -123,7 +123,7 @@ async fn a_deadline_that_passes_in_the_queue_is_deadline_exceeded() {
     })
     .await;
     // Occupy the inference thread with a large batch, then queue a call with a short deadline.
-    let big = observations(5, 300_000, OBS);
+    let big = observations(5, 500_000, OBS);
     let mut p = d.policy().max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20);
     let busy = tokio::spawn(async move { p.get_actions(batch("key1", big)).await });
     // The big job is queued or running; a batch never holds it and another job.
@@ -132,9 +132,9 @@ async fn a_deadline_that_passes_in_the_queue_is_deadline_exceeded() {
     // tonic's client gives up by itself at the deadline (with CANCELLED); the daemon answers
     // shortly before it, so this is the daemon's answer.
     let mut short = tonic::Request::new(request("key1", &observations(6, 1, OBS)));
-    short.set_timeout(Duration::from_millis(500));
+    short.set_timeout(Duration::from_millis(200));
     assert_status(p.get_action(short).await, Code::DeadlineExceeded, &["deadline"]);
-    assert_eq!(busy.await.unwrap().unwrap().into_inner().actions.len(), 300_000);
+    assert_eq!(busy.await.unwrap().unwrap().into_inner().actions.len(), 500_000);
     let mut roomy = tonic::Request::new(request("key1", &observations(6, 1, OBS)));
     roomy.set_timeout(Duration::from_secs(10));
     assert!(p.get_action(roomy).await.is_ok());

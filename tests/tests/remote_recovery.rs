@@ -68,7 +68,7 @@ async fn after_a_sigkill_the_game_attaches_again_and_the_job_resumes_from_its_ch
     let token_file = data.path().join(prr_server::api::auth::ADMIN_TOKEN_FILE);
     let token = std::fs::read_to_string(&token_file).unwrap().trim().to_string();
     let mut jobs = training(&addr, &token).await;
-    let id = jobs.submit_job(scratch("cartpole", 2000, SLOW)).await.expect("SubmitJob").into_inner().id;
+    let id = jobs.submit_job(scratch("cartpole", 10_000, SLOW)).await.expect("SubmitJob").into_inner().id;
     let shared = Arc::new(Mutex::new(addr));
     let stop = Arc::new(AtomicBool::new(false));
     let game = reattaching_game(shared.clone(), token.clone(), id.clone(), stop.clone());

@@ -128,7 +128,8 @@ impl Maesn {
             .enumerate()
             .map(|(i, t)| TaskRunner::new(t, Stream::EnvSlot(i as u64).rng(seed)))
             .collect::<Result<Vec<_>>>()?;
-        let (obs_size, actions) = super::spaces(&runners)?;
+        let (obs_size, _) = super::spaces(&runners)?;
+        let actions = runners[0].actions;
         let sizes = [&[obs_size + cfg.latent_dim][..], &cfg.hidden, &[actions]].concat();
         let policy = net::init(&sizes, 0.01, &mut Stream::ModuleInit.rng(seed));
         let latents: Vec<Latent> = tasks.iter().map(|_| Latent::prior(cfg.latent_dim)).collect();
@@ -282,9 +283,9 @@ pub fn run(
     seed: u64,
     cfg: &MaesnConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<(Vec<Episode>, Evaluation)> {
+) -> Result<(Vec<Episode>, Evaluation, u64)> {
     let mut maesn = Maesn::new(train, seed, cfg)?;
-    let mut runner = super::test_runner(test, train.len(), seed, maesn.obs_size)?;
+    let mut runner = super::test_runner(test, train.len(), seed, (maesn.obs_size, maesn.runners[0].space))?;
     maesn.meta_train(meta_episodes, tick);
     let (out, policy, (mu, sigma)) = maesn.adapt(&mut runner, episodes, tick);
     let (mut z, mut episode, mut input) = (mu.clone(), None, Vec::new());
@@ -301,7 +302,8 @@ pub fn run(
         input.extend_from_slice(&z);
         super::pick(&policy.forward_vec(&input, 1), greedy, rng)
     })?;
-    Ok((out, evaluation))
+    let steps = maesn.runners.iter().map(|r| r.steps).sum::<u64>() + runner.steps;
+    Ok((out, evaluation, steps))
 }
 
 #[cfg(test)]

@@ -74,7 +74,8 @@ impl Maml {
             .enumerate()
             .map(|(i, t)| TaskRunner::new(t, Stream::EnvSlot(i as u64).rng(seed)))
             .collect::<Result<Vec<_>>>()?;
-        let (obs_size, actions) = super::spaces(&runners)?;
+        let (obs_size, _) = super::spaces(&runners)?;
+        let actions = runners[0].actions;
         let sizes = [&[obs_size][..], &cfg.hidden, &[actions]].concat();
         let params = net::init(&sizes, 0.01, &mut Stream::ModuleInit.rng(seed));
         let opt = Adam::new(&params.iter().map(|p| (p, 1.0)).collect::<Vec<_>>());
@@ -172,15 +173,16 @@ pub fn run(
     seed: u64,
     cfg: &MamlConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<(Vec<Episode>, Evaluation)> {
+) -> Result<(Vec<Episode>, Evaluation, u64)> {
     let mut maml = Maml::new(train, seed, cfg)?;
-    let mut runner = super::test_runner(test, train.len(), seed, maml.obs_size)?;
+    let mut runner = super::test_runner(test, train.len(), seed, (maml.obs_size, maml.runners[0].space))?;
     maml.meta_train(meta_episodes, tick);
     let (out, policy) = maml.adapt(&mut runner, episodes, tick);
     let evaluation = super::evaluate_policy(&test.env, seed, eval, |obs, _, _, greedy, rng| {
         super::pick(&policy.forward_vec(obs, 1), greedy, rng)
     })?;
-    Ok((out, evaluation))
+    let steps = maml.runners.iter().map(|r| r.steps).sum::<u64>() + runner.steps;
+    Ok((out, evaluation, steps))
 }
 
 #[cfg(test)]

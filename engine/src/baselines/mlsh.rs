@@ -7,17 +7,25 @@
 //! loss, GAE with lambda 0.98), each network with its own critic. The new task gets a new master;
 //! the sub-policies are kept and fine-tuned in the joint phase.
 //!
+//! Sub-policies act in the tasks' action space: logits over discrete actions (FetchTheKey), or,
+//! for continuous actions (SwimmerGather), the means of a diagonal Gaussian with a learned
+//! state-independent log-std per sub-policy, as openai/mlsh's policies are; the sampled action
+//! is given to the environment as drawn (SwimmerGather clips the torque itself), as the engine's
+//! PPO does. The master always picks a sub-policy from logits.
+//!
 //! A mini-episode here is `mini_episode` whole episodes rather than the reference's fixed
 //! number of steps, so that the budgets count episodes as the paper's do. An episode's end (goal
 //! or step limit) ends its GAE trace.
 use super::net::{self, TaskRunner};
-use super::stacked::{ActorCritics, MemberBatch, PpoStep};
+use super::stacked::{ActorCritics, Head, MemberBatch, PpoStep};
 use crate::env::Rng;
 use crate::error::Result;
 use crate::evaluate::Evaluation;
 use crate::mlp::Mlp;
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
+use crate::space::{Action, ActionSpace};
+use crate::stack::Distribution;
 use rand::Rng as _;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
@@ -34,7 +42,8 @@ pub struct MlshConfig {
     /// Number of sub-policies (the paper: four skills).
     pub subs: usize,
     /// Steps between two picks of the master. 10: a room is 5x5 cells, so a pick lasts about
-    /// one crossing of a room (to its key or its door), the granularity of a FetchTheKey skill.
+    /// one crossing of a room (to its key or its door), the granularity of a FetchTheKey skill
+    /// (SwimmerGather's protocol sets its own: see `runner::Protocol::swimmer_gather`).
     pub macro_duration: usize,
     /// Probability that a pick is uniform instead of the master's (the reference: 0.1).
     pub random_pick: f64,
@@ -97,7 +106,7 @@ fn member_batch(
     epochs: usize,
     rng: &mut Rng,
 ) -> MemberBatch {
-    let n = s.actions.len();
+    let n = s.logp.len();
     let mut orders = Vec::new();
     if n > 0 {
         let mut idx: Vec<usize> = (0..n).collect();
@@ -129,7 +138,9 @@ fn normalised(xs: &[f32]) -> Vec<f32> {
 #[derive(Clone, Debug, Default)]
 pub struct Samples {
     obs: Vec<f32>,
-    actions: Vec<i64>,
+    /// The actions, row after row: a discrete action (or the master's pick) as its index, a
+    /// continuous one as its numbers.
+    actions: Vec<f32>,
     logp: Vec<f32>,
     values: Vec<f32>,
     rewards: Vec<f32>,
@@ -138,9 +149,12 @@ pub struct Samples {
 }
 
 impl Samples {
-    fn push(&mut self, obs: &[f32], action: usize, logp: f32, value: f32) {
+    fn push(&mut self, obs: &[f32], action: &Action, logp: f32, value: f32) {
         self.obs.extend_from_slice(obs);
-        self.actions.push(action as i64);
+        match action {
+            Action::Discrete(i) => self.actions.push(*i as f32),
+            Action::Continuous(x) => self.actions.extend_from_slice(x),
+        }
         self.logp.push(logp);
         self.values.push(value);
         self.rewards.push(0.0);
@@ -166,11 +180,11 @@ impl Samples {
 
     /// The samples at `rows`, in order (rewards and episode ends are left out: the advantages
     /// are traced before).
-    fn select(&self, rows: &[usize], obs_size: usize) -> Samples {
+    fn select(&self, rows: &[usize], obs_size: usize, action_width: usize) -> Samples {
         let mut s = Samples::default();
         for &i in rows {
             s.obs.extend_from_slice(&self.obs[i * obs_size..(i + 1) * obs_size]);
-            s.actions.push(self.actions[i]);
+            s.actions.extend_from_slice(&self.actions[i * action_width..(i + 1) * action_width]);
             s.logp.push(self.logp[i]);
             s.values.push(self.values[i]);
         }
@@ -206,11 +220,22 @@ pub struct Mlsh {
 }
 
 impl Mlsh {
-    /// A master and `cfg.subs` fresh sub-policies for observations of `obs_size` and `actions`.
-    pub fn new(obs_size: usize, actions: usize, seed: u64, cfg: &MlshConfig) -> Self {
+    /// A master and `cfg.subs` fresh sub-policies for observations of `obs_size` and actions
+    /// in `space`.
+    pub fn new(obs_size: usize, space: ActionSpace, seed: u64, cfg: &MlshConfig) -> Self {
         tch::set_num_threads(1);
         let mut init_rng = Stream::ModuleInit.rng(seed);
-        let subs = actor_critics(cfg.subs, obs_size, actions, &cfg.hidden, &mut init_rng);
+        let (outputs, head) = match space {
+            ActionSpace::Discrete { n } => (n, Head::Categorical),
+            ActionSpace::Continuous { dim } => (dim, Head::Gaussian { dims: dim }),
+        };
+        let subs = ActorCritics::new(
+            cfg.subs,
+            &sizes(obs_size, &cfg.hidden, outputs),
+            &sizes(obs_size, &cfg.hidden, 1),
+            head,
+            &mut init_rng,
+        );
         let master = actor_critics(1, obs_size, cfg.subs, &cfg.hidden, &mut init_rng);
         Mlsh { master, subs, cfg: cfg.clone(), obs_size, init_rng, rng: Stream::Policy.rng(seed) }
     }
@@ -224,38 +249,48 @@ impl Mlsh {
     /// Plays `n` episodes on `runner`: the master picks every `macro_duration` steps.
     pub fn play(&mut self, runner: &mut TaskRunner, n: usize) -> Rollout {
         let master = self.master.member(0);
-        let subs: Vec<(Mlp, Mlp)> = (0..self.subs.len()).map(|k| self.subs.member(k)).collect();
+        let subs = self.sub_policies();
         let (cfg, rng) = (&self.cfg, &mut self.rng);
         let mut r = Rollout::default();
         for _ in 0..n {
             let (mut sub, mut picks) = (0usize, Vec::new());
-            let trajectory = runner.episode(|obs, t| {
+            let rewards = runner.play(|obs, t| {
                 if t % cfg.macro_duration == 0 {
                     let (choice, logp) = net::sample(&master.0.forward_vec(obs, 1), rng);
                     sub = if rng.random::<f64>() < cfg.random_pick { rng.random_range(0..cfg.subs) } else { choice };
                     let logp = if sub == choice { logp } else { log_prob_of(&master.0, obs, sub) };
-                    r.master.push(obs, sub, logp, master.1.forward_vec(obs, 1)[0]);
+                    r.master.push(obs, &Action::Discrete(sub), logp, master.1.forward_vec(obs, 1)[0]);
                     picks.push(t);
                 }
-                let (a, logp) = net::sample(&subs[sub].0.forward_vec(obs, 1), rng);
-                r.steps.push(obs, a, logp, subs[sub].1.forward_vec(obs, 1)[0]);
+                let (a, logp) = subs[sub].sample(obs, rng);
+                r.steps.push(obs, &a, logp, subs[sub].critic.forward_vec(obs, 1)[0]);
                 r.acting.push(sub);
                 a
             });
             // Rewards go to the steps, and to the master's pick that was acting.
-            let first = r.steps.rewards.len() - trajectory.rewards.len();
-            r.steps.rewards[first..].copy_from_slice(&trajectory.rewards);
+            let first = r.steps.rewards.len() - rewards.len();
+            r.steps.rewards[first..].copy_from_slice(&rewards);
             let first_pick = r.master.rewards.len() - picks.len();
-            for (t, rew) in trajectory.rewards.iter().enumerate() {
+            for (t, rew) in rewards.iter().enumerate() {
                 r.master.rewards[first_pick + t / cfg.macro_duration] += rew;
             }
             for last in [r.steps.last.last_mut(), r.master.last.last_mut()].into_iter().flatten() {
                 *last = true;
             }
-            r.episodes.push(trajectory.record(0));
+            r.episodes.push(Episode { task: 0, ret: rewards.iter().sum(), length: rewards.len() as u32 });
             r.picks.push(picks);
         }
         r
+    }
+
+    /// Every sub-policy as plain-Rust networks (the fast path for rollouts).
+    pub fn sub_policies(&self) -> Vec<SubPolicy> {
+        (0..self.subs.len())
+            .map(|k| {
+                let (actor, critic) = self.subs.member(k);
+                SubPolicy { actor, critic, log_std: self.subs.log_std(k), head: self.subs.head() }
+            })
+            .collect()
     }
 
     /// One mini-episode of `n` episodes: the master is updated, the sub-policies too when
@@ -269,10 +304,11 @@ impl Mlsh {
         if joint {
             // Advantages are traced along each episode, whichever sub-policy acted.
             let (adv, ret) = r.steps.gae(cfg.gamma, cfg.gae_lambda);
+            let width = self.subs.head().action_width();
             let batches: Vec<MemberBatch> = (0..self.subs.len())
                 .map(|k| {
                     let rows: Vec<usize> = (0..r.acting.len()).filter(|&i| r.acting[i] == k).collect();
-                    let s = r.steps.select(&rows, obs);
+                    let s = r.steps.select(&rows, obs, width);
                     let (a, g): (Vec<f32>, Vec<f32>) = rows.iter().map(|&i| (adv[i], ret[i])).unzip();
                     let minibatch = rows.len().div_ceil(cfg.sub_minibatches.max(1));
                     member_batch(&s, (&a, &g), minibatch, cfg.epochs, &mut self.rng)
@@ -306,10 +342,57 @@ impl Mlsh {
     }
 }
 
+/// A sub-policy's networks, copied out of the stacked parameters.
+pub struct SubPolicy {
+    /// Logits, or the Gaussian's means.
+    pub actor: Mlp,
+    /// The value.
+    pub critic: Mlp,
+    /// The Gaussian's log-std (empty for logits).
+    pub log_std: Vec<f32>,
+    /// Which of the two the actor gives.
+    pub head: Head,
+}
+
+impl SubPolicy {
+    /// The action distribution's output at `obs`.
+    fn distribution<'a>(&'a self, out: &'a [f32]) -> Distribution<'a> {
+        match self.head {
+            Head::Categorical => Distribution::Categorical { logits: out },
+            Head::Gaussian { .. } => Distribution::Gaussian { mean: out, log_std: &self.log_std },
+        }
+    }
+
+    /// An action sampled at `obs`, with its log-probability.
+    pub fn sample(&self, obs: &[f32], rng: &mut Rng) -> (Action, f32) {
+        let out = self.actor.forward_vec(obs, 1);
+        if self.head == Head::Categorical {
+            // The draws of a categorical sample, as every baseline takes them.
+            let (a, logp) = net::sample(&out, rng);
+            return (Action::Discrete(a), logp);
+        }
+        let d = self.distribution(&out);
+        let a = d.sample(rng);
+        let logp = d.log_prob(&a);
+        (a, logp)
+    }
+
+    /// The most likely action at `obs` when `greedy`, else a sampled one.
+    pub fn act(&self, obs: &[f32], greedy: bool, rng: &mut Rng) -> Action {
+        let out = self.actor.forward_vec(obs, 1);
+        let d = self.distribution(&out);
+        if greedy { d.mode() } else { d.sample(rng) }
+    }
+}
+
+/// The layer sizes of a network from `obs_size` inputs through `hidden` to `outputs`.
+fn sizes(obs_size: usize, hidden: &[usize], outputs: usize) -> Vec<usize> {
+    [&[obs_size][..], hidden, &[outputs]].concat()
+}
+
 /// `k` actor-critics over `obs_size` observations with `outputs` logits.
 fn actor_critics(k: usize, obs_size: usize, outputs: usize, hidden: &[usize], rng: &mut Rng) -> ActorCritics {
-    let sizes = |out: usize| [&[obs_size][..], hidden, &[out]].concat();
-    ActorCritics::new(k, &sizes(outputs), &sizes(1), rng)
+    ActorCritics::new(k, &sizes(obs_size, hidden, outputs), &sizes(obs_size, hidden, 1), Head::Categorical, rng)
 }
 
 /// The PPO settings of an update with learning rate `lr`.
@@ -335,15 +418,15 @@ pub fn run(
     seed: u64,
     cfg: &MlshConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<(Vec<Episode>, Evaluation)> {
+) -> Result<(Vec<Episode>, Evaluation, u64)> {
     let mut runners = train
         .iter()
         .enumerate()
-        .map(|(i, t)| TaskRunner::new(t, Stream::EnvSlot(i as u64).rng(seed)))
+        .map(|(i, t)| TaskRunner::any_space(t, Stream::EnvSlot(i as u64).rng(seed)))
         .collect::<Result<Vec<_>>>()?;
-    let (obs_size, actions) = super::spaces(&runners)?;
-    let mut test = super::test_runner(test_task, train.len(), seed, obs_size)?;
-    let mut mlsh = Mlsh::new(obs_size, actions, seed, cfg);
+    let (obs_size, space) = super::spaces(&runners)?;
+    let mut test = super::test_runner(test_task, train.len(), seed, (obs_size, space))?;
+    let mut mlsh = Mlsh::new(obs_size, space, seed, cfg);
     let mut task_rng = Stream::EnvSlot(train.len() as u64 + 1).rng(seed);
     let mut done = 0u64;
     while done < meta_episodes {
@@ -352,15 +435,16 @@ pub fn run(
     }
     let out = mlsh.train_master(&mut test, episodes, false, tick);
     let master = mlsh.master.member(0).0;
-    let subs: Vec<Mlp> = (0..mlsh.subs.len()).map(|k| mlsh.subs.member(k).0).collect();
+    let subs = mlsh.sub_policies();
     let mut sub = 0;
-    let evaluation = super::evaluate_policy(&test_task.env, seed, eval, |obs, _, t, greedy, rng| {
+    let evaluation = crate::evaluate::evaluate_policy(&test_task.env, seed, eval, |obs, _, t, greedy, rng| {
         if t % cfg.macro_duration as u64 == 0 {
             sub = super::pick(&master.forward_vec(obs, 1), greedy, rng);
         }
-        super::pick(&subs[sub].forward_vec(obs, 1), greedy, rng)
+        Ok(subs[sub].act(obs, greedy, rng))
     })?;
-    Ok((out, evaluation))
+    let steps = runners.iter().map(|r| r.steps).sum::<u64>() + test.steps;
+    Ok((out, evaluation, steps))
 }
 
 #[cfg(test)]
@@ -382,7 +466,7 @@ mod tests {
 
     fn setup(seed: u64) -> (Mlsh, TaskRunner) {
         let runner = TaskRunner::new(&key(1), Stream::EnvSlot(0).rng(seed)).unwrap();
-        (Mlsh::new(runner.obs_size, runner.actions, seed, &tiny()), runner)
+        (Mlsh::new(runner.obs_size, runner.space, seed, &tiny()), runner)
     }
 
     #[test]
@@ -432,6 +516,85 @@ mod tests {
         m.reset_master();
         assert_ne!(m.master.bits(0), master1);
         assert_eq!(subs_bits(&m), subs2);
+    }
+
+    /// SwimmerGather with `green` balls and no red ones, 30-step episodes.
+    fn swimmer(green: usize) -> TaskEnv {
+        let env = crate::env::EnvSpec::new(crate::env::swimmer_gather::ID)
+            .with("green", green)
+            .with("red", 0)
+            .with("max_steps", 30);
+        TaskEnv { name: format!("g{green}"), env }
+    }
+
+    #[test]
+    fn gaussian_sub_policies_act_in_a_continuous_space_and_learn_their_log_std() {
+        let mut runner = TaskRunner::any_space(&swimmer(20), Stream::EnvSlot(0).rng(3)).unwrap();
+        let mut m = Mlsh::new(runner.obs_size, runner.space, 3, &tiny());
+        assert_eq!(m.subs.head(), Head::Gaussian { dims: 2 });
+        assert_eq!(m.master.head(), Head::Categorical, "the master picks a sub-policy");
+        let subs = m.sub_policies();
+        assert!(subs.iter().all(|s| s.log_std == [0.0, 0.0]), "the log-std starts at 0 (std 1)");
+        let r = m.play(&mut runner, 2);
+        let steps: usize = r.episodes.iter().map(|e| e.length as usize).sum();
+        assert_eq!(steps, 60);
+        assert_eq!(r.steps.actions.len(), 2 * steps, "two numbers per action");
+        assert_eq!(r.master.actions.len(), 2 * 10, "a pick every 3 steps of 30");
+        // Each step's log-probability is the acting sub-policy's Gaussian density of the action.
+        let width = r.steps.obs.len() / steps;
+        for i in 0..steps {
+            let (obs, a) = (&r.steps.obs[i * width..(i + 1) * width], &r.steps.actions[2 * i..2 * i + 2]);
+            let sub = &subs[r.acting[i]];
+            let mean = sub.actor.forward_vec(obs, 1);
+            let want =
+                Distribution::Gaussian { mean: &mean, log_std: &sub.log_std }.log_prob(&Action::Continuous(a.to_vec()));
+            assert!((r.steps.logp[i] - want).abs() < 1e-5, "step {i}: {} against {want}", r.steps.logp[i]);
+        }
+        // Sampled with std 1 around means near 0 (an output gain of 0.01): spread actions.
+        let spread = r.steps.actions.iter().map(|x| x * x).sum::<f32>() / r.steps.actions.len() as f32;
+        assert!((0.5..2.0).contains(&spread), "mean square action {spread}");
+        // Warm-up leaves the sub-policies (their log-std too); the joint phase moves the log-std
+        // of every sub-policy that acted.
+        let log_stds = |m: &Mlsh| (0..m.subs.len()).map(|k| m.subs.log_std(k)).collect::<Vec<_>>();
+        let before = log_stds(&m);
+        m.mini_episode(&mut runner, 2, false);
+        assert_eq!(log_stds(&m), before);
+        let r = m.mini_episode(&mut runner, 2, true);
+        for (k, ls) in log_stds(&m).iter().enumerate() {
+            assert_eq!(ls != &before[k], r.acting.contains(&k), "sub-policy {k}: {ls:?}");
+        }
+        // Greedy play is the mean, sampled play is not.
+        let obs = &r.steps.obs[..width];
+        let sub = &m.sub_policies()[0];
+        let mean = sub.actor.forward_vec(obs, 1);
+        let mut rng = Stream::Policy.rng(0);
+        assert_eq!(sub.act(obs, true, &mut rng), Action::Continuous(mean.clone()));
+        assert_ne!(sub.act(obs, false, &mut rng), Action::Continuous(mean));
+    }
+
+    #[test]
+    fn a_continuous_run_is_deterministic_and_refuses_a_discrete_new_task() {
+        let cfg = MlshConfig { macro_duration: 5, ..tiny() };
+        let run_it = |seed| run(&[swimmer(22), swimmer(20)], &swimmer(18), (4, 3, 2), seed, &cfg, &|_| {}).unwrap();
+        let a = run_it(4);
+        assert_eq!(a.0.len(), 3);
+        assert!(a.0.iter().all(|e| e.length == 30), "{:?}", a.0);
+        assert_eq!(a.1.episodes, 2);
+        assert_eq!(a.2, (4 + 3) * 30, "the steps of meta-training and of the new task");
+        assert_eq!(a, run_it(4));
+        // The returns of so short episodes are mostly 0: determinism is shown on what learned.
+        let learned = |seed| {
+            let mut runner = TaskRunner::any_space(&swimmer(20), Stream::EnvSlot(0).rng(seed)).unwrap();
+            let mut m = Mlsh::new(runner.obs_size, runner.space, seed, &cfg);
+            m.mini_episode(&mut runner, 2, true);
+            ((0..m.subs.len()).map(|k| m.subs.bits(k)).collect::<Vec<_>>(), m.master.bits(0))
+        };
+        assert_eq!(learned(4), learned(4));
+        assert_ne!(learned(4), learned(5));
+        let err = run(&[swimmer(22)], &key(3), (1, 1, 1), 0, &cfg, &|_| {}).unwrap_err();
+        assert!(matches!(err, crate::error::Error::FailedPrecondition(ref r) if r.contains("observation")), "{err}");
+        let err = run(&[swimmer(22), key(1)], &key(3), (1, 1, 1), 0, &cfg, &|_| {}).unwrap_err();
+        assert!(matches!(err, crate::error::Error::FailedPrecondition(ref r) if r.contains("key1")), "{err}");
     }
 
     #[test]

@@ -15,7 +15,7 @@ use crate::error::{Error, Result};
 use crate::evaluate::{self, Evaluation};
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
-use crate::space::Action;
+use crate::space::{Action, ActionSpace};
 use crate::stack::Distribution;
 
 pub mod maesn;
@@ -130,8 +130,9 @@ pub struct Budgets {
 }
 
 /// Runs baseline `method` (MLSH, MAML or MAESN): meta-training on `train` for `budgets.meta`
-/// episodes, then `budgets.test` on `test`; returns those episodes and the evaluation of the
-/// final policy on `test` ([`evaluate_policy`]). `tick` hears of every episode played. A
+/// episodes, then `budgets.test` on `test`; returns those episodes, the evaluation of the
+/// final policy on `test` ([`evaluate_policy`]) and the environment steps of both phases (the
+/// evaluation's not counted, as for the PRR methods). `tick` hears of every episode played. A
 /// transfer method is refused (the experiment runs those through [`TransferKind::run`]).
 pub fn run(
     method: Method,
@@ -141,7 +142,7 @@ pub fn run(
     seed: u64,
     cfg: &BaselineConfig,
     tick: &(dyn Fn(u64) + Sync),
-) -> Result<(Vec<Episode>, Evaluation)> {
+) -> Result<(Vec<Episode>, Evaluation, u64)> {
     let Budgets { meta: meta_episodes, test: episodes, eval } = budgets;
     if train.is_empty() {
         return Err(Error::param("tasks", "a baseline needs at least one training task"));
@@ -182,28 +183,34 @@ pub fn pick(logits: &[f32], greedy: bool, rng: &mut Rng) -> usize {
     }
 }
 
-/// The observation size and action count the runners share (refused when they differ).
-fn spaces(runners: &[TaskRunner]) -> Result<(usize, usize)> {
+/// The observation size and action space the runners share (refused when they differ).
+fn spaces(runners: &[TaskRunner]) -> Result<(usize, ActionSpace)> {
     let first = runners.first().ok_or_else(|| Error::param("tasks", "no task"))?;
     for r in runners {
-        if (r.obs_size, r.actions) != (first.obs_size, first.actions) {
+        if (r.obs_size, r.space) != (first.obs_size, first.space) {
             return Err(Error::FailedPrecondition(format!(
-                "task {} has {} observation numbers and {} actions; task {} has {} and {}",
-                r.task.name, r.obs_size, r.actions, first.task.name, first.obs_size, first.actions
+                "task {} has {} observation numbers and actions {:?}; task {} has {} and {:?}",
+                r.task.name, r.obs_size, r.space, first.task.name, first.obs_size, first.space
             )));
         }
     }
-    Ok((first.obs_size, first.actions))
+    Ok((first.obs_size, first.space))
 }
 
 /// The runner of the new task (environment slot `slot`), checked against the training tasks'
-/// observation size.
-fn test_runner(test: &TaskEnv, slot: usize, seed: u64, obs_size: usize) -> Result<TaskRunner> {
-    let r = TaskRunner::new(test, Stream::EnvSlot(slot as u64).rng(seed))?;
+/// observation size and action space.
+fn test_runner(test: &TaskEnv, slot: usize, seed: u64, (obs_size, space): (usize, ActionSpace)) -> Result<TaskRunner> {
+    let r = TaskRunner::any_space(test, Stream::EnvSlot(slot as u64).rng(seed))?;
     if r.obs_size != obs_size {
         return Err(Error::FailedPrecondition(format!(
             "the new task {} has {} observation numbers; the training tasks {obs_size}",
             test.name, r.obs_size
+        )));
+    }
+    if r.space != space {
+        return Err(Error::FailedPrecondition(format!(
+            "the new task {} has actions {:?}; the training tasks {space:?}",
+            test.name, r.space
         )));
     }
     Ok(r)

@@ -88,38 +88,67 @@ pub struct TaskRunner {
     rng: Rng,
     /// The observation size.
     pub obs_size: usize,
-    /// Number of discrete actions.
+    /// Number of discrete actions (0 for a continuous space).
     pub actions: usize,
+    /// The action space.
+    pub space: ActionSpace,
+    /// Environment steps played so far.
+    pub steps: u64,
 }
 
 impl TaskRunner {
-    /// The environment of `task`, its resets drawn from `rng`; only discrete action spaces.
+    /// The environment of `task`, its resets drawn from `rng`; only discrete action spaces
+    /// (MAML's and MAESN's policies are categorical).
     pub fn new(task: &TaskEnv, rng: Rng) -> Result<Self> {
-        let env = task.env.make()?;
-        let ActionSpace::Discrete { n } = env.action_space() else {
+        let r = Self::any_space(task, rng)?;
+        if r.actions == 0 {
             return Err(Error::FailedPrecondition(format!(
-                "task {}: the meta-learning baselines need a discrete action space",
+                "task {}: this meta-learning baseline needs a discrete action space",
                 task.name
             )));
-        };
-        Ok(TaskRunner { task: task.clone(), obs_size: env.observation_size(), env, rng, actions: n })
+        }
+        Ok(r)
     }
 
-    /// Plays one episode, `act(observation, step)` choosing every action.
-    pub fn episode(&mut self, mut act: impl FnMut(&[f32], usize) -> usize) -> Trajectory {
+    /// The environment of `task`, its resets drawn from `rng`, whatever its action space (MLSH:
+    /// categorical or Gaussian sub-policies).
+    pub fn any_space(task: &TaskEnv, rng: Rng) -> Result<Self> {
+        let env = task.env.make()?;
+        let space = env.action_space();
+        let actions = match space {
+            ActionSpace::Discrete { n } => n,
+            ActionSpace::Continuous { .. } => 0,
+        };
+        Ok(TaskRunner { task: task.clone(), obs_size: env.observation_size(), env, rng, actions, space, steps: 0 })
+    }
+
+    /// Plays one episode, `act(observation, step)` choosing every action; returns the rewards.
+    pub fn play(&mut self, mut act: impl FnMut(&[f32], usize) -> Action) -> Vec<f32> {
         let mut obs = vec![0.0f32; self.obs_size];
         self.env.reset(&mut self.rng, &mut obs);
-        let mut t = Trajectory::default();
+        let mut rewards = Vec::new();
         loop {
-            let a = act(&obs, t.actions.len());
-            t.obs.extend_from_slice(&obs);
-            let step = self.env.step(&Action::Discrete(a), &mut self.rng, &mut obs);
-            t.actions.push(a as i64);
-            t.rewards.push(step.reward);
+            let a = act(&obs, rewards.len());
+            let step = self.env.step(&a, &mut self.rng, &mut obs);
+            self.steps += 1;
+            rewards.push(step.reward);
             if step.terminated || step.truncated {
-                return t;
+                return rewards;
             }
         }
+    }
+
+    /// Plays one episode of discrete actions, `act(observation, step)` choosing every action.
+    pub fn episode(&mut self, mut act: impl FnMut(&[f32], usize) -> usize) -> Trajectory {
+        let mut t = Trajectory::default();
+        let (obs, actions) = (&mut t.obs, &mut t.actions);
+        t.rewards = self.play(|o, step| {
+            let a = act(o, step);
+            obs.extend_from_slice(o);
+            actions.push(a as i64);
+            Action::Discrete(a)
+        });
+        t
     }
 
     /// Plays `n` episodes with the policy `mlp` (actions sampled from `rng`), optionally with

@@ -36,6 +36,12 @@ pub enum Experiment {
 /// SwimmerGather's three tasks, (green, red): the paper's section 4.2.
 pub const GATHER_TASKS: [(usize, usize); 3] = [(22, 0), (20, 3), (18, 5)];
 
+/// Steps between two picks of MLSH's master on SwimmerGather: 50 steps, 2.5 s of swimming. A
+/// skill of a swimmer is a way of swimming (ahead, turning one way or the other), which takes
+/// strokes to show: the engine's travelling-wave test swims at 0.25 Hz, so 2.5 s is a stroke
+/// and a half, where FetchTheKey's 10 steps (half a second here) would be a fraction of one.
+pub const SWIMMER_MACRO_DURATION: usize = 50;
+
 impl Experiment {
     /// Every experiment, in `prrd experiment`'s order.
     pub const ALL: [Experiment; 2] = [Experiment::FetchTheKey, Experiment::SwimmerGather];
@@ -139,10 +145,11 @@ impl Protocol {
     }
 
     /// The paper's SwimmerGather protocol (L0 20,000 episodes, L1.1 and L1.2 2000 each, 25,000
-    /// on 18/5) times `scale`, with the PRR and PPO methods (the baselines have discrete actions
-    /// only), `PpoConfig::continuous()`, the action as the torque (the environment's default
-    /// `torque_scale=1`: a std-1 Gaussian already bends the hinges to their limits) and 10
-    /// evaluation episodes (each up to 5000 steps).
+    /// on 18/5) times `scale`, with the PRR and PPO methods and MLSH (the paper's section 4.2
+    /// compares those; MAML and MAESN have discrete actions only), `PpoConfig::continuous()`,
+    /// the action as the torque (the environment's default `torque_scale=1`: a std-1 Gaussian
+    /// already bends the hinges to their limits), 10 evaluation episodes (each up to 5000
+    /// steps) and MLSH's master picking every [`SWIMMER_MACRO_DURATION`] steps.
     pub fn swimmer_gather(seeds: u64, scale: f64) -> Result<Self> {
         let s = |e: f64| ((e * scale).round() as u64).max(1);
         let base = Protocol::paper(seeds, scale)?;
@@ -154,9 +161,13 @@ impl Protocol {
             transfer_episodes: s(25_000.0),
             // MLSH has "the same number of learning episodes as PRR".
             meta_episodes: s(24_000.0),
-            methods: TransferKind::ALL.iter().map(|k| Method::Transfer(*k)).collect(),
+            methods: TransferKind::ALL.iter().map(|k| Method::Transfer(*k)).chain([Method::Mlsh]).collect(),
             ppo: PpoConfig::continuous(),
             eval_episodes: 10,
+            baselines: BaselineConfig {
+                mlsh: baselines::mlsh::MlshConfig { macro_duration: SWIMMER_MACRO_DURATION, ..Default::default() },
+                ..BaselineConfig::default()
+            },
             ..base
         })
     }
@@ -176,11 +187,11 @@ impl Protocol {
             self.task(i).env.make()?;
         }
         let continuous = self.experiment == Experiment::SwimmerGather;
-        if let Some(m) = self.methods.iter().find(|m| continuous && !matches!(m, Method::Transfer(_))) {
+        if let Some(m) = self.methods.iter().find(|m| continuous && matches!(m, Method::Maml | Method::Maesn)) {
             return Err(Error::param(
                 "methods",
                 format!(
-                    "{m}: the meta-learning baselines have discrete actions only; {} has continuous ones",
+                    "{m}: MAML and MAESN have discrete actions only; {} has continuous ones",
                     self.experiment.name()
                 ),
             ));
@@ -308,8 +319,8 @@ pub fn run_seed(p: &Protocol, seed: u64, tick: &(dyn Fn(u64) + Sync)) -> Result<
             let train = [p.task(1), p.task(2)];
             let budgets =
                 baselines::Budgets { meta: p.meta_episodes, test: p.transfer_episodes, eval: p.eval_episodes };
-            let (eps, evaluation) = baselines::run(method, &train, &task, budgets, s, &p.baselines, tick)?;
-            steps += eps.iter().map(|e| u64::from(e.length)).sum::<u64>();
+            let (eps, evaluation, played) = baselines::run(method, &train, &task, budgets, s, &p.baselines, tick)?;
+            steps += played;
             transfer.push((method, eps, WeightHistory::new()));
             at_end.push((method, evaluation, Vec::new()));
             lap(method.name());
@@ -555,6 +566,15 @@ mod tests {
         p.ppo = PpoConfig { num_envs: 2, num_steps: 16, epochs: 1, minibatches: 2, hidden: vec![8], ..p.ppo };
         p.env_params.insert("max_steps".into(), "16".into());
         p.eval_episodes = 2;
+        p.baselines.mlsh = baselines::mlsh::MlshConfig {
+            hidden: vec![8],
+            macro_duration: 5,
+            warmup: 1,
+            joint: 1,
+            mini_episode: 2,
+            epochs: 1,
+            ..p.baselines.mlsh
+        };
         p.workers = workers;
         p
     }
@@ -563,7 +583,12 @@ mod tests {
     fn swimmer_gather_protocol_is_the_papers() {
         let p = Protocol::swimmer_gather(3, 1.0).unwrap();
         assert_eq!((p.l0_episodes, p.l11_episodes, p.l12_episodes, p.transfer_episodes), (20_000, 2000, 2000, 25_000));
-        assert_eq!(p.episodes_per_seed(), 24_000 + 4 * 25_000);
+        // The acquisition, four PRR/PPO methods, MLSH meta-trained on as many episodes as PRR's
+        // acquisition had ("MLSH has the same number of learning episodes as PRR").
+        assert_eq!(p.methods.last(), Some(&Method::Mlsh));
+        assert_eq!(p.meta_episodes, 24_000);
+        assert_eq!(p.episodes_per_seed(), 24_000 + 5 * 25_000 + 24_000);
+        assert_eq!(p.baselines.mlsh.macro_duration, SWIMMER_MACRO_DURATION);
         assert_eq!(p.ppo, PpoConfig::continuous());
         let names: Vec<String> = (1..=3).map(|i| p.task(i).name).collect();
         assert_eq!(names, ["g22-r0", "g20-r3", "g18-r5"]);
@@ -571,8 +596,14 @@ mod tests {
         assert_eq!((t3.params["green"].as_str(), t3.params["red"].as_str()), ("18", "5"));
         assert!(!t3.params.contains_key("torque_scale"), "the action is the torque");
         p.check().unwrap();
-        let with_mlsh = Protocol { methods: vec![Method::Transfer(TransferKind::Residual), Method::Mlsh], ..p.clone() };
-        assert!(matches!(with_mlsh.check(), Err(Error::InvalidParameter { ref name, .. }) if name == "methods"));
+        for m in [Method::Maml, Method::Maesn] {
+            let with = Protocol { methods: vec![Method::Transfer(TransferKind::Residual), m], ..p.clone() };
+            let err = with.check().unwrap_err();
+            assert!(
+                matches!(&err, Error::InvalidParameter { name, reason } if name == "methods" && reason.contains(m.name())),
+                "{err}"
+            );
+        }
         let mut bad = p.clone();
         bad.env_params.insert("max_steps".into(), "0".into());
         assert!(matches!(run_all(&bad, &|_| {}), Err(Error::InvalidParameter { ref name, .. }) if name == "max_steps"));
@@ -584,8 +615,10 @@ mod tests {
     fn swimmer_gather_runs_deterministically_and_reports_every_method() {
         let a = run_all(&tiny_swimmer(2), &|_| {}).unwrap();
         let b = run_all(&tiny_swimmer(1), &|_| {}).unwrap();
+        assert_eq!(a[0].transfer.last().map(|t| t.0), Some(Method::Mlsh), "MLSH runs on SwimmerGather");
         for (x, y) in a.iter().zip(&b) {
             assert_eq!((x.seed, &x.stack, &x.residual), (y.seed, &y.stack, &y.residual));
+            assert_eq!(x.at_end, y.at_end);
             assert_eq!(
                 x.transfer.iter().map(|t| &t.1).collect::<Vec<_>>(),
                 y.transfer.iter().map(|t| &t.1).collect::<Vec<_>>()

@@ -55,8 +55,8 @@ pub struct ExperimentArgs {
     #[arg(long)]
     pub workers: Option<usize>,
     /// The methods to run on task 3, comma-separated, in report order: prr, prr-weights-only,
-    /// prr-l0-only, ppo-scratch, mlsh, maml, maesn, `all` (SwimmerGather: the baselines have
-    /// discrete actions only, so `all` is its four PRR and PPO methods), or `none` (the
+    /// prr-l0-only, ppo-scratch, mlsh, maml, maesn, `all` (SwimmerGather: MAML and MAESN have
+    /// discrete actions only, so `all` is its four PRR and PPO methods and MLSH), or `none` (the
     /// acquisition alone, with its stack's evaluation).
     #[arg(long, default_value = "all")]
     pub methods: String,

@@ -154,13 +154,28 @@ async fn served_gaussian_means_with_input_normalisation_equal_the_engine() {
     }
 }
 
-/// `models/swimmer-gather/1`, what `make run` serves next to FetchTheKey: every task's served
-/// means, on observations the environment of its provenance produces, equal the engine's within
-/// 1e-5, and are 2 continuous numbers.
+/// `models/swimmer-gather/1` and `2`, what `make run` serves next to FetchTheKey: every task's
+/// served means, on observations the environment of its provenance produces, equal the engine's
+/// within 1e-5, and are 2 continuous numbers. Version 1's actions are in units of 50 torque
+/// (`torque_scale=50`), version 2's are torques (the environment's default).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shipped_swimmer_gather_serves_continuous_means_equal_to_the_engine() {
     let root = prr_tests::workspace().join("models");
-    let model = artifact::load(&root.join("swimmer-gather").join("1")).expect("models/swimmer-gather/1 ships");
+    let d = TestDaemon::start(&root, |_| {}).await;
+    let mut p = d.policy();
+    for (version, torque_scale) in [(1u32, Some("50")), (2, None)] {
+        let dir = root.join("swimmer-gather").join(version.to_string());
+        let model = artifact::load(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+        served_means_equal_the_engines(&mut p, &model, version, torque_scale).await;
+    }
+}
+
+async fn served_means_equal_the_engines(
+    p: &mut prr_proto::v1::policy_client::PolicyClient<tonic::transport::Channel>,
+    model: &artifact::Model,
+    version: u32,
+    torque_scale: Option<&str>,
+) {
     let stack = &model.stack;
     let tasks: Vec<&str> = stack.tasks.iter().map(|t| t.name.as_str()).collect();
     assert_eq!(tasks, ["g22-r0", "g20-r3", "g18-r5"]);
@@ -168,11 +183,9 @@ async fn shipped_swimmer_gather_serves_continuous_means_equal_to_the_engine() {
         (stack.observation_size, stack.action_space),
         (33, prr_engine::space::ActionSpace::Continuous { dim: 2 })
     );
-    let d = TestDaemon::start(&root, |_| {}).await;
-    let mut p = d.policy();
     for task in &stack.tasks {
         let spec = &model.provenance.environments[&task.name];
-        assert_eq!(spec.params.get("torque_scale").map(String::as_str), Some("50"), "{}", task.name);
+        assert_eq!(spec.params.get("torque_scale").map(String::as_str), torque_scale, "v{version} {}", task.name);
         // 20 observations of the task's own environment, stepped with the engine's means.
         let mut env = spec.make().unwrap();
         let mut rng = <prr_engine::env::Rng as rand::SeedableRng>::seed_from_u64(5);
@@ -190,7 +203,7 @@ async fn shipped_swimmer_gather_serves_continuous_means_equal_to_the_engine() {
         let r = p
             .get_actions(pb::GetActionsRequest {
                 model: "swimmer-gather".into(),
-                version: 0,
+                version,
                 task: task.name.clone(),
                 observations: obs.clone(),
                 include_distribution: false,
@@ -205,7 +218,7 @@ async fn shipped_swimmer_gather_serves_continuous_means_equal_to_the_engine() {
             assert_eq!(c.values.len(), 2);
             for (j, v) in c.values.iter().enumerate() {
                 let w = want[row * 2 + j];
-                assert!((v - w).abs() < 1e-5, "{} row {row}: served {v}, engine {w}", task.name);
+                assert!((v - w).abs() < 1e-5, "v{version} {} row {row}: served {v}, engine {w}", task.name);
             }
         }
     }

@@ -128,8 +128,8 @@ impl Maesn {
             .enumerate()
             .map(|(i, t)| TaskRunner::new(t, Stream::EnvSlot(i as u64).rng(seed)))
             .collect::<Result<Vec<_>>>()?;
-        let (obs_size, _) = super::spaces(&runners)?;
-        let actions = runners[0].actions;
+        let (obs_size, space) = super::spaces(&runners)?;
+        let actions = space.output_size();
         let sizes = [&[obs_size + cfg.latent_dim][..], &cfg.hidden, &[actions]].concat();
         let policy = net::init(&sizes, 0.01, &mut Stream::ModuleInit.rng(seed));
         let latents: Vec<Latent> = tasks.iter().map(|_| Latent::prior(cfg.latent_dim)).collect();

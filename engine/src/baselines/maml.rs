@@ -74,8 +74,8 @@ impl Maml {
             .enumerate()
             .map(|(i, t)| TaskRunner::new(t, Stream::EnvSlot(i as u64).rng(seed)))
             .collect::<Result<Vec<_>>>()?;
-        let (obs_size, _) = super::spaces(&runners)?;
-        let actions = runners[0].actions;
+        let (obs_size, space) = super::spaces(&runners)?;
+        let actions = space.output_size();
         let sizes = [&[obs_size][..], &cfg.hidden, &[actions]].concat();
         let params = net::init(&sizes, 0.01, &mut Stream::ModuleInit.rng(seed));
         let opt = Adam::new(&params.iter().map(|p| (p, 1.0)).collect::<Vec<_>>());

@@ -213,6 +213,8 @@ pub struct Mlsh {
     pub master: ActorCritics,
     /// The sub-policies over actions, one member each, updated together.
     pub subs: ActorCritics,
+    /// The tasks' action space.
+    space: ActionSpace,
     cfg: MlshConfig,
     obs_size: usize,
     init_rng: Rng,
@@ -225,19 +227,19 @@ impl Mlsh {
     pub fn new(obs_size: usize, space: ActionSpace, seed: u64, cfg: &MlshConfig) -> Self {
         tch::set_num_threads(1);
         let mut init_rng = Stream::ModuleInit.rng(seed);
-        let (outputs, head) = match space {
-            ActionSpace::Discrete { n } => (n, Head::Categorical),
-            ActionSpace::Continuous { dim } => (dim, Head::Gaussian { dims: dim }),
+        let head = match space {
+            ActionSpace::Discrete { .. } => Head::Categorical,
+            ActionSpace::Continuous { dim } => Head::Gaussian { dims: dim },
         };
         let subs = ActorCritics::new(
             cfg.subs,
-            &sizes(obs_size, &cfg.hidden, outputs),
+            &sizes(obs_size, &cfg.hidden, space.output_size()),
             &sizes(obs_size, &cfg.hidden, 1),
             head,
             &mut init_rng,
         );
         let master = actor_critics(1, obs_size, cfg.subs, &cfg.hidden, &mut init_rng);
-        Mlsh { master, subs, cfg: cfg.clone(), obs_size, init_rng, rng: Stream::Policy.rng(seed) }
+        Mlsh { master, subs, space, cfg: cfg.clone(), obs_size, init_rng, rng: Stream::Policy.rng(seed) }
     }
 
     /// A new master (fresh parameters and optimiser), as at the start of every meta-iteration.
@@ -288,7 +290,7 @@ impl Mlsh {
         (0..self.subs.len())
             .map(|k| {
                 let (actor, critic) = self.subs.member(k);
-                SubPolicy { actor, critic, log_std: self.subs.log_std(k), head: self.subs.head() }
+                SubPolicy { actor, critic, log_std: self.subs.log_std(k), space: self.space }
             })
             .collect()
     }
@@ -350,28 +352,20 @@ pub struct SubPolicy {
     pub critic: Mlp,
     /// The Gaussian's log-std (empty for logits).
     pub log_std: Vec<f32>,
-    /// Which of the two the actor gives.
-    pub head: Head,
+    /// The tasks' action space: the actor gives logits (discrete) or the Gaussian's means.
+    pub space: ActionSpace,
 }
 
 impl SubPolicy {
-    /// The action distribution's output at `obs`.
-    fn distribution<'a>(&'a self, out: &'a [f32]) -> Distribution<'a> {
-        match self.head {
-            Head::Categorical => Distribution::Categorical { logits: out },
-            Head::Gaussian { .. } => Distribution::Gaussian { mean: out, log_std: &self.log_std },
-        }
-    }
-
     /// An action sampled at `obs`, with its log-probability.
     pub fn sample(&self, obs: &[f32], rng: &mut Rng) -> (Action, f32) {
         let out = self.actor.forward_vec(obs, 1);
-        if self.head == Head::Categorical {
+        if let ActionSpace::Discrete { .. } = self.space {
             // The draws of a categorical sample, as every baseline takes them.
             let (a, logp) = net::sample(&out, rng);
             return (Action::Discrete(a), logp);
         }
-        let d = self.distribution(&out);
+        let d = Distribution::for_space(self.space, &out, &self.log_std);
         let a = d.sample(rng);
         let logp = d.log_prob(&a);
         (a, logp)
@@ -380,7 +374,7 @@ impl SubPolicy {
     /// The most likely action at `obs` when `greedy`, else a sampled one.
     pub fn act(&self, obs: &[f32], greedy: bool, rng: &mut Rng) -> Action {
         let out = self.actor.forward_vec(obs, 1);
-        let d = self.distribution(&out);
+        let d = Distribution::for_space(self.space, &out, &self.log_std);
         if greedy { d.mode() } else { d.sample(rng) }
     }
 }

@@ -88,8 +88,6 @@ pub struct TaskRunner {
     rng: Rng,
     /// The observation size.
     pub obs_size: usize,
-    /// Number of discrete actions (0 for a continuous space).
-    pub actions: usize,
     /// The action space.
     pub space: ActionSpace,
     /// Environment steps played so far.
@@ -101,7 +99,7 @@ impl TaskRunner {
     /// (MAML's and MAESN's policies are categorical).
     pub fn new(task: &TaskEnv, rng: Rng) -> Result<Self> {
         let r = Self::any_space(task, rng)?;
-        if r.actions == 0 {
+        if !matches!(r.space, ActionSpace::Discrete { .. }) {
             return Err(Error::FailedPrecondition(format!(
                 "task {}: this meta-learning baseline needs a discrete action space",
                 task.name
@@ -115,11 +113,7 @@ impl TaskRunner {
     pub fn any_space(task: &TaskEnv, rng: Rng) -> Result<Self> {
         let env = task.env.make()?;
         let space = env.action_space();
-        let actions = match space {
-            ActionSpace::Discrete { n } => n,
-            ActionSpace::Continuous { .. } => 0,
-        };
-        Ok(TaskRunner { task: task.clone(), obs_size: env.observation_size(), env, rng, actions, space, steps: 0 })
+        Ok(TaskRunner { task: task.clone(), obs_size: env.observation_size(), env, rng, space, steps: 0 })
     }
 
     /// Plays one episode, `act(observation, step)` choosing every action; returns the rewards.

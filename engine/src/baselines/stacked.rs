@@ -173,8 +173,8 @@ impl ActorCritics {
 
     /// Member `k`'s log-std (empty for logits).
     pub fn log_std(&self, k: usize) -> Vec<f32> {
-        let at = count(&self.actor_sizes) + count(&self.critic_sizes);
-        to_vec(&self.flat.get(k as i64))[at..].to_vec()
+        let at = (count(&self.actor_sizes) + count(&self.critic_sizes)) as i64;
+        to_vec(&self.flat.get(k as i64).narrow(0, at, self.head.log_std_len() as i64))
     }
 
     /// Member `k`'s actor and critic as plain-Rust networks (the fast path for rollouts).
@@ -472,17 +472,17 @@ mod tests {
 
     #[test]
     fn members_updated_together_match_each_updated_alone() {
-        members_match_alone(Head::Categorical, &SIZES);
+        members_match_alone(Head::Categorical);
     }
 
     #[test]
     fn gaussian_members_updated_together_match_each_updated_alone() {
-        members_match_alone(Head::Gaussian { dims: 3 }, &SIZES);
+        members_match_alone(Head::Gaussian { dims: 3 });
     }
 
-    fn members_match_alone(head: Head, sizes: &[usize]) {
+    fn members_match_alone(head: Head) {
         let mut rng = Rng::seed_from_u64(7);
-        let mut acs = ActorCritics::new(4, sizes, &CRITIC, head, &mut rng);
+        let mut acs = ActorCritics::new(4, &SIZES, &CRITIC, head, &mut rng);
         let before: Vec<(Mlp, Mlp)> = (0..4).map(|k| acs.member(k)).collect();
         let bits0 = acs.bits(3);
         // Different row counts and minibatch sizes (so different numbers of minibatches, a

@@ -22,7 +22,10 @@
 //!   are 20/3 and 18/5), on distinct cells of rllab's grid: both coordinates `2 * k` for `k` in
 //!   -3..=2 (so -6..=4), never the origin cell (at least 2 from the start). A ball is caught when
 //!   the centre of mass comes within 1 of it (squared distance below 1).
-//! - **Reward**: +1 per green ball caught, -1 per red one, nothing else. The episode terminates
+//! - **Reward**: +1 per green ball caught, -1 per red one, nothing else by default. The
+//!   parameter `inner_reward` (rllab's `coef_inner_rew`, 0 there and in the paper's tasks) adds
+//!   that many times the swimmer's own reward of rllab's `SwimmerEnv`: the forward (+x) speed of
+//!   the centre of mass over the step, minus `0.5 * 0.01 * |torque / 50|^2`. The episode terminates
 //!   when every ball is caught and is truncated after `max_steps` steps (default 5000, 250 s of
 //!   swimming: rllab's hierarchical-RL work on this task used 5000, and it is long enough to
 //!   reach every cell of the arena).
@@ -76,7 +79,7 @@ pub const fn snapshot_size(balls: usize) -> usize {
     2 + 2 * NQ + 3 * balls
 }
 
-/// Parameters (`green`, `red`, `max_steps`, `torque_scale`).
+/// Parameters (`green`, `red`, `max_steps`, `torque_scale`, `inner_reward`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Config {
     /// Green balls (+1 each).
@@ -87,18 +90,21 @@ pub struct Config {
     pub max_steps: usize,
     /// Torque per action unit: the torque applied is `action * torque_scale`, clipped to +-50.
     pub torque_scale: f64,
+    /// Weight of the swimmer's own reward (forward speed minus control cost) added to the
+    /// balls' (rllab's `coef_inner_rew`; 0, the paper's, by default).
+    pub inner_reward: f64,
 }
 
 impl Default for Config {
-    /// The paper's first task: 22 green, 0 red; 5000 steps; the action is the torque.
+    /// The paper's first task: 22 green, 0 red; 5000 steps; the action is the torque; balls only.
     fn default() -> Self {
-        Config { green: 22, red: 0, max_steps: 5000, torque_scale: 1.0 }
+        Config { green: 22, red: 0, max_steps: 5000, torque_scale: 1.0, inner_reward: 0.0 }
     }
 }
 
 impl Config {
     /// The parameter names `from_params` accepts.
-    pub const PARAMS: &'static [&'static str] = &["green", "red", "max_steps", "torque_scale"];
+    pub const PARAMS: &'static [&'static str] = &["green", "red", "max_steps", "torque_scale", "inner_reward"];
 
     /// From string parameters; rejects unknown names and bad values, naming the parameter.
     pub fn from_params(p: &BTreeMap<String, String>) -> Result<Self> {
@@ -109,14 +115,22 @@ impl Config {
             red: parse_param(p, "red")?.unwrap_or(d.red),
             max_steps: parse_param(p, "max_steps")?.unwrap_or(d.max_steps),
             torque_scale: parse_param(p, "torque_scale")?.unwrap_or(d.torque_scale),
+            inner_reward: parse_param(p, "inner_reward")?.unwrap_or(d.inner_reward),
         };
         cfg.validate()?;
         Ok(cfg)
     }
 
-    /// Checks `max_steps`, `torque_scale` (in (0, 50]) and that there are 1..=[`CELLS`] balls.
+    /// Checks `max_steps`, `torque_scale` (in (0, 50]), `inner_reward` (finite, >= 0) and that
+    /// there are 1..=[`CELLS`] balls.
     pub fn validate(&self) -> Result<()> {
         check_max_steps(self.max_steps)?;
+        if !(self.inner_reward.is_finite() && self.inner_reward >= 0.0) {
+            return Err(Error::param(
+                "inner_reward",
+                format!("must be a finite number >= 0 (the swimmer's own reward's weight), got {}", self.inner_reward),
+            ));
+        }
         if !(self.torque_scale > 0.0 && self.torque_scale <= CONTROL_LIMIT) {
             return Err(Error::param(
                 "torque_scale",
@@ -154,6 +168,14 @@ pub struct Ball {
     pub green: bool,
     /// Caught this episode (gone from the arena).
     pub caught: bool,
+}
+
+/// rllab's `SwimmerEnv` reward for one step from centre-of-mass x `before` to `after` under
+/// torques `ctrl`: the forward speed minus `0.5 * 0.01 * sum (ctrl / 50)^2`.
+fn inner_reward(before: f64, after: f64, ctrl: [f64; ACTION_DIM]) -> f64 {
+    let dt = FRAME_SKIP as f64 * 0.001;
+    let cost = 0.5 * 0.01 * ctrl.iter().map(|c| (c / CONTROL_LIMIT).powi(2)).sum::<f64>();
+    (after - before) / dt - cost
 }
 
 /// The compiled model, shared by every environment (MuJoCo never writes to it while stepping).
@@ -372,9 +394,14 @@ impl Environment for SwimmerGather {
     /// # Panics
     /// If `obs` is not 33 long.
     fn step(&mut self, action: &Action, _rng: &mut Rng, obs: &mut [f32]) -> Step {
-        self.simulate(self.controls(action));
+        let ctrl = self.controls(action);
+        let x = self.com()[0];
+        self.simulate(ctrl);
         self.steps += 1;
-        let reward = self.catch();
+        let mut reward = self.catch();
+        if self.cfg.inner_reward > 0.0 {
+            reward += (self.cfg.inner_reward * inner_reward(x, self.com()[0], ctrl)) as f32;
+        }
         let terminated = self.balls.iter().all(|b| b.caught);
         let truncated = !terminated && self.steps >= self.cfg.max_steps;
         self.observe(obs);
@@ -673,6 +700,42 @@ mod tests {
         );
     }
 
+    #[test]
+    fn inner_reward_adds_rllabs_swimmer_reward_and_nothing_else() {
+        // The same wave from the same state with and without the inner reward: the physics and
+        // the catches are the same; the difference, summed over the steps, is the weight times
+        // (x travelled / 0.05 s - the control cost).
+        let run = |inner_reward: f64| {
+            let cfg = Config { green: 1, red: 1, inner_reward, ..Config::default() };
+            let mut e = SwimmerGather::new(cfg).unwrap();
+            e.set_state([0.0; NQ], [0.0; NQ], &[ball(0.6, 0.0, true), ball(4.0, 4.0, false)]);
+            let (mut obs, start) = ([0.0; OBS_SIZE], e.com()[0]);
+            let mut rewards = vec![];
+            for t in 0..200 {
+                let phase = t as f32 * 0.05 * 0.3 * 2.0 * std::f32::consts::PI;
+                rewards
+                    .push(e.step(&act(60.0 * phase.sin(), 50.0 * (phase - 0.5).sin()), &mut rng(0), &mut obs).reward);
+            }
+            (rewards, e.com()[0] - start, obs)
+        };
+        let (plain, x, obs) = run(0.0);
+        assert_eq!(plain.iter().sum::<f32>(), 1.0, "only the green ball at 0.6");
+        let (shaped, x2, obs2) = run(2.0);
+        assert_eq!((x, obs), (x2, obs2), "the weight changes no physics");
+        let added: f64 = shaped.iter().zip(&plain).map(|(s, p)| f64::from(s - p)).sum();
+        // Torques clip at 50: hinge 1's 60 * sin costs as 50 where it clips.
+        let cost: f64 = (0..200)
+            .map(|t| {
+                let phase = f64::from(t) * 0.05 * 0.3 * 2.0 * PI;
+                let (a, b) = ((60.0 * phase.sin()).clamp(-50.0, 50.0), 50.0 * (phase - 0.5).sin());
+                0.5 * 0.01 * ((a / 50.0).powi(2) + (b / 50.0).powi(2))
+            })
+            .sum();
+        let want = 2.0 * (x / 0.05 - cost);
+        assert!(x.abs() > 0.1, "the wave swims: {x}");
+        assert!((added - want).abs() < 1e-3 * want.abs().max(1.0), "added {added}, want {want}");
+    }
+
     /// `n` random steps with resets (see [`crate::env::random_walk`]).
     fn random_walk(e: &mut SwimmerGather, r: &mut Rng, obs: &mut [f32; OBS_SIZE], n: usize) -> Vec<f32> {
         crate::env::random_walk(e, r, obs, n, random_action)
@@ -819,7 +882,9 @@ mod tests {
     #[test]
     fn a_unit_gaussian_swims_further_as_torques_than_in_units_of_50() {
         let reach = |torque_scale: f64| {
-            let mut e = SwimmerGather::new(Config { green: 1, red: 0, max_steps: 500, torque_scale }).unwrap();
+            let mut e =
+                SwimmerGather::new(Config { green: 1, red: 0, max_steps: 500, torque_scale, ..Config::default() })
+                    .unwrap();
             let (mut r, mut obs) = (rng(3), [0.0; OBS_SIZE]);
             let (mut moved, mut bend) = (0.0f64, 0.0f64);
             for _ in 0..4 {
@@ -853,9 +918,10 @@ mod tests {
             |kv: &[(&str, &str)]| kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<BTreeMap<_, _>>();
         assert_eq!(
             Config::from_params(&p(&[])).unwrap(),
-            Config { green: 22, red: 0, max_steps: 5000, torque_scale: 1.0 }
+            Config { green: 22, red: 0, max_steps: 5000, torque_scale: 1.0, inner_reward: 0.0 }
         );
         assert_eq!(Config::from_params(&p(&[("torque_scale", "50")])).unwrap().torque_scale, 50.0);
+        assert_eq!(Config::from_params(&p(&[("inner_reward", "0.5")])).unwrap().inner_reward, 0.5);
         assert_eq!(Config::from_params(&p(&[("green", "18"), ("red", "5")])).unwrap().balls(), 23);
         for (kv, name) in [
             (&[("green", "30"), ("red", "6")][..], "green"),
@@ -866,6 +932,8 @@ mod tests {
             (&[("torque_scale", "0")], "torque_scale"),
             (&[("torque_scale", "51")], "torque_scale"),
             (&[("torque_scale", "NaN")], "torque_scale"),
+            (&[("inner_reward", "-1")], "inner_reward"),
+            (&[("inner_reward", "inf")], "inner_reward"),
             (&[("keys", "3")], "keys"),
         ] {
             match Config::from_params(&p(kv)) {
@@ -956,5 +1024,74 @@ mod tests {
             t.steps as f64 / cpu
         );
         assert!(t.steps >= 20_480);
+    }
+
+    /// How fast can this swimmer swim at all? Open-loop travelling waves (full torque, frequency
+    /// f, hinge 2 lagging by `lag`) from rest for 25 s (500 steps): the distance the centre of
+    /// mass covers. It bounds what a 500-step episode can reach.
+    #[test]
+    #[ignore = "a measurement: run with --ignored --nocapture"]
+    fn gait_sweep() {
+        for amplitude in [1.0f32, 3.0, 10.0, 25.0, 50.0] {
+            let mut best = (0.0f64, 0.0f32, 0.0f32);
+            for f in [0.05f32, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5] {
+                let mut row = String::new();
+                for lag_deg in [30.0f32, 60.0, 90.0, 120.0, 150.0, 180.0] {
+                    let lag = lag_deg.to_radians();
+                    let mut e = env(1, 0);
+                    e.set_state([0.0; NQ], [0.0; NQ], &[ball(40.0, 40.0, true)]);
+                    let mut obs = [0.0; OBS_SIZE];
+                    for t in 0..500 {
+                        let phase = t as f32 * 0.05 * f * 2.0 * std::f32::consts::PI;
+                        e.step(&act(amplitude * phase.sin(), amplitude * (phase - lag).sin()), &mut rng(0), &mut obs);
+                    }
+                    let [x, y, _] = e.com();
+                    let d = x.hypot(y);
+                    row += &format!(" {d:6.2}");
+                    if d > best.0 {
+                        best = (d, f, lag_deg);
+                    }
+                }
+                println!("amplitude {amplitude}, f={f:4.2} Hz, lag 30..180: {row}");
+            }
+            println!("amplitude {amplitude}: best {:.2} in 25 s at {} Hz, lag {} deg", best.0, best.1, best.2);
+        }
+    }
+
+    /// What a fresh policy (std-1 Gaussian torques) catches on 18/5 in episodes of each length:
+    /// the chance of seeing any reward at all, before any learning.
+    #[test]
+    #[ignore = "a measurement: run with --ignored --nocapture"]
+    fn random_catches_by_episode_length() {
+        for max_steps in [500usize, 1000, 2000, 5000] {
+            let mut e = SwimmerGather::new(Config { green: 18, red: 5, max_steps, ..Config::default() }).unwrap();
+            let (mut r, mut obs) = (rng(11), [0.0; OBS_SIZE]);
+            let episodes = 40;
+            let (mut any, mut green, mut red) = (0, 0.0f32, 0.0f32);
+            for _ in 0..episodes {
+                e.reset(&mut r, &mut obs);
+                let (mut g, mut b) = (0.0, 0.0);
+                loop {
+                    let a = Action::Continuous(vec![standard_normal(&mut r), standard_normal(&mut r)]);
+                    let s = e.step(&a, &mut r, &mut obs);
+                    if s.reward > 0.0 {
+                        g += s.reward
+                    } else {
+                        b -= s.reward
+                    }
+                    if s.terminated || s.truncated {
+                        break;
+                    }
+                }
+                any += usize::from(g + b > 0.0);
+                green += g;
+                red += b;
+            }
+            println!(
+                "max_steps {max_steps}: {any}/{episodes} episodes catch a ball; per episode {:.3} green, {:.3} red",
+                green / episodes as f32,
+                red / episodes as f32
+            );
+        }
     }
 }

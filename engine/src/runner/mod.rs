@@ -42,6 +42,14 @@ pub const GATHER_TASKS: [(usize, usize); 3] = [(22, 0), (20, 3), (18, 5)];
 /// and a half, where FetchTheKey's 10 steps (half a second here) would be a fraction of one.
 pub const SWIMMER_MACRO_DURATION: usize = 50;
 
+/// SwimmerGather's `torque_scale` in the experiment: an action of 1 is the motors' full 50,
+/// rllab's `normalize` convention. Measured (README, "The action scale"): a travelling wave at
+/// torque 1 swims 0.26 in 25 s, at 50 it swims 2.75; PPO with a swimming reward
+/// (`inner_reward=1`) on 18/5, 2 seeds x 2000 episodes of 500 steps, went from 1.9 to 5.0 with
+/// actions as torques and from 35 to 83 in units of 50: a unit-std policy can learn full-torque
+/// strokes only when they are a unit away.
+pub const SWIMMER_TORQUE_SCALE: f64 = 50.0;
+
 impl Experiment {
     /// Every experiment, in `prrd experiment`'s order.
     pub const ALL: [Experiment; 2] = [Experiment::FetchTheKey, Experiment::SwimmerGather];
@@ -108,6 +116,12 @@ pub struct Protocol {
     /// `max_steps`, `torque_scale`).
     #[serde(default)]
     pub env_params: BTreeMap<String, String>,
+    /// Environment parameters of tasks 1 and 2 only, on top of `env_params`: the acquisition's
+    /// tasks and the baselines' meta-training, never task 3 (e.g. SwimmerGather's `inner_reward`,
+    /// a swimming reward for the old tasks while the new one keeps the balls' alone). Empty in
+    /// the paper's protocols.
+    #[serde(default)]
+    pub acquisition_params: BTreeMap<String, String>,
     /// Greedy and sampled evaluation episodes of each task at the end (each).
     #[serde(default = "eval_episodes")]
     pub eval_episodes: u64,
@@ -139,6 +153,7 @@ impl Protocol {
             ppo: PpoConfig::default(),
             layout: Layout::Grid,
             env_params: BTreeMap::new(),
+            acquisition_params: BTreeMap::new(),
             eval_episodes: evaluate::EPISODES,
             workers: std::thread::available_parallelism().map_or(1, |n| n.get()),
         })
@@ -147,9 +162,8 @@ impl Protocol {
     /// The paper's SwimmerGather protocol (L0 20,000 episodes, L1.1 and L1.2 2000 each, 25,000
     /// on 18/5) times `scale`, with the PRR and PPO methods and MLSH (the paper's section 4.2
     /// compares those; MAML and MAESN have discrete actions only), `PpoConfig::continuous()`,
-    /// the action as the torque (the environment's default `torque_scale=1`: a std-1 Gaussian
-    /// already bends the hinges to their limits), 10 evaluation episodes (each up to 5000
-    /// steps) and MLSH's master picking every [`SWIMMER_MACRO_DURATION`] steps.
+    /// actions in units of 50 torque ([`SWIMMER_TORQUE_SCALE`]), 10 evaluation episodes (each up
+    /// to 5000 steps) and MLSH's master picking every [`SWIMMER_MACRO_DURATION`] steps.
     pub fn swimmer_gather(seeds: u64, scale: f64) -> Result<Self> {
         let s = |e: f64| ((e * scale).round() as u64).max(1);
         let base = Protocol::paper(seeds, scale)?;
@@ -163,6 +177,7 @@ impl Protocol {
             meta_episodes: s(24_000.0),
             methods: TransferKind::ALL.iter().map(|k| Method::Transfer(*k)).chain([Method::Mlsh]).collect(),
             ppo: PpoConfig::continuous(),
+            env_params: BTreeMap::from([("torque_scale".to_string(), SWIMMER_TORQUE_SCALE.to_string())]),
             eval_episodes: 10,
             baselines: BaselineConfig {
                 mlsh: baselines::mlsh::MlshConfig { macro_duration: SWIMMER_MACRO_DURATION, ..Default::default() },
@@ -213,8 +228,9 @@ impl Protocol {
             || self.methods.iter().any(|m| matches!(m, Method::Transfer(k) if *k != TransferKind::Scratch))
     }
 
-    /// Task `i` (1, 2: acquisition; 3: transfer) with [`env_params`](Self::env_params):
-    /// `key{i}` on FetchTheKey, `g{green}-r{red}` on SwimmerGather.
+    /// Task `i` (1, 2: acquisition; 3: transfer) with [`env_params`](Self::env_params), and for
+    /// 1 and 2 [`acquisition_params`](Self::acquisition_params) over them: `key{i}` on
+    /// FetchTheKey, `g{green}-r{red}` on SwimmerGather.
     pub fn task(&self, i: usize) -> TaskEnv {
         let mut t = match self.experiment {
             Experiment::FetchTheKey => key_task(i, self.layout),
@@ -224,7 +240,8 @@ impl Protocol {
                 TaskEnv { name: format!("g{green}-r{red}"), env }
             }
         };
-        for (k, v) in &self.env_params {
+        let acquisition = if i < 3 { Some(&self.acquisition_params) } else { None };
+        for (k, v) in self.env_params.iter().chain(acquisition.into_iter().flatten()) {
             t.env = t.env.with(k, v);
         }
         t
@@ -594,7 +611,7 @@ mod tests {
         assert_eq!(names, ["g22-r0", "g20-r3", "g18-r5"]);
         let t3 = p.task(3).env;
         assert_eq!((t3.params["green"].as_str(), t3.params["red"].as_str()), ("18", "5"));
-        assert!(!t3.params.contains_key("torque_scale"), "the action is the torque");
+        assert_eq!(t3.params["torque_scale"], "50", "actions in units of 50 torque, rllab's");
         p.check().unwrap();
         for m in [Method::Maml, Method::Maesn] {
             let with = Protocol { methods: vec![Method::Transfer(TransferKind::Residual), m], ..p.clone() };
@@ -604,6 +621,22 @@ mod tests {
                 "{err}"
             );
         }
+        // Acquisition parameters reach tasks 1 and 2 only, over the common ones.
+        let mut shaped = p.clone();
+        shaped.env_params.insert("max_steps".into(), "500".into());
+        shaped.env_params.insert("inner_reward".into(), "0.5".into());
+        shaped.acquisition_params.insert("inner_reward".into(), "1".into());
+        let got: Vec<(String, String)> = (1..=3)
+            .map(|i| shaped.task(i).env.params)
+            .map(|q| (q["inner_reward"].clone(), q["max_steps"].clone()))
+            .collect();
+        let want = [("1", "500"), ("1", "500"), ("0.5", "500")].map(|(a, b)| (a.to_string(), b.to_string()));
+        assert_eq!(got, want);
+        shaped.acquisition_params.insert("inner_reward".into(), "-1".into());
+        assert!(
+            matches!(shaped.check(), Err(Error::InvalidParameter { ref name, .. }) if name == "inner_reward"),
+            "a bad acquisition parameter is refused before the run"
+        );
         let mut bad = p.clone();
         bad.env_params.insert("max_steps".into(), "0".into());
         assert!(matches!(run_all(&bad, &|_| {}), Err(Error::InvalidParameter { ref name, .. }) if name == "max_steps"));

@@ -119,7 +119,13 @@ fn heading(p: &Protocol, results: &[SeedResult], wall_secs: f64) -> String {
             format!("FetchTheKey key=1 and key=2 (layout={})", p.layout.name())
         }
         Experiment::FetchTheKey => format!("FetchTheKey key=3 (layout={})", p.layout.name()),
-        Experiment::SwimmerGather => format!("SwimmerGather {task} ({})", params.join(" ")),
+        Experiment::SwimmerGather if p.acquisition_params.is_empty() => {
+            format!("SwimmerGather {task} ({})", params.join(" "))
+        }
+        Experiment::SwimmerGather => {
+            let old: Vec<_> = p.acquisition_params.iter().map(|(k, v)| format!("{k}={v}")).collect();
+            format!("SwimmerGather {task} ({}; tasks 1 and 2 also {})", params.join(" "), old.join(" "))
+        }
     };
     let transfer = if p.methods.is_empty() {
         " episodes; the acquisition alone".to_string()

@@ -47,6 +47,11 @@ pub struct ExperimentArgs {
     /// shorter SwimmerGather episodes, `torque_scale=50` for actions in units of 50 torque.
     #[arg(long = "param", value_name = "NAME=VALUE")]
     pub params: Vec<String>,
+    /// An environment parameter of tasks 1 and 2 only (the acquisition's and the baselines'
+    /// meta-training; task 3 keeps `--param`'s), NAME=VALUE, repeatable: e.g. `inner_reward=1`
+    /// to reward SwimmerGather's old tasks for swimming too. Not in the paper's protocols.
+    #[arg(long = "acquisition-param", value_name = "NAME=VALUE")]
+    pub acquisition_params: Vec<String>,
     /// Greedy and sampled evaluation episodes of each task at the end (default: 100 on
     /// FetchTheKey, 10 on SwimmerGather).
     #[arg(long)]
@@ -134,9 +139,14 @@ fn protocol(a: &ExperimentArgs) -> anyhow::Result<Protocol> {
         bail!("--save-model: the SwimmerGather model is PRR's stack after the residual transfer; add prr to --methods");
     }
     p.layout = Layout::parse(&a.layout).context("--layout")?;
-    for kv in &a.params {
-        let (k, v) = kv.split_once('=').with_context(|| format!("--param {kv}: expected NAME=VALUE"))?;
-        p.env_params.insert(k.to_string(), v.to_string());
+    for (flag, list, into) in [
+        ("--param", &a.params, &mut p.env_params),
+        ("--acquisition-param", &a.acquisition_params, &mut p.acquisition_params),
+    ] {
+        for kv in list {
+            let (k, v) = kv.split_once('=').with_context(|| format!("{flag} {kv}: expected NAME=VALUE"))?;
+            into.insert(k.to_string(), v.to_string());
+        }
     }
     if let Some(n) = a.eval_episodes {
         p.eval_episodes = n;
@@ -183,7 +193,9 @@ fn model(a: &ExperimentArgs, p: &Protocol, first: &SeedResult) -> anyhow::Result
         }
         (Experiment::SwimmerGather, None) => bail!("--save-model: seed {} has no PRR stack", first.seed),
     };
-    let params: Vec<String> = a.params.iter().map(|kv| format!(" --param {kv}")).collect();
+    let params: Vec<String> = (a.params.iter().map(|kv| format!(" --param {kv}")))
+        .chain(a.acquisition_params.iter().map(|kv| format!(" --acquisition-param {kv}")))
+        .collect();
     // The flags that change what is saved, so that the command reproduces the model.
     let mut flags = if p.experiment == Experiment::FetchTheKey {
         format!(" --layout {}", p.layout.name())

@@ -154,16 +154,16 @@ async fn served_gaussian_means_with_input_normalisation_equal_the_engine() {
     }
 }
 
-/// `models/swimmer-gather/1` and `2`, what `make run` serves next to FetchTheKey: every task's
-/// served means, on observations the environment of its provenance produces, equal the engine's
-/// within 1e-5, and are 2 continuous numbers. Version 1's actions are in units of 50 torque
-/// (`torque_scale=50`), version 2's are torques (the environment's default).
+/// `models/swimmer-gather/1`, `2` and `3`, what `make run` serves next to FetchTheKey: every
+/// task's served means, on observations the environment of its provenance produces, equal the
+/// engine's within 1e-5, and are 2 continuous numbers. Versions 1 and 3 have actions in units of
+/// 50 torque (`torque_scale=50`), version 2 torques (the environment's default).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shipped_swimmer_gather_serves_continuous_means_equal_to_the_engine() {
     let root = prr_tests::workspace().join("models");
     let d = TestDaemon::start(&root, |_| {}).await;
     let mut p = d.policy();
-    for (version, torque_scale) in [(1u32, Some("50")), (2, None)] {
+    for (version, torque_scale) in [(1u32, Some("50")), (2, None), (3, Some("50"))] {
         let dir = root.join("swimmer-gather").join(version.to_string());
         let model = artifact::load(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
         served_means_equal_the_engines(&mut p, &model, version, torque_scale).await;

@@ -21,7 +21,8 @@ use super::stacked::{ActorCritics, Head, MemberBatch, PpoStep};
 use crate::env::Rng;
 use crate::error::Result;
 use crate::evaluate::Evaluation;
-use crate::mlp::Mlp;
+use crate::mlp::{InputNorm, Mlp};
+use crate::ppo::normalisers::RunningMeanStd;
 use crate::ppo::{Episode, TaskEnv};
 use crate::rng::Stream;
 use crate::space::{Action, ActionSpace};
@@ -71,7 +72,14 @@ pub struct MlshConfig {
     pub sub_minibatches: usize,
     /// Global gradient-norm clip of every update.
     pub max_grad_norm: f64,
+    /// Normalise observations with running statistics before the master, the sub-policies and
+    /// their critics see them, clipped to +-[`OBS_CLIP`] (openai/mlsh's `ob_rms`). Off by default:
+    /// the FetchTheKey figures were measured without; SwimmerGather's protocol turns it on.
+    pub normalize_observations: bool,
 }
+
+/// Normalised observations are clipped to [-OBS_CLIP, OBS_CLIP] (openai/mlsh's 5).
+pub const OBS_CLIP: f32 = 5.0;
 
 impl Default for MlshConfig {
     fn default() -> Self {
@@ -92,6 +100,7 @@ impl Default for MlshConfig {
             master_minibatch: 64,
             sub_minibatches: 15,
             max_grad_norm: 0.5,
+            normalize_observations: false,
         }
     }
 }
@@ -217,6 +226,9 @@ pub struct Mlsh {
     space: ActionSpace,
     cfg: MlshConfig,
     obs_size: usize,
+    /// The running observation statistics (with `normalize_observations`), updated with every
+    /// observation played in training.
+    obs_stats: Option<RunningMeanStd>,
     init_rng: Rng,
     rng: Rng,
 }
@@ -239,7 +251,8 @@ impl Mlsh {
             &mut init_rng,
         );
         let master = actor_critics(1, obs_size, cfg.subs, &cfg.hidden, &mut init_rng);
-        Mlsh { master, subs, space, cfg: cfg.clone(), obs_size, init_rng, rng: Stream::Policy.rng(seed) }
+        let obs_stats = cfg.normalize_observations.then(|| RunningMeanStd::new(obs_size));
+        Mlsh { master, subs, space, cfg: cfg.clone(), obs_size, obs_stats, init_rng, rng: Stream::Policy.rng(seed) }
     }
 
     /// A new master (fresh parameters and optimiser), as at the start of every meta-iteration.
@@ -252,11 +265,17 @@ impl Mlsh {
     pub fn play(&mut self, runner: &mut TaskRunner, n: usize) -> Rollout {
         let master = self.master.member(0);
         let subs = self.sub_policies();
-        let (cfg, rng) = (&self.cfg, &mut self.rng);
+        let (cfg, rng, stats) = (&self.cfg, &mut self.rng, &mut self.obs_stats);
         let mut r = Rollout::default();
+        let mut seen = Vec::new();
         for _ in 0..n {
             let (mut sub, mut picks) = (0usize, Vec::new());
-            let rewards = runner.play(|obs, t| {
+            let rewards = runner.play(|raw, t| {
+                let norm = stats.as_mut().map(|stats| {
+                    stats.update(raw, |_| true);
+                    input_norm(stats)
+                });
+                let obs = normalised_obs(norm.as_ref(), raw, &mut seen);
                 if t % cfg.macro_duration == 0 {
                     let (choice, logp) = net::sample(&master.0.forward_vec(obs, 1), rng);
                     sub = if rng.random::<f64>() < cfg.random_pick { rng.random_range(0..cfg.subs) } else { choice };
@@ -283,6 +302,11 @@ impl Mlsh {
             r.picks.push(picks);
         }
         r
+    }
+
+    /// The observation normalisation as it stands (None without `normalize_observations`).
+    pub fn obs_norm(&self) -> Option<InputNorm> {
+        self.obs_stats.as_ref().map(input_norm)
     }
 
     /// Every sub-policy as plain-Rust networks (the fast path for rollouts).
@@ -379,6 +403,20 @@ impl SubPolicy {
     }
 }
 
+/// The normalisation of `stats`, clipped to +-[`OBS_CLIP`].
+fn input_norm(stats: &RunningMeanStd) -> InputNorm {
+    InputNorm { clip: OBS_CLIP, ..stats.input_norm() }
+}
+
+/// `raw` through `norm` (in `buf`), or `raw` itself without one.
+fn normalised_obs<'a>(norm: Option<&InputNorm>, raw: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
+    let Some(norm) = norm else { return raw };
+    buf.clear();
+    buf.extend_from_slice(raw);
+    norm.apply(buf);
+    buf
+}
+
 /// The layer sizes of a network from `obs_size` inputs through `hidden` to `outputs`.
 fn sizes(obs_size: usize, hidden: &[usize], outputs: usize) -> Vec<usize> {
     [&[obs_size][..], hidden, &[outputs]].concat()
@@ -430,8 +468,11 @@ pub fn run(
     let out = mlsh.train_master(&mut test, episodes, false, tick);
     let master = mlsh.master.member(0).0;
     let subs = mlsh.sub_policies();
-    let mut sub = 0;
-    let evaluation = crate::evaluate::evaluate_policy(&test_task.env, seed, eval, |obs, _, t, greedy, rng| {
+    // The statistics are frozen as they ended training.
+    let norm = mlsh.obs_norm();
+    let (mut sub, mut seen) = (0, Vec::new());
+    let evaluation = crate::evaluate::evaluate_policy(&test_task.env, seed, eval, |raw, _, t, greedy, rng| {
+        let obs = normalised_obs(norm.as_ref(), raw, &mut seen);
         if t % cfg.macro_duration as u64 == 0 {
             sub = super::pick(&master.forward_vec(obs, 1), greedy, rng);
         }
@@ -519,6 +560,47 @@ mod tests {
             .with("red", 0)
             .with("max_steps", 30);
         TaskEnv { name: format!("g{green}"), env }
+    }
+
+    #[test]
+    fn normalised_observations_are_what_every_network_sees() {
+        let cfg = MlshConfig { normalize_observations: true, ..tiny() };
+        let runner = || TaskRunner::any_space(&swimmer(20), Stream::EnvSlot(0).rng(4)).unwrap();
+        let mut played = runner();
+        let mut m = Mlsh::new(played.obs_size, played.space, 4, &cfg);
+        assert!(Mlsh::new(played.obs_size, played.space, 4, &tiny()).obs_norm().is_none(), "off by default");
+        let r = m.play(&mut played, 2);
+        let width = r.steps.obs.len() / r.acting.len();
+        // The raw observations: the same episodes replayed with the actions taken.
+        let (mut replay, mut raw, mut actions) = (runner(), Vec::new(), r.steps.actions.chunks(2));
+        for _ in 0..2 {
+            replay.play(|obs, _| {
+                raw.extend_from_slice(obs);
+                Action::Continuous(actions.next().unwrap().to_vec())
+            });
+        }
+        // The stored observations are the raw ones through the running statistics as they stood
+        // at each step, clipped to +-5; the statistics end at the whole episode's mean.
+        let mut stats = RunningMeanStd::new(width);
+        for (raw_row, row) in raw.chunks(width).zip(r.steps.obs.chunks(width)) {
+            stats.update(raw_row, |_| true);
+            let mut want = raw_row.to_vec();
+            input_norm(&stats).apply(&mut want);
+            assert_eq!(row, &want[..]);
+            assert!(row.iter().all(|v| v.abs() <= OBS_CLIP));
+        }
+        assert_eq!(m.obs_norm(), Some(input_norm(&stats)));
+        let mean = |col: usize| raw.chunks(width).map(|r| f64::from(r[col])).sum::<f64>() / 60.0;
+        let norm = m.obs_norm().unwrap();
+        for col in [0, 5, 10] {
+            assert!((f64::from(norm.mean[col]) - mean(col)).abs() < 1e-4, "column {col}");
+        }
+        // The master's picks see the same normalised observation as the step they start.
+        let starts = r.picks.iter().enumerate().flat_map(|(e, p)| p.iter().map(move |t| 30 * e + t));
+        let steps: Vec<&[f32]> = r.steps.obs.chunks(width).collect();
+        for (start, row) in starts.zip(r.master.obs.chunks(width)) {
+            assert_eq!(row, steps[start], "pick at step {start}");
+        }
     }
 
     #[test]

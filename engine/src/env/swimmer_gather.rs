@@ -876,9 +876,11 @@ mod tests {
         assert_eq!(trace_scaled(50.0, &act(0.5, -1.0)), trace(&act(25.0, -50.0)));
     }
 
-    /// Why the experiment's action is the torque (`torque_scale=1`): a fresh Gaussian policy
-    /// (mean 0, std 1) bends the hinges to their limits either way, and swims further as torques
-    /// than in units of 50, whose clipped +-50 jitter goes nowhere (`--nocapture` prints both).
+    /// A fresh Gaussian policy (mean 0, std 1) bends the hinges to their limits either way, and
+    /// drifts further as torques than in units of 50, whose clipped +-50 jitter goes nowhere
+    /// (`--nocapture` prints both). The experiment was run with torques for this reason once;
+    /// it now takes units of 50 ([`crate::runner::SWIMMER_TORQUE_SCALE`]): what a policy can
+    /// learn matters more than where a random one drifts (`gait_sweep`, `continuous_ppo_learns_to_swim`).
     #[test]
     fn a_unit_gaussian_swims_further_as_torques_than_in_units_of_50() {
         let reach = |torque_scale: f64| {
@@ -1002,6 +1004,28 @@ mod tests {
         }
     }
 
+    /// The continuous PPO path learns on this body: with the swimming reward (`inner_reward=1`,
+    /// 20 x the distance swum along +x per 0.05 s step) and actions in units of 50 torque (the
+    /// experiment's), `PpoConfig::continuous()` on 22/0 with 100-step episodes for 40,960 steps
+    /// (20 updates). Measured (`--nocapture` prints it): the mean return of the first 40 episodes
+    /// 0.29, of the last 40 1.66 (the swimmer swims about 0.08 along +x in 5 s, where a fresh
+    /// policy drifts). The thresholds ask for 60% of that gain: a broken Gaussian path (no
+    /// gradient to the means or the log-std, wrong log-densities) stays at the start's level.
+    #[test]
+    fn continuous_ppo_learns_to_swim() {
+        let env = crate::env::EnvSpec::new(ID)
+            .with("max_steps", 100)
+            .with("inner_reward", 1)
+            .with("torque_scale", crate::runner::SWIMMER_TORQUE_SCALE);
+        let task = crate::ppo::TaskEnv { name: "g22-r0".into(), env };
+        let cfg = crate::ppo::PpoConfig::continuous();
+        let t = crate::bench::time_training(&task, &cfg, crate::ppo::Budget::Steps(40_960), 0).unwrap();
+        let mean = |e: &[crate::ppo::Episode]| e.iter().map(|e| e.ret).sum::<f32>() / e.len() as f32;
+        let (first, last) = (mean(&t.episodes[..40]), mean(&t.episodes[t.episodes.len() - 40..]));
+        println!("first 40 episodes {first:.2}, last 40 {last:.2} ({} episodes)", t.episodes.len());
+        assert!(last > first + 0.8 && last > 1.0, "first {first}, last {last}");
+    }
+
     /// The whole PPO loop (default config: rollouts and updates) on 18/5 with 1000-step episodes:
     /// `cargo test -p prr-engine --lib swimmer_gather::tests::ppo_speed -- --ignored --nocapture`.
     /// Per wall second, and per second of the process's CPU time (all its threads).
@@ -1026,9 +1050,10 @@ mod tests {
         assert!(t.steps >= 20_480);
     }
 
-    /// How fast can this swimmer swim at all? Open-loop travelling waves (full torque, frequency
-    /// f, hinge 2 lagging by `lag`) from rest for 25 s (500 steps): the distance the centre of
-    /// mass covers. It bounds what a 500-step episode can reach.
+    /// How fast can this swimmer swim? Open-loop travelling waves (torque amplitude 1 to 50,
+    /// frequency f, hinge 2 lagging by `lag`) from rest for 25 s (500 steps): the distance the
+    /// centre of mass covers. Measured: the best wave swims 0.26 at amplitude 1, 0.99 at 10,
+    /// 2.75 at 50 (0.3 Hz, lag 30 degrees): strokes need the full torque.
     #[test]
     #[ignore = "a measurement: run with --ignored --nocapture"]
     fn gait_sweep() {
@@ -1059,7 +1084,8 @@ mod tests {
     }
 
     /// What a fresh policy (std-1 Gaussian torques) catches on 18/5 in episodes of each length:
-    /// the chance of seeing any reward at all, before any learning.
+    /// the chance of seeing any reward at all, before any learning. Measured, of 40 episodes:
+    /// 4 catch a ball at 500 steps, 6 at 1000, 3 at 2000, 9 at 5000.
     #[test]
     #[ignore = "a measurement: run with --ignored --nocapture"]
     fn random_catches_by_episode_length() {

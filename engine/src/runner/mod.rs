@@ -163,7 +163,8 @@ impl Protocol {
     /// on 18/5) times `scale`, with the PRR and PPO methods and MLSH (the paper's section 4.2
     /// compares those; MAML and MAESN have discrete actions only), `PpoConfig::continuous()`,
     /// actions in units of 50 torque ([`SWIMMER_TORQUE_SCALE`]), 10 evaluation episodes (each up
-    /// to 5000 steps) and MLSH's master picking every [`SWIMMER_MACRO_DURATION`] steps.
+    /// to 5000 steps) and MLSH's master picking every [`SWIMMER_MACRO_DURATION`] steps, with
+    /// observations normalised (as openai/mlsh does, and the PPO methods' continuous default).
     pub fn swimmer_gather(seeds: u64, scale: f64) -> Result<Self> {
         let s = |e: f64| ((e * scale).round() as u64).max(1);
         let base = Protocol::paper(seeds, scale)?;
@@ -180,7 +181,11 @@ impl Protocol {
             env_params: BTreeMap::from([("torque_scale".to_string(), SWIMMER_TORQUE_SCALE.to_string())]),
             eval_episodes: 10,
             baselines: BaselineConfig {
-                mlsh: baselines::mlsh::MlshConfig { macro_duration: SWIMMER_MACRO_DURATION, ..Default::default() },
+                mlsh: baselines::mlsh::MlshConfig {
+                    macro_duration: SWIMMER_MACRO_DURATION,
+                    normalize_observations: true,
+                    ..Default::default()
+                },
                 ..BaselineConfig::default()
             },
             ..base
@@ -606,6 +611,8 @@ mod tests {
         assert_eq!(p.meta_episodes, 24_000);
         assert_eq!(p.episodes_per_seed(), 24_000 + 5 * 25_000 + 24_000);
         assert_eq!(p.baselines.mlsh.macro_duration, SWIMMER_MACRO_DURATION);
+        assert!(p.baselines.mlsh.normalize_observations, "as the PPO methods' continuous default");
+        assert!(!Protocol::paper(1, 1.0).unwrap().baselines.mlsh.normalize_observations, "FetchTheKey's as measured");
         assert_eq!(p.ppo, PpoConfig::continuous());
         let names: Vec<String> = (1..=3).map(|i| p.task(i).name).collect();
         assert_eq!(names, ["g22-r0", "g20-r3", "g18-r5"]);

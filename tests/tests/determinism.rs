@@ -78,8 +78,10 @@ async fn an_acquire_job_and_prrd_experiment_with_the_same_seed_write_the_same_mo
         model_version: 1,
         workers: Some(1),
         ppo: Some(serde_json::Value::Object(tiny()).to_string()),
+        mlsh: None,
         layout: "grid".into(),
         params: vec![],
+        acquisition_params: vec![],
         eval_episodes: None,
         methods: "none".into(),
     };

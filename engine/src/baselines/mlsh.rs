@@ -74,7 +74,8 @@ pub struct MlshConfig {
     pub max_grad_norm: f64,
     /// Normalise observations with running statistics before the master, the sub-policies and
     /// their critics see them, clipped to +-[`OBS_CLIP`] (openai/mlsh's `ob_rms`). Off by default:
-    /// the FetchTheKey figures were measured without; SwimmerGather's protocol turns it on.
+    /// the FetchTheKey figures were measured without, and on SwimmerGather it lowered MLSH's
+    /// returns (README, "The SwimmerGather experiment"); `prrd experiment --mlsh` turns it on.
     pub normalize_observations: bool,
 }
 

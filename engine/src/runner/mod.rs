@@ -163,8 +163,8 @@ impl Protocol {
     /// on 18/5) times `scale`, with the PRR and PPO methods and MLSH (the paper's section 4.2
     /// compares those; MAML and MAESN have discrete actions only), `PpoConfig::continuous()`,
     /// actions in units of 50 torque ([`SWIMMER_TORQUE_SCALE`]), 10 evaluation episodes (each up
-    /// to 5000 steps) and MLSH's master picking every [`SWIMMER_MACRO_DURATION`] steps, with
-    /// observations normalised (as openai/mlsh does, and the PPO methods' continuous default).
+    /// to 5000 steps) and MLSH's master picking every [`SWIMMER_MACRO_DURATION`] steps (its
+    /// observations as they are: normalising them lowered MLSH's returns, see the README).
     pub fn swimmer_gather(seeds: u64, scale: f64) -> Result<Self> {
         let s = |e: f64| ((e * scale).round() as u64).max(1);
         let base = Protocol::paper(seeds, scale)?;
@@ -181,11 +181,7 @@ impl Protocol {
             env_params: BTreeMap::from([("torque_scale".to_string(), SWIMMER_TORQUE_SCALE.to_string())]),
             eval_episodes: 10,
             baselines: BaselineConfig {
-                mlsh: baselines::mlsh::MlshConfig {
-                    macro_duration: SWIMMER_MACRO_DURATION,
-                    normalize_observations: true,
-                    ..Default::default()
-                },
+                mlsh: baselines::mlsh::MlshConfig { macro_duration: SWIMMER_MACRO_DURATION, ..Default::default() },
                 ..BaselineConfig::default()
             },
             ..base
@@ -611,8 +607,7 @@ mod tests {
         assert_eq!(p.meta_episodes, 24_000);
         assert_eq!(p.episodes_per_seed(), 24_000 + 5 * 25_000 + 24_000);
         assert_eq!(p.baselines.mlsh.macro_duration, SWIMMER_MACRO_DURATION);
-        assert!(p.baselines.mlsh.normalize_observations, "as the PPO methods' continuous default");
-        assert!(!Protocol::paper(1, 1.0).unwrap().baselines.mlsh.normalize_observations, "FetchTheKey's as measured");
+        assert!(!p.baselines.mlsh.normalize_observations, "measured: it lowered MLSH here");
         assert_eq!(p.ppo, PpoConfig::continuous());
         let names: Vec<String> = (1..=3).map(|i| p.task(i).name).collect();
         assert_eq!(names, ["g22-r0", "g20-r3", "g18-r5"]);
@@ -687,7 +682,7 @@ mod tests {
             assert!(cols.len() == 5 && ret.fract() == 0.0 && (-5.0..=22.0).contains(&ret), "{line}");
         }
         let md = std::fs::read_to_string(dir.path().join("summary.md")).unwrap();
-        assert!(md.starts_with("SwimmerGather g18-r5 (max_steps=16), 2 seeds"), "{md}");
+        assert!(md.starts_with("SwimmerGather g18-r5 (max_steps=16 torque_scale=50), 2 seeds"), "{md}");
         for m in &p.methods {
             assert!(md.contains(&format!("| {} |", m.name())), "{md}");
             let rows = csv.lines().filter(|l| l.starts_with(&format!("{m},1,g18-r5,"))).count() as u64;

@@ -374,3 +374,27 @@ fn weights_chart(task: &str, results: &[SeedResult]) -> Chart {
         y_range: Some((0.0, 1.0)),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_heading_names_the_parameters_of_every_task_and_of_the_old_ones() {
+        let mut p = Protocol::swimmer_gather(3, 0.05).unwrap();
+        p.env_params.insert("max_steps".into(), "500".into());
+        let plain = heading(&p, &[], 10.0);
+        assert!(
+            plain.starts_with("SwimmerGather g18-r5 (max_steps=500 torque_scale=50), 3 seeds, budgets x0.05"),
+            "{plain}"
+        );
+        p.acquisition_params.insert("inner_reward".into(), "1".into());
+        let shaped = heading(&p, &[], 10.0);
+        assert!(
+            shaped.starts_with(
+                "SwimmerGather g18-r5 (max_steps=500 torque_scale=50; tasks 1 and 2 also inner_reward=1), 3 seeds"
+            ),
+            "{shaped}"
+        );
+    }
+}

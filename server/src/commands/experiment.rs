@@ -68,6 +68,10 @@ pub struct ExperimentArgs {
     /// PPO hyperparameter overrides as JSON, e.g. '{"weight_lr_scale": 10}' (names as in PpoConfig).
     #[arg(long, value_name = "JSON")]
     pub ppo: Option<String>,
+    /// MLSH hyperparameter overrides as JSON, e.g. '{"normalize_observations": true}' (names as
+    /// in MlshConfig).
+    #[arg(long, value_name = "JSON")]
+    pub mlsh: Option<String>,
 }
 
 /// `prrd experiment NAME`.
@@ -155,19 +159,38 @@ fn protocol(a: &ExperimentArgs) -> anyhow::Result<Protocol> {
         p.workers = w.max(1);
     }
     if let Some(json) = &a.ppo {
-        let mut v = serde_json::to_value(&p.ppo)?;
-        let overrides: serde_json::Value = serde_json::from_str(json).context("--ppo: not JSON")?;
-        let (Some(base), Some(over)) = (v.as_object_mut(), overrides.as_object()) else {
-            bail!("--ppo: expected a JSON object");
-        };
-        for (k, x) in over {
-            base.insert(k.clone(), x.clone());
-        }
-        p.ppo = serde_json::from_value(v).context("--ppo")?;
+        p.ppo = overridden(&p.ppo, json, "--ppo")?;
         p.ppo.validate()?;
+    }
+    if let Some(json) = &a.mlsh {
+        p.baselines.mlsh = overridden(&p.baselines.mlsh, json, "--mlsh")?;
     }
     p.check()?;
     Ok(p)
+}
+
+/// `base` with the fields of the JSON object `json` replaced; a field that is neither in `base`'s
+/// JSON nor in the result's (a name serde would ignore) is refused, naming `flag` and the field.
+fn overridden<T: serde::Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    json: &str,
+    flag: &str,
+) -> anyhow::Result<T> {
+    let mut v = serde_json::to_value(base)?;
+    let overrides: serde_json::Value = serde_json::from_str(json).with_context(|| format!("{flag}: not JSON"))?;
+    let (Some(fields), Some(over)) = (v.as_object_mut(), overrides.as_object()) else {
+        bail!("{flag}: expected a JSON object");
+    };
+    for (k, x) in over {
+        fields.insert(k.clone(), x.clone());
+    }
+    let merged: T = serde_json::from_value(v).with_context(|| flag.to_string())?;
+    let (before, after) = (serde_json::to_value(base)?, serde_json::to_value(&merged)?);
+    let known = |k: &str| before.get(k).is_some() || after.get(k).is_some();
+    if let Some((k, _)) = over.iter().find(|(k, x)| !x.is_null() && !known(k)) {
+        bail!("{flag}: unknown field `{k}`");
+    }
+    Ok(merged)
 }
 
 /// Seed 0's model: the acquired stack (FetchTheKey) or PRR's after the residual (SwimmerGather).
@@ -208,6 +231,9 @@ fn model(a: &ExperimentArgs, p: &Protocol, first: &SeedResult) -> anyhow::Result
     if let Some(json) = &a.ppo {
         flags += &format!(" --ppo '{json}'");
     }
+    if let Some(json) = &a.mlsh {
+        flags += &format!(" --mlsh '{json}'");
+    }
     flags += &format!(" --save-seed {}", first.seed);
     let notes = format!(
         "prrd experiment {} --seeds {} --scale {}{flags}: seed {}, acquisition by Algorithm 2 (masks m0=[1,1], m11=[1,0], m12=[0,1]){}; at the end {}",
@@ -233,4 +259,55 @@ fn model(a: &ExperimentArgs, p: &Protocol, first: &SeedResult) -> anyhow::Result
             notes,
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: ExperimentArgs,
+    }
+
+    fn parse(flags: &[&str]) -> ExperimentArgs {
+        Cli::try_parse_from([&["prrd-experiment", "swimmer-gather"][..], flags].concat()).unwrap().args
+    }
+
+    #[test]
+    fn acquisition_params_reach_tasks_1_and_2_only_and_bad_ones_are_named() {
+        let a = parse(&["--param", "max_steps=500", "--acquisition-param", "inner_reward=1"]);
+        let p = protocol(&a).unwrap();
+        let inner: Vec<Option<String>> = (1..=3).map(|i| p.task(i).env.params.get("inner_reward").cloned()).collect();
+        assert_eq!(inner, [Some("1".to_string()), Some("1".to_string()), None]);
+        assert!((1..=3).all(|i| p.task(i).env.params["max_steps"] == "500"));
+        assert!((1..=3).all(|i| p.task(i).env.params["torque_scale"] == "50"), "the experiment's default");
+        let err = protocol(&parse(&["--acquisition-param", "inner_reward"])).unwrap_err().to_string();
+        assert!(err.contains("--acquisition-param inner_reward: expected NAME=VALUE"), "{err}");
+        let err = format!("{:#}", protocol(&parse(&["--acquisition-param", "inner_reward=-2"])).unwrap_err());
+        assert!(err.contains("inner_reward"), "{err}");
+    }
+
+    #[test]
+    fn mlsh_and_ppo_overrides_change_their_fields_and_refuse_unknown_ones() {
+        let p = protocol(&parse(&[])).unwrap();
+        assert!(!p.baselines.mlsh.normalize_observations);
+        let p = protocol(&parse(&["--mlsh", r#"{"normalize_observations": true, "subs": 6}"#])).unwrap();
+        assert!(p.baselines.mlsh.normalize_observations);
+        assert_eq!(p.baselines.mlsh.subs, 6);
+        let p = protocol(&parse(&["--ppo", r#"{"scale_rewards": false}"#])).unwrap();
+        assert_eq!(p.ppo.scale_rewards, Some(false), "an optional field unset in the defaults");
+        for (flag, json, want) in [
+            ("--mlsh", r#"{"normalise_observations": true}"#, "--mlsh: unknown field `normalise_observations`"),
+            ("--ppo", r#"{"epoch": 3}"#, "unknown field `epoch`"),
+            ("--mlsh", "[1]", "--mlsh: expected a JSON object"),
+            ("--mlsh", "{", "--mlsh: not JSON"),
+        ] {
+            let err = format!("{:#}", protocol(&parse(&[flag, json])).unwrap_err());
+            assert!(err.contains(want), "{flag} {json}: {err}");
+        }
+    }
 }

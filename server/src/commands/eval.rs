@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use anyhow::bail;
 use clap::Args;
 
-use prr_client::act::PolicyTarget;
 use prr_client::{BearerToken, Remote, status_error};
 use prr_engine::rng::SubRun;
 use prr_engine::space::Action;
@@ -22,9 +21,15 @@ pub struct EvalArgs {
     /// The daemon's address.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     pub addr: String,
-    /// The served model, version (0: latest) and task.
-    #[command(flatten)]
-    pub target: PolicyTarget,
+    /// The served model's name (with `--dir`: optional, and if given, the folder's model's).
+    #[arg(long, required_unless_present = "dir")]
+    pub model: Option<String>,
+    /// The served model's version; 0 means latest.
+    #[arg(long, default_value_t = 0)]
+    pub version: u32,
+    /// The task to act for.
+    #[arg(long)]
+    pub task: String,
     /// The environment.
     #[arg(long, default_value = "fetch-the-key")]
     pub env: String,
@@ -58,11 +63,15 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
         // In-process, with the engine's plain-Rust forward pass.
         Some(dir) => {
             let model = artifact::load(dir)?;
-            let returns = evaluate::returns(&model.stack, &a.target.task, &spec, a.episodes, a.seed, !a.sample)?;
+            if let Some(name) = a.model.as_ref().filter(|n| **n != model.name) {
+                bail!("--model {name}: {} holds model `{}`", dir.display(), model.name);
+            }
+            let returns = evaluate::returns(&model.stack, &a.task, &spec, a.episodes, a.seed, !a.sample)?;
             (returns, format!("{} (in-process)", dir.display()))
         }
         // Served: one GetAction per step, through prrctl's client.
         None => {
+            let Some(name) = &a.model else { bail!("--model is needed to ask a daemon (or give --dir)") };
             let token = a.token.as_deref().map_or_else(|| Ok(BearerToken::none()), BearerToken::new)?;
             let addr = if a.addr.contains("://") { a.addr.clone() } else { format!("http://{}", a.addr) };
             let remote = Remote::with(&addr, None, token)?;
@@ -72,9 +81,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
                 // A distinct seed per step: one seed for every step would draw the same number.
                 let step_seed = SubRun::EvaluationStep { episode, step }.seed(a.seed);
                 let request = pb::GetActionRequest {
-                    model: a.target.model.clone(),
-                    version: a.target.version,
-                    task: a.target.task.clone(),
+                    model: name.clone(),
+                    version: a.version,
+                    task: a.task.clone(),
                     observation: obs.to_vec(),
                     greedy: !a.sample,
                     seed: a.sample.then_some(step_seed),
@@ -91,18 +100,57 @@ pub fn run(a: EvalArgs) -> anyhow::Result<i32> {
                     None => bail!("GetAction returned no action"),
                 }
             })?;
-            (returns, format!("{} v{version} at {addr}", a.target.model))
+            (returns, format!("{name} v{version} at {addr}"))
         }
     };
     let (mean, std) = runner::mean_std(&returns);
     let min = returns.iter().copied().fold(f64::INFINITY, f64::min);
     println!(
         "{source} task {} on {} {:?}: {} {} episodes, mean return {mean:.3} ± {std:.3} (min {min:.3})",
-        a.target.task,
+        a.task,
         spec.id,
         spec.params,
         a.episodes,
         if a.sample { "sampled" } else { "greedy" }
     );
     Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: EvalArgs,
+    }
+
+    fn parse(flags: &[&str]) -> Result<EvalArgs, clap::Error> {
+        Cli::try_parse_from([&["prrd-eval"][..], flags].concat()).map(|c| c.args)
+    }
+
+    #[test]
+    fn a_model_folder_needs_no_model_name_and_a_daemon_does() {
+        let dir = prr_engine_models().join("fetch-the-key/2");
+        let dir = dir.to_str().unwrap();
+        let base = ["--task", "key1", "--param", "keys=1", "--param", "layout=grid", "--episodes", "2"];
+        let a = parse(&[&base[..], &["--dir", dir]].concat()).unwrap();
+        assert_eq!(a.model, None);
+        assert_eq!(run(a).unwrap(), 0);
+        let named = parse(&[&base[..], &["--dir", dir, "--model", "fetch-the-key"]].concat()).unwrap();
+        assert_eq!(run(named).unwrap(), 0);
+        let wrong = parse(&[&base[..], &["--dir", dir, "--model", "duel"]].concat()).unwrap();
+        let err = run(wrong).unwrap_err().to_string();
+        assert!(err.contains("--model duel") && err.contains("holds model `fetch-the-key`"), "{err}");
+        let err = parse(&base).err().expect("no --model and no --dir").to_string();
+        assert!(err.contains("--model"), "{err}");
+    }
+
+    /// The workspace's shipped `models/`.
+    fn prr_engine_models() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models")
+    }
 }

@@ -145,7 +145,7 @@ mod tests {
         let wrong = parse(&[&base[..], &["--dir", dir, "--model", "duel"]].concat()).unwrap();
         let err = run(wrong).unwrap_err().to_string();
         assert!(err.contains("--model duel") && err.contains("holds model `fetch-the-key`"), "{err}");
-        let err = parse(&base).err().expect("no --model and no --dir").to_string();
+        let err = parse(&base).expect_err("no --model and no --dir").to_string();
         assert!(err.contains("--model"), "{err}");
     }
 

@@ -395,11 +395,12 @@ impl Environment for SwimmerGather {
     /// If `obs` is not 33 long.
     fn step(&mut self, action: &Action, _rng: &mut Rng, obs: &mut [f32]) -> Step {
         let ctrl = self.controls(action);
-        let x = self.com()[0];
+        // Where the swimmer starts the step, read only when the inner reward needs it.
+        let before = (self.cfg.inner_reward > 0.0).then(|| self.com()[0]);
         self.simulate(ctrl);
         self.steps += 1;
         let mut reward = self.catch();
-        if self.cfg.inner_reward > 0.0 {
+        if let Some(x) = before {
             reward += (self.cfg.inner_reward * inner_reward(x, self.com()[0], ctrl)) as f32;
         }
         let terminated = self.balls.iter().all(|b| b.caught);

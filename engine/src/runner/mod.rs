@@ -241,8 +241,7 @@ impl Protocol {
                 TaskEnv { name: format!("g{green}-r{red}"), env }
             }
         };
-        let acquisition = if i < 3 { Some(&self.acquisition_params) } else { None };
-        for (k, v) in self.env_params.iter().chain(acquisition.into_iter().flatten()) {
+        for (k, v) in self.env_params.iter().chain(self.acquisition_params.iter().filter(|_| i < 3)) {
             t.env = t.env.with(k, v);
         }
         t

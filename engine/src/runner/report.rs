@@ -1,5 +1,6 @@
 //! The experiment's report: per-method figures over seeds, the Markdown table, the CSVs and
 //! the PNG curves.
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -113,18 +114,17 @@ pub fn acquired_summary(results: &[SeedResult]) -> Vec<AcquiredSummary> {
 /// The first line of the report: the experiment, its budgets and its cost.
 fn heading(p: &Protocol, results: &[SeedResult], wall_secs: f64) -> String {
     let steps: u64 = results.iter().map(|r| r.steps).sum();
-    let (task, params) = (p.task(3).name, p.env_params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>());
+    let pairs = |m: &BTreeMap<String, String>| m.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" ");
+    let task = p.task(3).name;
     let what = match p.experiment {
         Experiment::FetchTheKey if p.methods.is_empty() => {
             format!("FetchTheKey key=1 and key=2 (layout={})", p.layout.name())
         }
         Experiment::FetchTheKey => format!("FetchTheKey key=3 (layout={})", p.layout.name()),
-        Experiment::SwimmerGather if p.acquisition_params.is_empty() => {
-            format!("SwimmerGather {task} ({})", params.join(" "))
-        }
         Experiment::SwimmerGather => {
-            let old: Vec<_> = p.acquisition_params.iter().map(|(k, v)| format!("{k}={v}")).collect();
-            format!("SwimmerGather {task} ({}; tasks 1 and 2 also {})", params.join(" "), old.join(" "))
+            let old = &p.acquisition_params;
+            let old = if old.is_empty() { String::new() } else { format!("; tasks 1 and 2 also {}", pairs(old)) };
+            format!("SwimmerGather {task} ({}{old})", pairs(&p.env_params))
         }
     };
     let transfer = if p.methods.is_empty() {

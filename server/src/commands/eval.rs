@@ -134,7 +134,7 @@ mod tests {
 
     #[test]
     fn a_model_folder_needs_no_model_name_and_a_daemon_does() {
-        let dir = prr_engine_models().join("fetch-the-key/2");
+        let dir = shipped_models().join("fetch-the-key/2");
         let dir = dir.to_str().unwrap();
         let base = ["--task", "key1", "--param", "keys=1", "--param", "layout=grid", "--episodes", "2"];
         let a = parse(&[&base[..], &["--dir", dir]].concat()).unwrap();
@@ -150,7 +150,7 @@ mod tests {
     }
 
     /// The workspace's shipped `models/`.
-    fn prr_engine_models() -> PathBuf {
+    fn shipped_models() -> PathBuf {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models")
     }
 }

@@ -176,7 +176,8 @@ fn overridden<T: serde::Serialize + serde::de::DeserializeOwned>(
     json: &str,
     flag: &str,
 ) -> anyhow::Result<T> {
-    let mut v = serde_json::to_value(base)?;
+    let before = serde_json::to_value(base)?;
+    let mut v = before.clone();
     let overrides: serde_json::Value = serde_json::from_str(json).with_context(|| format!("{flag}: not JSON"))?;
     let (Some(fields), Some(over)) = (v.as_object_mut(), overrides.as_object()) else {
         bail!("{flag}: expected a JSON object");
@@ -185,7 +186,7 @@ fn overridden<T: serde::Serialize + serde::de::DeserializeOwned>(
         fields.insert(k.clone(), x.clone());
     }
     let merged: T = serde_json::from_value(v).with_context(|| flag.to_string())?;
-    let (before, after) = (serde_json::to_value(base)?, serde_json::to_value(&merged)?);
+    let after = serde_json::to_value(&merged)?;
     let known = |k: &str| before.get(k).is_some() || after.get(k).is_some();
     if let Some((k, _)) = over.iter().find(|(k, x)| !x.is_null() && !known(k)) {
         bail!("{flag}: unknown field `{k}`");

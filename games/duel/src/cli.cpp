@@ -4,7 +4,17 @@
 #include <cmath>
 #include <cstdlib>
 
+#include "prr/client.h"
+
 namespace duel {
+
+std::string token_of(const std::string& path) {
+  try {
+    return prr::read_token(path);
+  } catch (const std::invalid_argument& e) {
+    throw UsageError(std::string("--token-file: ") + e.what());
+  }
+}
 
 Options::Options(int argc, char** argv, int first, const std::set<std::string>& valued,
                  const std::set<std::string>& flags) {

@@ -13,6 +13,9 @@ struct UsageError : std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
+// The token in the --token-file `path` (prr::read_token), a UsageError naming the file otherwise.
+std::string token_of(const std::string& path);
+
 class Options {
  public:
   // Parses argv[first..argc); `flags` take no value. Unknown options are UsageErrors.

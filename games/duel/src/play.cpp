@@ -1,24 +1,19 @@
 // `play`: K matches in one real-time loop at 60 frames a second; the agent's fighter takes its
-// actions from prrd over Policy.StreamActions (one stream per match, gRPC's callback API, so the
-// loop never blocks on the network), the opponent is the scripted AI. A match asks for an action
-// every 60/H frames; an answer that is not there at the next frame is a miss, and the fighter
-// repeats its last action (a late answer is used once it arrives). Matches are staggered so that
-// their decision frames spread over the interval.
-#include <grpcpp/grpcpp.h>
-
+// actions from prrd over Policy.StreamActions (one prr::ActionStream of client/cpp per match, on
+// gRPC's callback API, so the loop never blocks on the network), the opponent is the scripted
+// AI. A match asks for an action every 60/H frames; an answer that is not there at the next
+// frame is a miss, and the fighter repeats its last action (a late answer is used once it
+// arrives). Matches are staggered so that their decision frames spread over the interval.
 #include <algorithm>
 #include <chrono>
-#include <condition_variable>
 #include <cstdio>
 #include <memory>
-#include <mutex>
 #include <thread>
 #include <vector>
 
 #include "duel/observation.h"
 #include "modes.h"
-#include "net.h"
-#include "prr/v1/policy.grpc.pb.h"
+#include "prr/client.h"
 
 namespace duel {
 namespace {
@@ -28,7 +23,8 @@ using prr::v1::GetActionRequest;
 using prr::v1::GetActionResponse;
 
 struct PlaySettings {
-  std::string addr, token, model, task;
+  prr::ChannelOptions channel;
+  std::string model, task;
   uint32_t version = 0;
   bool greedy = false, json = false;
   int matches = 1;
@@ -39,93 +35,9 @@ struct PlaySettings {
   MatchConfig match;
 };
 
-// One match's StreamActions stream. The game loop writes a request and polls for the answer;
-// gRPC's threads deliver it.
-class ActionStream : public grpc::ClientBidiReactor<GetActionRequest, GetActionResponse> {
- public:
-  ActionStream(prr::v1::Policy::Stub* stub, const std::string& token) {
-    if (!token.empty()) ctx_.AddMetadata("authorization", "Bearer " + token);
-    stub->async()->StreamActions(&ctx_, this);
-    StartRead(&response_);
-    StartCall();
-  }
-  // Sends `request` when the previous one was answered and written; false otherwise.
-  bool send(const GetActionRequest& request) {
-    std::lock_guard<std::mutex> lock(mu_);
-    if (waiting_ || writing_ || done_) return false;
-    request_ = request;
-    waiting_ = writing_ = true;
-    sent_ = Clock::now();
-    StartWrite(&request_);
-    return true;
-  }
-  // The answer to the last request, if it arrived: its action and the latency in seconds.
-  bool poll(int* action, double* latency) {
-    std::lock_guard<std::mutex> lock(mu_);
-    if (!answered_) return false;
-    answered_ = false;
-    *action = action_;
-    *latency = latency_;
-    return true;
-  }
-  bool waiting() {
-    std::lock_guard<std::mutex> lock(mu_);
-    return waiting_;
-  }
-  void finish() {
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (!done_ && !writing_) StartWritesDone();
-      closing_ = true;
-    }
-  }
-  // Waits until the stream ended; its status.
-  grpc::Status wait_done(std::chrono::seconds timeout) {
-    std::unique_lock<std::mutex> lock(mu_);
-    if (!cv_.wait_for(lock, timeout, [&] { return done_; })) {
-      ctx_.TryCancel();
-      cv_.wait(lock, [&] { return done_; });
-    }
-    return status_;
-  }
-
-  void OnWriteDone(bool ok) override {
-    std::lock_guard<std::mutex> lock(mu_);
-    writing_ = false;
-    if (ok && closing_) StartWritesDone();
-  }
-  void OnReadDone(bool ok) override {
-    if (!ok) return;
-    std::lock_guard<std::mutex> lock(mu_);
-    latency_ = std::chrono::duration<double>(Clock::now() - sent_).count();
-    action_ = static_cast<int>(response_.action().discrete());
-    answered_ = true;
-    waiting_ = false;
-    StartRead(&response_);
-  }
-  void OnDone(const grpc::Status& s) override {
-    std::lock_guard<std::mutex> lock(mu_);
-    status_ = s;
-    done_ = true;
-    cv_.notify_all();
-  }
-
- private:
-  grpc::ClientContext ctx_;
-  GetActionRequest request_;
-  GetActionResponse response_;
-  std::mutex mu_;
-  std::condition_variable cv_;
-  bool waiting_ = false, writing_ = false, answered_ = false, done_ = false, closing_ = false;
-  Clock::time_point sent_;
-  int action_ = kIdle;
-  double latency_ = 0;
-  grpc::Status status_;
-};
-
 struct MatchSlot {
   std::unique_ptr<Match> match;
-  std::unique_ptr<ActionStream> stream;
+  std::unique_ptr<prr::ActionStream> stream;
   int action = kIdle;
   bool checked = true;  // the last request was already judged on time or missed
   uint64_t episodes = 0;
@@ -148,11 +60,12 @@ double percentile(std::vector<double> v, double q) {
 // One frame of one match: judge the last request, maybe ask again, advance the game.
 void frame_of(MatchSlot& m, const PlaySettings& s, int index, long long frame, int interval,
               Totals* t, GetActionRequest* request) {
-  int answer = 0;
+  GetActionResponse answer;
   double latency = 0;
   const bool answered = m.stream->poll(&answer, &latency);
   if (answered) {
-    m.action = answer < kActions ? answer : kIdle;
+    const uint32_t a = answer.action().discrete();
+    m.action = a < static_cast<uint32_t>(kActions) ? static_cast<int>(a) : kIdle;
     t->latencies.push_back(latency);
   }
   if (!m.checked) {  // the first frame after a request: was it answered within the frame?
@@ -210,8 +123,8 @@ PlaySettings settings_of(int argc, char** argv) {
                    "me", "opponent", "seed", "difficulty", "episode-seconds", "matches-per-connection"},
                   {"greedy", "json"});
   PlaySettings s;
-  s.addr = o.required("addr");
-  if (o.has("token-file")) s.token = read_token(o.required("token-file"));
+  s.channel.address = o.required("addr");
+  if (o.has("token-file")) s.channel.token = token_of(o.required("token-file"));
   s.model = o.required("model");
   s.task = o.required("task");
   s.version = static_cast<uint32_t>(o.integer("version", 0, 0, 0xffffffffLL));
@@ -237,21 +150,19 @@ int run_play(int argc, char** argv) {
   // prrd caps StreamActions streams per connection (--max-action-streams-per-connection, 128):
   // every `per_connection` matches get a connection of their own (a local subchannel pool keeps
   // gRPC from sharing one).
-  std::vector<std::unique_ptr<prr::v1::Policy::Stub>> stubs;
+  std::vector<std::unique_ptr<prr::Policy>> connections;
   for (int i = 0; i < s.matches; i += s.per_connection) {
-    grpc::ChannelArguments args;
-    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
-    auto channel = grpc::CreateCustomChannel(s.addr, grpc::InsecureChannelCredentials(), args);
+    auto channel = prr::make_channel(s.channel, true);
     if (!channel->WaitForConnected(std::chrono::system_clock::now() + std::chrono::seconds(10))) {
-      throw std::runtime_error("cannot connect to " + s.addr + " within 10 s");
+      throw std::runtime_error("cannot connect to " + s.channel.address + " within 10 s");
     }
-    stubs.push_back(prr::v1::Policy::NewStub(channel));
+    connections.push_back(std::make_unique<prr::Policy>(s.channel, channel));
   }
   std::vector<MatchSlot> slots(static_cast<size_t>(s.matches));
   for (int i = 0; i < s.matches; ++i) {
     MatchSlot& slot = slots[static_cast<size_t>(i)];
     slot.match = std::make_unique<Match>(s.match, s.seed * 1000003ULL + static_cast<uint64_t>(i) * 7919ULL);
-    slot.stream = std::make_unique<ActionStream>(stubs[static_cast<size_t>(i / s.per_connection)].get(), s.token);
+    slot.stream = connections[static_cast<size_t>(i / s.per_connection)]->stream_actions();
   }
   GetActionRequest request;
   request.set_model(s.model);
@@ -272,12 +183,11 @@ int run_play(int argc, char** argv) {
     std::this_thread::sleep_until(next);
   }
   const double wall = std::chrono::duration<double>(Clock::now() - start).count();
-  for (MatchSlot& m : slots) m.stream->finish();
   for (MatchSlot& m : slots) {
-    const grpc::Status status = m.stream->wait_done(std::chrono::seconds(10));
+    const grpc::Status status = m.stream->finish(std::chrono::seconds(10));
     if (!status.ok()) {
       if (t.stream_errors++ == 0) {
-        std::fprintf(stderr, "duel-game play: a stream ended with %s: %s\n", status_name(status.error_code()),
+        std::fprintf(stderr, "duel-game play: a stream ended with %s: %s\n", prr::status_name(status.error_code()),
                      status.error_message().c_str());
       }
     }

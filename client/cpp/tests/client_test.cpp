@@ -1,0 +1,449 @@
+// prr::client against a real prrd (tests/daemon.h starts it with the shipped models): Policy
+// calls and their statuses, StreamActions, TLS, and `attach` feeding a transfer job on a toy
+// environment, before and across a daemon restart. A tiny harness: CHECK counts failures.
+//
+// usage: prr-client-tests --prrd PRRD --models DIR --work DIR [--tls-cert PEM --tls-key PEM] [NAME...]
+#include <google/protobuf/struct.pb.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <functional>
+#include <map>
+#include <thread>
+
+#include "daemon.h"
+#include "prr/attach.h"
+#include "prr/client.h"
+#include "prr/v1/training.grpc.pb.h"
+
+namespace fs = std::filesystem;
+using prr::testing::Daemon;
+
+namespace {
+
+int failures = 0;
+#define CHECK(cond)                                                        \
+  do {                                                                     \
+    if (!(cond)) {                                                         \
+      std::printf("%s:%d: CHECK failed: %s\n", __FILE__, __LINE__, #cond); \
+      ++failures;                                                          \
+    }                                                                      \
+  } while (0)
+
+// The status code `call` fails with (OK when it does not fail).
+grpc::StatusCode code_of(const std::function<void()>& call, std::string* details = nullptr) {
+  try {
+    call();
+  } catch (const prr::StatusError& e) {
+    if (details) *details = e.what();
+    return e.code();
+  }
+  return grpc::StatusCode::OK;
+}
+
+bool contains(const std::string& text, const std::string& part) { return text.find(part) != std::string::npos; }
+
+struct Setup {
+  std::string prrd;
+  fs::path models, work, tls_cert, tls_key;
+};
+
+constexpr const char* kModel = "fetch-the-key";  // shipped: versions 1 and 2, 27 numbers, 4 actions
+constexpr int kObs = 27;
+constexpr const char* kPolicyToken = "policy-secret";
+
+fs::path write_file(const fs::path& path, const std::string& text) {
+  std::ofstream(path) << text;
+  fs::permissions(path, fs::perms::owner_read | fs::perms::owner_write);
+  return path;
+}
+
+prr::ChannelOptions channel(const Daemon& d, const std::string& token) {
+  prr::ChannelOptions o;
+  o.address = d.address();
+  o.token = token;
+  o.call_timeout = std::chrono::seconds(20);
+  return o;
+}
+
+void test_policy(const Setup& s) {
+  const fs::path dir = s.work / "policy";
+  fs::create_directories(dir);
+  Daemon d(s.prrd, s.models, dir, {"--policy-token-file", write_file(dir / "policy.token", kPolicyToken).string()});
+  prr::Policy policy(channel(d, kPolicyToken));
+
+  const std::vector<float> obs(kObs, 0.0f);
+  const prr::v1::GetActionResponse a = policy.get_action(kModel, "key1", obs, true);
+  CHECK(a.action().kind_case() == prr::v1::Action::kDiscrete && a.action().discrete() < 4);
+  CHECK(a.version() == 2 && a.weights_size() == 3);
+
+  prr::v1::GetActionsRequest many;
+  many.set_model(kModel);
+  many.set_task("key2");
+  many.set_include_distribution(true);
+  for (int row = 0; row < 3; ++row) many.mutable_observations()->Add(obs.begin(), obs.end());
+  const prr::v1::GetActionsResponse m = policy.get_actions(many);
+  CHECK(m.actions_size() == 3 && m.log_probs_size() == 3 && m.distributions_size() == 3);
+  CHECK(m.distributions(0).categorical().logits_size() == 4);
+
+  // The daemon's statuses, with its messages.
+  std::string why;
+  CHECK(code_of([&] { policy.get_action("no-such-model", "key1", obs); }, &why) == grpc::StatusCode::NOT_FOUND);
+  CHECK(contains(why, "Policy.GetAction: NOT_FOUND") && contains(why, "no-such-model"));
+  CHECK(code_of([&] { policy.get_action(kModel, "no-such-task", obs); }) == grpc::StatusCode::NOT_FOUND);
+  CHECK(code_of([&] { policy.get_action(kModel, "key1", std::vector<float>(5, 0.0f)); }, &why) ==
+        grpc::StatusCode::INVALID_ARGUMENT);
+  CHECK(contains(why, "27"));
+  prr::Policy wrong(channel(d, "not-the-token"));
+  CHECK(code_of([&] { wrong.get_action(kModel, "key1", obs); }) == grpc::StatusCode::UNAUTHENTICATED);
+  prr::Policy anonymous(channel(d, ""));
+  CHECK(code_of([&] { anonymous.get_actions(many); }) == grpc::StatusCode::UNAUTHENTICATED);
+  prr::Policy admin(channel(d, d.admin_token()));
+  CHECK(admin.get_action(kModel, "key1", obs).version() == 2);
+
+  // Tokens and addresses a header or a channel cannot carry.
+  bool refused = false;
+  try {
+    prr::Policy spaced(channel(d, "two words"));
+  } catch (const std::invalid_argument& e) {
+    refused = contains(e.what(), "character 4");
+  }
+  CHECK(refused);
+  refused = false;
+  try {
+    prr::read_token((dir / "missing.token").string());
+  } catch (const std::invalid_argument& e) {
+    refused = contains(e.what(), "missing.token: cannot be read");
+  }
+  CHECK(refused);
+  CHECK(prr::read_token(write_file(dir / "padded.token", "\n  abc \n").string()) == "abc");
+  // Nothing listens there: UNAVAILABLE within the deadline, no hang.
+  prr::ChannelOptions nowhere = channel(d, kPolicyToken);
+  nowhere.address = "127.0.0.1:1";
+  nowhere.call_timeout = std::chrono::seconds(5);
+  CHECK(code_of([&] { prr::Policy(nowhere).get_action(kModel, "key1", obs); }) == grpc::StatusCode::UNAVAILABLE);
+}
+
+void test_stream_actions(const Setup& s) {
+  const fs::path dir = s.work / "stream";
+  fs::create_directories(dir);
+  Daemon d(s.prrd, s.models, dir);
+  prr::Policy policy(channel(d, d.admin_token()));
+  auto stream = policy.stream_actions();
+  prr::v1::GetActionRequest request;
+  request.set_model(kModel);
+  request.set_task("key2");
+  request.set_greedy(true);
+  for (int k = 0; k < kObs; ++k) request.add_observation(0.0f);
+  int answered = 0;
+  for (int step = 0; step < 8; ++step) {
+    request.set_observation(step % kObs, 1.0f);  // a different observation each step
+    CHECK(stream->send(request));
+    CHECK(!stream->send(request));  // one request at a time
+    prr::v1::GetActionResponse r;
+    double latency = -1;
+    if (stream->wait(&r, std::chrono::seconds(20), &latency)) {
+      ++answered;
+      CHECK(r.action().discrete() < 4 && r.version() == 2 && latency >= 0);
+    }
+    CHECK(!stream->waiting());
+  }
+  CHECK(answered == 8);
+  const grpc::Status done = stream->finish();
+  CHECK(done.ok());
+  CHECK(stream->ended() && !stream->send(request));
+
+  // A refused request ends its stream with the status.
+  auto bad = policy.stream_actions();
+  request.set_model("no-such-model");
+  CHECK(bad->send(request));
+  prr::v1::GetActionResponse r;
+  CHECK(!bad->wait(&r, std::chrono::seconds(20)));
+  const grpc::Status refused = bad->finish();
+  CHECK(refused.error_code() == grpc::StatusCode::NOT_FOUND && contains(refused.error_message(), "no-such-model"));
+}
+
+void test_tls(const Setup& s) {
+  if (s.tls_cert.empty()) {
+    std::printf("  no --tls-cert given: TLS not tested\n");
+    ++failures;
+    return;
+  }
+  const fs::path dir = s.work / "tls";
+  fs::create_directories(dir);
+  Daemon d(s.prrd, s.models, dir, {"--tls-cert", s.tls_cert.string(), "--tls-key", s.tls_key.string()});
+  prr::ChannelOptions o = channel(d, d.admin_token());
+  o.tls_ca_file = s.tls_cert.string();  // self-signed: the certificate is its own CA
+  o.tls_server_name = "localhost";
+  const std::vector<float> obs(kObs, 0.0f);
+  CHECK(prr::Policy(o).get_action(kModel, "key1", obs).version() == 2);
+  o.call_timeout = std::chrono::seconds(5);
+  prr::ChannelOptions plain = o;
+  plain.tls_ca_file.clear();
+  CHECK(code_of([&] { prr::Policy(plain).get_action(kModel, "key1", obs); }) == grpc::StatusCode::UNAVAILABLE);
+  prr::ChannelOptions system_roots = plain;
+  system_roots.tls = true;
+  CHECK(code_of([&] { prr::Policy(system_roots).get_action(kModel, "key1", obs); }) ==
+        grpc::StatusCode::UNAVAILABLE);
+  prr::ChannelOptions missing = o;
+  missing.tls_ca_file = (dir / "missing.pem").string();
+  bool refused = false;
+  try {
+    prr::Policy p(missing);
+  } catch (const std::invalid_argument& e) {
+    refused = contains(e.what(), "missing.pem: cannot be read");
+  }
+  CHECK(refused);
+}
+
+// A corridor of 8 cells in the model's 27 numbers (one-hot position): 0 steps left, 1 right,
+// 2 and 3 stay; the far end is +1 and terminal, every step costs 0.01, 16 steps truncate.
+class Corridor : public prr::VectorEnv {
+ public:
+  explicit Corridor(int n) : position_(static_cast<size_t>(n)), steps_(static_cast<size_t>(n)),
+                             episode_(static_cast<size_t>(n)) {}
+  int instances() const override { return static_cast<int>(position_.size()); }
+  int observation_size() const override { return kObs; }
+  prr::ActionSpace action_space() const override { return prr::ActionSpace::discrete(4); }
+  void reset(std::vector<float>& observations, std::vector<uint64_t>& ids) override {
+    ++resets;
+    for (size_t i = 0; i < position_.size(); ++i) {
+      start(i);
+      std::vector<float> o;
+      observe(i, &o);
+      std::copy(o.begin(), o.end(), observations.begin() + static_cast<long>(i * kObs));
+      ids[i] = episode_[i];
+    }
+  }
+  void step(const prr::Actions& actions, std::vector<prr::InstanceStep>& out) override {
+    for (size_t i = 0; i < position_.size(); ++i) {
+      const uint32_t a = actions.actions[i].discrete;
+      position_[i] = std::max(0, std::min(kCells - 1, position_[i] + (a == 0 ? -1 : a == 1 ? 1 : 0)));
+      ++steps_[i];
+      prr::InstanceStep& s = out[i];
+      s.episode_id = episode_[i];
+      s.terminated = position_[i] == kCells - 1;
+      s.truncated = !s.terminated && steps_[i] >= 16;
+      s.reward = (s.terminated ? 1.0f : 0.0f) - 0.01f;
+      if (s.truncated) observe(i, &s.final_observation);
+      if (s.terminated || s.truncated) {
+        ++episodes;
+        start(i);
+      }
+      observe(i, &s.observation);
+    }
+    batches += 1;
+  }
+  std::atomic<int> resets{0}, batches{0}, episodes{0};
+
+ private:
+  static constexpr int kCells = 8;
+  void start(size_t i) {
+    position_[i] = 0;
+    steps_[i] = 0;
+    episode_[i] = next_episode_++;
+  }
+  void observe(size_t i, std::vector<float>* o) const {
+    o->assign(kObs, 0.0f);
+    (*o)[static_cast<size_t>(position_[i])] = 1.0f;
+  }
+  std::vector<int> position_, steps_;
+  std::vector<uint64_t> episode_;
+  uint64_t next_episode_ = 0;
+};
+
+std::unique_ptr<prr::v1::Training::Stub> training(const Daemon& d) {
+  return prr::v1::Training::NewStub(prr::make_channel(channel(d, "")));
+}
+
+// A TRANSFER_RESIDUAL job (Algorithm 3) of the shipped model onto remote:NAME, small and quick.
+std::string submit_transfer(const Daemon& d, const std::string& name, const std::string& task, uint64_t episodes) {
+  prr::v1::SubmitJobRequest r;
+  r.set_kind(prr::v1::TRANSFER_RESIDUAL);
+  r.set_base_model(kModel);
+  r.mutable_environment()->set_id("remote");
+  (*r.mutable_environment()->mutable_params())["name"] = name;
+  r.set_task(task);
+  r.set_episodes(episodes);
+  r.set_seed(1);
+  auto& hp = *r.mutable_hyperparameters()->mutable_fields();
+  hp["num_steps"].set_number_value(32);
+  hp["epochs"].set_number_value(2);
+  hp["minibatches"].set_number_value(2);
+  grpc::ClientContext ctx;
+  prr::authorize(&ctx, channel(d, d.admin_token()));
+  prr::v1::SubmitJobResponse response;
+  const grpc::Status status = training(d)->SubmitJob(&ctx, r, &response);
+  if (!status.ok()) throw prr::StatusError("Training.SubmitJob", status);
+  return response.id();
+}
+
+prr::v1::Job job(const Daemon& d, const std::string& id) {
+  grpc::ClientContext ctx;
+  prr::authorize(&ctx, channel(d, d.admin_token()));
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
+  prr::v1::GetJobRequest r;
+  r.set_id(id);
+  prr::v1::Job j;
+  const grpc::Status status = training(d)->GetJob(&ctx, r, &j);
+  if (!status.ok()) throw prr::StatusError("Training.GetJob", status);
+  return j;
+}
+
+prr::AttachOptions attach_options(const Daemon& d, const std::string& token) {
+  prr::AttachOptions o;
+  o.channel = channel(d, token);
+  o.client_name = "prr-client-tests";
+  o.log = [](const std::string& line) { std::printf("  attach: %s\n", line.c_str()); };
+  return o;
+}
+
+void test_attach_feeds_a_transfer(const Setup& s) {
+  const fs::path dir = s.work / "attach";
+  fs::create_directories(dir);
+  Daemon d(s.prrd, s.models, dir, {"--max-concurrent-jobs", "1"});
+  const std::string id = submit_transfer(d, "corridor", "corridor", 40);
+
+  // Refusals come at once, with the daemon's status.
+  Corridor env(4);
+  prr::AttachOptions unknown = attach_options(d, d.admin_token());
+  unknown.job_id = "999999";
+  CHECK(code_of([&] { prr::attach(env, unknown); }) == grpc::StatusCode::NOT_FOUND);
+  prr::AttachOptions wrong = attach_options(d, "not-the-token");
+  wrong.job_id = id;
+  CHECK(code_of([&] { prr::attach(env, wrong); }) == grpc::StatusCode::UNAUTHENTICATED);
+  prr::AttachOptions both = attach_options(d, d.admin_token());
+  both.job_id = id;
+  both.environment = "corridor";
+  bool refused = false;
+  try {
+    prr::attach(env, both);
+  } catch (const std::invalid_argument& e) {
+    refused = contains(e.what(), "exactly one of job_id and environment");
+  }
+  CHECK(refused);
+
+  prr::AttachOptions o = attach_options(d, d.admin_token());
+  o.environment = "corridor";  // by the environment's name
+  const prr::AttachReport report = prr::attach(env, o);
+  std::printf("  detached: %s; %llu batches, %llu episodes, %.2f s in the environment\n", report.reason.c_str(),
+              static_cast<unsigned long long>(report.batches), static_cast<unsigned long long>(report.episodes),
+              report.env_seconds);
+  CHECK(report.reason == "job " + id + " succeeded");
+  CHECK(report.connections == 1 && report.reconnects == 0 && env.resets == 1);
+  CHECK(report.batches == static_cast<uint64_t>(env.batches.load()) && report.steps == report.batches * 4);
+  CHECK(report.episodes >= 40 && report.policy_version >= 1);
+  const prr::v1::Job j = job(d, id);
+  CHECK(j.state() == prr::v1::SUCCEEDED);
+  CHECK(j.result_model() == kModel && j.result_version() == 3 && j.progress().episodes() >= 40);
+  // The new task is served at once, from the version the job wrote.
+  prr::Policy policy(channel(d, d.admin_token()));
+  const prr::v1::GetActionResponse a = policy.get_action(kModel, "corridor", std::vector<float>(kObs, 0.0f));
+  CHECK(a.version() == 3 && a.weights_size() == 4);  // the base's 3 modules and the residual
+}
+
+void test_attach_survives_a_restart(const Setup& s) {
+  const fs::path dir = s.work / "restart";
+  fs::create_directories(dir);
+  Daemon d(s.prrd, s.models, dir, {"--max-concurrent-jobs", "1", "--job-checkpoint-secs", "1"});
+  const std::string id = submit_transfer(d, "corridor-restart", "corridor", 400);
+  Corridor env(4);
+  prr::AttachOptions o = attach_options(d, d.admin_token());
+  o.job_id = id;
+  o.max_reconnects = 40;
+  prr::AttachReport report;
+  std::string error;
+  std::thread game([&] {
+    try {
+      report = prr::attach(env, o);
+    } catch (const std::exception& e) {
+      error = e.what();
+    }
+  });
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(120);
+  while (env.episodes < 60 && std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  CHECK(env.episodes >= 60);
+  // Past a checkpoint, so the restarted daemon resumes the job.
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  CHECK(d.stop());
+  const int before = env.batches;
+  d.restart();
+  game.join();
+  CHECK(error.empty());
+  if (!error.empty()) std::printf("  attach failed: %s\n", error.c_str());
+  std::printf("  detached: %s; %d connections, %d reconnects, %llu batches (%d before the restart)\n",
+              report.reason.c_str(), report.connections, report.reconnects,
+              static_cast<unsigned long long>(report.batches), before);
+  CHECK(report.reason == "job " + id + " succeeded");
+  CHECK(report.connections == 2 && report.reconnects >= 1 && env.resets == 2);
+  CHECK(static_cast<int>(report.batches) > before);
+  const prr::v1::Job j = job(d, id);
+  CHECK(j.state() == prr::v1::SUCCEEDED && j.resumes() >= 1 && j.progress().episodes() >= 400);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  Setup s;
+  std::vector<std::string> only;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    const bool valued = a == "--prrd" || a == "--models" || a == "--work" || a == "--tls-cert" || a == "--tls-key";
+    if (valued && i + 1 >= argc) {
+      std::fprintf(stderr, "%s needs a value\n", a.c_str());
+      return 64;
+    }
+    if (a == "--prrd") s.prrd = argv[++i];
+    else if (a == "--models") s.models = argv[++i];
+    else if (a == "--work") s.work = argv[++i];
+    else if (a == "--tls-cert") s.tls_cert = argv[++i];
+    else if (a == "--tls-key") s.tls_key = argv[++i];
+    else only.push_back(a);
+  }
+  if (s.prrd.empty() || s.models.empty() || s.work.empty()) {
+    std::fprintf(stderr, "usage: prr-client-tests --prrd PRRD --models DIR --work DIR [--tls-cert PEM --tls-key PEM] [NAME...]\n");
+    return 64;
+  }
+  const std::vector<std::pair<std::string, void (*)(const Setup&)>> tests = {
+      {"policy", test_policy},
+      {"stream_actions", test_stream_actions},
+      {"tls", test_tls},
+      {"attach_feeds_a_transfer", test_attach_feeds_a_transfer},
+      {"attach_survives_a_restart", test_attach_survives_a_restart},
+  };
+  int ran = 0;
+  for (const auto& [name, test] : tests) {
+    if (!only.empty() && std::find(only.begin(), only.end(), name) == only.end()) continue;
+    const int before = failures;
+    const auto start = std::chrono::steady_clock::now();
+    std::printf("%s\n", name.c_str());
+    std::fflush(stdout);
+    try {
+      test(s);
+    } catch (const std::exception& e) {
+      std::printf("  %s threw: %s\n", name.c_str(), e.what());
+      ++failures;
+    }
+    const double took = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    std::printf("  %s (%.1f s)\n", failures == before ? "ok" : "FAILED", took);
+    std::fflush(stdout);
+    ++ran;
+  }
+  if (ran == 0) {
+    std::printf("no test is named so\n");
+    return 64;
+  }
+  if (failures > 0) {
+    std::printf("%d checks failed\n", failures);
+    return 1;
+  }
+  std::printf("all %d prr::client tests passed\n", ran);
+  return 0;
+}

@@ -30,12 +30,14 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "client" / "python" / "tests"))
+
+from daemon import Daemon  # noqa: E402
 
 
 #: `--gym` modes: how the game process holds its CartPole-v1 instances.
@@ -173,46 +175,9 @@ def run_shape(
     }
 
 
-class Daemon:
-    """A `prrd serve` of its own: ephemeral port, temporary data folder and models copy."""
-
-    def __init__(self, prrd: str) -> None:
-        self.tmp = Path(tempfile.mkdtemp(prefix="prr-bench-remote-"))
-        shutil.copytree(REPO / "models", self.tmp / "models")
-        self.process = subprocess.Popen(
-            [prrd, "serve", "--models", str(self.tmp / "models"), "--listen", "127.0.0.1:0", "--metrics-listen", "off",
-             "--data-dir", str(self.tmp / "data"), "--job-nice", "0", "--log-format", "json", "--log", "warn,prr_server::cli=info"],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        )
-        self.addr = ""
-        ready = threading.Event()
-
-        def read() -> None:
-            assert self.process.stdout is not None
-            for line in self.process.stdout:
-                try:
-                    fields = json.loads(line).get("fields", {})
-                except ValueError:
-                    continue
-                if fields.get("message") == "prrd serving":
-                    self.addr = fields["listen"]
-                    ready.set()
-            ready.set()
-
-        threading.Thread(target=read, daemon=True).start()
-        if not ready.wait(60) or not self.addr:
-            self.stop()
-            raise SystemExit(f"{prrd} did not report its address within 60 s")
-        self.token = (self.tmp / "data" / "admin.token").read_text().strip()
-
-    def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(20)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-        shutil.rmtree(self.tmp, ignore_errors=True)
+def own_daemon(prrd: str, tmp: Path) -> Daemon:
+    """A `prrd serve` of the bench's own (the tests' fixture): a models copy, its job thread at nice 0."""
+    return Daemon(tmp, "--job-nice", "0", "--log", "warn,prr_server::cli=info", copy_models=True, prrd=prrd)
 
 
 def submit(addr: str, token: str | None, name: str) -> str:
@@ -344,11 +309,12 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(f"--gym: {gym!r} is not one of {', '.join(GYM_MODES)}")
             shapes.append((int(c), int(n), gym))
     rust = {} if args.no_rust or not args.prrd else rust_figures(args.prrd, args.rust_episodes, args.rust_steps)
-    daemon = Daemon(args.prrd) if args.prrd else None
+    tmp = Path(tempfile.mkdtemp(prefix="prr-bench-remote-"))
+    daemon = own_daemon(args.prrd, tmp) if args.prrd else None
     rows = []
     try:
         addr = daemon.addr if daemon else args.addr
-        token = daemon.token if daemon else (Path(args.token_file).read_text().strip() if args.token_file else None)
+        token = daemon.admin_token if daemon else (Path(args.token_file).read_text().strip() if args.token_file else None)
         for k, (connections, instances, gym) in enumerate(shapes):
             job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}")
             try:
@@ -365,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if daemon:
             daemon.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
     if not args.json:
         print_table(rows, rust)
     return 0

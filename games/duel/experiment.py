@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import shutil
 import statistics
 import subprocess
@@ -43,14 +42,14 @@ class Run:
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(vars(args), indent=1, sort_keys=True) + "\n")
-        os.environ["PRR_PRRD"] = args.prrd
         # The daemon serves a copy of models/ without the shipped `duel` (its tasks are not the
         # ACQUIRE's, which would then be refused), so that the run writes `duel` v1, v2, v3 anew.
         source = self.out / "models-source"
         shutil.rmtree(source, ignore_errors=True)
         shutil.copytree(daemon.MODELS, source, ignore=lambda d, names: ["duel"] if Path(d) == daemon.MODELS else [])
-        daemon.MODELS = source
-        self.daemon = Daemon(self.out / "daemon", "--max-concurrent-jobs", "1", copy_models=True)
+        self.daemon = Daemon(
+            self.out / "daemon", "--max-concurrent-jobs", "1", copy_models=True, prrd=args.prrd, models=source
+        )
         self.meta = (("authorization", f"Bearer {self.daemon.admin_token}"),)
         channel = grpc.insecure_channel(self.daemon.addr)
         # The generated service stubs carry no annotations (client/python/pyproject.toml).

@@ -9,17 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import grpc
 import pytest
@@ -43,33 +39,15 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
         d.stop()
 
 
-class Served(Protocol):
-    """A running prrd: the fixture's Daemon, or one the restart test starts itself."""
-
-    @property
-    def addr(self) -> str: ...
-    @property
-    def admin_token(self) -> str: ...
-    @property
-    def data_dir(self) -> Path: ...
-
-
-@dataclass
-class Endpoint:
-    addr: str
-    admin_token: str
-    data_dir: Path
-
-
-def _meta(d: Served) -> tuple[tuple[str, str], ...]:
+def _meta(d: Daemon) -> tuple[tuple[str, str], ...]:
     return (("authorization", f"Bearer {d.admin_token}"),)
 
 
-def _training(d: Served) -> training_pb2_grpc.TrainingStub:
+def _training(d: Daemon) -> training_pb2_grpc.TrainingStub:
     return training_pb2_grpc.TrainingStub(grpc.insecure_channel(d.addr))
 
 
-def _submit(d: Served, name: str, task: str, episodes: int) -> str:
+def _submit(d: Daemon, name: str, task: str, episodes: int) -> str:
     request = training_pb2.SubmitJobRequest(
         kind=training_pb2.PPO_SCRATCH,
         environment=models_pb2.Environment(
@@ -82,11 +60,11 @@ def _submit(d: Served, name: str, task: str, episodes: int) -> str:
     return str(_training(d).SubmitJob(request, metadata=_meta(d), timeout=30).id)
 
 
-def _job(d: Served, job: str) -> training_pb2.Job:
+def _job(d: Daemon, job: str) -> training_pb2.Job:
     return _training(d).GetJob(training_pb2.GetJobRequest(id=job), metadata=_meta(d), timeout=30)
 
 
-def _game(d: Served, *args: str) -> subprocess.Popen[str]:
+def _game(d: Daemon, *args: str) -> subprocess.Popen[str]:
     token = d.data_dir / "admin.token"
     return subprocess.Popen(
         [GAME, "attach", "--addr", d.addr, "--token-file", str(token), *args],
@@ -94,7 +72,7 @@ def _game(d: Served, *args: str) -> subprocess.Popen[str]:
     )
 
 
-def _running(d: Served, job: str) -> None:
+def _running(d: Daemon, job: str) -> None:
     wait_until(lambda: _job(d, job).state == training_pb2.RUNNING, 60, f"job {job} to run")
 
 
@@ -227,42 +205,18 @@ def test_attach_refusals_name_the_status(daemon: Daemon, tmp_path: Path) -> None
     assert usage.returncode == 64 and "--token-file is required" in usage.stderr, usage.stderr
 
 
-def _serve(binary: str, data: Path, models: Path, port: int) -> subprocess.Popen[str]:
-    """`prrd serve` on a fixed port (a restart keeps the address), ready once it logs so."""
-    process = subprocess.Popen(
-        [binary, "serve", "--models", str(models), "--listen", f"127.0.0.1:{port}", "--metrics-listen", "off",
-         "--data-dir", str(data), "--log-format", "json", "--job-checkpoint-secs", "1"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    assert process.stdout is not None
-    for line in process.stdout:
-        if '"prrd serving"' in line:
-            drain = process.stdout
-            threading.Thread(target=lambda: drain.read(), daemon=True).start()  # keep the pipe from filling
-            return process
-    raise AssertionError(f"prrd exited {process.wait()} before serving")
-
-
-def test_the_game_reconnects_after_a_daemon_restart(daemon: Daemon, tmp_path: Path) -> None:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    models = tmp_path / "models"
-    shutil.copytree(daemon.models, models)
-    data = tmp_path / "data"
-    prrd = _serve(daemon.binary, data, models, port)
-    restarted: subprocess.Popen[str] | None = None
+def test_the_game_reconnects_after_a_daemon_restart(tmp_path: Path) -> None:
+    # A daemon of its own, restarted on the same port with the same data and models.
+    d = Daemon(tmp_path, "--job-checkpoint-secs", "1", copy_models=True)
     game: subprocess.Popen[str] | None = None
     try:
-        d = Endpoint(f"127.0.0.1:{port}", (data / "admin.token").read_text().strip(), data)
         job = _submit(d, "duel-restart", "hx-vs-hx", 200)
         _running(d, job)
         game = _game(d, "--env", "duel-restart", "--me", "HX", "--opponent", "HX", "--instances", "8",
                      "--episode-seconds", "8", "--max-reconnects", "30")
         wait_until(lambda: _job(d, job).progress.episodes >= 30, 120, "30 episodes before the restart")
-        prrd.send_signal(signal.SIGTERM)
-        assert prrd.wait(30) == 0
-        restarted = _serve(daemon.binary, data, models, port)
+        assert d.stop() == 0
+        d.restart()
         out, _ = game.communicate(timeout=240)
         assert game.returncode == 0, f"the game exited {game.returncode}:\n{out}"
         assert f"detached: job {job} succeeded" in out, out
@@ -272,7 +226,7 @@ def test_the_game_reconnects_after_a_daemon_restart(daemon: Daemon, tmp_path: Pa
         last = _job(d, job)
         assert last.state == training_pb2.SUCCEEDED and last.resumes >= 1, last
     finally:
-        for p in (game, prrd, restarted):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait(10)
+        if game is not None and game.poll() is None:
+            game.kill()
+            game.wait(10)
+        d.stop()

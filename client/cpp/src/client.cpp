@@ -98,13 +98,7 @@ Policy::Policy(ChannelOptions options, std::shared_ptr<grpc::Channel> channel)
 }
 
 v1::GetActionResponse Policy::get_action(const v1::GetActionRequest& request) {
-  grpc::ClientContext ctx;
-  authorize(&ctx, options_);
-  ctx.set_deadline(std::chrono::system_clock::now() + options_.call_timeout);
-  v1::GetActionResponse response;
-  const grpc::Status status = stub_->GetAction(&ctx, request, &response);
-  if (!status.ok()) throw StatusError("Policy.GetAction", status);
-  return response;
+  return unary<v1::GetActionResponse>("Policy.GetAction", request, &v1::Policy::Stub::GetAction);
 }
 
 v1::GetActionResponse Policy::get_action(const std::string& model, const std::string& task,
@@ -118,12 +112,17 @@ v1::GetActionResponse Policy::get_action(const std::string& model, const std::st
 }
 
 v1::GetActionsResponse Policy::get_actions(const v1::GetActionsRequest& request) {
+  return unary<v1::GetActionsResponse>("Policy.GetActions", request, &v1::Policy::Stub::GetActions);
+}
+
+template <typename Response, typename Request, typename Method>
+Response Policy::unary(const char* name, const Request& request, Method method) {
   grpc::ClientContext ctx;
   authorize(&ctx, options_);
   ctx.set_deadline(std::chrono::system_clock::now() + options_.call_timeout);
-  v1::GetActionsResponse response;
-  const grpc::Status status = stub_->GetActions(&ctx, request, &response);
-  if (!status.ok()) throw StatusError("Policy.GetActions", status);
+  Response response;
+  const grpc::Status status = ((*stub_).*method)(&ctx, request, &response);
+  if (!status.ok()) throw StatusError(name, status);
   return response;
 }
 

@@ -201,36 +201,35 @@ void test_tls(const Setup& s) {
   CHECK(refused);
 }
 
-// A corridor of 8 cells in the model's 27 numbers (one-hot position): 0 steps left, 1 right,
-// 2 and 3 stay; the far end is +1 and terminal, every step costs 0.01, 16 steps truncate.
-class Corridor : public prr::VectorEnv {
+// A toy game in the model's 27 numbers: the observation is the step within the episode
+// (one-hot), the reward 1 for the episode's target action (its id modulo 4) and 0 otherwise.
+// Even episodes end in a terminal state after 5 steps, odd ones are cut off (truncated) after 8,
+// so that both ends travel. `delay` slows each step down (a game's own work).
+class Countdown : public prr::VectorEnv {
  public:
-  explicit Corridor(int n) : position_(static_cast<size_t>(n)), steps_(static_cast<size_t>(n)),
-                             episode_(static_cast<size_t>(n)) {}
-  int instances() const override { return static_cast<int>(position_.size()); }
+  explicit Countdown(int n) : steps_(static_cast<size_t>(n)), episode_(static_cast<size_t>(n)) {}
+  int instances() const override { return static_cast<int>(steps_.size()); }
   int observation_size() const override { return kObs; }
   prr::ActionSpace action_space() const override { return prr::ActionSpace::discrete(4); }
   void reset(std::vector<float>& observations, std::vector<uint64_t>& ids) override {
     ++resets;
-    for (size_t i = 0; i < position_.size(); ++i) {
+    for (size_t i = 0; i < steps_.size(); ++i) {
       start(i);
-      std::vector<float> o;
-      observe(i, &o);
-      std::copy(o.begin(), o.end(), observations.begin() + static_cast<long>(i * kObs));
+      observations[i * kObs] = 1.0f;  // step 0; the rest are the library's zeros
       ids[i] = episode_[i];
     }
   }
   void step(const prr::Actions& actions, std::vector<prr::InstanceStep>& out) override {
-    for (size_t i = 0; i < position_.size(); ++i) {
-      const uint32_t a = actions.actions[i].discrete;
-      position_[i] = std::max(0, std::min(kCells - 1, position_[i] + (a == 0 ? -1 : a == 1 ? 1 : 0)));
-      ++steps_[i];
+    for (size_t i = 0; i < steps_.size(); ++i) {
       prr::InstanceStep& s = out[i];
       s.episode_id = episode_[i];
-      s.terminated = position_[i] == kCells - 1;
-      s.truncated = !s.terminated && steps_[i] >= 16;
-      s.reward = (s.terminated ? 1.0f : 0.0f) - 0.01f;
+      s.reward = actions.actions[i].discrete == episode_[i] % 4 ? 1.0f : 0.0f;
+      ++steps_[i];
+      const bool even = episode_[i] % 2 == 0;
+      s.terminated = even && steps_[i] == 5;
+      s.truncated = !even && steps_[i] == 8;
       if (s.truncated) observe(i, &s.final_observation);
+      if (s.terminated) ++terminated;
       if (s.terminated || s.truncated) {
         ++episodes;
         start(i);
@@ -238,21 +237,21 @@ class Corridor : public prr::VectorEnv {
       observe(i, &s.observation);
     }
     batches += 1;
+    std::this_thread::sleep_for(delay);
   }
-  std::atomic<int> resets{0}, batches{0}, episodes{0};
+  std::atomic<int> resets{0}, batches{0}, episodes{0}, terminated{0};
+  std::chrono::milliseconds delay{0};
 
  private:
-  static constexpr int kCells = 8;
   void start(size_t i) {
-    position_[i] = 0;
     steps_[i] = 0;
     episode_[i] = next_episode_++;
   }
   void observe(size_t i, std::vector<float>* o) const {
     o->assign(kObs, 0.0f);
-    (*o)[static_cast<size_t>(position_[i])] = 1.0f;
+    (*o)[static_cast<size_t>(steps_[i])] = 1.0f;
   }
-  std::vector<int> position_, steps_;
+  std::vector<int> steps_;
   std::vector<uint64_t> episode_;
   uint64_t next_episode_ = 0;
 };
@@ -307,10 +306,10 @@ void test_attach_feeds_a_transfer(const Setup& s) {
   const fs::path dir = s.work / "attach";
   fs::create_directories(dir);
   Daemon d(s.prrd, s.models, dir, {"--max-concurrent-jobs", "1"});
-  const std::string id = submit_transfer(d, "corridor", "corridor", 40);
+  const std::string id = submit_transfer(d, "countdown", "countdown", 40);
 
   // Refusals come at once, with the daemon's status.
-  Corridor env(4);
+  Countdown env(4);
   prr::AttachOptions unknown = attach_options(d, d.admin_token());
   unknown.job_id = "999999";
   CHECK(code_of([&] { prr::attach(env, unknown); }) == grpc::StatusCode::NOT_FOUND);
@@ -319,7 +318,7 @@ void test_attach_feeds_a_transfer(const Setup& s) {
   CHECK(code_of([&] { prr::attach(env, wrong); }) == grpc::StatusCode::UNAUTHENTICATED);
   prr::AttachOptions both = attach_options(d, d.admin_token());
   both.job_id = id;
-  both.environment = "corridor";
+  both.environment = "countdown";
   bool refused = false;
   try {
     prr::attach(env, both);
@@ -329,7 +328,7 @@ void test_attach_feeds_a_transfer(const Setup& s) {
   CHECK(refused);
 
   prr::AttachOptions o = attach_options(d, d.admin_token());
-  o.environment = "corridor";  // by the environment's name
+  o.environment = "countdown";  // by the environment's name
   const prr::AttachReport report = prr::attach(env, o);
   std::printf("  detached: %s; %llu batches, %llu episodes, %.2f s in the environment\n", report.reason.c_str(),
               static_cast<unsigned long long>(report.batches), static_cast<unsigned long long>(report.episodes),
@@ -338,12 +337,13 @@ void test_attach_feeds_a_transfer(const Setup& s) {
   CHECK(report.connections == 1 && report.reconnects == 0 && env.resets == 1);
   CHECK(report.batches == static_cast<uint64_t>(env.batches.load()) && report.steps == report.batches * 4);
   CHECK(report.episodes >= 40 && report.policy_version >= 1);
+  CHECK(env.terminated > 0 && env.terminated < env.episodes);  // both ends of an episode travelled
   const prr::v1::Job j = job(d, id);
   CHECK(j.state() == prr::v1::SUCCEEDED);
   CHECK(j.result_model() == kModel && j.result_version() == 3 && j.progress().episodes() >= 40);
   // The new task is served at once, from the version the job wrote.
   prr::Policy policy(channel(d, d.admin_token()));
-  const prr::v1::GetActionResponse a = policy.get_action(kModel, "corridor", std::vector<float>(kObs, 0.0f));
+  const prr::v1::GetActionResponse a = policy.get_action(kModel, "countdown", std::vector<float>(kObs, 0.0f));
   CHECK(a.version() == 3 && a.weights_size() == 4);  // the base's 3 modules and the residual
 }
 
@@ -351,8 +351,9 @@ void test_attach_survives_a_restart(const Setup& s) {
   const fs::path dir = s.work / "restart";
   fs::create_directories(dir);
   Daemon d(s.prrd, s.models, dir, {"--max-concurrent-jobs", "1", "--job-checkpoint-secs", "1"});
-  const std::string id = submit_transfer(d, "corridor-restart", "corridor", 400);
-  Corridor env(4);
+  const std::string id = submit_transfer(d, "countdown-restart", "countdown", 400);
+  Countdown env(4);
+  env.delay = std::chrono::milliseconds(5);  // about 100 episodes a second: the restart comes mid-job
   prr::AttachOptions o = attach_options(d, d.admin_token());
   o.job_id = id;
   o.max_reconnects = 40;

@@ -84,6 +84,10 @@ class Policy {
   std::unique_ptr<ActionStream> stream_actions();
 
  private:
+  // A unary call with the token and the deadline; StatusError unless OK.
+  template <typename Response, typename Request, typename Method>
+  Response unary(const char* name, const Request& request, Method method);
+
   ChannelOptions options_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::Policy::Stub> stub_;

@@ -72,31 +72,16 @@ class Session {
     grpc::ClientContext ctx;
     authorize(&ctx, options_.channel);
     std::unique_ptr<Stream> stream = stub->Attach(&ctx);
-    GameMessage out;
-    *out.mutable_attach() = request();
-    TrainerMessage in;
-    if (!stream->Write(out) || !stream->Read(&in)) return ended(*stream, "attaching");
-    if (in.has_detached()) return detached(*stream, in);
-    if (!in.has_attached()) {
-      ctx.TryCancel();
-      throw std::runtime_error("Environments.Attach: the daemon's first message is not Attached");
-    }
-    check_attached(in.attached());
-    *attached = true;
-    ++report_->connections;
-    log("attached to job " + in.attached().job_id() + " task " + in.attached().task() + " as " +
-        in.attached().connection_id() + " (" + std::to_string(instances_) + " instances)");
-    out.Clear();
-    reset(out.mutable_reset());
-    for (uint64_t expected = 1;; ++expected) {
-      if (!stream->Write(out) || !stream->Read(&in)) return ended(*stream, "stepping");
-      if (in.has_detached()) return detached(*stream, in);
-      if (!in.has_actions() || in.actions().batch() != expected) {
+    bool finished = false;  // ended() and detached() finish the stream themselves
+    try {
+      return converse(*stream, attached, &finished);
+    } catch (...) {
+      // A broken contract (the daemon's or the game's): cancel the call, then leave.
+      if (!finished) {
         ctx.TryCancel();
-        throw std::runtime_error("Environments.Attach: expected ActionBatch " + std::to_string(expected));
+        stream->Finish();
       }
-      out.Clear();
-      step(in.actions(), out.mutable_step());
+      throw;
     }
   }
 
@@ -109,6 +94,31 @@ class Session {
   }
 
  private:
+  Ended converse(Stream& stream, bool* attached, bool* finished) {
+    GameMessage out;
+    *out.mutable_attach() = request();
+    TrainerMessage in;
+    if (!stream.Write(out) || !stream.Read(&in)) return ended(stream, "attaching", finished);
+    if (in.has_detached()) return detached(stream, in, finished);
+    if (!in.has_attached()) throw std::runtime_error("Environments.Attach: the daemon's first message is not Attached");
+    check_attached(in.attached());
+    *attached = true;
+    ++report_->connections;
+    log("attached to job " + in.attached().job_id() + " task " + in.attached().task() + " as " +
+        in.attached().connection_id() + " (" + std::to_string(instances_) + " instances)");
+    out.Clear();
+    reset(out.mutable_reset());
+    for (uint64_t expected = 1;; ++expected) {
+      if (!stream.Write(out) || !stream.Read(&in)) return ended(stream, "stepping", finished);
+      if (in.has_detached()) return detached(stream, in, finished);
+      if (!in.has_actions() || in.actions().batch() != expected) {
+        throw std::runtime_error("Environments.Attach: expected ActionBatch " + std::to_string(expected));
+      }
+      out.Clear();
+      step(in.actions(), out.mutable_step());
+    }
+  }
+
   v1::AttachRequest request() const {
     v1::AttachRequest r;
     r.set_protocol_version(kProtocolVersion);
@@ -203,16 +213,18 @@ class Session {
     report_->policy_version = batch.policy_version();
   }
 
-  Ended detached(Stream& stream, const TrainerMessage& in) {
+  Ended detached(Stream& stream, const TrainerMessage& in, bool* finished) {
     report_->reason = in.detached().reason();
     stream.WritesDone();
     stream.Finish();
+    *finished = true;
     return {true, ""};
   }
 
   // The stream ended without Detached: a retry for a lost connection, a StatusError otherwise.
-  static Ended ended(Stream& stream, const char* what) {
+  static Ended ended(Stream& stream, const char* what, bool* finished) {
     const grpc::Status status = stream.Finish();
+    *finished = true;
     if (status.ok()) return {false, std::string(what) + ": the daemon ended the stream without Detached"};
     if (retryable(status.error_code())) {
       return {false, std::string(what) + ": " + status_name(status.error_code()) + ": " + status.error_message()};

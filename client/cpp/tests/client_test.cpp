@@ -327,6 +327,26 @@ void test_attach_feeds_a_transfer(const Setup& s) {
   }
   CHECK(refused);
 
+  // A game that breaks its contract is told which instance and field, and leaves.
+  class Short : public Countdown {
+   public:
+    Short() : Countdown(2) {}
+    void step(const prr::Actions& actions, std::vector<prr::InstanceStep>& out) override {
+      Countdown::step(actions, out);
+      out[1].observation.resize(3);
+    }
+  } broken;
+  prr::AttachOptions by_id = attach_options(d, d.admin_token());
+  by_id.job_id = id;
+  std::string told;
+  try {
+    prr::attach(broken, by_id);
+  } catch (const std::invalid_argument& e) {
+    told = e.what();
+  }
+  CHECK(told == "VectorEnv::step: instance 1's observation has 3 numbers, expected 27");
+  CHECK(broken.batches == 1);
+
   prr::AttachOptions o = attach_options(d, d.admin_token());
   o.environment = "countdown";  // by the environment's name
   const prr::AttachReport report = prr::attach(env, o);

@@ -1,9 +1,12 @@
 // prr::client against a real prrd (tests/daemon.h starts it with the shipped models): Policy
-// calls and their statuses, StreamActions, TLS, and `attach` feeding a transfer job on a toy
-// environment, before and across a daemon restart. A tiny harness: CHECK counts failures.
+// calls and their statuses, StreamActions, TLS, `attach` feeding a transfer job on a toy
+// environment, before and across a daemon restart, and the examples of docs/cpp-client.md.
+// A tiny harness: CHECK counts failures.
 //
-// usage: prr-client-tests --prrd PRRD --models DIR --work DIR [--tls-cert PEM --tls-key PEM] [NAME...]
+// usage: prr-client-tests --prrd PRRD --models DIR --work DIR [--tls-cert PEM --tls-key PEM]
+//                         [--examples DIR] [NAME...]
 #include <google/protobuf/struct.pb.h>
+#include <sys/wait.h>
 
 #include <algorithm>
 #include <atomic>
@@ -50,8 +53,19 @@ bool contains(const std::string& text, const std::string& part) { return text.fi
 
 struct Setup {
   std::string prrd;
-  fs::path models, work, tls_cert, tls_key;
+  fs::path models, work, tls_cert, tls_key, examples;
 };
+
+// Runs `command`; its standard output and exit status.
+std::pair<std::string, int> run(const std::string& command) {
+  std::FILE* p = popen(command.c_str(), "r");
+  if (!p) return {"", -1};
+  std::string out;
+  char buf[4096];
+  for (size_t n; (n = std::fread(buf, 1, sizeof buf, p)) > 0;) out.append(buf, n);
+  const int status = pclose(p);
+  return {out, WIFEXITED(status) ? WEXITSTATUS(status) : -1};
+}
 
 constexpr const char* kModel = "fetch-the-key";  // shipped: versions 1 and 2, 27 numbers, 4 actions
 constexpr int kObs = 27;
@@ -260,6 +274,16 @@ std::unique_ptr<prr::v1::Training::Stub> training(const Daemon& d) {
   return prr::v1::Training::NewStub(prr::make_channel(channel(d, "")));
 }
 
+// The new job's id.
+std::string submit(const Daemon& d, const prr::v1::SubmitJobRequest& r) {
+  grpc::ClientContext ctx;
+  prr::authorize(&ctx, channel(d, d.admin_token()));
+  prr::v1::SubmitJobResponse response;
+  const grpc::Status status = training(d)->SubmitJob(&ctx, r, &response);
+  if (!status.ok()) throw prr::StatusError("Training.SubmitJob", status);
+  return response.id();
+}
+
 // A TRANSFER_RESIDUAL job (Algorithm 3) of the shipped model onto remote:NAME, small and quick.
 std::string submit_transfer(const Daemon& d, const std::string& name, const std::string& task, uint64_t episodes) {
   prr::v1::SubmitJobRequest r;
@@ -274,12 +298,7 @@ std::string submit_transfer(const Daemon& d, const std::string& name, const std:
   hp["num_steps"].set_number_value(32);
   hp["epochs"].set_number_value(2);
   hp["minibatches"].set_number_value(2);
-  grpc::ClientContext ctx;
-  prr::authorize(&ctx, channel(d, d.admin_token()));
-  prr::v1::SubmitJobResponse response;
-  const grpc::Status status = training(d)->SubmitJob(&ctx, r, &response);
-  if (!status.ok()) throw prr::StatusError("Training.SubmitJob", status);
-  return response.id();
+  return submit(d, r);
 }
 
 prr::v1::Job job(const Daemon& d, const std::string& id) {
@@ -409,6 +428,44 @@ void test_attach_survives_a_restart(const Setup& s) {
   CHECK(j.state() == prr::v1::SUCCEEDED && j.resumes() >= 1 && j.progress().episodes() >= 400);
 }
 
+// The two examples of docs/cpp-client.md, built against the installed package, do what the
+// page says.
+void test_examples(const Setup& s) {
+  if (s.examples.empty()) {
+    std::printf("  no --examples given: the examples not run\n");
+    ++failures;
+    return;
+  }
+  const fs::path dir = s.work / "examples";
+  fs::create_directories(dir);
+  // Policy needs a token only when the daemon has a policy token (or the admin one).
+  Daemon d(s.prrd, s.models, dir,
+           {"--max-concurrent-jobs", "1", "--policy-token-file", write_file(dir / "policy.token", kPolicyToken).string()});
+  const std::string token = (dir / "data" / "admin.token").string();
+  const auto [action, code] = run((s.examples / "get-action").string() + " " + d.address() + " " + token);
+  std::printf("  get-action: %s", action.c_str());
+  CHECK(code == 0 && action.rfind("action ", 0) == 0 && contains(action, " from version 2\n"));
+  const auto [refused, refused_code] = run((s.examples / "get-action").string() + " " + d.address() + " " +
+                                           write_file(dir / "wrong.token", "wrong").string() + " 2>&1");
+  CHECK(refused_code == 1 && contains(refused, "Policy.GetAction: UNAUTHENTICATED"));
+
+  prr::v1::SubmitJobRequest r;
+  r.set_kind(prr::v1::PPO_SCRATCH);
+  r.mutable_environment()->set_id("remote");
+  auto& params = *r.mutable_environment()->mutable_params();
+  params["name"] = "walk";
+  params["observation_size"] = "4";
+  params["actions"] = "2";
+  r.set_task("walk");
+  r.set_episodes(20);
+  (*r.mutable_hyperparameters()->mutable_fields())["num_steps"].set_number_value(32);
+  const std::string id = submit(d, r);
+  const auto [walked, walk_code] = run((s.examples / "attach-walk").string() + " " + d.address() + " " + token);
+  std::printf("  attach-walk: %s", walked.c_str());
+  CHECK(walk_code == 0 && walked.rfind("job " + id + " succeeded after ", 0) == 0);
+  CHECK(job(d, id).state() == prr::v1::SUCCEEDED);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -416,7 +473,8 @@ int main(int argc, char** argv) {
   std::vector<std::string> only;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
-    const bool valued = a == "--prrd" || a == "--models" || a == "--work" || a == "--tls-cert" || a == "--tls-key";
+    const bool valued = a == "--prrd" || a == "--models" || a == "--work" || a == "--tls-cert" || a == "--tls-key" ||
+                        a == "--examples";
     if (valued && i + 1 >= argc) {
       std::fprintf(stderr, "%s needs a value\n", a.c_str());
       return 64;
@@ -426,10 +484,12 @@ int main(int argc, char** argv) {
     else if (a == "--work") s.work = argv[++i];
     else if (a == "--tls-cert") s.tls_cert = argv[++i];
     else if (a == "--tls-key") s.tls_key = argv[++i];
+    else if (a == "--examples") s.examples = argv[++i];
     else only.push_back(a);
   }
   if (s.prrd.empty() || s.models.empty() || s.work.empty()) {
-    std::fprintf(stderr, "usage: prr-client-tests --prrd PRRD --models DIR --work DIR [--tls-cert PEM --tls-key PEM] [NAME...]\n");
+    std::fprintf(stderr, "usage: prr-client-tests --prrd PRRD --models DIR --work DIR [--tls-cert PEM --tls-key PEM] "
+                 "[--examples DIR] [NAME...]\n");
     return 64;
   }
   const std::vector<std::pair<std::string, void (*)(const Setup&)>> tests = {
@@ -438,6 +498,7 @@ int main(int argc, char** argv) {
       {"tls", test_tls},
       {"attach_feeds_a_transfer", test_attach_feeds_a_transfer},
       {"attach_survives_a_restart", test_attach_survives_a_restart},
+      {"examples", test_examples},
   };
   int ran = 0;
   for (const auto& [name, test] : tests) {

@@ -65,7 +65,8 @@ void authorize(grpc::ClientContext* context, const ChannelOptions& options);
 
 class ActionStream;
 
-/// The Policy service of one daemon: actions of a served model for observations.
+/// The Policy service of one daemon: actions of a served model for observations. Its calls may
+/// come from several threads at once.
 class Policy {
  public:
   /// Connects lazily: the first call dials.

@@ -184,7 +184,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     p.add_argument("runs", nargs="+", help="the seeds' --out folders of experiment.py")
     p.add_argument("--prrd", required=True, help="a prrd binary (for `prrd plot`)")
-    p.add_argument("--out", default="docs")
+    p.add_argument("--out", default="docs/results")
     p.add_argument("--window", type=int, default=200)
     p.add_argument("--bin", type=int, default=100, help="episodes per point of the learning curves")
     p.add_argument("--table-bin", type=int, default=500, help="episodes per row of the curves' table")

@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parents[2]
 #: `--gym` modes: how the game process holds its CartPole-v1 instances.
 GYM_MODES = {
     # One Python CartPole per instance (gymnasium's SyncVectorEnv): how any Gymnasium
-    # environment runs, and the issue's shape.
+    # environment runs, and the benchmark's reference shape.
     "sync": "one CartPoleEnv per instance (SyncVectorEnv)",
     # Gymnasium's own numpy CartPoleVectorEnv, what `gymnasium.make_vec("CartPole-v1", n)`
     # gives by default: all instances in one array step.
@@ -281,7 +281,7 @@ def rust_figures(prrd: str, episodes: int, steps: int) -> dict[tuple[int, int], 
 
 
 def print_table(rows: list[dict[str, Any]], rust: dict[tuple[int, int], dict[str, Any]]) -> None:
-    """The issue's table: in-process, Rust and Python games with ratios; then where a Python
+    """One table: in-process, Rust and Python games with ratios; then where a Python
     game's batch goes (wall time) and the CPU each side spends per instance step."""
     print(f"{'shape':>5} {'gym':>6} {'in-process':>10} {'Rust game':>16} {'Python game':>16} {'Python env.step alone':>22}")
     for f in rows:

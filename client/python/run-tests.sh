@@ -3,7 +3,6 @@
 # reused), prr-client[gym] with pytest and mypy from PyPI, then `mypy --strict` on the package and
 # pytest on tests/. PRR_PRRD (default ${CARGO_TARGET_DIR:-target}/debug/prrd of the repository)
 # is the daemon the Policy and remote tests start; they skip, saying why, without it.
-# PRR_PRRD_REMOTE names a prrd with prr.v1.Environments for the remote CartPole test.
 # PRR_REQUIRE_DAEMON=1 (as `make test` sets it) fails instead of skipping when PRR_PRRD is missing.
 # Extra arguments go to pytest (e.g. ./run-tests.sh -k attach); `--setup-only` stops after the install.
 set -euo pipefail

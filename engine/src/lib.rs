@@ -1,12 +1,18 @@
 //! prr-engine: the Policy Residual Representation library (Zhou et al., IJCAI 2019).
 //!
-//! - [`stack`]: the PRR model: modules in levels, masks, per-task weight vectors (section 3.1).
-//! - [`env`](mod@env): environments behind one trait (FetchTheKey, CartPole).
-//! - [`ppo`] and [`algo`]: PPO and the paper's Algorithms 1, 2 and 3 plus the baselines.
+//! - [`stack`]: the PRR model: modules in levels, masks, per-task weight vectors (section 3.1);
+//!   [`torch`]: the same combination as tensors; [`mlp`]: a module's network; [`space`]:
+//!   discrete and continuous action spaces.
+//! - [`env`](mod@env): environments behind one trait (FetchTheKey, CartPole, Pendulum,
+//!   SwimmerGather on MuJoCo) and the seam for environments that games step remotely.
+//! - [`ppo`] and [`algo`]: PPO (discrete and Gaussian) and the paper's Algorithms 1, 2 and 3
+//!   with the transfer baselines; [`baselines`]: MLSH, MAML and MAESN.
 //! - [`artifact`], [`onnx`], [`runtime`]: model folders, ONNX export, ONNX Runtime inference.
-//! - [`runner`]: the FetchTheKey experiment of section 4.1; [`evaluate`]: greedy and sampled
-//!   evaluation of a task.
-//! - [`rng`]: every random stream and sub-run seed, named; [`files`]: durable writes.
+//! - [`runner`]: the experiments of sections 4.1 (FetchTheKey) and 4.2 (SwimmerGather), one
+//!   protocol and one report; [`evaluate`]: greedy and sampled evaluation of a task;
+//!   [`bench`]: training throughput; [`plot`]: PNG line charts.
+//! - [`rng`]: every random stream and sub-run seed, named; [`files`]: durable writes;
+//!   [`error`]: the engine's errors.
 
 pub mod algo;
 pub mod artifact;

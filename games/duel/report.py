@@ -5,7 +5,7 @@ seed, method and task), duel-curves.csv, duel-acquire-curves.csv and duel-weight
 of the charts, as `prrd plot` reads them) and the PNGs duel-hx-vs-hx.png, duel-acquire.png and
 duel-weights.png (drawn by `prrd plot`, the engine's plot module).
 
-    $PRR_CACHE/venv/bin/python games/duel/report.py --prrd target/debug/prrd --out docs runs/duel/seed-*
+    $PRR_CACHE/venv/bin/python games/duel/report.py --prrd target/debug/prrd --out docs/results runs/duel/seed-*
 """
 
 from __future__ import annotations

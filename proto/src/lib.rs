@@ -1,9 +1,10 @@
-//! prr's gRPC API, package `prr.v1`: the generated messages and services, and the encoded file
-//! descriptor set that server reflection serves; and what server and client both need beside
+//! prr's gRPC API, package `prr.v1`: the generated messages and services (`Policy`, `Models`,
+//! `Training`, `Environments`), and the encoded file descriptor set that server reflection serves; and what server and client both need beside
 //! the generated code: [`json`] (`google.protobuf.Value` and JSON) and [`job_state`] (the names
 //! of the job states). Conversions to and from engine types live in the server.
 
-/// Package `prr.v1`: `Policy` (actions), `Models` (registry administration) and `Training` (jobs).
+/// Package `prr.v1`: `Policy` (actions), `Models` (registry administration), `Training` (jobs) and
+/// `Environments` (games that step a job's environments).
 pub mod v1 {
     #![allow(missing_docs, clippy::all, clippy::pedantic)]
     tonic::include_proto!("prr.v1");

@@ -1,13 +1,19 @@
-//! prr-server: `prrd`, the daemon that serves PRR policies over gRPC and trains new ones.
+//! prr-server: `prrd`, the daemon that serves PRR policies over gRPC, trains new ones and hosts
+//! the games whose environments feed training jobs.
 //!
 //! - [`config`]: options of `prrd serve` (flags, `PRRD_*` variables, TOML file, defaults),
 //!   assembled from each component's own configuration.
 //! - [`serving`]: the served model versions, micro-batched inference and the action query.
-//! - [`jobs`]: training jobs (pool, SQLite job store, checkpoints, recovery, new versions).
-//! - [`api`]: the gRPC handlers, their conversions, the one mapping of errors to statuses, the
-//!   call layer, tokens, deadlines and TLS.
+//! - [`jobs`]: training jobs (pool, SQLite job store, progress, checkpoints, recovery,
+//!   retention, new versions; jobs on remote environments).
+//! - [`remote`]: remote environments: the hub of waiting jobs and attached games, a game's
+//!   session, the jobs' `RemoteEnvs`, and the checks of what games send.
+//! - [`api`]: the gRPC handlers of `Policy`, `Models`, `Training` and `Environments`, their
+//!   conversions, the one mapping of errors to statuses, the call layer, tokens, deadlines,
+//!   transport limits and TLS.
 //! - [`telemetry`]: metrics and logging.
-//! - [`commands`]: `prrd experiment`, `env`, `bench` and `eval`.
+//! - [`commands`]: `prrd experiment`, `env render`, `bench` (`train`, `pendulum`, `remote`),
+//!   `eval` and `plot`.
 //! - [`datadir`]: the lock that keeps one daemon per data folder.
 //! - [`daemon`]: the wiring of `prrd serve`; [`cli`]: the command line.
 pub mod api;

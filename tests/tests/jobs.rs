@@ -387,7 +387,7 @@ async fn jobs_beyond_the_bounds_are_refused_at_submission() {
         hp.fields.insert(name.into(), number(x));
         hp
     };
-    // The issue's `prrctl jobs submit scratch --env cartpole --task big --episodes 100 --model
+    // As `prrctl jobs submit scratch --env cartpole --task big --episodes 100 --model
     // bigtest --hp num_envs=100000000`.
     let big = pb::SubmitJobRequest {
         kind: pb::JobKind::PpoScratch as i32,

@@ -16,28 +16,27 @@ REPO = Path(__file__).resolve().parents[3]
 MODELS = REPO / "models"
 
 
-def binary(variable: str = "PRR_PRRD") -> str:
-    """$PRR_PRRD (or `variable`, falling back to it), or a skip saying how to set it."""
-    name = variable if os.environ.get(variable) else "PRR_PRRD"
-    path = os.environ.get(name)
+def binary() -> str:
+    """$PRR_PRRD, or a skip saying how to set it."""
+    path = os.environ.get("PRR_PRRD")
     if not path:
         pytest.skip("PRR_PRRD is not set: point it at a built prrd (e.g. target/debug/prrd) to run the daemon tests")
     if not os.access(path, os.X_OK):
-        pytest.skip(f"{name}={path} is not an executable file: build it first (cargo build -p prr-server)")
+        pytest.skip(f"PRR_PRRD={path} is not an executable file: build it first (cargo build -p prr-server)")
     return path
 
 
 class Daemon:
     """`prrd serve` on 127.0.0.1:0 with its own data folder; the port read from its log."""
 
-    def __init__(self, tmp: Path, *args: str, copy_models: bool = False, variable: str = "PRR_PRRD") -> None:
+    def __init__(self, tmp: Path, *args: str, copy_models: bool = False) -> None:
         self.data_dir = tmp / "data"
         self.models = MODELS
         if copy_models:  # jobs write new versions into the models root
             self.models = tmp / "models"
             shutil.copytree(MODELS, self.models)
         self.log_lines: list[str] = []
-        self.binary = binary(variable)
+        self.binary = binary()
         command = [
             self.binary, "serve",
             "--models", str(self.models),

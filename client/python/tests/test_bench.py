@@ -1,4 +1,4 @@
-"""bench_remote.py's loop against the fake Environments server (the real one is the lead's run)."""
+"""bench_remote.py's loop against the fake Environments server (`make bench-remote` runs it against a real prrd)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 trains a Gaussian PPO_SCRATCH job to a measured threshold, and the model it writes serves
 `continuous` actions (the mean when greedy, samples with the task's log-std otherwise).
 
-Needs a prrd with the Environments service ($PRR_PRRD_REMOTE, else $PRR_PRRD).
+The daemon is $PRR_PRRD.
 """
 
 from __future__ import annotations
@@ -38,17 +38,12 @@ HYPERPARAMETERS = {"num_steps": 512, "minibatches": 8, "epochs": 10, "learning_r
 
 @pytest.fixture(scope="module")
 def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    d = Daemon(
-        tmp_path_factory.mktemp("prrd-continuous"), "--max-concurrent-jobs", "1", copy_models=True,
-        variable="PRR_PRRD_REMOTE",
-    )
+    d = Daemon(tmp_path_factory.mktemp("prrd-continuous"), "--max-concurrent-jobs", "1", copy_models=True)
     try:
         probe = gymnasium.make("Pendulum-v1")
         try:
             attach(d.addr, probe, job="999999", token=d.admin_token, max_reconnects=0, handshake_timeout=10)
         except StatusError as e:
-            if e.code == grpc.StatusCode.UNIMPLEMENTED:
-                pytest.skip(f"the daemon {d.binary} has no prr.v1.Environments.Attach (UNIMPLEMENTED)")
             assert e.code == grpc.StatusCode.NOT_FOUND, f"an unknown job must be NOT_FOUND, got {e}"
         finally:
             probe.close()

@@ -1,7 +1,6 @@
 """`attach` against the real daemon's prr.v1.Environments: Gymnasium CartPole-v1 trains a job.
 
-Needs a prrd with the Environments service ($PRR_PRRD_REMOTE, else $PRR_PRRD); skips, saying
-so, when the daemon answers UNIMPLEMENTED for Attach.
+The daemon is $PRR_PRRD.
 """
 
 from __future__ import annotations
@@ -28,19 +27,12 @@ INSTANCES = 8
 
 @pytest.fixture(scope="module")
 def remote_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
-    d = Daemon(
-        tmp_path_factory.mktemp("prrd-remote"), "--max-concurrent-jobs", "1", copy_models=True, variable="PRR_PRRD_REMOTE"
-    )
+    d = Daemon(tmp_path_factory.mktemp("prrd-remote"), "--max-concurrent-jobs", "1", copy_models=True)
     try:
         probe = gymnasium.make("CartPole-v1")
         try:
             attach(d.addr, probe, job="999999", token=d.admin_token, max_reconnects=0, handshake_timeout=10)
         except StatusError as e:
-            if e.code == grpc.StatusCode.UNIMPLEMENTED:
-                pytest.skip(
-                    f"the daemon {d.binary} has no prr.v1.Environments.Attach "
-                    "(UNIMPLEMENTED): set PRR_PRRD_REMOTE to a prrd built from the remote-environments branch"
-                )
             assert e.code == grpc.StatusCode.NOT_FOUND, f"an unknown job must be NOT_FOUND, got {e}"
         else:
             raise AssertionError("attaching to an unknown job was accepted")

@@ -2,7 +2,7 @@
 //! baseline: one vanilla policy-gradient inner step per task with `fast_lr` from the
 //! meta-parameters, then an outer step on the post-adaptation policy-gradient loss of every task.
 //!
-//! Two deviations from the reference, both allowed by the issue: the outer update is Adam on the
+//! Two deviations from the reference: the outer update is Adam on the
 //! post-adaptation loss instead of TRPO (no conjugate gradient or line search to write and test;
 //! with 2 tasks and ~100 meta-iterations a trust region buys little), and advantages are centred
 //! returns instead of a linear feature baseline. The gradient is second order (the reference's

@@ -9,9 +9,10 @@
 //! - **Action**: 2 numbers, the torques of the two segment hinges divided by `torque_scale`
 //!   (default 1: the action is the torque), clipped to [-[`CONTROL_LIMIT`], [`CONTROL_LIMIT`]] =
 //!   [-50, 50] after scaling. `torque_scale=50` is rllab's `normalize` wrapper (the action's
-//!   unit range [-1, 1] spans the motors' range); the experiment keeps 1, since torques of about
-//!   1 already bend the hinges to their limits (tested). An action outside
-//!   the action space (not 2 finite numbers) is an idle move: both torques 0.
+//!   unit range [-1, 1] spans the motors' range) and what the experiment uses
+//!   (`runner::SWIMMER_TORQUE_SCALE`): strokes need the full torque, and a unit-std policy learns
+//!   them only when they are an action unit away. An action outside the action space (not 2
+//!   finite numbers) is an idle move: both torques 0.
 //! - **Observation** (33 numbers): `qpos` (5: x, y, heading, hinge 1, hinge 2), `qvel` (5), the
 //!   swimmer's centre of mass (3: MuJoCo's `subtree_com` of the torso, the root body, as rllab's
 //!   `get_body_com("torso")` reads it), then 10 green and 10 red sensor bins. The bins split the

@@ -36,6 +36,9 @@ test: setup
 	$(CARGO) test --workspace --locked
 	PRR_REQUIRE_DAEMON=1 PRR_PRRD=$(PRRD_UNDER_TEST) bash client/python/run-tests.sh
 	PRRD=$(PRRD_UNDER_TEST) bash games/duel/run-tests.sh
+	$(CARGO) build --locked --bin prrctl
+	python3 scripts/tour-test.py --prrd $(PRRD_UNDER_TEST) --prrctl $(TARGET_DIR)/debug/prrctl \
+	    --grpcurl $(PRR_GRPCURL) --python $(PRR_CACHE)/venv/bin/python --duel-game games/duel/build/duel-game
 
 bench: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd bench train --convergence

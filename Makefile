@@ -38,7 +38,7 @@ test: setup
 	PRRD=$(PRRD_UNDER_TEST) bash games/duel/run-tests.sh
 	$(CARGO) build --locked --bin prrctl
 	python3 scripts/tour-test.py --prrd $(PRRD_UNDER_TEST) --prrctl $(TARGET_DIR)/debug/prrctl \
-	    --grpcurl $(PRR_GRPCURL) --python $(PRR_CACHE)/venv/bin/python --duel-game games/duel/build/duel-game
+	    --grpcurl $(PRR_GRPCURL) --python $(PRR_CACHE)/venv/bin/python --duel-game $(or $(DUEL_BUILD_DIR),games/duel/build)/duel-game
 
 bench: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd bench train --convergence

@@ -3,12 +3,13 @@
 use crate::v1::JobState;
 
 /// Every job state with its name, in the enum's order (`JOB_STATE_UNSPECIFIED` has none).
-pub const NAMES: [(JobState, &str); 5] = [
+pub const NAMES: [(JobState, &str); 6] = [
     (JobState::Queued, "queued"),
     (JobState::Running, "running"),
     (JobState::Succeeded, "succeeded"),
     (JobState::Failed, "failed"),
     (JobState::Cancelled, "cancelled"),
+    (JobState::Held, "held"),
 ];
 
 /// The name of a state; `unknown` for `JOB_STATE_UNSPECIFIED`.
@@ -46,6 +47,6 @@ mod tests {
         }
         assert_eq!(parse("canceled"), Some(JobState::Cancelled));
         assert_eq!((parse("sleeping"), name_of(0), name_of(99)), (None, "unknown", "unknown"));
-        assert_eq!(names_list(), "queued, running, succeeded, failed, cancelled");
+        assert_eq!(names_list(), "queued, running, succeeded, failed, cancelled, held");
     }
 }

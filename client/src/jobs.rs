@@ -1,4 +1,4 @@
-//! `prrctl jobs ...`: submit, list, show, watch and cancel training jobs.
+//! `prrctl jobs ...`: submit, list, show, watch, cancel and resume training jobs.
 use std::collections::HashMap;
 use std::io::Write;
 
@@ -20,7 +20,8 @@ pub enum JobsCommand {
     Submit(SubmitCommand),
     /// Lists jobs, newest first.
     Ls {
-        /// Only jobs in this state (queued, running, succeeded, failed, cancelled); repeatable.
+        /// Only jobs in this state (queued, running, succeeded, failed, cancelled, held);
+        /// repeatable.
         #[arg(long = "state", value_name = "STATE")]
         states: Vec<String>,
     },
@@ -29,14 +30,19 @@ pub enum JobsCommand {
         /// The job's id.
         id: String,
     },
-    /// Follows a job until it ends: a progress bar with the mean return and the weights. Exits 0
-    /// when it succeeded, 1 otherwise.
+    /// Follows a job until it ends or is held: a progress bar with the mean return and the
+    /// weights. Exits 0 when it succeeded, 1 otherwise.
     Watch {
         /// The job's id.
         id: String,
     },
-    /// Cancels a queued or running job.
+    /// Cancels a queued, running or held job.
     Cancel {
+        /// The job's id.
+        id: String,
+    },
+    /// Runs a held job again from its checkpoint (ResumeJob).
+    Resume {
         /// The job's id.
         id: String,
     },
@@ -263,7 +269,7 @@ pub fn job_json(j: &pb::Job) -> serde_json::Value {
         "id": j.id, "kind": kind_name(spec.kind), "state": state_name(j.state),
         "base_model": spec.base_model, "base_version": spec.base_version, "task": spec.task,
         "episodes": spec.episodes, "seed": spec.seed, "model": spec.model,
-        "error": j.error, "result_model": j.result_model, "result_version": j.result_version,
+        "error": j.error, "held_reason": j.held_reason, "result_model": j.result_model, "result_version": j.result_version,
         "resumes": j.resumes, "final_return": j.final_return,
         "evaluations": j.evaluations.iter().map(|e| serde_json::json!({
             "task": e.task, "greedy_return": e.greedy_return, "sampled_return": e.sampled_return, "episodes": e.episodes,
@@ -319,6 +325,9 @@ fn show(out: &mut dyn Write, j: &pb::Job) -> anyhow::Result<()> {
     }
     if !j.error.is_empty() {
         writeln!(out, "  error: {}", j.error)?;
+    }
+    if !j.held_reason.is_empty() {
+        writeln!(out, "  held: {}", j.held_reason)?;
     }
     if j.state == pb::JobState::Succeeded as i32 {
         writeln!(
@@ -434,6 +443,8 @@ async fn ls(
             let p = j.progress.clone().unwrap_or_default();
             let result = if j.result_version > 0 {
                 format!("{} v{}", j.result_model, j.result_version)
+            } else if !j.held_reason.is_empty() {
+                j.held_reason.chars().take(40).collect()
             } else {
                 j.error.chars().take(40).collect()
             };
@@ -448,6 +459,16 @@ async fn ls(
         })
         .collect();
     table(out, &["ID", "KIND", "STATE", "EPISODES", "RETURN", "RESULT"], &rows)?;
+    Ok(0)
+}
+
+/// The answer of a cancel or a resume: the job's state, or the job as JSON.
+fn print_state(out: &mut dyn Write, j: &pb::Job, as_json: bool) -> anyhow::Result<i32> {
+    if as_json {
+        writeln!(out, "{}", job_json(j))?;
+    } else {
+        writeln!(out, "job {}: {}", j.id, state_name(j.state))?;
+    }
     Ok(0)
 }
 
@@ -495,13 +516,15 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: JobsCommand, out: &mut dyn
                 .cancel_job(pb::CancelJobRequest { id })
                 .await
                 .map_err(|s| status_error("CancelJob", s))?;
-            let j = j.into_inner();
-            if as_json {
-                writeln!(out, "{}", job_json(&j))?;
-            } else {
-                writeln!(out, "job {}: {}", j.id, state_name(j.state))?;
-            }
-            Ok(0)
+            print_state(out, &j.into_inner(), as_json)
+        }
+        JobsCommand::Resume { id } => {
+            let j = client()
+                .await?
+                .resume_job(pb::ResumeJobRequest { id })
+                .await
+                .map_err(|s| status_error("ResumeJob", s))?;
+            print_state(out, &j.into_inner(), as_json)
         }
     }
 }

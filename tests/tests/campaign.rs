@@ -409,3 +409,173 @@ async fn an_interrupted_first_save_of_a_new_model_is_removed_at_start() {
     prrd.wait_for("prrd serving", "listen");
     assert!(!dead.exists(), "{} is still there", dead.display());
 }
+
+/// A daemon of the crash-loop tests, and its Training client.
+struct Daemon {
+    prrd: Prrd,
+    training: TrainingClient<AuthedChannel>,
+    addr: String,
+}
+
+impl Daemon {
+    async fn start(root: &Path, data: &Path, env: &[(&str, &str)]) -> Daemon {
+        let mut prrd = Prrd::start_with(root, data, env);
+        let addr = prrd.wait_for("prrd serving", "listen");
+        let file = data.join(prr_server::api::auth::ADMIN_TOKEN_FILE);
+        let token = prr_client::BearerToken::from_file(&file).expect("the admin token");
+        let channel = prr_client::connect(&addr).await.expect("prrd answers");
+        let training = TrainingClient::new(tonic::service::interceptor::InterceptedService::new(channel, token));
+        Daemon { prrd, training, addr }
+    }
+
+    async fn job(&mut self, id: &str) -> pb::Job {
+        self.training.get_job(pb::GetJobRequest { id: id.into() }).await.expect("GetJob").into_inner()
+    }
+
+    /// Waits (at most `secs`) until job `id` satisfies `done`.
+    async fn wait(&mut self, id: &str, secs: u64, done: impl Fn(&pb::Job) -> bool) -> pb::Job {
+        let until = Instant::now() + Duration::from_secs(secs);
+        loop {
+            let j = self.job(id).await;
+            if done(&j) {
+                return j;
+            }
+            assert!(Instant::now() < until, "job {id} never got there: {j:?}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    fn kill_9(mut self) {
+        self.prrd.kill_9();
+        self.prrd.wait_exit(Duration::from_secs(10));
+    }
+}
+
+/// What the job store says of job `id`: its state, its runs in a row without progress, and
+/// when its checkpoint was taken (ms since the epoch), if it has one. Read beside the daemon.
+fn stored(data: &Path, id: &str) -> (String, u32, Option<i64>) {
+    let db = rusqlite::Connection::open(data.join(prr_server::jobs::STORE_FILE)).expect("the job store opens");
+    db.busy_timeout(Duration::from_secs(5)).unwrap();
+    let id: i64 = id.parse().unwrap();
+    let (state, restarts) = db
+        .query_row("SELECT state, restarts FROM jobs WHERE id = ?1", [id], |r| Ok((r.get(0)?, r.get(1)?)))
+        .expect("the job is stored");
+    let at = db.query_row("SELECT at_ms FROM checkpoints WHERE job_id = ?1", [id], |r| r.get(0)).ok();
+    (state, restarts, at)
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() as i64
+}
+
+/// A residual transfer of the test model to a new task, of `episodes` episodes.
+fn transfer(episodes: u64, seed: u64) -> pb::SubmitJobRequest {
+    pb::SubmitJobRequest {
+        kind: pb::JobKind::TransferResidual as i32,
+        base_model: SHIPPED.into(),
+        environment: key_env(3),
+        task: "key3".into(),
+        episodes,
+        seed,
+        hyperparameters: Some(tiny()),
+        ..Default::default()
+    }
+}
+
+/// `prrctl --addr ADDR --token-file FILE ARGS...`, in process; its exit code and output.
+async fn prrctl(addr: &str, data: &Path, args: &[&str]) -> (i32, String) {
+    use clap::Parser as _;
+    let token_file = data.join(prr_server::api::auth::ADMIN_TOKEN_FILE).display().to_string();
+    let mut argv = vec!["prrctl", "--addr", addr, "--token-file", token_file.as_str()];
+    argv.extend_from_slice(args);
+    let cli = prr_client::Cli::try_parse_from(argv).expect("valid prrctl arguments");
+    let mut out = Vec::new();
+    let code = prr_client::run(cli, &mut out).await.expect("prrctl succeeds");
+    (code, String::from_utf8(out).expect("utf-8 output"))
+}
+
+/// Ten `kill -9`s of a real daemon at random moments 0.5-6 s apart while a transfer trains
+/// (checkpoints every second, the default `--job-max-restarts` and backoff): the job is never
+/// FAILED; it ends HELD with its checkpoint, or SUCCEEDED; once resumed by `prrctl jobs resume`
+/// a held job succeeds, and exactly one new version is written.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_kills_during_a_transfer_hold_it_or_let_it_succeed_and_never_fail_it() {
+    let seed = std::env::var("PRR_KILL_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+    println!("crash-loop campaign: seed {seed} (PRR_KILL_SEED)");
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (root, data) = (root_with_test_model(), tempfile::tempdir().unwrap());
+    let env = [("PRRD_JOB_CHECKPOINT_SECS", "1")];
+    let mut d = Daemon::start(root.path(), data.path(), &env).await;
+    let id = d.training.submit_job(transfer(TEN_KILLS_EPISODES, seed)).await.expect("SubmitJob").into_inner().id;
+    // Kills during the transfer: once it trains and has its first checkpoint.
+    let until = Instant::now() + Duration::from_secs(60);
+    while stored(data.path(), &id).2.is_none() {
+        assert!(Instant::now() < until, "no checkpoint in a minute");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut seen = Vec::new();
+    for _ in 0..10 {
+        let pause = Duration::from_millis(rng.random_range(500..=6000));
+        tokio::time::sleep(pause).await;
+        d.kill_9();
+        let (state, restarts, checkpoint) = stored(data.path(), &id);
+        seen.push(format!("{:.1}s: {state} ({restarts} without progress)", pause.as_secs_f64()));
+        assert_ne!(state, "failed", "after the kills {seen:?}");
+        assert!(state == "succeeded" || checkpoint.is_some(), "the checkpoint is gone: {seen:?}");
+        d = Daemon::start(root.path(), data.path(), &env).await;
+    }
+    let settled = |j: &pb::Job| matches!(state(j), pb::JobState::Held | pb::JobState::Succeeded) || ended(j);
+    let j = d.wait(&id, 90, settled).await;
+    println!("after 10 kills: {:?} {}; kills {seen:?}", state(&j), j.held_reason);
+    assert_ne!(state(&j), pb::JobState::Failed, "{j:?}");
+    if state(&j) == pb::JobState::Held {
+        assert!(j.held_reason.contains("--job-max-restarts 2"), "{}", j.held_reason);
+        assert!(stored(data.path(), &id).2.is_some(), "a held job keeps its checkpoint");
+        let (code, out) = prrctl(&d.addr, data.path(), &["jobs", "resume", &id]).await;
+        assert_eq!((code, out.trim()), (0, format!("job {id}: queued").as_str()));
+    }
+    let j = d.wait(&id, 90, ended).await;
+    assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
+    assert_eq!((j.result_model.as_str(), j.result_version), (SHIPPED, 2), "{j:?}");
+    assert_eq!(artifact::versions(root.path(), SHIPPED).unwrap(), vec![1, 2], "exactly one new version");
+}
+
+/// The transfer's budget: longer than ten kills' worth of training.
+const TEN_KILLS_EPISODES: u64 = 3000;
+
+/// `--job-max-restarts 1`, the strictest: a job that checkpointed between every two kills is
+/// never held (the checkpoint is progress), and one killed before its first checkpoint is.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_that_checkpoints_between_kills_is_never_held() {
+    let (root, data) = (root_with_test_model(), tempfile::tempdir().unwrap());
+    let env = [("PRRD_JOB_CHECKPOINT_SECS", "0.2"), ("PRRD_JOB_MAX_RESTARTS", "1")];
+    let mut d = Daemon::start(root.path(), data.path(), &env).await;
+    let id = d.training.submit_job(transfer(100_000, 1)).await.expect("SubmitJob").into_inner().id;
+    for kill in 0..4 {
+        let started = now_ms();
+        let until = Instant::now() + Duration::from_secs(60);
+        // A checkpoint of this run (after its start), so its count of runs without progress is 0.
+        while !matches!(stored(data.path(), &id), (_, 0, Some(at)) if at > started) {
+            assert!(Instant::now() < until, "kill {kill}: no checkpoint in a minute");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        d.kill_9();
+        d = Daemon::start(root.path(), data.path(), &env).await;
+        let j = d.job(&id).await;
+        assert!(matches!(state(&j), pb::JobState::Queued | pb::JobState::Running), "kill {kill}: {j:?}");
+    }
+    // Killed again as soon as it runs, before this run's first checkpoint: held.
+    let until = Instant::now() + Duration::from_secs(30);
+    while !matches!(stored(data.path(), &id), (s, 1, _) if s == "running") {
+        assert!(Instant::now() < until, "the job never ran again");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    d.kill_9();
+    let mut d = Daemon::start(root.path(), data.path(), &env).await;
+    let j = d.job(&id).await;
+    assert_eq!(state(&j), pb::JobState::Held, "{j:?}");
+    assert!(j.held_reason.contains("--job-max-restarts 1") && j.held_reason.contains("resume"), "{}", j.held_reason);
+    let cancelled = d.training.cancel_job(pb::CancelJobRequest { id: id.clone() }).await.unwrap().into_inner();
+    assert_eq!(state(&cancelled), pb::JobState::Cancelled);
+    assert!(stored(data.path(), &id).2.is_some(), "a cancelled job keeps its checkpoint");
+}

@@ -302,6 +302,7 @@ fn templates() -> HashMap<&'static str, Vec<Vec<u8>>> {
         ("prr.v1.Training.SubmitJob", jobs),
         ("prr.v1.Training.GetJob", vec![id("1")]),
         ("prr.v1.Training.CancelJob", vec![id("2")]),
+        ("prr.v1.Training.ResumeJob", vec![id("3")]),
         ("prr.v1.Training.WatchJob", vec![id("1")]),
         (
             "prr.v1.Training.ListJobs",

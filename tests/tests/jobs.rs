@@ -262,7 +262,7 @@ async fn a_job_that_wrote_its_version_before_a_crash_is_not_trained_again() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_job_the_daemon_died_during_too_often_fails_instead_of_resuming() {
+async fn a_job_the_daemon_died_during_too_often_is_held_until_resumed() {
     let root = root_with_test_model();
     let data = tempfile::tempdir().unwrap();
     let d = TestDaemon::start(root.path(), config(data.path())).await;
@@ -281,12 +281,36 @@ async fn a_job_the_daemon_died_during_too_often_fails_instead_of_resuming() {
         .unwrap();
     }
     drop(db);
+    let started = Instant::now();
     let d = TestDaemon::start(root.path(), config(data.path())).await;
-    let j = wait_until(&d, &poison, ended).await;
-    assert_eq!(state(&j), pb::JobState::Failed, "{j:?}");
-    assert!(j.error.contains("2 times in a row") && j.error.contains("--job-max-restarts 2"), "{}", j.error);
+    let j = wait_until(&d, &poison, |_| true).await;
+    assert_eq!(state(&j), pb::JobState::Held, "{j:?}");
+    assert!(j.held_reason.contains("2 runs") && j.held_reason.contains("--job-max-restarts 2"), "{}", j.held_reason);
+    assert!(j.error.is_empty() && j.finished.is_none(), "{j:?}");
+    let listed = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Held as i32], ..Default::default() });
+    let listed = listed.await.unwrap().into_inner().jobs;
+    assert_eq!(listed.iter().map(|j| j.id.as_str()).collect::<Vec<_>>(), [poison.as_str()]);
+    let mut watch = training(&d).watch_job(pb::WatchJobRequest { id: poison.clone() }).await.unwrap().into_inner();
+    let first = watch.next().await.unwrap().unwrap();
+    assert_eq!(state(&first), pb::JobState::Held);
+    assert!(watch.next().await.is_none(), "a watch ends at HELD, as at an end");
+    // Below the limit a job runs again, after the backoff of one run without progress (1 s).
     let j = wait_until(&d, &other, ended).await;
     assert_eq!(state(&j), pb::JobState::Succeeded, "below the limit it runs again: {j:?}");
+    assert!(started.elapsed() >= Duration::from_secs(1), "no backoff");
+    let events = |id: &str| d.state.jobs.events(id.parse().unwrap()).unwrap();
+    assert!(events(&other).iter().any(|e| e.2.contains("queued after a restart")), "{:?}", events(&other));
+    // Not resumed by itself; ResumeJob refuses a job that is not held.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(state(&wait_until(&d, &poison, |_| true).await), pb::JobState::Held);
+    let err = training(&d).resume_job(pb::ResumeJobRequest { id: other.clone() }).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains("is succeeded: only a held job can be resumed"), "{err:?}");
+    let resumed = training(&d).resume_job(pb::ResumeJobRequest { id: poison.clone() }).await.unwrap().into_inner();
+    assert_eq!((state(&resumed), resumed.held_reason.as_str()), (pb::JobState::Queued, ""));
+    let j = wait_until(&d, &poison, ended).await;
+    assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
+    assert!(events(&poison).iter().any(|e| e.2.starts_with("resumed by an operator")), "{:?}", events(&poison));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -512,3 +512,35 @@ async fn a_shutdown_stops_a_job_that_waits_for_games_and_it_waits_again_after_th
     let report = cartpole_game(&d, &id, 4, 1).await.unwrap().unwrap();
     assert_eq!(report.reason, format!("job {id} succeeded"));
 }
+
+/// A cancel does not wait out `--remote-step-timeout-ms` for a game that is slow to answer: the
+/// rollout waiting for the answer stops at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_cancel_does_not_wait_for_a_slow_game() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), tweak(10_000, 30.0)).await;
+    let id = submit(&d, scratch("cartpole", 100_000, QUICK)).await;
+    let remote = game_remote(&d, Some(&d.admin_token));
+    let batches = Arc::new(AtomicUsize::new(0));
+    let inner = BuiltinEnvs::new(&EnvSpec::new("cartpole"), 2, 1).unwrap();
+    let mut slow = Faulty { inner, after: 5, batches: batches.clone(), fault: Fault::Stall(Duration::from_secs(8)) };
+    let opts = AttachOptions { max_attempts: 1, ..options(&id) };
+    let game = tokio::spawn(async move { attach(&remote, &mut slow, &opts).await });
+    let until = Instant::now() + Duration::from_secs(30);
+    while batches.load(Ordering::SeqCst) <= 5 {
+        assert!(Instant::now() < until, "the game never stalled");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // The rollout now waits for the stalled game's answer.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let asked = Instant::now();
+    let j = TrainingClient::new(d.admin_channel())
+        .cancel_job(pb::CancelJobRequest { id: id.clone() })
+        .await
+        .expect("CancelJob")
+        .into_inner();
+    let took = asked.elapsed();
+    assert_eq!(j.state, pb::JobState::Cancelled as i32, "after {took:?}: {j:?}");
+    assert!(took < Duration::from_secs(2), "the cancel took {took:?}");
+    game.abort();
+}

@@ -139,3 +139,114 @@ async fn a_game_that_half_closes_its_stream_leaves_and_the_stream_ends_with_ok()
     let j = wait_until(&d, &id, 30, |j| attached(j) == 0).await;
     assert_eq!(j.state, pb::JobState::Running as i32, "the job waits for another game: {j:?}");
 }
+
+/// A game on a raw Attach stream: what it sends, and the daemon's answers.
+struct RawGame {
+    tx: tokio::sync::mpsc::Sender<pb::GameMessage>,
+    incoming: tonic::Streaming<pb::TrainerMessage>,
+}
+
+impl RawGame {
+    /// Attaches `instances` CartPole instances to `job`, and sends their `Reset`.
+    async fn attach(addr: &str, token: &str, job: &str, instances: u32) -> Result<RawGame, tonic::Status> {
+        let remote = Remote::with(addr, None, BearerToken::new(token).unwrap()).unwrap();
+        let mut client = pb::environments_client::EnvironmentsClient::new(remote.connect().await.unwrap());
+        let (tx, rx) = tokio::sync::mpsc::channel(8);
+        let request = pb::AttachRequest { instances, ..cartpole_request(job) };
+        tx.send(pb::GameMessage { kind: Some(pb::game_message::Kind::Attach(request)) }).await.unwrap();
+        let mut incoming = client.attach(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
+        let first = incoming.message().await?.and_then(|m| m.kind);
+        assert!(matches!(first, Some(pb::trainer_message::Kind::Attached(_))), "{first:?}");
+        let reset = pb::Reset { observations: vec![0.01; instances as usize * 4], episode_ids: vec![] };
+        let _ = tx.send(pb::GameMessage { kind: Some(pb::game_message::Kind::Reset(reset)) }).await;
+        Ok(RawGame { tx, incoming })
+    }
+
+    /// Sends `n` StepBatches that no ActionBatch asked for, of about `mib` MiB each.
+    async fn flood(&self, n: usize, mib: usize) {
+        for batch in 1..=n {
+            let step = pb::InstanceStep { observation: vec![0.5; mib << 18], ..Default::default() };
+            let m = pb::StepBatch { batch: batch as u64, steps: vec![step] };
+            // The daemon may end the stream at the first: the game is then gone.
+            if self.tx.send(pb::GameMessage { kind: Some(pb::game_message::Kind::Step(m)) }).await.is_err() {
+                return;
+            }
+        }
+    }
+}
+
+/// Attaches a game of `instances` to `job` within `within` (the daemon hears of games that
+/// left as their streams end), or the last refusal.
+async fn attach_within(addr: &str, token: &str, job: &str, instances: u32, within: Duration) -> Result<RawGame, tonic::Status> {
+    let until = std::time::Instant::now() + within;
+    loop {
+        match RawGame::attach(addr, token, job, instances).await {
+            Err(s) if s.code() == Code::ResourceExhausted && std::time::Instant::now() < until => {
+                tokio::time::sleep(Duration::from_millis(20)).await
+            }
+            other => return other,
+        }
+    }
+}
+
+/// Most the daemon's resident memory may stay above its start once 30 games that flooded it
+/// with 4 unasked ~4 MiB StepBatches each (480 MiB) have left.
+const FLOOD_RSS_BOUND_MB: f64 = 64.0;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn games_that_attach_to_a_queued_job_and_leave_free_what_they_took_at_once() {
+    let root = root_with_test_model();
+    let data = tempfile::tempdir().unwrap();
+    let env = [("PRRD_MAX_REMOTE_INSTANCES_PER_JOB", "16"), ("PRRD_REMOTE_WAIT_SECS", "600")];
+    let mut prrd = Prrd::start_with(root.path(), data.path(), &env);
+    let addr = prrd.wait_for("prrd serving", "listen");
+    let token_file = data.path().join(prr_server::api::auth::ADMIN_TOKEN_FILE);
+    let token = std::fs::read_to_string(&token_file).unwrap().trim().to_string();
+    let mut jobs = training(&addr, &token).await;
+    // The pool's only slot: a job that waits for games that never come; the next one queues.
+    let first = jobs.submit_job(scratch("nobody", 10, QUICK)).await.expect("SubmitJob").into_inner().id;
+    wait_for_job(&mut jobs, &first, 30, |j| j.state == pb::JobState::Running as i32).await;
+    let queued = jobs.submit_job(scratch("cartpole", 10, QUICK)).await.expect("SubmitJob").into_inner().id;
+    let j = wait_for_job(&mut jobs, &queued, 5, |_| true).await;
+    assert_eq!(j.state, pb::JobState::Queued as i32, "{j:?}");
+    // Two games of 8 take the job's 16 instances, and leave: a game of 16 attaches at once.
+    for _ in 0..2 {
+        drop(RawGame::attach(&addr, &token, &queued, 8).await.expect("attached"));
+    }
+    let whole = attach_within(&addr, &token, &queued, 16, Duration::from_secs(1)).await;
+    drop(whole.expect("the instances of the games that left are free"));
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let start = prrd.rss_mb();
+    // 30 games of one instance: a Reset, 4 StepBatches of ~4 MiB that nothing asked for, gone.
+    let games: Vec<_> = (0..30)
+        .map(|_| {
+            let (addr, token, queued) = (addr.clone(), token.clone(), queued.clone());
+            tokio::spawn(async move {
+                let mut game = attach_within(&addr, &token, &queued, 1, Duration::from_secs(10)).await.expect("attached");
+                game.flood(4, 4).await;
+                // The daemon refuses what nothing asked for, naming it, or the game leaves.
+                let answer = tokio::time::timeout(Duration::from_millis(300), game.incoming.message()).await;
+                if let Ok(Err(s)) = &answer {
+                    assert_eq!(s.code(), Code::InvalidArgument, "{s:?}");
+                }
+            })
+        })
+        .collect();
+    for g in games {
+        g.await.unwrap();
+    }
+    let mut peak = prrd.rss_mb();
+    let until = std::time::Instant::now() + Duration::from_secs(5);
+    let mut now = peak;
+    while std::time::Instant::now() < until && now > start + FLOOD_RSS_BOUND_MB {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        now = prrd.rss_mb();
+        peak = peak.max(now);
+    }
+    println!("flood of 30 games: RSS {start:.0} MB at the start, {peak:.0} MB after, {now:.0} MB settled");
+    assert!(now <= start + FLOOD_RSS_BOUND_MB, "RSS {start:.0} MB -> {now:.0} MB, bound {FLOOD_RSS_BOUND_MB} MB");
+    let whole = attach_within(&addr, &token, &queued, 16, Duration::from_secs(1)).await;
+    drop(whole.expect("every instance is free again"));
+    let j = wait_for_job(&mut jobs, &queued, 5, |_| true).await;
+    assert_eq!(j.state, pb::JobState::Queued as i32, "{j:?}");
+}

@@ -117,6 +117,13 @@ impl Default for Normalisers {
     }
 }
 
+impl RewardScale {
+    /// Each environment's running discounted return.
+    pub fn returns(&self) -> &[f64] {
+        &self.returns
+    }
+}
+
 impl Normalisers {
     /// The normalisers of a run: `obs` as decided, rewards scaled when `scale_rewards`.
     pub fn new(obs: ObsNorm, scale_rewards: bool) -> Self {

@@ -67,6 +67,13 @@ pub trait EnvBatch: Send {
     fn fixed_size(&self) -> bool {
         true
     }
+    /// After [`begin_rollout`](Self::begin_rollout): for each environment of the rollout
+    /// beginning, where it was in the rollout before (`None`: it is new), so that state kept per
+    /// environment (reward scaling's running returns) follows it. `None`, the default: every
+    /// environment kept its place.
+    fn moved(&self) -> Option<Vec<Option<usize>>> {
+        None
+    }
     /// Length of one observation.
     fn observation_size(&self) -> usize;
     /// The action space every environment shares.

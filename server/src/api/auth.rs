@@ -294,6 +294,7 @@ mod tests {
             "/prr.v1.Training/SubmitJob",
             "/prr.v1.Training/ListJobs",
             "prr.v1.Training/CancelJob",
+            "/prr.v1.Training/ResumeJob",
         ] {
             assert!(needs_admin(p), "{p}");
         }

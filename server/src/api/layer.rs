@@ -42,6 +42,7 @@ const METHODS: &[&str] = &[
     "prr.v1.Training/GetJob",
     "prr.v1.Training/ListJobs",
     "prr.v1.Training/CancelJob",
+    "prr.v1.Training/ResumeJob",
     WATCH_JOB,
     ATTACH,
     "grpc.health.v1.Health/Check",

@@ -79,6 +79,13 @@ impl Training for TrainingApi {
         Ok(Response::new((&latest).into()))
     }
 
+    async fn resume_job(&self, request: Request<pb::ResumeJobRequest>) -> Result<Response<pb::Job>, Status> {
+        let id = job_id("id", &request.into_inner().id)?;
+        let jobs = self.jobs.clone();
+        let record = blocking(move || jobs.resume(id)).await?;
+        Ok(Response::new((&record).into()))
+    }
+
     type WatchJobStream = JobStream;
 
     async fn watch_job(&self, request: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {
@@ -89,7 +96,9 @@ impl Training for TrainingApi {
         tokio::spawn(async move {
             loop {
                 let record = rx.borrow_and_update().clone();
-                if tx.send(Ok((&record).into())).await.is_err() || record.state.is_final() {
+                // A held job waits for an operator: the watch ends there, as at an end.
+                let settled = record.state.is_final() || record.state == State::Held;
+                if tx.send(Ok((&record).into())).await.is_err() || settled {
                     return;
                 }
                 tokio::select! {

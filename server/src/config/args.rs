@@ -118,10 +118,15 @@ pub struct ServeArgs {
     #[arg(long, env = "PRRD_JOB_DUTY_WHILE_SERVING", value_name = "FRACTION")]
     pub job_duty_while_serving: Option<f64>,
     /// Runs of one job in a row that the daemon may stop during (crash, `kill -9`, OOM kill)
-    /// without a clean checkpoint; at the next start such a job is FAILED instead of resumed, so
-    /// that a job that kills the daemon cannot crash-loop it [default: 2].
+    /// without a checkpoint between them; at the next start such a job is HELD (kept, with its
+    /// checkpoint, until `prrctl jobs resume`) instead of resumed, so that a job that kills the
+    /// daemon cannot crash-loop it [default: 2].
     #[arg(long, env = "PRRD_JOB_MAX_RESTARTS", value_name = "N")]
     pub job_max_restarts: Option<u32>,
+    /// Seconds before a job's automatic resume after a run the daemon stopped during without a
+    /// checkpoint; each further such run in a row doubles it, at most 300 [default: 1].
+    #[arg(long, env = "PRRD_JOB_RESTART_BACKOFF_SECS", value_name = "SECS")]
+    pub job_restart_backoff_secs: Option<f64>,
     /// Largest memory, in MiB, that a job may need by the engine's estimate (rollout buffers,
     /// minibatch graphs, parameters and optimiser state); a bigger job is refused at SubmitJob
     /// with RESOURCE_EXHAUSTED [default: 4096].
@@ -204,6 +209,7 @@ pub(super) struct FileConfig {
     pub(super) job_nice: Option<i32>,
     pub(super) job_duty_while_serving: Option<f64>,
     pub(super) job_max_restarts: Option<u32>,
+    pub(super) job_restart_backoff_secs: Option<f64>,
     pub(super) max_job_memory_mb: Option<u64>,
     pub(super) job_retention: Option<String>,
     // Transport limits and model loading.

@@ -161,6 +161,7 @@ impl ServeArgs {
             nice: self.job_nice.or(file.job_nice),
             duty: self.job_duty_while_serving.or(file.job_duty_while_serving),
             max_restarts: self.job_max_restarts.or(file.job_max_restarts),
+            restart_backoff_secs: self.job_restart_backoff_secs.or(file.job_restart_backoff_secs),
             max_memory_mb: self.max_job_memory_mb.or(file.max_job_memory_mb),
             retention,
         })?;

@@ -20,9 +20,13 @@ pub struct JobsConfig {
     /// batch ran since its last update): after such an update it pauses so long that it trained
     /// at most this fraction of the time. 1 never pauses.
     pub duty_while_serving: f64,
-    /// Runs in a row that the daemon may stop during (crash, `kill -9`) without a clean
-    /// checkpoint before the job is failed at the next start instead of resumed.
+    /// Runs in a row that the daemon may stop during (crash, `kill -9`) without a checkpoint
+    /// between them before the job is HELD at the next start instead of resumed.
     pub max_restarts: u32,
+    /// The wait before the first automatic resume of a job whose last run the daemon stopped
+    /// during without a checkpoint; each further such resume in a row waits twice as long as the
+    /// one before, at most [`MAX_JOB_RESTART_BACKOFF`].
+    pub restart_backoff: Duration,
     /// Largest memory, in MiB, a job may need by the engine's estimate; more is refused at
     /// submission.
     pub max_memory_mb: u64,
@@ -50,8 +54,12 @@ pub const DEFAULT_JOB_DUTY_WHILE_SERVING: f64 = 0.25;
 pub const MIN_JOB_DUTY_WHILE_SERVING: f64 = 0.001;
 /// Default largest memory of a job, in MiB: a sixth of a 24 GB machine shared with serving.
 pub const DEFAULT_MAX_JOB_MEMORY_MB: u64 = 4096;
-/// Default runs in a row cut short by the daemon stopping before a job is failed.
+/// Default runs in a row cut short by the daemon stopping before a job is held.
 pub const DEFAULT_JOB_MAX_RESTARTS: u32 = 2;
+/// Default seconds before the first automatic resume without progress.
+pub const DEFAULT_JOB_RESTART_BACKOFF_SECS: f64 = 1.0;
+/// Longest wait before an automatic resume, however many runs in a row were cut short.
+pub const MAX_JOB_RESTART_BACKOFF: Duration = Duration::from_secs(300);
 /// Default time finished jobs are kept: 30 days.
 pub const DEFAULT_JOB_RETENTION: Duration = Duration::from_secs(30 * 86_400);
 /// How often finished jobs past their retention are deleted: hourly.
@@ -67,6 +75,7 @@ impl Default for JobsConfig {
             nice: DEFAULT_JOB_NICE,
             duty_while_serving: DEFAULT_JOB_DUTY_WHILE_SERVING,
             max_restarts: DEFAULT_JOB_MAX_RESTARTS,
+            restart_backoff: Duration::from_secs_f64(DEFAULT_JOB_RESTART_BACKOFF_SECS),
             max_memory_mb: DEFAULT_MAX_JOB_MEMORY_MB,
             retention: Some(DEFAULT_JOB_RETENTION),
             retention_check_every: RETENTION_CHECK_EVERY,
@@ -91,6 +100,8 @@ pub struct JobsOptions {
     pub duty: Option<f64>,
     /// `job_max_restarts`.
     pub max_restarts: Option<u32>,
+    /// `job_restart_backoff_secs`.
+    pub restart_backoff_secs: Option<f64>,
     /// `max_job_memory_mb`.
     pub max_memory_mb: Option<u64>,
     /// `job_retention`, parsed (`Some(None)`: for ever).
@@ -98,6 +109,16 @@ pub struct JobsOptions {
 }
 
 impl JobsConfig {
+    /// The wait before the automatic resume of a job whose last `restarts` runs in a row the
+    /// daemon stopped during without a checkpoint: none after progress, then the backoff,
+    /// doubling with each further run, at most [`MAX_JOB_RESTART_BACKOFF`].
+    pub fn resume_delay(&self, restarts: u32) -> Duration {
+        match restarts {
+            0 => Duration::ZERO,
+            n => self.restart_backoff.saturating_mul(1 << (n - 1).min(20)).min(MAX_JOB_RESTART_BACKOFF),
+        }
+    }
+
     /// The options as given, checked.
     pub fn new(options: JobsOptions) -> Result<JobsConfig, ConfigError> {
         let JobsOptions {
@@ -108,6 +129,7 @@ impl JobsConfig {
             nice,
             duty,
             max_restarts,
+            restart_backoff_secs,
             max_memory_mb,
             retention,
         } = options;
@@ -141,6 +163,14 @@ impl JobsConfig {
         if max_restarts == 0 {
             return Err(ConfigError("job_max_restarts must be at least 1".into()));
         }
+        let backoff = restart_backoff_secs.unwrap_or(DEFAULT_JOB_RESTART_BACKOFF_SECS);
+        let restart_backoff = Duration::try_from_secs_f64(backoff)
+            .ok()
+            .filter(|d| *d <= MAX_JOB_RESTART_BACKOFF)
+            .ok_or_else(|| {
+                let max = MAX_JOB_RESTART_BACKOFF.as_secs();
+                ConfigError(format!("job_restart_backoff_secs is {backoff}, must be a number of seconds in [0, {max}]"))
+            })?;
         Ok(JobsConfig {
             max_concurrent: positive("max_concurrent_jobs", concurrent, DEFAULT_MAX_CONCURRENT_JOBS)?,
             max_queued: positive("max_queued_jobs", queued, DEFAULT_MAX_QUEUED_JOBS)?,
@@ -149,6 +179,7 @@ impl JobsConfig {
             nice,
             duty_while_serving,
             max_restarts,
+            restart_backoff,
             max_memory_mb,
             retention: retention.unwrap_or(Some(DEFAULT_JOB_RETENTION)),
             retention_check_every: RETENTION_CHECK_EVERY,

@@ -4,7 +4,10 @@
 //!
 //! Life of a job: `QUEUED` (in the store, waiting for a pool slot) → `RUNNING` → `SUCCEEDED`,
 //! `FAILED` or `CANCELLED`. A job that was `RUNNING` when the daemon stopped (cleanly or by
-//! `kill -9`) is queued again at the next start and continues from its last checkpoint. The model
+//! `kill -9`) is queued again at the next start and continues from its last checkpoint, after a
+//! backoff when that run made no progress (took no checkpoint); after `--job-max-restarts` such
+//! runs in a row it is `HELD` instead, until an operator resumes it ([`Jobs::resume`]). Only
+//! SUCCEEDED drops a job's checkpoint. The model
 //! version is written atomically (a `.tmp-*` folder renamed into place); the version it will have
 //! is stored first, so that a restart between the rename and the final state change finds the
 //! version and marks the job done instead of training it again.
@@ -55,6 +58,15 @@ struct Entry {
     stop: Arc<AtomicBool>,
     /// A user asked for the cancellation (not the shutdown).
     cancel_requested: bool,
+    /// A queued job is not started before this (the backoff after runs without progress).
+    not_before: Option<Instant>,
+}
+
+impl Entry {
+    fn new(record: JobRecord, not_before: Option<Instant>) -> Entry {
+        let (watch, _) = watch::channel(record.clone());
+        Entry { record, watch, stop: Arc::default(), cancel_requested: false, not_before }
+    }
 }
 
 #[derive(Default)]
@@ -127,18 +139,24 @@ impl Jobs {
         let models_root = registry.root().to_path_buf();
         recovery::remove_stale_tmp(&models_root);
         let mut inner = Inner::default();
+        let now = Instant::now();
         for mut record in store.jobs()? {
             if record.state == State::Running {
                 recovery::recover(&mut store, &models_root, &mut record, config.max_restarts)?;
             }
+            let mut not_before = None;
             if record.state == State::Queued {
                 inner.queue.push_back(record.id);
+                let delay = config.resume_delay(record.restarts);
+                if !delay.is_zero() {
+                    tracing::info!(job = record.id, restarts = record.restarts, delay_secs = delay.as_secs_f64(), "job resumes after a backoff");
+                    not_before = Some(now + delay);
+                }
             }
-            let (watch, _) = watch::channel(record.clone());
-            inner.jobs.insert(record.id, Entry { record, watch, stop: Arc::default(), cancel_requested: false });
+            inner.jobs.insert(record.id, Entry::new(record, not_before));
         }
         let queued = inner.queue.len();
-        for e in inner.jobs.values().filter(|e| !e.record.state.is_final()) {
+        for e in inner.jobs.values().filter(|e| e.record.state.takes_games()) {
             if let Some(envs) = e.record.spec.remote_envs() {
                 hub.register(e.record.id, envs);
             }
@@ -240,9 +258,9 @@ impl Jobs {
             final_return: None,
             restarts: 0,
             evaluations: Vec::new(),
+            held_reason: String::new(),
         };
-        let (watch, _) = watch::channel(record.clone());
-        inner.jobs.insert(id, Entry { record: record.clone(), watch, stop: Arc::default(), cancel_requested: false });
+        inner.jobs.insert(id, Entry::new(record.clone(), None));
         inner.queue.push_back(id);
         self.register_remote(id, &record.spec);
         self.count_states(&inner);
@@ -283,17 +301,19 @@ impl Jobs {
         lock(&self.inner).jobs.get(&id).map(|e| e.watch.subscribe()).ok_or(Error::NoSuchJob(id))
     }
 
-    /// Cancels a job: a queued one at once, a running one at its next rollout (the returned
-    /// record may still say RUNNING; watch it). A finished job is returned unchanged.
+    /// Cancels a job: a queued or held one at once, a running one at its next rollout (the
+    /// returned record may still say RUNNING; watch it). A finished job is returned unchanged.
     pub fn cancel(&self, id: u64) -> Result<JobRecord> {
         let mut inner = lock(&self.inner);
         let queued_at = inner.queue.iter().position(|q| *q == id);
         let entry = inner.jobs.get_mut(&id).ok_or(Error::NoSuchJob(id))?;
         match entry.record.state {
-            State::Queued => {
+            was @ (State::Queued | State::Held) => {
                 entry.record.state = State::Cancelled;
                 entry.record.finished_ms = Some(now_ms());
-                lock(&self.store).update(&entry.record, Some("cancelled while queued")).map_err(Error::Store)?;
+                entry.record.held_reason.clear();
+                let event = if was == State::Held { "cancelled while held" } else { "cancelled while queued" };
+                lock(&self.store).update(&entry.record, Some(event)).map_err(Error::Store)?;
                 entry.watch.send_replace(entry.record.clone());
                 let record = entry.record.clone();
                 if let Some(i) = queued_at {
@@ -301,7 +321,7 @@ impl Jobs {
                 }
                 self.count_states(&inner);
                 self.close_remote(id, Ok(format!("job {id} was cancelled")));
-                tracing::info!(job = id, "job cancelled while queued");
+                tracing::info!(job = id, "job {event}");
                 Ok(record)
             }
             State::Running => {
@@ -311,6 +331,57 @@ impl Jobs {
             }
             _ => Ok(entry.record.clone()),
         }
+    }
+
+    /// Runs a HELD job again from its checkpoint (queued, with its count of runs without
+    /// progress reset); [`Error::FailedPrecondition`] for a job in any other state. Blocks on the
+    /// store's write: call it off the async threads.
+    pub fn resume(&self, id: u64) -> Result<JobRecord> {
+        if self.shutting_down.load(Ordering::SeqCst) {
+            return Err(Error::ShuttingDown);
+        }
+        let mut inner = lock(&self.inner);
+        let entry = inner.jobs.get_mut(&id).ok_or(Error::NoSuchJob(id))?;
+        if entry.record.state != State::Held {
+            return Err(Error::FailedPrecondition(format!(
+                "job {id} is {}: only a held job can be resumed",
+                entry.record.state.as_str()
+            )));
+        }
+        let mut record = entry.record.clone();
+        let store = lock(&self.store);
+        let checkpoint = store.checkpoint(id).map_err(Error::Store)?;
+        record.state = State::Queued;
+        record.restarts = 0;
+        record.held_reason.clear();
+        record.resumes += u32::from(checkpoint.is_some());
+        let event = match &checkpoint {
+            Some(c) => format!("resumed by an operator; continues from its checkpoint in phase {}", c.phase),
+            None => "resumed by an operator; starts over (no checkpoint)".to_string(),
+        };
+        drop(store);
+        lock(&self.store).update(&record, Some(&event)).map_err(Error::Store)?;
+        entry.record = record.clone();
+        entry.not_before = None;
+        entry.watch.send_replace(record.clone());
+        inner.queue.push_back(id);
+        self.register_remote(id, &record.spec);
+        self.count_states(&inner);
+        drop(inner);
+        self.wake.notify_one();
+        tracing::info!(job = id, "{event}");
+        Ok(record)
+    }
+
+    /// Stores a checkpoint of job `id`: progress, so its count of runs without progress is reset
+    /// (in the store, in the same transaction, and here).
+    fn save_checkpoint(&self, id: u64, c: &store::Checkpoint) -> anyhow::Result<()> {
+        let mut inner = lock(&self.inner);
+        lock(&self.store).save_checkpoint(id, c)?;
+        if let Some(e) = inner.jobs.get_mut(&id) {
+            e.record.restarts = 0;
+        }
+        Ok(())
     }
 
     /// Stops the pool: running jobs write a checkpoint and stop (they stay RUNNING in the store
@@ -359,19 +430,31 @@ impl Jobs {
                     if self.shutting_down.load(Ordering::SeqCst) {
                         return;
                     }
-                    if let Some(id) = inner.queue.pop_front() {
+                    // Jobs that ended (cancelled) or were held while queued leave the queue.
+                    let Inner { jobs, queue } = &mut *inner;
+                    queue.retain(|id| jobs.get(id).is_some_and(|e| e.record.state == State::Queued));
+                    // The first queued job past its backoff, else the soonest end of one.
+                    let now = Instant::now();
+                    let due = queue.iter().position(|id| jobs[id].not_before.is_none_or(|t| t <= now));
+                    if let Some(at) = due {
                         // Taken under the lock `cancel` takes: a job cancelled before this point
                         // is final and skipped; one cancelled after it is RUNNING to `cancel`,
                         // which then stops it (before, a cancel in between was lost and the job
                         // ran to its budget).
-                        let Some(entry) = inner.jobs.get_mut(&id) else { continue };
-                        if entry.record.state.is_final() {
-                            continue;
-                        }
+                        let Some(id) = queue.remove(at) else { continue };
+                        let Some(entry) = jobs.get_mut(&id) else { continue };
                         entry.record.state = State::Running;
+                        entry.not_before = None;
                         break id;
                     }
-                    inner = self.wake.wait(inner).unwrap_or_else(|e| e.into_inner());
+                    let next = queue.iter().filter_map(|id| jobs[id].not_before).min();
+                    inner = match next {
+                        Some(t) => {
+                            let wait = t.saturating_duration_since(now);
+                            self.wake.wait_timeout(inner, wait).unwrap_or_else(|e| e.into_inner()).0
+                        }
+                        None => self.wake.wait(inner).unwrap_or_else(|e| e.into_inner()),
+                    };
                 }
             };
             self.run(id);

@@ -237,7 +237,7 @@ impl PhaseReporter<'_> {
     fn save_checkpoint(&self, c: &ppo::Checkpoint) {
         let job = self.job;
         let checkpoint = Checkpoint { phase: self.phase as u32, stack: self.stack.cloned(), ppo: Some(c.to_bytes()) };
-        match lock(&job.jobs.store).save_checkpoint(job.id, &checkpoint) {
+        match job.jobs.save_checkpoint(job.id, &checkpoint) {
             Ok(()) => {
                 job.jobs.metrics.job_checkpoints.inc();
                 tracing::debug!(job = job.id, phase = self.phase, episodes = c.episodes(), "checkpoint");

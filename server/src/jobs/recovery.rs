@@ -59,9 +59,10 @@ pub(super) fn remove_stale_tmp(models_root: &Path) {
 }
 
 /// A job found RUNNING at start: the daemon stopped while it ran. If its model version was
-/// already written, it is done; if the daemon stopped `max_restarts` times in a row during its
-/// runs without a clean checkpoint, it is failed (a poison job must not crash-loop the daemon);
-/// otherwise it is queued again to resume from its checkpoint.
+/// already written, it is done; if the daemon stopped during `max_restarts` of its runs in a row
+/// without a checkpoint between them, it is HELD (a poison job must not crash-loop the daemon,
+/// and its checkpoint stays for [`Jobs::resume`](super::Jobs::resume)); otherwise it is queued
+/// again to resume from its checkpoint (after a backoff when that run made no progress).
 pub(super) fn recover(
     store: &mut Store,
     models_root: &Path,
@@ -85,15 +86,14 @@ pub(super) fn recover(
         record.result_version = 0;
     }
     if record.restarts >= max_restarts {
-        record.state = State::Failed;
-        record.finished_ms = Some(now_ms());
-        record.error = format!(
-            "the daemon stopped {} times in a row while this job ran, without a clean checkpoint \
-             (--job-max-restarts {max_restarts}); not resumed",
-            record.restarts
+        record.state = State::Held;
+        record.held_reason = format!(
+            "the daemon stopped during {} runs of this job in a row, with no checkpoint between them \
+             (--job-max-restarts {max_restarts}); its checkpoint is kept: `prrctl jobs resume {}` runs it again",
+            record.restarts, record.id
         );
-        store.update(record, Some("failed: too many restarts in a row"))?;
-        tracing::warn!(job = record.id, restarts = record.restarts, "job failed: too many restarts in a row");
+        store.update(record, Some("held: the daemon stopped during too many runs in a row without progress"))?;
+        tracing::warn!(job = record.id, restarts = record.restarts, "job held: too many runs in a row without progress");
         return Ok(());
     }
     let checkpoint = store.checkpoint(record.id)?;

@@ -38,7 +38,7 @@ impl Jobs {
     /// Why job `id` takes no games, if it exists (for the handshake).
     pub fn remote_refusal(&self, id: u64) -> Option<String> {
         let r = self.get(id)?;
-        Some(if r.state.is_final() {
+        Some(if !r.state.takes_games() {
             format!("is {}: games attach to a queued or running job", r.state.as_str())
         } else {
             "trains on a built-in environment, not a remote one".to_string()

@@ -1,5 +1,6 @@
 //! The job store: one SQLite database (`jobs.sqlite3` in the daemon's data folder) with the jobs,
-//! their state changes, their progress history and the latest checkpoint of each running job.
+//! their state changes, their progress history and the latest checkpoint of each job that has not
+//! succeeded.
 //!
 //! Every write is one transaction in WAL mode with `synchronous = FULL`, so a `kill -9` (or a
 //! power cut) at any moment leaves the last committed state: no job record is lost or torn.
@@ -28,11 +29,15 @@ pub enum State {
     Failed,
     /// Cancelled.
     Cancelled,
+    /// Not run again until an operator resumes it: the daemon stopped during too many of its
+    /// runs in a row without a checkpoint between them (`held_reason` says so).
+    Held,
 }
 
 impl State {
     /// Every state, in order.
-    pub const ALL: [State; 5] = [State::Queued, State::Running, State::Succeeded, State::Failed, State::Cancelled];
+    pub const ALL: [State; 6] =
+        [State::Queued, State::Running, State::Succeeded, State::Failed, State::Cancelled, State::Held];
 
     /// The state's name: stored in the database, the label of the jobs metric.
     pub fn as_str(self) -> &'static str {
@@ -44,6 +49,11 @@ impl State {
             Some(i) => Ok(State::ALL[i]),
             None => anyhow::bail!("unknown job state `{s}` in the job store"),
         }
+    }
+
+    /// Whether games may attach to the job (it is queued or running).
+    pub fn takes_games(self) -> bool {
+        matches!(self, State::Queued | State::Running)
     }
 
     /// Whether the job has ended (and will not change again).
@@ -77,9 +87,12 @@ pub struct JobRecord {
     pub finished_ms: Option<i64>,
     /// Resumptions from a checkpoint after a restart.
     pub resumes: u32,
-    /// Runs started in a row that did not end cleanly (a clean end, or a checkpoint at a
-    /// shutdown, resets it): recovery fails a job whose count reaches `--job-max-restarts`.
+    /// Runs started in a row without progress: each run start counts one, and a checkpoint
+    /// (progress), a clean end or a resume by an operator resets it. Recovery holds a job whose
+    /// count reaches `--job-max-restarts`, and delays the resume of any other by its count.
     pub restarts: u32,
+    /// Why the job is HELD (empty in every other state).
+    pub held_reason: String,
     /// Mean return of the last 100 episodes at the end.
     pub final_return: Option<f32>,
     /// Greedy and sampled evaluation of each task the job trained, at its end.
@@ -135,7 +148,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     resumes INTEGER NOT NULL DEFAULT 0,
     final_return REAL,
     restarts INTEGER NOT NULL DEFAULT 0,
-    evaluations TEXT NOT NULL DEFAULT '[]'
+    evaluations TEXT NOT NULL DEFAULT '[]',
+    held_reason TEXT NOT NULL DEFAULT ''
 );
 CREATE TABLE IF NOT EXISTS job_events (
     job_id INTEGER NOT NULL REFERENCES jobs(id),
@@ -165,8 +179,11 @@ pub fn now_ms() -> i64 {
 }
 
 /// Columns added after the first release, for stores that an older prrd created.
-const ADDED_COLUMNS: [(&str, &str); 2] =
-    [("restarts", "INTEGER NOT NULL DEFAULT 0"), ("evaluations", "TEXT NOT NULL DEFAULT '[]'")];
+const ADDED_COLUMNS: [(&str, &str); 3] = [
+    ("restarts", "INTEGER NOT NULL DEFAULT 0"),
+    ("evaluations", "TEXT NOT NULL DEFAULT '[]'"),
+    ("held_reason", "TEXT NOT NULL DEFAULT ''"),
+];
 
 fn add_missing_columns(db: &Connection) -> anyhow::Result<()> {
     let mut q = db.prepare("SELECT name FROM pragma_table_info('jobs')")?;
@@ -214,7 +231,8 @@ impl Store {
     }
 
     /// Writes the job's mutable fields, and a state-change event if `event` is given, in one
-    /// transaction. A final state also drops the job's checkpoint.
+    /// transaction. SUCCEEDED also drops the job's checkpoint; every other state keeps it (a
+    /// FAILED or CANCELLED job's goes with the job, at its retention).
     pub fn update(&mut self, job: &JobRecord, event: Option<&str>) -> anyhow::Result<()> {
         let tx = self.db.transaction()?;
         let progress = job.progress.as_ref().map(serde_json::to_string).transpose()?;
@@ -222,7 +240,7 @@ impl Store {
         let changed = tx.execute(
             "UPDATE jobs SET state = ?2, progress = ?3, error = ?4, result_model = ?5, result_version = ?6,
              started_ms = ?7, finished_ms = ?8, resumes = ?9, final_return = ?10, restarts = ?11,
-             evaluations = ?12 WHERE id = ?1",
+             evaluations = ?12, held_reason = ?13 WHERE id = ?1",
             params![
                 job.id as i64,
                 job.state.as_str(),
@@ -235,7 +253,8 @@ impl Store {
                 job.resumes,
                 job.final_return,
                 job.restarts,
-                evaluations
+                evaluations,
+                job.held_reason
             ],
         )?;
         anyhow::ensure!(changed == 1, "job {} is not in the job store", job.id);
@@ -245,7 +264,7 @@ impl Store {
                 params![job.id as i64, now_ms(), job.state.as_str(), message],
             )?;
         }
-        if job.state.is_final() {
+        if job.state == State::Succeeded {
             tx.execute("DELETE FROM checkpoints WHERE job_id = ?1", params![job.id as i64])?;
         }
         tx.commit()?;
@@ -302,14 +321,18 @@ impl Store {
         Ok(ids.into_iter().map(|id| id as u64).collect())
     }
 
-    /// Replaces the job's checkpoint.
+    /// Replaces the job's checkpoint and, in the same transaction, resets its `restarts`: a
+    /// checkpoint is progress (a run checkpoints after an update, never at its start).
     pub fn save_checkpoint(&mut self, id: u64, c: &Checkpoint) -> anyhow::Result<()> {
         let stack = c.stack.as_ref().map(serde_json::to_string).transpose()?;
-        self.db.execute(
+        let tx = self.db.transaction()?;
+        tx.execute(
             "INSERT INTO checkpoints (job_id, at_ms, phase, stack, ppo) VALUES (?1, ?2, ?3, ?4, ?5)
              ON CONFLICT(job_id) DO UPDATE SET at_ms = ?2, phase = ?3, stack = ?4, ppo = ?5",
             params![id as i64, now_ms(), c.phase, stack, c.ppo],
         )?;
+        tx.execute("UPDATE jobs SET restarts = 0 WHERE id = ?1", params![id as i64])?;
+        tx.commit()?;
         Ok(())
     }
 
@@ -332,7 +355,7 @@ impl Store {
     pub fn jobs(&self) -> anyhow::Result<Vec<JobRecord>> {
         let mut q = self.db.prepare(
             "SELECT id, spec, state, progress, error, result_model, result_version, created_ms, started_ms,
-             finished_ms, resumes, final_return, restarts, evaluations FROM jobs ORDER BY id",
+             finished_ms, resumes, final_return, restarts, evaluations, held_reason FROM jobs ORDER BY id",
         )?;
         let rows = q.query_map([], |r| {
             Ok((
@@ -350,6 +373,7 @@ impl Store {
                 r.get::<_, Option<f64>>(11)?,
                 r.get::<_, u32>(12)?,
                 r.get::<_, String>(13)?,
+                r.get::<_, String>(14)?,
             ))
         })?;
         let mut out = Vec::new();
@@ -369,6 +393,7 @@ impl Store {
                 fr,
                 restarts,
                 evaluations,
+                held_reason,
             ) = row?;
             out.push(JobRecord {
                 id: id as u64,
@@ -388,6 +413,7 @@ impl Store {
                 final_return: fr.map(|x| x as f32),
                 restarts,
                 evaluations: serde_json::from_str(&evaluations).with_context(|| format!("job {id}'s evaluations"))?,
+                held_reason,
             });
         }
         Ok(out)

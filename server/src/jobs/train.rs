@@ -268,7 +268,7 @@ impl AcquireObserver for JobAcquisition<'_> {
         jobs.phase_done(id, outcome);
         self.final_return = outcome.episodes.recent_return();
         let boundary = Checkpoint { phase: phase as u32 + 1, stack: Some(stack.clone()), ppo: None };
-        lock(&jobs.store).save_checkpoint(id, &boundary)?;
+        jobs.save_checkpoint(id, &boundary)?;
         Ok(())
     }
 }

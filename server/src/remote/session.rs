@@ -42,7 +42,25 @@ pub struct Connection {
     _alive: oneshot::Sender<()>,
 }
 
+/// What the stream's task keeps of a [`Connection`]: where it puts the game's messages, and
+/// what tells it the connection was dropped.
+pub(super) struct Feed {
+    inbox: SyncSender<Inbound>,
+    ended: oneshot::Receiver<()>,
+}
+
 impl Connection {
+    /// The connection of a game that passed the handshake (`ticket`) and sent its `Reset`
+    /// (`obs`), sending to it on `to_game`; and what its stream's task keeps.
+    pub(super) fn new(ticket: Ticket, obs: Vec<f32>, to_game: Outbound) -> (Connection, Feed) {
+        let (inbox, from_game) = sync_channel(OUTBOUND_CAPACITY);
+        let (alive, ended) = oneshot::channel();
+        let task = ticket.task.clone();
+        let episodes = vec![(0.0, 0, true); ticket.instances];
+        let conn = Connection { ticket, task, to_game, from_game, obs, batch: 0, episodes, _alive: alive };
+        (conn, Feed { inbox, ended })
+    }
+
     /// The job.
     pub(super) fn job(&self) -> u64 {
         self.ticket.job
@@ -118,24 +136,11 @@ pub async fn run(
         let _ = out.send(Err(e)).await;
         return;
     }
-    let (inbox, from_game) = sync_channel(OUTBOUND_CAPACITY);
-    let (alive, mut ended) = oneshot::channel();
     // Only the connection holds the sender: once it is dropped, the stream ends.
     let weak = out.downgrade();
-    let instances = ticket.instances;
-    let task = ticket.task.clone();
+    let (instances, task) = (ticket.instances, ticket.task.clone());
     tracing::info!(job = ticket.job, connection = ticket.connection_id, client = %ticket.client, instances, %task, "game attached");
-    let episodes = vec![(0.0, 0, true); instances];
-    let conn = Connection {
-        ticket,
-        task,
-        to_game: out,
-        from_game,
-        obs: reset.observations,
-        batch: 0,
-        episodes,
-        _alive: alive,
-    };
+    let (conn, Feed { inbox, mut ended }) = Connection::new(ticket, reset.observations, out);
     hub.join(conn);
     loop {
         tokio::select! {
@@ -163,5 +168,51 @@ fn forward(inbox: &SyncSender<Inbound>, item: Option<Inbound>, out: &mpsc::WeakS
             false
         }
         Err(TrySendError::Disconnected(_)) => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use prr_engine::space::ActionSpace;
+
+    use super::*;
+    use crate::remote::{AttachRequest, JobEnvs, RemoteConfig, RemoteTask, Target};
+
+    /// A hub with job 1 (one remote task, spaces 1 and 2 actions), and the ticket of a game of
+    /// one instance attached to it.
+    fn attached_game() -> (Arc<Hub>, Ticket) {
+        let hub = Hub::new(RemoteConfig::default());
+        let action_space = ActionSpace::Discrete { n: 2 };
+        let tasks = vec![RemoteTask { task: "t".into(), environment: "e".into() }];
+        hub.register(1, JobEnvs { tasks, observation_size: 1, action_space });
+        let req = AttachRequest {
+            protocol_version: 1,
+            target: Target::Job(1),
+            task: String::new(),
+            observation_size: 1,
+            action_space,
+            instances: 1,
+            client: "test".into(),
+        };
+        let (_, ticket) = hub.attach(&req, &|_| None).expect("attached");
+        (hub, ticket)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_final_status_reaches_a_game_whose_queue_is_full() {
+        let (_hub, ticket) = attached_game();
+        let (out, mut rx) = mpsc::channel(OUTBOUND_CAPACITY);
+        for _ in 0..OUTBOUND_CAPACITY {
+            out.try_send(Ok(ToGame::Detached("queued before".into()))).unwrap();
+        }
+        let (conn, _feed) = Connection::new(ticket, vec![0.0], out);
+        conn.end(Err(Error::DeadlineExceeded("too slow".into())));
+        for _ in 0..OUTBOUND_CAPACITY {
+            assert!(matches!(rx.recv().await, Some(Ok(ToGame::Detached(_)))));
+        }
+        let last = tokio::time::timeout(Duration::from_secs(5), rx.recv()).await.expect("the stream goes on");
+        assert_eq!(last, Some(Err(Error::DeadlineExceeded("too slow".into()))), "not a plain end of stream");
     }
 }

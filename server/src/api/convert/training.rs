@@ -108,6 +108,7 @@ impl From<State> for pb::JobState {
             State::Succeeded => pb::JobState::Succeeded,
             State::Failed => pb::JobState::Failed,
             State::Cancelled => pb::JobState::Cancelled,
+            State::Held => pb::JobState::Held,
         }
     }
 }
@@ -222,6 +223,7 @@ impl From<&JobRecord> for pb::Job {
             } else {
                 Vec::new()
             },
+            held_reason: r.held_reason.clone(),
         }
     }
 }

@@ -1,10 +1,34 @@
 //! Links the native libraries found by scripts/setup.sh (through `.cargo/config.toml`) with an
-//! rpath, bakes in the default ONNX Runtime path, and compiles the ONNX schema subset.
+//! rpath, bakes in the default ONNX Runtime path, compiles the ONNX schema subset, and records
+//! the git revision of the source tree.
 use std::path::PathBuf;
 
 fn main() {
     native_paths();
     onnx_schema();
+    git_revision();
+}
+
+/// `VERGEN_GIT_SHA`: `git rev-parse HEAD` (through vergen-gitcl), or `unknown` where the build has
+/// no git (a source tarball, no `git` on PATH).
+fn git_revision() {
+    // `sha(false)`: not `--short`, the full hash.
+    let record = || -> Result<(), Box<dyn std::error::Error>> {
+        let git = vergen_gitcl::GitclBuilder::default().sha(false).build()?;
+        vergen_gitcl::Emitter::default().fail_on_error().add_instructions(&git)?.emit()?;
+        Ok(())
+    };
+    if record().is_err() {
+        println!("cargo:rustc-env=VERGEN_GIT_SHA=unknown");
+        return;
+    }
+    // vergen watches `<git dir>/HEAD` and the branch's ref inside the git dir, but in a linked
+    // worktree the ref lives in the common dir; HEAD's reflog moves with every commit, checkout
+    // and reset in either layout.
+    let reflog = std::process::Command::new("git").args(["rev-parse", "--git-path", "logs/HEAD"]).output();
+    if let Some(out) = reflog.ok().filter(|o| o.status.success()) {
+        println!("cargo:rerun-if-changed={}", String::from_utf8_lossy(&out.stdout).trim());
+    }
 }
 
 /// Generates `$OUT_DIR/onnx.rs` from `proto/onnx/onnx.proto` (prr's subset of the ONNX schema),

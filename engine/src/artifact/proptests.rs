@@ -6,8 +6,10 @@ use std::path::Path;
 
 use proptest::prelude::*;
 
+use super::manifest::sha256_hex;
 use super::tests::{edit_manifest, saved};
 use super::*;
+use crate::error::Error;
 
 fn config() -> ProptestConfig {
     ProptestConfig { cases: 48, failure_persistence: None, ..ProptestConfig::default() }

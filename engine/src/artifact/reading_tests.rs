@@ -1,11 +1,13 @@
 //! Careful reading of model folders: non-regular files, size limits, symlinks leaving the root.
 use std::fs;
 use std::os::unix::fs::symlink;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use super::manifest::sha256_hex;
 use super::tests::saved;
 use super::*;
+use crate::error::Error;
 
 /// Makes a FIFO at `path` (nobody ever writes to it).
 fn mkfifo(path: &Path) {

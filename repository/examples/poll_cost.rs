@@ -35,6 +35,7 @@ async fn measure(repo: Repository, versions: u32, src: &std::path::Path) -> (Dur
         deletes: total.deletes / u64::from(POLLS),
         errors: total.errors / u64::from(POLLS),
         http_requests: total.http_requests / u64::from(POLLS),
+        lost_creates: 0,
     };
     times.sort();
     (times[times.len() / 2], times[times.len() - 1], per_poll)

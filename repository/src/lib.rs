@@ -39,7 +39,7 @@ pub use store::{Counters, Options};
 pub use watch::{Changes, Watcher};
 
 use manifest::{CLAIM, MANIFEST, Manifest, parse_version, sha256_hex, validate_name};
-use store::{Created, Store};
+use store::{Created, Got, Store};
 
 /// How many taken version numbers one publish skips before it gives up.
 const MAX_CLAIM_ATTEMPTS: u32 = 1000;
@@ -222,15 +222,18 @@ impl Repository {
         let refuse = |file: &str, reason: String| {
             Error::Refused(Refusal { model: model.into(), version, object: self.store.url(&v.path(file)), reason })
         };
-        let Some((manifest_bytes, _)) = self.store.get(&v.path(MANIFEST), max).await? else {
-            return Err(refuse(MANIFEST, format!("no manifest {MANIFEST}: the version is not committed")));
+        let manifest_bytes = match self.store.get(&v.path(MANIFEST), max).await? {
+            Got::Missing => {
+                return Err(refuse(MANIFEST, format!("no manifest {MANIFEST}: the version is not committed")));
+            }
+            got => got.bytes("the manifest", max).map_err(|r| refuse(MANIFEST, r))?,
         };
         let manifest = Manifest::parse(&manifest_bytes, model, version).map_err(|r| refuse(MANIFEST, r))?;
         let mut files = Vec::with_capacity(manifest.modules.len() + 1);
         for entry in &manifest.modules {
-            let Some((bytes, _)) = self.store.get(&v.path(&entry.file), max).await? else {
-                return Err(refuse(&entry.file, format!("module file of `{}` is missing", entry.id)));
-            };
+            let what = format!("module file of `{}`", entry.id);
+            let got = self.store.get(&v.path(&entry.file), max).await?;
+            let bytes = got.bytes(&what, max).map_err(|r| refuse(&entry.file, r))?;
             let digest = sha256_hex(&bytes);
             if !digest.eq_ignore_ascii_case(&entry.sha256) {
                 return Err(refuse(

@@ -63,6 +63,8 @@ pub struct Counters {
     pub errors: u64,
     /// HTTP requests sent, pages and retries included (0 for a local folder).
     pub http_requests: u64,
+    /// Conditional creates that found the object taken (a publish that lost a version number).
+    pub lost_creates: u64,
 }
 
 impl Counters {
@@ -75,6 +77,7 @@ impl Counters {
             deletes: self.deletes - earlier.deletes,
             errors: self.errors - earlier.errors,
             http_requests: self.http_requests - earlier.http_requests,
+            lost_creates: self.lost_creates - earlier.lost_creates,
         }
     }
 }
@@ -87,6 +90,7 @@ struct AtomicCounters {
     deletes: AtomicU64,
     errors: AtomicU64,
     http_requests: AtomicU64,
+    lost_creates: AtomicU64,
 }
 
 /// Counts every HTTP request of the store's client.
@@ -111,6 +115,28 @@ impl HttpService for CountingService {
     async fn call(&self, req: HttpRequest) -> Result<HttpResponse, HttpError> {
         self.counters.http_requests.fetch_add(1, Ordering::Relaxed);
         self.inner.execute(req).await
+    }
+}
+
+/// What a GET found.
+#[derive(Clone, Debug)]
+pub(crate) enum Got {
+    /// No such object.
+    Missing,
+    /// An object of this many bytes, over the limit: not read.
+    TooLarge(u64),
+    /// The object's bytes.
+    Found(Bytes),
+}
+
+impl Got {
+    /// The bytes, or the reason there are none, for a refusal.
+    pub fn bytes(self, what: &str, max_bytes: u64) -> Result<Bytes, String> {
+        match self {
+            Got::Found(b) => Ok(b),
+            Got::Missing => Err(format!("{what} is missing")),
+            Got::TooLarge(n) => Err(format!("{what} is {n} bytes, over the limit of {max_bytes} bytes")),
+        }
     }
 }
 
@@ -257,6 +283,7 @@ impl Store {
             deletes: c.deletes.load(Ordering::Relaxed),
             errors: c.errors.load(Ordering::Relaxed),
             http_requests: c.http_requests.load(Ordering::Relaxed),
+            lost_creates: c.lost_creates.load(Ordering::Relaxed),
         }
     }
 
@@ -286,27 +313,18 @@ impl Store {
         }
     }
 
-    /// The object at `path`, refused past `max_bytes`; `None`: it does not exist.
-    pub async fn get(&self, path: &Path, max_bytes: u64) -> Result<Option<(Bytes, ObjectMeta)>> {
+    /// The object at `path`, unless it is missing or larger than `max_bytes` (not read then).
+    pub async fn get(&self, path: &Path, max_bytes: u64) -> Result<Got> {
         self.counters.gets.fetch_add(1, Ordering::Relaxed);
         let got = match self.inner.get(path).await {
             Ok(g) => g,
-            Err(object_store::Error::NotFound { .. }) => return Ok(None),
+            Err(object_store::Error::NotFound { .. }) => return Ok(Got::Missing),
             Err(e) => return Err(self.failed(path, "GET", e)),
         };
         if got.meta.size > max_bytes {
-            return Err(Error::Store {
-                object: self.url(path),
-                operation: "GET",
-                source: object_store::Error::Generic {
-                    store: "prr-repository",
-                    source: format!("{} bytes, over the limit of {max_bytes} bytes", got.meta.size).into(),
-                },
-            });
+            return Ok(Got::TooLarge(got.meta.size));
         }
-        let meta = got.meta.clone();
-        let bytes = got.bytes().await.map_err(|e| self.failed(path, "GET", e))?;
-        Ok(Some((bytes, meta)))
+        Ok(Got::Found(got.bytes().await.map_err(|e| self.failed(path, "GET", e))?))
     }
 
     /// Creates `path` only if no object is there (the store's conditional create).
@@ -315,7 +333,10 @@ impl Store {
         let opts = PutOptions { mode: PutMode::Create, ..Default::default() };
         match self.inner.put_opts(path, PutPayload::from(bytes), opts).await {
             Ok(_) => Ok(Created::Created),
-            Err(object_store::Error::AlreadyExists { .. }) => Ok(Created::Exists),
+            Err(object_store::Error::AlreadyExists { .. }) => {
+                self.counters.lost_creates.fetch_add(1, Ordering::Relaxed);
+                Ok(Created::Exists)
+            }
             Err(source @ (object_store::Error::NotImplemented { .. } | object_store::Error::NotSupported { .. })) => {
                 self.counters.errors.fetch_add(1, Ordering::Relaxed);
                 Err(Error::NoConditionalCreate { object: self.url(path), source })

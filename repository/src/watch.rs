@@ -6,6 +6,7 @@ use object_store::ObjectMeta;
 
 use crate::error::{Refusal, Result};
 use crate::manifest::{MANIFEST, Manifest};
+use crate::store::Got;
 use crate::{Repository, VersionRef};
 
 /// What a poll found changed.
@@ -91,6 +92,7 @@ impl Watcher {
     /// so the next successful poll reports everything that changed meanwhile.
     pub async fn poll(&mut self) -> Result<Changes> {
         let store = &self.repository.store;
+        let max = self.repository.options.max_file_bytes;
         let layout = self.repository.scan().await?;
         let mut next = BTreeMap::new();
         let mut changes = Changes::default();
@@ -107,11 +109,13 @@ impl Watcher {
                 let key = ManifestKey::of(meta);
                 seen.parsed = match prev {
                     Some(p) if p.key.as_ref() == Some(&key) => p.parsed.clone(),
-                    _ => match store.get(&meta.location, self.repository.options.max_file_bytes).await? {
+                    _ => match store.get(&meta.location, max).await? {
                         // Deleted between the LIST and the GET: as if it had not been listed.
-                        None => None,
-                        Some((bytes, _)) => Some(
-                            Manifest::parse(&bytes, &v.model, v.version).map_err(|reason| refuse(MANIFEST, reason)),
+                        Got::Missing => None,
+                        got => Some(
+                            got.bytes("the manifest", max)
+                                .and_then(|bytes| Manifest::parse(&bytes, &v.model, v.version))
+                                .map_err(|reason| refuse(MANIFEST, reason)),
                         ),
                     },
                 };

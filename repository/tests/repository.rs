@@ -67,8 +67,13 @@ on_both!(publish_list_fetch, publish_list_fetch_on_s3, publish_list_fetch_on_loc
 async fn racing_writers(backend: &Backend) {
     let src = tempfile::tempdir().unwrap();
     let mut tasks = Vec::new();
+    let mut writers = Vec::new();
+    // Each round starts both publishes at once, so that they collide.
+    let barrier = std::sync::Arc::new(tokio::sync::Barrier::new(2));
     for writer in 0..2 {
+        let barrier = barrier.clone();
         let repo = backend.repository();
+        writers.push(repo.clone());
         let folders: Vec<_> = (0..8)
             .map(|round| {
                 let l0 = format!("writer {writer} round {round} L0");
@@ -83,6 +88,7 @@ async fn racing_writers(backend: &Backend) {
         tasks.push(tokio::spawn(async move {
             let mut got = Vec::new();
             for folder in folders {
+                barrier.wait().await;
                 got.push(repo.publish("race", &folder).await.unwrap());
             }
             got
@@ -94,6 +100,9 @@ async fn racing_writers(backend: &Backend) {
     }
     numbers.sort();
     assert_eq!(numbers, (1..=16).collect::<Vec<_>>(), "each publish got its own number, none lost");
+    // The writers did collide: some claims found their number taken and moved on.
+    let lost: u64 = writers.iter().map(|w| w.counters().lost_creates).sum();
+    assert!(lost > 0, "no collision in 16 racing publishes: the race was not exercised");
 
     let repo = backend.repository();
     let listing = repo.list().await.unwrap();
@@ -262,6 +271,21 @@ async fn publish_needs_conditional_create() {
     assert!(repo.list().await.unwrap().served.is_empty());
 }
 
+/// moto answers a second `If-None-Match: *` create of one key with an error that object_store
+/// reports as `AlreadyExists`, and keeps the first object: what publishing relies on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn moto_has_conditional_create() {
+    use object_store::{ObjectStoreExt as _, PutMode, PutOptions};
+    let moto = support::Moto::start();
+    let store = moto.repository("m").object_store().clone();
+    let key = object_store::path::Path::from("k");
+    let create = || PutOptions { mode: PutMode::Create, ..Default::default() };
+    store.put_opts(&key, b"first".to_vec().into(), create()).await.unwrap();
+    let second = store.put_opts(&key, b"second".to_vec().into(), create()).await.unwrap_err();
+    assert!(matches!(second, object_store::Error::AlreadyExists { .. }), "{second}");
+    assert_eq!(store.get(&key).await.unwrap().bytes().await.unwrap().as_ref(), b"first");
+}
+
 /// A folder that does not match its manifest, or names another model, is not published.
 #[tokio::test]
 async fn publish_refuses_a_bad_folder() {
@@ -300,4 +324,30 @@ fn locations() {
     assert!(open("s3://b/p", vec![("no_such_key".into(), "x".into())]).contains("store option `no_such_key`"));
     #[cfg(not(feature = "gcp"))]
     assert!(open("gs://b", vec![]).ends_with("gs:// needs prr-repository built with the `gcp` feature"));
+}
+
+/// An object over the size limit is refused without being read, and does not fail the poll.
+#[tokio::test]
+async fn objects_over_the_size_limit() {
+    let root = tempfile::tempdir().unwrap();
+    let location = root.path().join("repo");
+    let location = location.to_str().unwrap();
+    let writer = Repository::open(location, Default::default()).unwrap();
+    let folder = version_folder(&root.path().join("src"), "cart", &[("L0", &[1u8; 2000])]);
+    writer.publish("cart", &folder).await.unwrap();
+    let limited = |max_file_bytes| {
+        Repository::open(location, prr_repository::Options { max_file_bytes, ..Default::default() }).unwrap()
+    };
+
+    let err = limited(1000).fetch("cart", 1, &root.path().join("out")).await.unwrap_err();
+    assert!(
+        err.to_string().ends_with("cart/1/L0.onnx: module file of `L0` is 2000 bytes, over the limit of 1000 bytes"),
+        "{err}"
+    );
+    assert!(!root.path().join("out").exists());
+
+    let listing = limited(100).list().await.unwrap();
+    assert!(listing.served.is_empty());
+    assert!(listing.refused[0].reason.starts_with("the manifest is "), "{:?}", listing.refused);
+    assert!(listing.refused[0].reason.ends_with(" bytes, over the limit of 100 bytes"), "{:?}", listing.refused);
 }

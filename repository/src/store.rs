@@ -236,7 +236,9 @@ impl Store {
                     .map_err(|e| bad(e.to_string()))?;
                 (Arc::new(az), prefix)
             }
+            #[cfg(not(feature = "gcp"))]
             Some(("gs", _)) => return Err(bad("gs:// needs prr-repository built with the `gcp` feature".into())),
+            #[cfg(not(feature = "azure"))]
             Some(("az", _)) => return Err(bad("az:// needs prr-repository built with the `azure` feature".into())),
             Some((scheme, _)) => {
                 return Err(bad(format!("unknown scheme `{scheme}://` (a local folder, s3://, gs:// or az://)")));

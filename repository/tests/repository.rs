@@ -225,6 +225,16 @@ async fn idle_poll_cost(backend: &Backend) {
     assert_eq!(watcher.poll().await.unwrap().added, vec![v("cart", 101)]);
     assert_eq!(repo.counters().since(&before).gets, 1);
     assert_eq!(watcher.served().len(), 101);
+
+    // A version whose manifest is deleted is reported removed, at no GET.
+    use object_store::ObjectStoreExt as _;
+    repo.object_store().delete(&v("cart", 7).path("prr.json")).await.unwrap();
+    let before = repo.counters();
+    let changes = watcher.poll().await.unwrap();
+    assert_eq!((changes.added, changes.removed), (vec![], vec![v("cart", 7)]));
+    assert_eq!(changes.refused.len(), 1, "{:?}", changes.refused);
+    assert_eq!(repo.counters().since(&before).gets, 0);
+    assert_eq!(watcher.served().len(), 100);
 }
 on_both!(idle_poll_cost, idle_poll_cost_on_s3, idle_poll_cost_on_local_folder);
 

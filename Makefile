@@ -21,8 +21,9 @@ PRRD_UNDER_TEST = $(or $(CARGO_TARGET_DIR),$(CURDIR)/target)/debug/prrd-under-te
 setup:
 	@bash scripts/setup.sh
 
+# prrctl with the engine's environments (attach --builtin, eval, bench remote, bench --job-game).
 build: setup
-	$(CARGO) build --release -p prr-server -p prr-client
+	$(CARGO) build --release -p prr-server -p prrctl --features prrctl/builtin-envs
 
 run: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd serve --models models
@@ -37,10 +38,12 @@ test: setup
 bench: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd bench train --convergence
 
-# In-process CartPole, Rust games and Python (Gymnasium) games of 1 x 8 and 4 x 8 in one table.
+# In-process CartPole, Rust games (prrctl bench remote) and Python (Gymnasium) games of 1 x 8 and
+# 4 x 8 in one table, against one daemon of the script's own.
 bench-remote: build
 	bash client/python/run-tests.sh --setup-only
-	$(PRR_CACHE)/venv/bin/python client/python/bench_remote.py --prrd $(or $(CARGO_TARGET_DIR),target)/release/prrd
+	$(PRR_CACHE)/venv/bin/python client/python/bench_remote.py --prrd $(or $(CARGO_TARGET_DIR),target)/release/prrd \
+	  --prrctl $(or $(CARGO_TARGET_DIR),target)/release/prrctl
 
 bench-jobs: build
 	bash scripts/bench-jobs.sh $(or $(CARGO_TARGET_DIR),target)

@@ -5,7 +5,7 @@
 #     whose game (8 FetchTheKeys, `--job-game`) runs in prrctl's process;
 #  2. the paper's key=3 transfer: TRANSFER_RESIDUAL on the shipped model with 7000 episodes, timed
 #     from submission to the new version being served;
-#  3. the served key3 task, greedy, over 100 evaluation episodes (`prrd eval`).
+#  3. the served key3 task, greedy, over 100 evaluation episodes (`prrctl eval`).
 # Usage: scripts/bench-jobs.sh [TARGET_DIR]   (default: target)
 # PRR_BENCH_SEED (0) seeds the transfer; PRR_BENCH_HP adds hyperparameter overrides to it, e.g.
 # PRR_BENCH_HP="entropy_coef=0 learning_rate=0.001"; PRR_BENCH_SECS (10) is each bench phase.
@@ -46,5 +46,5 @@ ms=$(( (end - start) / 1000000 ))
 echo "job wall time: $((ms / 1000)).$(printf %03d $((ms % 1000))) s (submission to the new version served)"
 
 echo "== 3. The served key3 task, greedy, 100 episodes"
-"$bin/prrd" eval --addr "$addr" --model fetch-the-key --task key3 --env fetch-the-key --param keys=3 \
+"${ctl[@]}" eval --model fetch-the-key --task key3 --env fetch-the-key --param keys=3 \
   --episodes 100 --seed 12345

@@ -1,7 +1,11 @@
-//! rpath for libtorch and MuJoCo (prr-engine links both), so that `prrd` (and `prrctl` and the integration tests' binaries, whose Cargo.toml files name this script) run without `LD_LIBRARY_PATH`.
+//! The rpath of the native libraries that prr-engine links (libtorch and MuJoCo), for the build
+//! scripts of the crates that link them into a binary (prrd, prrctl with `builtin-envs`, the
+//! integration tests), so that those binaries run without `LD_LIBRARY_PATH`.
 use std::path::PathBuf;
 
-fn main() {
+/// Prints the `cargo:` lines that add an rpath for `$LIBTORCH/lib` and
+/// `$MUJOCO_DYNAMIC_LINK_DIR` (each when set) to every binary of the calling crate.
+pub fn rpath() {
     for (var, sub) in [("LIBTORCH", "lib"), ("MUJOCO_DYNAMIC_LINK_DIR", "")] {
         println!("cargo:rerun-if-env-changed={var}");
         if let Ok(dir) = std::env::var(var) {

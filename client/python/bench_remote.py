@@ -13,10 +13,11 @@ for ActionBatches whose policy_version grew). Needs a prrd with prr.v1.Environme
     python bench_remote.py --prrd target/debug/prrd            # the whole table (below)
     python bench_remote.py --addr 127.0.0.1:50051 --token-file ~/.local/state/prrd/admin.token
 
-With `--prrd` it first runs `prrd bench remote --json` (the engine's in-process CartPole and
-Rust games of the same shapes), then starts a daemon of its own for the Python games, and prints
-one table: in-process, Rust game and Python game steps/s with their ratios to in-process. Both
-daemons run their job thread at nice 0, as the in-process training runs.
+With `--prrd` it starts a daemon of its own (its job thread at nice 0, as the in-process
+training runs), first runs `prrctl bench remote --json` against it (the engine's in-process
+CartPole and Rust games of the same shapes; `--prrctl`, by default the prrctl beside `--prrd`,
+built with the feature `builtin-envs`), then the Python games, and prints one table: in-process,
+Rust game and Python game steps/s with their ratios to in-process.
 """
 
 from __future__ import annotations
@@ -264,14 +265,18 @@ def cancel(addr: str, token: str | None, job: str) -> None:
         )
 
 
-def rust_figures(prrd: str, episodes: int, steps: int) -> dict[tuple[int, int], dict[str, Any]]:
-    """`prrd bench remote --json`: in-process and Rust-game figures per (connections, instances)."""
+def rust_figures(
+    prrctl: str, addr: str, token: str | None, episodes: int, steps: int
+) -> dict[tuple[int, int], dict[str, Any]]:
+    """`prrctl bench remote --json` against the daemon at `addr`: in-process and Rust-game figures
+    per (connections, instances)."""
+    env = dict(os.environ, PRRCTL_TOKEN=token) if token else None
     done = subprocess.run(
-        [prrd, "bench", "remote", "--json", "--episodes", str(episodes), "--steps", str(steps)],
-        capture_output=True, text=True, check=False,
+        [prrctl, "--addr", addr, "bench", "remote", "--json", "--episodes", str(episodes), "--steps", str(steps)],
+        capture_output=True, text=True, check=False, env=env,
     )
     if done.returncode != 0:
-        raise SystemExit(f"{prrd} bench remote failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+        raise SystemExit(f"{prrctl} bench remote failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
     figures = {}
     for line in done.stdout.splitlines():
         if line.startswith("{"):
@@ -317,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     target = parser.add_mutually_exclusive_group(required=True)
     target.add_argument("--addr", help="a running daemon")
-    target.add_argument("--prrd", help="run `prrd bench remote`, then start this prrd on a temporary data folder")
+    target.add_argument("--prrd", help="start this prrd on a temporary data folder")
+    parser.add_argument("--prrctl", help="run `prrctl bench remote` (feature builtin-envs) first; default: beside --prrd")
     parser.add_argument("--token-file", help="the admin (or environment) token; --prrd uses its own")
     parser.add_argument("--job", help="attach to this job instead of submitting one per shape")
     parser.add_argument("--shapes", default="1x8,4x8", help="CONNECTIONSxINSTANCES, comma-separated (default 1x8,4x8)")
@@ -329,9 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         + " (default sync,vector)",
     )
     parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per shape (default 20)")
-    parser.add_argument("--rust-episodes", type=int, default=1000, help="--episodes of `prrd bench remote` (1000)")
-    parser.add_argument("--rust-steps", type=int, default=100_000, help="--steps of `prrd bench remote` (100000)")
-    parser.add_argument("--no-rust", action="store_true", help="skip `prrd bench remote` (no in-process figures)")
+    parser.add_argument("--rust-episodes", type=int, default=1000, help="--episodes of `prrctl bench remote` (1000)")
+    parser.add_argument("--rust-steps", type=int, default=100_000, help="--steps of `prrctl bench remote` (100000)")
+    parser.add_argument("--no-rust", action="store_true", help="skip `prrctl bench remote` (no in-process figures)")
     parser.add_argument("--json", action="store_true", help="print one JSON object per shape")
     args = parser.parse_args(argv)
     shapes = []
@@ -343,12 +349,15 @@ def main(argv: list[str] | None = None) -> int:
             if gym not in GYM_MODES:
                 parser.error(f"--gym: {gym!r} is not one of {', '.join(GYM_MODES)}")
             shapes.append((int(c), int(n), gym))
-    rust = {} if args.no_rust or not args.prrd else rust_figures(args.prrd, args.rust_episodes, args.rust_steps)
+    prrctl = args.prrctl or (str(Path(args.prrd).with_name("prrctl")) if args.prrd else None)
     daemon = Daemon(args.prrd) if args.prrd else None
     rows = []
+    rust: dict[tuple[int, int], dict[str, Any]] = {}
     try:
         addr = daemon.addr if daemon else args.addr
         token = daemon.token if daemon else (Path(args.token_file).read_text().strip() if args.token_file else None)
+        if prrctl and not args.no_rust:
+            rust = rust_figures(prrctl, addr, token, args.rust_episodes, args.rust_steps)
         for k, (connections, instances, gym) in enumerate(shapes):
             job = args.job or submit(addr, token, f"bench-cartpole-{os.getpid()}-{k}")
             try:

@@ -6,46 +6,14 @@ use std::time::Duration;
 
 use prr_proto::v1 as pb;
 use prr_proto::v1::environments_client::EnvironmentsClient;
+pub use prr_types::remote::InstanceStep;
+pub use prr_types::space::{Action, ActionSpace};
 use tokio_stream::StreamExt;
 
 use crate::Remote;
 
 /// The protocol version this client speaks.
 pub const PROTOCOL_VERSION: u32 = 1;
-
-/// An environment's action space.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Space {
-    /// `n` discrete actions.
-    Discrete(u32),
-    /// A real vector of this dimension.
-    Continuous(u32),
-}
-
-/// An action the daemon chose for one instance.
-#[derive(Clone, Debug, PartialEq)]
-pub enum GameAction {
-    /// A discrete action's index.
-    Discrete(u32),
-    /// A continuous action.
-    Continuous(Vec<f32>),
-}
-
-/// What one instance did with its action, as Gymnasium's vector environments with autoreset
-/// report it.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct InstanceStep {
-    /// The next observation; when the episode ended, the first of the next one.
-    pub observation: Vec<f32>,
-    /// The reward.
-    pub reward: f32,
-    /// The episode ended in a terminal state.
-    pub terminated: bool,
-    /// The episode was cut off (a time limit).
-    pub truncated: bool,
-    /// Where the episode was cut off (when `truncated`).
-    pub final_observation: Vec<f32>,
-}
 
 /// A game's environment instances, stepped together.
 pub trait VectorEnv: Send {
@@ -54,11 +22,11 @@ pub trait VectorEnv: Send {
     /// The length of one observation.
     fn observation_size(&self) -> usize;
     /// The action space.
-    fn action_space(&self) -> Space;
+    fn action_space(&self) -> ActionSpace;
     /// Starts an episode in every instance: `instances * observation_size` numbers.
     fn reset(&mut self) -> Vec<f32>;
     /// Applies one action per instance; an instance whose episode ends starts the next one.
-    fn step(&mut self, actions: &[GameAction]) -> Vec<InstanceStep>;
+    fn step(&mut self, actions: &[Action]) -> Vec<InstanceStep>;
 }
 
 /// Which job to feed and how hard to try.
@@ -152,8 +120,8 @@ impl From<tonic::Status> for Failure {
 
 fn attach_request(env: &dyn VectorEnv, opts: &AttachOptions) -> pb::GameMessage {
     let kind = match env.action_space() {
-        Space::Discrete(n) => pb::action_space::Kind::Discrete(pb::DiscreteSpace { n }),
-        Space::Continuous(dim) => pb::action_space::Kind::Continuous(pb::ContinuousSpace { dim }),
+        ActionSpace::Discrete { n } => pb::action_space::Kind::Discrete(pb::DiscreteSpace { n: n as u32 }),
+        ActionSpace::Continuous { dim } => pb::action_space::Kind::Continuous(pb::ContinuousSpace { dim: dim as u32 }),
     };
     let r = pb::AttachRequest {
         protocol_version: PROTOCOL_VERSION,
@@ -207,15 +175,10 @@ async fn session(
     Ok(None)
 }
 
-fn actions(actions: &[pb::Action]) -> Vec<GameAction> {
-    actions
-        .iter()
-        .map(|a| match &a.kind {
-            Some(pb::action::Kind::Continuous(c)) => GameAction::Continuous(c.values.clone()),
-            Some(pb::action::Kind::Discrete(i)) => GameAction::Discrete(*i),
-            None => GameAction::Discrete(0),
-        })
-        .collect()
+/// The batch's actions; one that holds neither kind (a daemon bug) is the first discrete action,
+/// which the game's own checks take as any other.
+fn actions(actions: &[pb::Action]) -> Vec<Action> {
+    actions.iter().map(|a| crate::policy::action(a).unwrap_or(Action::Discrete(0))).collect()
 }
 
 fn instance_step(s: InstanceStep) -> pb::InstanceStep {

@@ -1,4 +1,4 @@
-//! How prrctl reaches prrd: the address, TLS and the bearer token. Every command connects
+//! How a client reaches prrd: the address, TLS and the bearer token. Every command connects
 //! through [`Remote::connect`], which returns a channel that adds `authorization: Bearer <token>`
 //! to every call when a token is known.
 use std::path::{Path, PathBuf};
@@ -61,7 +61,7 @@ impl Interceptor for BearerToken {
     }
 }
 
-/// A channel to prrd that sends the token: what every client of prrctl is built on, e.g.
+/// A channel to prrd that sends the token: what every client is built on, e.g.
 /// `TrainingClient::new(remote.connect().await?)`.
 pub type AuthedChannel = InterceptedService<Channel, BearerToken>;
 
@@ -73,6 +73,21 @@ pub struct Remote {
     url: String,
     tls: Option<ClientTlsConfig>,
     token: BearerToken,
+}
+
+/// Where prrd is and how to authenticate, as flags give it: see [`Remote::from_options`].
+#[derive(Debug, Clone, Default)]
+pub struct RemoteOptions {
+    /// `host:port`, `http://host:port` or `https://host:port`.
+    pub addr: String,
+    /// The bearer token.
+    pub token: Option<String>,
+    /// A file holding the token; `token` wins over it.
+    pub token_file: Option<PathBuf>,
+    /// PEM certificates to trust for TLS instead of the system's roots.
+    pub tls_ca: Option<PathBuf>,
+    /// The name to check the daemon's certificate against.
+    pub tls_domain: Option<String>,
 }
 
 /// TLS options of a [`Remote`].
@@ -120,30 +135,30 @@ impl Remote {
         Ok(Remote { addr: addr.to_string(), url, tls, token })
     }
 
-    /// From prrctl's global flags: `--addr`, `--tls-ca`, `--tls-domain`, and the token from
-    /// `--token`, else `--token-file`, else the daemon's default token file if the daemon is on
-    /// this machine (a loopback address) and the file is readable.
-    pub fn from_cli(cli: &crate::Cli) -> anyhow::Result<Remote> {
-        let token = match (&cli.token, &cli.token_file) {
+    /// From [`RemoteOptions`] (prrctl's global flags): the address, TLS, and the token from
+    /// `token`, else `token_file`, else the daemon's default token file if the daemon is on this
+    /// machine (a loopback address) and the file is readable.
+    pub fn from_options(o: &RemoteOptions) -> anyhow::Result<Remote> {
+        let token = match (&o.token, &o.token_file) {
             (Some(t), _) => BearerToken::new(t).context("--token")?,
             (None, Some(path)) => BearerToken::from_file(path)?,
             (None, None) => match default_token_file() {
-                Some(path) if is_loopback(&cli.addr) && path.is_file() => {
+                Some(path) if is_loopback(&o.addr) && path.is_file() => {
                     BearerToken::from_file(&path).unwrap_or_default()
                 }
                 _ => BearerToken::none(),
             },
         };
-        let tls = if cli.tls_ca.is_some() || cli.tls_domain.is_some() {
-            let ca_pem = match &cli.tls_ca {
+        let tls = if o.tls_ca.is_some() || o.tls_domain.is_some() {
+            let ca_pem = match &o.tls_ca {
                 Some(p) => Some(std::fs::read(p).with_context(|| format!("reading --tls-ca {}", p.display()))?),
                 None => None,
             };
-            Some(TlsOptions { ca_pem, domain: cli.tls_domain.clone() })
+            Some(TlsOptions { ca_pem, domain: o.tls_domain.clone() })
         } else {
             None
         };
-        Remote::with(&cli.addr, tls, token)
+        Remote::with(&o.addr, tls, token)
     }
 
     /// The token sent with every call.

@@ -42,6 +42,28 @@ pub fn play<E: From<Error>>(
     Ok(returns)
 }
 
+/// The environment to evaluate a task on: the one the model's provenance `recorded` for it,
+/// unless `env` names another; `params` (`NAME=VALUE` of the flag `--param`) over the recorded
+/// parameters (those of `env`'s alone when it names another environment). Checked.
+pub fn environment(recorded: Option<&EnvSpec>, env: Option<&str>, params: &[String]) -> Result<EnvSpec> {
+    let base = match (recorded, env) {
+        (Some(r), None) => r.clone(),
+        (Some(r), Some(id)) if r.id == id => r.clone(),
+        (_, Some(id)) => EnvSpec::new(id),
+        (None, None) => {
+            return Err(Error::InvalidInput {
+                field: "--env".into(),
+                reason: "the model's provenance records no environment for the task: give --env".into(),
+            });
+        }
+    };
+    let spec = base
+        .with_params("--param", params)
+        .map_err(|e| Error::InvalidInput { field: format!("{} {}", e.flag, e.arg), reason: e.reason.into() })?;
+    spec.make()?;
+    Ok(spec)
+}
+
 /// The returns of `episodes` episodes of `task` of `stack` on `spec` with the engine's forward
 /// pass: greedy, or sampled (from [`Stream::Evaluation`] of `seed`).
 pub fn returns(stack: &Stack, task: &str, spec: &EnvSpec, episodes: u64, seed: u64, greedy: bool) -> Result<Vec<f64>> {

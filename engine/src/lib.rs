@@ -23,7 +23,8 @@ pub mod ppo;
 pub mod rng;
 pub mod runner;
 pub mod runtime;
-pub mod space;
+/// Action spaces and actions (defined in prr-types, which the client shares without the engine).
+pub use prr_types::space;
 pub mod stack;
 pub mod torch;
 

@@ -70,7 +70,7 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
                 "action": json::action(&r.action), "log_prob": r.log_prob, "version": r.version, "weights": r.weights,
             });
             if let Some(d) = &r.distribution {
-                v["distribution"] = json::distribution(d);
+                v["distribution"] = json::distribution(d)?;
             }
             writeln!(out, "{v}")?;
         } else {
@@ -83,7 +83,7 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
                 r.weights
             )?;
             if let Some(d) = &r.distribution {
-                writeln!(out, "distribution {}", json::distribution(d))?;
+                writeln!(out, "distribution {}", json::distribution(d)?)?;
             }
         }
         return Ok(0);
@@ -102,7 +102,7 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
         let v = serde_json::json!({
             "actions": r.actions.iter().map(|x| json::action(&Some(x.clone()))).collect::<Vec<_>>(),
             "log_probs": r.log_probs, "version": r.version, "weights": r.weights,
-            "distributions": r.distributions.iter().map(json::distribution).collect::<Vec<_>>(),
+            "distributions": r.distributions.iter().map(json::distribution).collect::<anyhow::Result<Vec<_>>>()?,
         });
         writeln!(out, "{v}")?;
     } else {

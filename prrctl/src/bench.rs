@@ -9,7 +9,7 @@ use std::io::Write;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
-use clap::Args;
+use clap::{Args, Subcommand};
 use prr_proto::v1 as pb;
 use prr_proto::v1::models_client::ModelsClient;
 use prr_proto::v1::policy_client::PolicyClient;
@@ -24,7 +24,11 @@ use crate::{AuthedChannel, Remote, status_error};
 
 /// Options of `prrctl bench`.
 #[derive(Debug, Clone, Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct BenchArgs {
+    /// Another benchmark instead of serving's.
+    #[command(subcommand)]
+    pub what: Option<BenchCommand>,
     /// Calls kept in flight at once (one per worker).
     #[arg(long, default_value_t = 1)]
     pub concurrency: usize,
@@ -80,6 +84,25 @@ pub struct BenchArgs {
     /// Instances of the game.
     #[arg(long, default_value_t = 8, requires = "job_game")]
     pub job_game_instances: usize,
+}
+
+/// `prrctl bench <what>`.
+#[derive(Debug, Clone, Subcommand)]
+pub enum BenchCommand {
+    /// PPO training throughput on CartPole stepped by remote games (this process's, over gRPC)
+    /// next to the same training in this process (feature `builtin-envs`).
+    Remote(BenchRemoteArgs),
+}
+
+/// Options of `prrctl bench remote`.
+#[derive(Debug, Clone, Args)]
+pub struct BenchRemoteArgs {
+    /// Episodes of each remote run (CartPole episodes lengthen as the policy learns).
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: u64,
+    /// Environment steps of each in-process run.
+    #[arg(long, default_value_t = 100_000)]
+    pub steps: u64,
 }
 
 /// What the action phase calls.
@@ -176,8 +199,13 @@ struct Target {
     greedy: bool,
 }
 
-/// Runs the benchmark and prints its report.
+/// Runs the serving benchmark and prints its report (`bench remote` is [`crate::run`]'s).
 pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
+    // Before anything is submitted: a job with no game would wait for one.
+    #[cfg(not(feature = "builtin-envs"))]
+    if args.job_game.is_some() {
+        return Err(crate::needs_builtin_envs("bench --job-game"));
+    }
     anyhow::ensure!(args.concurrency >= 1, "--concurrency must be at least 1");
     anyhow::ensure!(args.duration > 0.0 && args.warmup >= 0.0, "--duration must be positive, --warmup >= 0");
     let load = match (args.batch, args.stream) {
@@ -326,7 +354,7 @@ async fn measure_with_job(
     task: &str,
 ) -> anyhow::Result<(Phase, Phase, String)> {
     let mut training = TrainingClient::new(target.channels[0].clone());
-    let params = name_values(&args.job_params, "--job-param")?;
+    let params = prr_types::params::name_values("--job-param", &args.job_params)?.into_iter().collect();
     let request = pb::SubmitJobRequest {
         kind: pb::JobKind::TransferResidual as i32,
         base_model: target.model.clone(),
@@ -368,37 +396,28 @@ async fn measure_with_job(
     Ok((f, m, id))
 }
 
-/// `name=value` arguments of `flag` as a map.
-fn name_values(args: &[String], flag: &str) -> anyhow::Result<std::collections::HashMap<String, String>> {
-    let mut params = std::collections::HashMap::new();
-    for kv in args {
-        let (k, v) = kv.split_once('=').with_context(|| format!("{flag} `{kv}` is not `name=value`"))?;
-        params.insert(k.to_string(), v.to_string());
-    }
-    Ok(params)
-}
+/// A game `--job-game` starts: its task, if any.
+type GameTask = tokio::task::JoinHandle<anyhow::Result<prr_client::attach::AttachReport>>;
 
 /// The engine's environment `env` (`--job-game`) attached to job `id` as its remote game.
-fn spawn_game(
-    remote: &Remote,
-    env: &str,
-    args: &BenchArgs,
-    id: &str,
-) -> anyhow::Result<tokio::task::JoinHandle<anyhow::Result<crate::attach::AttachReport>>> {
-    let mut spec = prr_engine::env::EnvSpec::new(env);
-    for (k, v) in name_values(&args.job_game_params, "--job-game-param")? {
-        spec = spec.with(&k, v);
-    }
+#[cfg(feature = "builtin-envs")]
+fn spawn_game(remote: &Remote, env: &str, args: &BenchArgs, id: &str) -> anyhow::Result<GameTask> {
+    let spec = prr_engine::env::EnvSpec::new(env).with_params("--job-game-param", &args.job_game_params)?;
     let mut envs = crate::game::BuiltinEnvs::new(&spec, args.job_game_instances, 1)?;
     let (remote, opts) = (
         remote.clone(),
-        crate::attach::AttachOptions {
+        prr_client::attach::AttachOptions {
             job_id: id.to_string(),
             client_name: "prrctl-bench".into(),
             ..Default::default()
         },
     );
-    Ok(tokio::spawn(async move { crate::attach::attach(&remote, &mut envs, &opts).await }))
+    Ok(tokio::spawn(async move { prr_client::attach::attach(&remote, &mut envs, &opts).await }))
+}
+
+#[cfg(not(feature = "builtin-envs"))]
+fn spawn_game(_: &Remote, _: &str, _: &BenchArgs, _: &str) -> anyhow::Result<GameTask> {
+    Err(crate::needs_builtin_envs("bench --job-game"))
 }
 
 /// The schedule every worker follows: a warm-up, then slices alternating action, health, ...

@@ -1,37 +1,26 @@
-//! `prrd bench remote`: PPO training throughput on CartPole stepped by remote games (the engine's
-//! CartPole attached through `prr_client::attach` over gRPC on loopback, in this process) next to
-//! the same training on local environments, in one run. The daemon's job thread runs at nice 0,
-//! as the in-process training does (`--job-nice` 10 would compare a niced thread with one that
-//! is not, which on a machine with other load measures the load). `--json` prints one object per
-//! shape (client/python/bench_remote.py reads them to put Python games in the same table).
+//! `prrctl bench remote`: PPO training throughput on CartPole stepped by remote games (the
+//! engine's CartPole in this process, attached through `prr_client::attach` to a daemon's
+//! PPO_SCRATCH job) next to the same training on local environments in this process, in one run.
+//! For a fair comparison the daemon's job thread should run at nice 0, as the in-process
+//! training does (`prrd serve --job-nice 0`; the default 10 compares a niced thread with one
+//! that is not, which on a machine with other load measures the load). `--json` prints one
+//! object per shape (client/python/bench_remote.py reads them to put Python games in the same
+//! table). A benchmark: it asserts nothing.
+use std::io::Write;
 use std::time::{Duration, Instant};
 
-use clap::Args;
+use anyhow::Context as _;
 use prr_client::attach::{AttachOptions, attach};
-use prr_client::game::BuiltinEnvs;
-use prr_client::{BearerToken, Remote};
-use prr_engine::algo::TransferKind;
 use prr_engine::bench;
 use prr_engine::env::EnvSpec;
 use prr_engine::ppo::{Budget, PpoConfig};
+use prr_proto::v1 as pb;
+use prr_proto::v1::training_client::TrainingClient;
+use tokio_stream::StreamExt as _;
 
-use crate::config::ServeConfig;
-use crate::daemon::Daemon;
-use crate::jobs::spec::{Kind, Submission};
-
-/// Arguments of `prrd bench remote`.
-#[derive(Debug, Args)]
-pub struct BenchRemoteArgs {
-    /// Episodes of each remote run (CartPole episodes lengthen as the policy learns).
-    #[arg(long, default_value_t = 1000)]
-    pub episodes: u64,
-    /// Environment steps of each in-process run.
-    #[arg(long, default_value_t = 100_000)]
-    pub steps: u64,
-    /// One JSON object per shape instead of a sentence.
-    #[arg(long)]
-    pub json: bool,
-}
+use crate::bench::BenchRemoteArgs;
+use crate::game::BuiltinEnvs;
+use crate::{AuthedChannel, Remote, status_error};
 
 /// One remote run: whole-loop steps/s and the games' own stepping time.
 struct RemoteRun {
@@ -41,22 +30,28 @@ struct RemoteRun {
     batches: u64,
 }
 
-/// `prrd bench remote`.
-pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
-    let cart = bench::cartpole_task();
-    let runtime = tokio::runtime::Runtime::new()?;
-    for (connections, instances) in [(1usize, 8usize), (4, 8)] {
+/// `prrctl bench remote`.
+pub async fn run(remote: &Remote, json: bool, a: BenchRemoteArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
+    anyhow::ensure!(a.episodes >= 1 && a.steps >= 1, "--episodes and --steps must be at least 1");
+    let mut training = TrainingClient::new(remote.connect().await?);
+    for (k, (connections, instances)) in [(1usize, 8usize), (4, 8)].into_iter().enumerate() {
         let n = connections * instances;
         let cfg = PpoConfig { num_envs: n, ..PpoConfig::default() };
         let cpu = process_cpu_seconds();
-        let local = bench::time_training(&cart, &cfg, Budget::Steps(a.steps), 1)?;
+        let steps = a.steps;
+        let local = tokio::task::spawn_blocking(move || {
+            bench::time_training(&bench::cartpole_task(), &cfg, Budget::Steps(steps), 1)
+        })
+        .await
+        .context("the in-process training panicked")??;
         let local_cpu_us = cpu.zip(process_cpu_seconds()).map(|(a, b)| (b - a) * 1e6 / local.steps.max(1) as f64);
-        let r = runtime.block_on(remote_run(connections, instances, a.episodes))?;
+        let name = format!("bench-cartpole-{}-{k}", std::process::id());
+        let r = remote_run(remote, &mut training, &name, connections, instances, a.episodes).await?;
         let (local_sps, remote_sps) = (local.steps_per_sec(), r.steps as f64 / r.seconds);
         // Per lock-step batch of all instances: what the remote loop costs beyond the local one.
         let extra_us = (1.0 / remote_sps - 1.0 / local_sps) * n as f64 * 1e6;
         let stepping_us = r.stepping / r.batches.max(1) as f64 * connections as f64 * 1e6;
-        if a.json {
+        if json {
             let figures = serde_json::json!({
                 "connections": connections, "instances": instances,
                 "in_process_steps_per_second": local_sps, "remote_steps_per_second": remote_sps,
@@ -64,17 +59,18 @@ pub fn remote(a: BenchRemoteArgs) -> anyhow::Result<i32> {
                 "extra_us_per_batch": extra_us, "stepping_us_per_batch": stepping_us,
                 "in_process_cpu_us_per_step": local_cpu_us,
             });
-            println!("{figures}");
+            writeln!(out, "{figures}")?;
             continue;
         }
-        println!(
+        writeln!(
+            out,
             "cartpole ppo {n:>2} envs x 128 steps: in-process {local_sps:>7.0} env steps/s; remote {connections} x {instances} \
              {remote_sps:>7.0} env steps/s ({:.2} of in-process; {} steps in {:.2} s); per batch of {n}: {extra_us:.0} µs \
              more than in-process, of it {stepping_us:.0} µs the games' own stepping",
             remote_sps / local_sps,
             r.steps,
             r.seconds
-        );
+        )?;
     }
     Ok(0)
 }
@@ -91,61 +87,90 @@ fn process_cpu_seconds() -> Option<f64> {
     Some((utime + stime) / 100.0)
 }
 
-/// A daemon in this process, a PPO_SCRATCH job on a remote CartPole, and `connections` games of
-/// `instances` CartPoles each, to the job's end.
-async fn remote_run(connections: usize, instances: usize, episodes: u64) -> anyhow::Result<RemoteRun> {
-    let dir = std::env::temp_dir().join(format!("prrd-bench-remote-{}-{connections}", std::process::id()));
-    let models = dir.join("models");
-    std::fs::create_dir_all(&models)?;
-    let mut config =
-        ServeConfig { remote: crate::remote::RemoteConfig::default(), ..ServeConfig::for_tests(&models, &dir) };
-    config.jobs.nice = 0;
-    let daemon = Daemon::bind(config).await?;
-    let (addr, state) = (daemon.local_addr(), daemon.state());
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(daemon.run(async move {
-        let _ = stopped.await;
-    }));
-    let env = EnvSpec::new("remote").with("name", "bench").with("observation_size", 4).with("actions", 2);
-    let submission = Submission {
-        kind: Kind::Transfer(TransferKind::Scratch),
-        base_model: String::new(),
-        base_version: 0,
-        environment: Some(env),
+/// A PPO_SCRATCH job on the remote CartPole `name`, and `connections` games of `instances`
+/// CartPoles each, to the job's end.
+async fn remote_run(
+    remote: &Remote,
+    training: &mut TrainingClient<AuthedChannel>,
+    name: &str,
+    connections: usize,
+    instances: usize,
+    episodes: u64,
+) -> anyhow::Result<RemoteRun> {
+    let params = [("name", name), ("observation_size", "4"), ("actions", "2")];
+    let request = pb::SubmitJobRequest {
+        kind: pb::JobKind::PpoScratch as i32,
+        environment: Some(pb::Environment {
+            id: "remote".into(),
+            params: params.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+        }),
         task: "pole".into(),
         episodes,
         seed: 1,
-        hyperparameters: Default::default(),
-        model: String::new(),
-        tasks: vec![],
-        masks: vec![],
+        ..Default::default()
     };
-    let jobs = state.jobs.clone();
-    let record = tokio::task::spawn_blocking(move || jobs.validate(&submission).and_then(|s| jobs.submit(s))).await??;
-    let token = std::fs::read_to_string(dir.join(crate::api::auth::ADMIN_TOKEN_FILE))?;
+    let id = training
+        .submit_job(request)
+        .await
+        .map_err(|s| status_error("SubmitJob (bench remote submits a PPO_SCRATCH job: it needs the admin token)", s))?
+        .into_inner()
+        .id;
+    // A queued job refuses games: wait until the daemon's pool runs it.
+    let until = Instant::now() + Duration::from_secs(60);
+    loop {
+        let j = training.get_job(pb::GetJobRequest { id: id.clone() }).await.map_err(|s| status_error("GetJob", s))?;
+        match pb::JobState::try_from(j.into_inner().state) {
+            Ok(pb::JobState::Queued) if Instant::now() < until => tokio::time::sleep(Duration::from_millis(50)).await,
+            Ok(pb::JobState::Queued) => {
+                let _ = training.cancel_job(pb::CancelJobRequest { id: id.clone() }).await;
+                anyhow::bail!(
+                    "job {id} was still queued after 60 s: the daemon runs other jobs (see `prrctl jobs ls`); \
+                     bench remote needs a free job slot"
+                );
+            }
+            _ => break,
+        }
+    }
     let started = Instant::now();
     let mut games = Vec::new();
     for c in 0..connections {
-        let remote = Remote::with(&addr.to_string(), None, BearerToken::new(&token)?)?;
-        let opts = AttachOptions { job_id: record.id.to_string(), ..AttachOptions::default() };
+        let remote = remote.clone();
+        let opts =
+            AttachOptions { job_id: id.clone(), client_name: "prrctl bench remote".into(), ..Default::default() };
         games.push(tokio::spawn(async move {
             let mut envs = BuiltinEnvs::new(&EnvSpec::new("cartpole"), instances, c as u64)?;
             let report = attach(&remote, &mut envs, &opts).await?;
             anyhow::Ok((report.batches, envs.stepping))
         }));
     }
-    let mut watch = state.jobs.watch(record.id)?;
-    let done = watch.wait_for(|r| r.state.is_final()).await?.clone();
+    let done = watch_to_end(training, &id).await;
     let seconds = started.elapsed().as_secs_f64();
     let (mut stepping, mut batches) = (Duration::ZERO, 0);
     for g in games {
-        let (b, s) = g.await??;
+        let (b, s) = g.await.context("a game panicked")?.with_context(|| format!("a game attached to job {id}"))?;
         (batches, stepping) = (batches + b, stepping + s);
     }
-    let _ = stop.send(());
-    server.await??;
-    let _ = std::fs::remove_dir_all(&dir);
-    anyhow::ensure!(done.error.is_empty(), "the remote job failed: {}", done.error);
+    let done = done?;
+    anyhow::ensure!(
+        done.state == pb::JobState::Succeeded as i32,
+        "the remote job {id} ended {}: {}",
+        prr_proto::job_state::name_of(done.state),
+        done.error
+    );
     let steps = done.progress.map_or(0, |p| p.steps);
     Ok(RemoteRun { steps, seconds, stepping: stepping.as_secs_f64(), batches })
+}
+
+/// Follows job `id` (WatchJob) to its final state.
+async fn watch_to_end(training: &mut TrainingClient<AuthedChannel>, id: &str) -> anyhow::Result<pb::Job> {
+    let mut stream = training
+        .watch_job(pb::WatchJobRequest { id: id.to_string() })
+        .await
+        .map_err(|s| status_error("WatchJob", s))?
+        .into_inner();
+    let mut last = None;
+    while let Some(j) = stream.next().await {
+        last = Some(j.map_err(|s| status_error("WatchJob", s))?);
+    }
+    last.with_context(|| format!("the watch of job {id} ended before its first report"))
 }

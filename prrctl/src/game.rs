@@ -3,42 +3,12 @@
 use std::io::Write;
 use std::time::{Duration, Instant};
 
-use clap::Args;
+use prr_client::attach::{AttachOptions, InstanceStep, VectorEnv, attach};
 use prr_engine::env::{EnvSpec, Environment, Rng};
 use prr_engine::rng::Stream;
 use prr_engine::space::{Action, ActionSpace};
 
-use crate::Remote;
-use crate::attach::{AttachOptions, GameAction, InstanceStep, Space, VectorEnv, attach};
-
-/// Options of `prrctl attach`.
-#[derive(Debug, Args)]
-pub struct AttachArgs {
-    /// The engine's environment to run (`cartpole` or `fetch-the-key`).
-    #[arg(long, default_value = "cartpole")]
-    pub builtin: String,
-    /// An environment parameter `name=value`; repeatable.
-    #[arg(long = "param", value_name = "NAME=VALUE")]
-    pub params: Vec<String>,
-    /// Instances stepped on this stream.
-    #[arg(long, default_value_t = 8)]
-    pub envs: usize,
-    /// The job to feed.
-    #[arg(long, default_value = "")]
-    pub job: String,
-    /// The remote environment to feed (`remote:NAME` of a job), instead of --job.
-    #[arg(long, default_value = "")]
-    pub environment: String,
-    /// The task (for a job with several remote tasks).
-    #[arg(long, default_value = "")]
-    pub task: String,
-    /// Seed of the instances' random numbers.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Failed attempts in a row before giving up.
-    #[arg(long, default_value_t = 10)]
-    pub max_attempts: u32,
-}
+use crate::{AttachArgs, Remote};
 
 /// Instances of one of the engine's environments, with autoreset.
 pub struct BuiltinEnvs {
@@ -68,11 +38,8 @@ impl VectorEnv for BuiltinEnvs {
     fn observation_size(&self) -> usize {
         self.observation_size
     }
-    fn action_space(&self) -> Space {
-        match self.action_space {
-            ActionSpace::Discrete { n } => Space::Discrete(n as u32),
-            ActionSpace::Continuous { dim } => Space::Continuous(dim as u32),
-        }
+    fn action_space(&self) -> ActionSpace {
+        self.action_space
     }
     fn reset(&mut self) -> Vec<f32> {
         let size = self.observation_size;
@@ -82,20 +49,16 @@ impl VectorEnv for BuiltinEnvs {
         }
         obs
     }
-    fn step(&mut self, actions: &[GameAction]) -> Vec<InstanceStep> {
+    fn step(&mut self, actions: &[Action]) -> Vec<InstanceStep> {
         let started = Instant::now();
         let size = self.observation_size;
         let steps = self
             .envs
             .iter_mut()
             .zip(actions)
-            .map(|((env, rng), a)| {
-                let action = match a {
-                    GameAction::Discrete(i) => Action::Discrete(*i as usize),
-                    GameAction::Continuous(v) => Action::Continuous(v.clone()),
-                };
+            .map(|((env, rng), action)| {
                 let mut obs = vec![0.0; size];
-                let s = env.step(&action, rng, &mut obs);
+                let s = env.step(action, rng, &mut obs);
                 let mut out = InstanceStep {
                     reward: s.reward,
                     terminated: s.terminated,
@@ -119,11 +82,7 @@ impl VectorEnv for BuiltinEnvs {
 
 /// `prrctl attach`: runs the built-in environment until the daemon detaches it.
 pub async fn run(remote: &Remote, json: bool, args: AttachArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
-    let mut spec = EnvSpec::new(&args.builtin);
-    for kv in &args.params {
-        let (k, v) = kv.split_once('=').ok_or_else(|| anyhow::anyhow!("--param `{kv}` is not `name=value`"))?;
-        spec = spec.with(k, v);
-    }
+    let spec = EnvSpec::new(&args.builtin).with_params("--param", &args.params)?;
     let mut envs = BuiltinEnvs::new(&spec, args.envs, args.seed)?;
     let opts = AttachOptions {
         job_id: args.job,

@@ -7,6 +7,7 @@ use clap::{Args, Subcommand};
 use prr_proto::job_state;
 use prr_proto::v1 as pb;
 use prr_proto::v1::training_client::TrainingClient;
+use prr_types::params::name_values;
 use tokio_stream::StreamExt as _;
 
 use crate::models::table;
@@ -19,6 +20,7 @@ pub enum JobsCommand {
     #[command(subcommand)]
     Submit(SubmitCommand),
     /// Lists jobs, newest first.
+    #[command(visible_alias = "list")]
     Ls {
         /// Only jobs in this state (queued, running, succeeded, failed, cancelled); repeatable.
         #[arg(long = "state", value_name = "STATE")]
@@ -119,24 +121,13 @@ pub struct AcquireArgs {
     pub common: CommonArgs,
 }
 
-fn key_values(what: &str, items: &[String]) -> anyhow::Result<Vec<(String, String)>> {
-    items
-        .iter()
-        .map(|kv| {
-            let (k, v) = kv.split_once('=').with_context(|| format!("{what} `{kv}` is not `name=value`"))?;
-            anyhow::ensure!(!k.is_empty(), "{what} `{kv}` has no name");
-            Ok((k.to_string(), v.to_string()))
-        })
-        .collect()
-}
-
 /// `name=value` overrides as a Struct: numbers and booleans as such, `[..]` lists as JSON.
 fn hyperparameters(items: &[String]) -> anyhow::Result<Option<prost_types::Struct>> {
     if items.is_empty() {
         return Ok(None);
     }
     let mut fields = std::collections::BTreeMap::new();
-    for (k, v) in key_values("--hp", items)? {
+    for (k, v) in name_values("--hp", items)? {
         let json: serde_json::Value = serde_json::from_str(&v).unwrap_or(serde_json::Value::String(v));
         fields.insert(k, prr_proto::json::to_value(&json));
     }
@@ -163,7 +154,7 @@ fn request(cmd: SubmitCommand) -> anyhow::Result<(pb::SubmitJobRequest, bool)> {
                 kind: kind as i32,
                 base_model: a.base,
                 base_version: a.base_version,
-                environment: Some(environment(&a.env, &key_values("--param", &a.params)?)),
+                environment: Some(environment(&a.env, &name_values("--param", &a.params)?)),
                 task: a.task,
                 episodes: a.episodes,
                 seed: a.common.seed,
@@ -195,7 +186,7 @@ fn request(cmd: SubmitCommand) -> anyhow::Result<(pb::SubmitJobRequest, bool)> {
                 }
                 tasks.push(pb::TaskSpec {
                     name: name.to_string(),
-                    environment: Some(environment(env, &key_values("--task parameter", &params)?)),
+                    environment: Some(environment(env, &name_values("--task parameter", &params)?)),
                 });
             }
             let mut masks = Vec::new();

@@ -1,25 +1,27 @@
-//! prrctl: the command-line client of prrd. Every command writes its output to a `Write` so that
-//! tests can read it; `main` passes stdout.
+//! prrctl: the command-line client of prrd, on top of [`prr_client`]. Every command writes its
+//! output to a `Write` so that tests can read it; `main` passes stdout.
+//!
+//! The commands that run one of the engine's environments in this process (`attach`, `eval`,
+//! `bench remote`, `bench --job-game`) need the cargo feature `builtin-envs`, which links
+//! prr-engine (and with it libtorch and MuJoCo); without it they fail with an error that names
+//! the feature.
 use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
-use tonic::transport::Channel;
+pub use prr_client::{AuthedChannel, BearerToken, DEFAULT_ADDR, Remote, RemoteOptions, status_error};
 
 pub mod act;
-pub mod attach;
 pub mod bench;
+#[cfg(feature = "builtin-envs")]
+pub mod bench_remote;
+pub mod eval;
+#[cfg(feature = "builtin-envs")]
 pub mod game;
 pub mod jobs;
 pub mod json;
 pub mod models;
-pub mod remote;
-
-pub use remote::{AuthedChannel, BearerToken, Remote};
-
-/// The daemon's default address.
-pub const DEFAULT_ADDR: &str = "http://127.0.0.1:50051";
 
 /// prrctl: talk to a running prrd.
 #[derive(Debug, Parser)]
@@ -67,19 +69,54 @@ pub enum Command {
         service: String,
     },
     /// Puts load on the daemon and reports throughput and latency, with a bare health check
-    /// measured in the same run as the floor.
+    /// measured in the same run as the floor; `bench remote`: training throughput with remote
+    /// games (feature `builtin-envs`).
     Bench(bench::BenchArgs),
     /// Training jobs: submit, ls, show, watch, cancel.
     #[command(subcommand)]
     Jobs(jobs::JobsCommand),
-    /// Runs one of the engine's environments as a game attached to a job (remote environments).
-    Attach(game::AttachArgs),
+    /// Runs one of the engine's environments as a game attached to a job (remote environments;
+    /// feature `builtin-envs`).
+    Attach(AttachArgs),
+    /// Plays episodes of an environment with a served task's actions (GetAction) and prints the
+    /// mean return (feature `builtin-envs`).
+    Eval(eval::EvalArgs),
+}
+
+/// Options of `prrctl attach`.
+#[derive(Debug, Args)]
+pub struct AttachArgs {
+    /// The engine's environment to run (`cartpole` or `fetch-the-key`).
+    #[arg(long, default_value = "cartpole")]
+    pub builtin: String,
+    /// An environment parameter `name=value`; repeatable.
+    #[arg(long = "param", value_name = "NAME=VALUE")]
+    pub params: Vec<String>,
+    /// Instances stepped on this stream.
+    #[arg(long, default_value_t = 8)]
+    pub envs: usize,
+    /// The job to feed.
+    #[arg(long, default_value = "")]
+    pub job: String,
+    /// The remote environment to feed (`remote:NAME` of a job), instead of --job.
+    #[arg(long, default_value = "")]
+    pub environment: String,
+    /// The task (for a job with several remote tasks).
+    #[arg(long, default_value = "")]
+    pub task: String,
+    /// Seed of the instances' random numbers.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Failed attempts in a row before giving up.
+    #[arg(long, default_value_t = 10)]
+    pub max_attempts: u32,
 }
 
 /// `prrctl models ...`.
 #[derive(Debug, Subcommand)]
 pub enum ModelsCommand {
     /// Lists the served models.
+    #[command(visible_alias = "list")]
     Ls,
     /// Shows one model version's manifest: levels, modules, masks, tasks, weights, provenance.
     Show(NameVersion),
@@ -104,26 +141,33 @@ pub struct NameVersion {
     pub version: u32,
 }
 
-/// Opens a channel to the daemon, without a token (`https://` trusts the system's roots). The
-/// commands use [`Remote::connect`] instead, which sends the token.
-pub async fn connect(addr: &str) -> anyhow::Result<Channel> {
-    Remote::new(addr)?.channel().await
+impl Cli {
+    /// How to reach the daemon, from the global flags.
+    pub fn remote_options(&self) -> RemoteOptions {
+        RemoteOptions {
+            addr: self.addr.clone(),
+            token: self.token.clone(),
+            token_file: self.token_file.clone(),
+            tls_ca: self.tls_ca.clone(),
+            tls_domain: self.tls_domain.clone(),
+        }
+    }
 }
 
-/// Turns a failed call into an error that says which call and why.
-pub fn status_error(what: &str, s: tonic::Status) -> anyhow::Error {
-    let hint = if s.code() == tonic::Code::Unauthenticated {
-        "; give prrctl the token with --token or --token-file (or PRRCTL_TOKEN, PRRCTL_TOKEN_FILE)"
-    } else {
-        ""
-    };
-    anyhow::anyhow!("{what}: {} ({:?}){hint}", s.message(), s.code())
+/// The error of a command that runs one of the engine's environments in a prrctl built without
+/// them.
+#[cfg(not(feature = "builtin-envs"))]
+pub fn needs_builtin_envs(command: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "`prrctl {command}` runs one of the engine's environments in this process, and this prrctl was built \
+         without them: build it with `cargo build -p prrctl --features builtin-envs`"
+    )
 }
 
 /// Runs a command, writing its output to `out`. The returned code is the process exit code.
 pub async fn run(cli: Cli, out: &mut dyn Write) -> anyhow::Result<i32> {
     // Every command connects through `remote`: address, TLS and token.
-    let remote = Remote::from_cli(&cli)?;
+    let remote = Remote::from_options(&cli.remote_options())?;
     match cli.command {
         Command::Models(cmd) => models::run(&remote, cli.json, cmd, out).await,
         Command::Act(args) => act::run(&remote, cli.json, args, out).await,
@@ -143,10 +187,39 @@ pub async fn run(cli: Cli, out: &mut dyn Write) -> anyhow::Result<i32> {
             }
             Ok(if r.status() == tonic_health::pb::health_check_response::ServingStatus::Serving { 0 } else { 1 })
         }
+        Command::Bench(bench::BenchArgs { what: Some(bench::BenchCommand::Remote(a)), .. }) => {
+            remote_bench(&remote, cli.json, a, out).await
+        }
         Command::Bench(args) => bench::run(&remote, cli.json, args, out).await,
         Command::Jobs(cmd) => jobs::run(&remote, cli.json, cmd, out).await,
-        Command::Attach(args) => game::run(&remote, cli.json, args, out).await,
+        Command::Attach(args) => attach(&remote, cli.json, args, out).await,
+        Command::Eval(args) => eval::run(&remote, args, out).await,
     }
+}
+
+#[cfg(feature = "builtin-envs")]
+async fn attach(remote: &Remote, json: bool, args: AttachArgs, out: &mut dyn Write) -> anyhow::Result<i32> {
+    game::run(remote, json, args, out).await
+}
+
+#[cfg(not(feature = "builtin-envs"))]
+async fn attach(_: &Remote, _: bool, _: AttachArgs, _: &mut dyn Write) -> anyhow::Result<i32> {
+    Err(needs_builtin_envs("attach"))
+}
+
+#[cfg(feature = "builtin-envs")]
+async fn remote_bench(
+    remote: &Remote,
+    json: bool,
+    a: bench::BenchRemoteArgs,
+    out: &mut dyn Write,
+) -> anyhow::Result<i32> {
+    bench_remote::run(remote, json, a, out).await
+}
+
+#[cfg(not(feature = "builtin-envs"))]
+async fn remote_bench(_: &Remote, _: bool, _: bench::BenchRemoteArgs, _: &mut dyn Write) -> anyhow::Result<i32> {
+    Err(needs_builtin_envs("bench remote"))
 }
 
 /// Reads a file of numbers, or `-` for stdin: one observation per non-empty line, numbers
@@ -173,4 +246,51 @@ pub fn parse_numbers(s: &str) -> anyhow::Result<Vec<f32>> {
         .filter(|t| !t.is_empty())
         .map(|t| t.parse::<f32>().with_context(|| format!("`{t}` is not a number")))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(argv: &[&str]) -> Cli {
+        Cli::try_parse_from([&["prrctl"][..], argv].concat()).expect("valid prrctl arguments")
+    }
+
+    #[test]
+    fn ls_subcommands_accept_list_too() {
+        assert!(matches!(parse(&["models", "list"]).command, Command::Models(ModelsCommand::Ls)));
+        assert!(matches!(parse(&["models", "ls"]).command, Command::Models(ModelsCommand::Ls)));
+        let Command::Jobs(jobs::JobsCommand::Ls { states }) = parse(&["jobs", "list", "--state", "running"]).command
+        else {
+            panic!("`jobs list` is not `jobs ls`")
+        };
+        assert_eq!(states, ["running"]);
+    }
+
+    #[test]
+    fn bench_keeps_its_flags_and_has_remote_as_a_subcommand() {
+        let Command::Bench(b) = parse(&["bench", "--concurrency", "64"]).command else { panic!("not bench") };
+        assert!(b.concurrency == 64 && b.what.is_none());
+        let Command::Bench(b) = parse(&["bench", "remote", "--episodes", "5"]).command else { panic!("not bench") };
+        assert!(matches!(b.what, Some(bench::BenchCommand::Remote(r)) if r.episodes == 5));
+    }
+
+    /// Without the feature, every command that needs the engine's environments says which
+    /// feature it needs, before it connects to anything.
+    #[cfg(not(feature = "builtin-envs"))]
+    #[tokio::test]
+    async fn engine_commands_name_the_feature_they_need() {
+        let commands: [&[&str]; 4] = [
+            &["attach", "--job", "1"],
+            &["eval", "--model", "m", "--task", "t"],
+            &["bench", "remote"],
+            &["bench", "--job-task", "t", "--job-game", "cartpole"],
+        ];
+        for argv in commands {
+            // A port nothing listens on: the error must come before any connection.
+            let cli = parse(&[&["--addr", "127.0.0.1:9"][..], argv].concat());
+            let err = run(cli, &mut Vec::new()).await.expect_err("refused").to_string();
+            assert!(err.contains("builtin-envs") && err.contains(argv[0]), "{argv:?}: {err}");
+        }
+    }
 }

@@ -1,4 +1,4 @@
-//! `prrctl`: see [`prr_client`].
+//! `prrctl`: see the library, [`prrctl`].
 
 // mimalloc, as prrd: `prrctl bench` runs on the same cores as the daemon it measures.
 #[global_allocator]
@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use clap::Parser;
 
 fn main() -> ExitCode {
-    let cli = prr_client::Cli::parse();
+    let cli = prrctl::Cli::parse();
     let runtime = match tokio::runtime::Runtime::new() {
         Ok(r) => r,
         Err(e) => {
@@ -17,7 +17,7 @@ fn main() -> ExitCode {
         }
     };
     let mut stdout = std::io::stdout();
-    match runtime.block_on(prr_client::run(cli, &mut stdout)) {
+    match runtime.block_on(prrctl::run(cli, &mut stdout)) {
         Ok(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
         Err(e) => {
             eprintln!("prrctl: {e:#}");

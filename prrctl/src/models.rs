@@ -14,16 +14,10 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: ModelsCommand, out: &mut d
             let r = client.list_models(pb::ListModelsRequest {}).await.map_err(|s| status_error("ListModels", s))?;
             let models = r.into_inner().models;
             if as_json {
-                let list: Vec<_> = models
+                let list = models
                     .iter()
-                    .map(|m| {
-                        serde_json::json!({
-                            "name": m.name, "latest_version": m.latest_version, "versions": m.versions,
-                            "tasks": m.tasks, "observation_size": m.observation_size,
-                            "action_space": json::action_space(&m.action_space), "module_count": m.module_count,
-                        })
-                    })
-                    .collect();
+                    .map(|m| json::message("prr.v1.ModelSummary", m))
+                    .collect::<anyhow::Result<Vec<_>>>()?;
                 writeln!(out, "{}", serde_json::to_string_pretty(&list)?)?;
                 return Ok(0);
             }
@@ -55,7 +49,7 @@ pub async fn run(remote: &Remote, as_json: bool, cmd: ModelsCommand, out: &mut d
                 .map_err(|s| status_error("GetModel", s))?
                 .into_inner();
             if as_json {
-                writeln!(out, "{}", serde_json::to_string_pretty(&json::manifest(&m))?)?;
+                writeln!(out, "{}", serde_json::to_string_pretty(&json::manifest(&m)?)?)?;
             } else {
                 show(out, &m)?;
             }
@@ -86,7 +80,8 @@ fn join(v: &[u32]) -> String {
 /// Prints registry changes; exit code 1 when any version failed to load.
 fn print_statuses(out: &mut dyn Write, as_json: bool, statuses: &[pb::ModelStatus]) -> anyhow::Result<i32> {
     if as_json {
-        let list: Vec<_> = statuses.iter().map(json::status).collect();
+        let list =
+            statuses.iter().map(|s| json::message("prr.v1.ModelStatus", s)).collect::<anyhow::Result<Vec<_>>>()?;
         writeln!(out, "{}", serde_json::to_string_pretty(&list)?)?;
     } else {
         for s in statuses {

@@ -1,5 +1,5 @@
 //! Integration test helpers: models of the shipped model's shape, and a daemon on an ephemeral
-//! port with real clients.
+//! port with real clients ([`TestDaemon`], the one Rust fixture that starts a daemon in-process).
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -14,7 +14,7 @@ use prr_engine::stack::{Module, Stack, Task};
 use prr_proto::v1::models_client::ModelsClient;
 use prr_proto::v1::policy_client::PolicyClient;
 use prr_server::config::ServeConfig;
-use prr_server::daemon::{AppState, Daemon};
+use prr_server::daemon::{AppState, Daemon, StartError};
 use rand::{Rng as _, SeedableRng};
 use tokio::sync::oneshot;
 use tonic::transport::Channel;
@@ -92,6 +92,14 @@ pub struct TestDaemon {
 impl TestDaemon {
     /// Starts a daemon over `models` with the test defaults, changed by `tweak`.
     pub async fn start(models: &Path, tweak: impl FnOnce(&mut ServeConfig)) -> TestDaemon {
+        match TestDaemon::try_start(models, tweak).await {
+            Ok(d) => d,
+            Err(e) => panic!("the daemon does not start: {e}"),
+        }
+    }
+
+    /// [`TestDaemon::start`], or why the daemon refused to start (a test of a bad configuration).
+    pub async fn try_start(models: &Path, tweak: impl FnOnce(&mut ServeConfig)) -> Result<TestDaemon, StartError> {
         let data = tempfile::tempdir().expect("a temporary folder");
         let mut config = ServeConfig::for_tests(models, data.path());
         tweak(&mut config);
@@ -100,7 +108,7 @@ impl TestDaemon {
             ca_pem: Some(std::fs::read(&t.cert).expect("the TLS certificate reads")),
             domain: Some("localhost".into()),
         });
-        let daemon = Daemon::bind(config).await.expect("the daemon starts");
+        let daemon = Daemon::bind(config).await?;
         let (addr, metrics_addr, state) = (daemon.local_addr(), daemon.metrics_addr(), daemon.state());
         let admin_token = std::fs::read_to_string(&admin_token_file).expect("the admin token file").trim().to_string();
         let (stop, stopped) = oneshot::channel::<()>();
@@ -109,7 +117,7 @@ impl TestDaemon {
         }));
         let remote = Remote::with(&addr.to_string(), tls, BearerToken::none()).expect("a valid address");
         let channel = remote.channel().await.expect("a client connects");
-        TestDaemon {
+        Ok(TestDaemon {
             addr,
             metrics_addr,
             channel,
@@ -119,6 +127,16 @@ impl TestDaemon {
             stop: Some(stop),
             task: Some(task),
             _data: data,
+        })
+    }
+
+    /// The configuration error a daemon with `tweak` refuses to start with (panics if it starts,
+    /// or fails otherwise).
+    pub async fn config_error(models: &Path, tweak: impl FnOnce(&mut ServeConfig)) -> String {
+        match TestDaemon::try_start(models, tweak).await {
+            Err(StartError::Config(e)) => e.0,
+            Err(e) => panic!("not a configuration error: {e}"),
+            Ok(_) => panic!("the daemon starts"),
         }
     }
 

@@ -8,8 +8,6 @@ use clap::Parser as _;
 use prr_proto::v1 as pb;
 use prr_proto::v1::models_client::ModelsClient;
 use prr_proto::v1::policy_client::PolicyClient;
-use prr_server::config::ServeConfig;
-use prr_server::daemon::{Daemon, StartError};
 use prr_tests::{OBS, SHIPPED, TestDaemon, observations, root_with_test_model};
 use tonic::Code;
 
@@ -154,32 +152,21 @@ async fn an_empty_or_missing_token_file_is_a_configuration_error() {
     let dir = tempfile::tempdir().unwrap();
     let empty = dir.path().join("empty.token");
     std::fs::write(&empty, " \n").unwrap();
-    let mut config = ServeConfig::for_tests(root.path(), dir.path());
-    config.auth.admin_token_file = empty.clone();
-    match Daemon::bind(config).await {
-        Err(StartError::Config(e)) => assert!(e.0.contains("empty") && e.0.contains("empty.token"), "{e}"),
-        Err(e) => panic!("not a configuration error: {e}"),
-        Ok(_) => panic!("an empty admin token file is accepted"),
-    }
-    let mut config = ServeConfig::for_tests(root.path(), dir.path());
-    config.auth.policy_token_file = Some(dir.path().join("absent.token"));
-    match Daemon::bind(config).await {
-        Err(StartError::Config(e)) => assert!(e.0.contains("absent.token"), "{e}"),
-        Err(e) => panic!("not a configuration error: {e}"),
-        Ok(_) => panic!("a missing policy token file is accepted"),
-    }
-    let mut config = ServeConfig::for_tests(root.path(), dir.path());
-    config.auth.policy_token_file = Some(empty);
-    assert!(matches!(Daemon::bind(config).await, Err(StartError::Config(_))));
+    let e = TestDaemon::config_error(root.path(), |c| c.auth.admin_token_file = empty.clone()).await;
+    assert!(e.contains("empty") && e.contains("empty.token"), "{e}");
+    let absent = dir.path().join("absent.token");
+    let e = TestDaemon::config_error(root.path(), |c| c.auth.policy_token_file = Some(absent)).await;
+    assert!(e.contains("absent.token"), "{e}");
+    TestDaemon::config_error(root.path(), |c| c.auth.policy_token_file = Some(empty)).await;
 }
 
 async fn prrctl(d: &TestDaemon, args: &[&str]) -> anyhow::Result<(i32, String)> {
     let addr = d.addr.to_string();
     let mut argv = vec!["prrctl", "--addr", addr.as_str()];
     argv.extend_from_slice(args);
-    let cli = prr_client::Cli::try_parse_from(argv).expect("valid prrctl arguments");
+    let cli = prrctl::Cli::try_parse_from(argv).expect("valid prrctl arguments");
     let mut out = Vec::new();
-    let code = prr_client::run(cli, &mut out).await?;
+    let code = prrctl::run(cli, &mut out).await?;
     Ok((code, String::from_utf8(out).expect("utf-8 output")))
 }
 

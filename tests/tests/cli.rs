@@ -1,7 +1,7 @@
 //! prrctl against a running daemon: models ls/show/reload, act (text and JSON), health, bench.
 use clap::Parser;
-use prr_client::Cli;
 use prr_tests::{TestDaemon, observations, root_with_test_model, save_test_model};
+use prrctl::Cli;
 
 async fn prrctl(d: &TestDaemon, args: &[&str]) -> (i32, String) {
     let (addr, token_file) = (d.addr.to_string(), d.admin_token_file.display().to_string());
@@ -9,7 +9,7 @@ async fn prrctl(d: &TestDaemon, args: &[&str]) -> (i32, String) {
     argv.extend_from_slice(args);
     let cli = Cli::try_parse_from(argv).expect("valid prrctl arguments");
     let mut out = Vec::new();
-    let code = prr_client::run(cli, &mut out).await.expect("prrctl succeeds");
+    let code = prrctl::run(cli, &mut out).await.expect("prrctl succeeds");
     (code, String::from_utf8(out).expect("utf-8 output"))
 }
 
@@ -74,4 +74,45 @@ async fn prrctl_bench_reports_the_floor_and_the_load() {
         assert_eq!(v["load"]["errors"], serde_json::json!({}), "{v}");
         assert!(v["load"]["p50_us"].as_f64().unwrap() > 0.0);
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn prrctl_eval_plays_a_served_task_on_the_recorded_or_given_environment() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    // The test model's provenance records no environment: --env is needed, and the error says so.
+    let addr = d.addr.to_string();
+    let argv = ["prrctl", "--addr", &addr, "eval", "--model", "fetch-the-key", "--task", "key1", "--episodes", "2"];
+    let err = prrctl::run(Cli::try_parse_from(argv).unwrap(), &mut Vec::new()).await.unwrap_err().to_string();
+    assert!(err.contains("--env"), "{err}");
+    let args = ["eval", "--model", "fetch-the-key", "--task", "key1", "--episodes", "2", "--env", "fetch-the-key"];
+    let (code, out) = prrctl(&d, &[&args[..], &["--param", "keys=1", "--param", "max_steps=30"]].concat()).await;
+    assert_eq!(code, 0);
+    assert!(
+        out.contains("fetch-the-key v1 at") && out.contains("task key1") && out.contains("2 greedy episodes"),
+        "{out}"
+    );
+    assert!(out.contains("\"max_steps\": \"30\""), "{out}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn prrctl_bench_remote_trains_with_its_own_games_against_the_daemon() {
+    let root = root_with_test_model();
+    let d = TestDaemon::start(root.path(), |_| {}).await;
+    let args = ["--json", "bench", "remote", "--episodes", "3", "--steps", "1024"];
+    let (code, out) = prrctl(&d, &args).await;
+    assert_eq!(code, 0);
+    let rows: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 2, "{out}");
+    for (row, connections) in rows.iter().zip([1, 4]) {
+        assert_eq!((row["connections"].as_u64(), row["instances"].as_u64()), (Some(connections), Some(8)), "{row}");
+        assert!(
+            row["remote_steps"].as_u64().unwrap() > 0 && row["in_process_steps_per_second"].as_f64().unwrap() > 0.0
+        );
+    }
+    // Without the admin token the job cannot be submitted, and the error says what is missing.
+    let addr = d.addr.to_string();
+    let argv = ["prrctl", "--addr", &addr, "--token", "wrong", "bench", "remote", "--episodes", "1", "--steps", "8"];
+    let err = prrctl::run(Cli::try_parse_from(argv).unwrap(), &mut Vec::new()).await.unwrap_err().to_string();
+    assert!(err.contains("SubmitJob") && err.contains("admin token"), "{err}");
 }

@@ -633,9 +633,9 @@ async fn prrctl(d: &TestDaemon, args: &[&str]) -> (i32, String) {
     let addr = d.addr.to_string();
     let mut argv = vec!["prrctl", "--addr", addr.as_str(), "--token", d.admin_token.as_str()];
     argv.extend_from_slice(args);
-    let cli = <prr_client::Cli as clap::Parser>::try_parse_from(argv).expect("valid prrctl arguments");
+    let cli = <prrctl::Cli as clap::Parser>::try_parse_from(argv).expect("valid prrctl arguments");
     let mut out = Vec::new();
-    let code = prr_client::run(cli, &mut out).await.expect("prrctl succeeds");
+    let code = prrctl::run(cli, &mut out).await.expect("prrctl succeeds");
     (code, String::from_utf8(out).expect("utf-8 output"))
 }
 
@@ -673,8 +673,8 @@ async fn prrctl_jobs_submit_watch_ls_show_and_cancel() {
     let (_, ls) = prrctl(&d, &["jobs", "ls", "--state", "cancelled"]).await;
     assert_eq!(ls.lines().count(), 2, "{ls}");
     let argv = ["prrctl", "jobs", "ls", "--state", "sleeping"];
-    let cli = <prr_client::Cli as clap::Parser>::try_parse_from(argv).unwrap();
-    let err = prr_client::run(cli, &mut Vec::new()).await.unwrap_err();
+    let cli = <prrctl::Cli as clap::Parser>::try_parse_from(argv).unwrap();
+    let err = prrctl::run(cli, &mut Vec::new()).await.unwrap_err();
     assert!(err.to_string().contains("sleeping"), "{err}");
 }
 

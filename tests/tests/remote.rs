@@ -6,14 +6,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-use prr_client::attach::{AttachOptions, AttachReport, GameAction, InstanceStep, Space, VectorEnv, attach};
-use prr_client::game::BuiltinEnvs;
+use prr_client::attach::{Action, ActionSpace, AttachOptions, AttachReport, InstanceStep, VectorEnv, attach};
 use prr_client::{AuthedChannel, BearerToken, Remote};
 use prr_engine::env::EnvSpec;
 use prr_proto::v1 as pb;
 use prr_proto::v1::training_client::TrainingClient;
 use prr_server::config::ServeConfig;
 use prr_tests::{SHIPPED, TestDaemon, root_with_test_model};
+use prrctl::game::BuiltinEnvs;
 use tonic::Code;
 
 pub(crate) fn remote_env(name: &str, spaces: bool) -> pb::Environment {
@@ -280,13 +280,13 @@ impl VectorEnv for Faulty {
     fn observation_size(&self) -> usize {
         self.inner.observation_size()
     }
-    fn action_space(&self) -> Space {
+    fn action_space(&self) -> ActionSpace {
         self.inner.action_space()
     }
     fn reset(&mut self) -> Vec<f32> {
         self.inner.reset()
     }
-    fn step(&mut self, actions: &[GameAction]) -> Vec<InstanceStep> {
+    fn step(&mut self, actions: &[Action]) -> Vec<InstanceStep> {
         let mut steps = self.inner.step(actions);
         let batch = self.batches.fetch_add(1, Ordering::SeqCst);
         if batch < self.after {

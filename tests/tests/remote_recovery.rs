@@ -7,13 +7,13 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use prr_client::attach::{AttachOptions, attach};
-use prr_client::game::BuiltinEnvs;
 use prr_client::remote::TlsOptions;
 use prr_client::{BearerToken, Remote};
 use prr_engine::env::EnvSpec;
 use prr_proto::v1 as pb;
 use prr_proto::v1::training_client::TrainingClient;
 use prr_tests::{TestDaemon, root_with_test_model};
+use prrctl::game::BuiltinEnvs;
 use tonic::Code;
 
 use crate::process::Prrd;

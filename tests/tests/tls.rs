@@ -8,8 +8,6 @@ use std::time::Duration;
 use clap::Parser as _;
 use prr_proto::v1::policy_client::PolicyClient;
 use prr_server::api::tls::TlsFiles;
-use prr_server::config::ServeConfig;
-use prr_server::daemon::{Daemon, StartError};
 use prr_tests::{OBS, TestDaemon, observations, root_with_test_model};
 use tonic::transport::{ClientTlsConfig, Endpoint};
 
@@ -90,32 +88,22 @@ async fn tls_serves_clients_that_trust_the_certificate_only() {
         let mut argv = vec!["prrctl", "--addr", addr.as_str(), "--tls-ca", ca.as_str()];
         argv.extend(extra);
         argv.extend(act);
-        let cli = prr_client::Cli::try_parse_from(argv).unwrap();
+        let cli = prrctl::Cli::try_parse_from(argv).unwrap();
         let mut out = Vec::new();
-        assert_eq!(prr_client::run(cli, &mut out).await.unwrap(), 0, "{addr}");
+        assert_eq!(prrctl::run(cli, &mut out).await.unwrap(), 0, "{addr}");
         assert!(String::from_utf8_lossy(&out).contains("version 1"));
     }
     let mut argv = vec!["prrctl", "--addr"];
     let https = format!("https://localhost:{port}");
     argv.push(&https);
     argv.extend(act);
-    let cli = prr_client::Cli::try_parse_from(argv).unwrap();
-    assert!(prr_client::run(cli, &mut Vec::new()).await.is_err(), "prrctl without --tls-ca is served");
+    let cli = prrctl::Cli::try_parse_from(argv).unwrap();
+    assert!(prrctl::run(cli, &mut Vec::new()).await.is_err(), "prrctl without --tls-ca is served");
 
     // The metrics endpoint stays plain HTTP.
     let metrics = d.metrics_addr.expect("metrics enabled");
     let text = tokio::task::spawn_blocking(move || http_get(metrics, "/metrics")).await.unwrap();
     assert!(text.starts_with("HTTP/1.") && text.contains("prrd_models_loaded 1"), "{text}");
-}
-
-async fn start_error(root: &Path, data: &Path, tls: TlsFiles) -> String {
-    let mut config = ServeConfig::for_tests(root, data);
-    config.tls = Some(tls);
-    match Daemon::bind(config).await {
-        Err(StartError::Config(e)) => e.0,
-        Err(e) => panic!("not a configuration error: {e}"),
-        Ok(_) => panic!("the daemon starts"),
-    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -124,22 +112,28 @@ async fn unreadable_or_invalid_pem_files_are_configuration_errors() {
     let dir = tempfile::tempdir().unwrap();
     let good = self_signed(dir.path());
     let absent = PathBuf::from("/nonexistent/cert.pem");
-    let e = start_error(root.path(), dir.path(), TlsFiles { cert: absent, key: good.key.clone() }).await;
+    let e =
+        TestDaemon::config_error(root.path(), |c| c.tls = Some(TlsFiles { cert: absent, key: good.key.clone() })).await;
     assert!(e.contains("/nonexistent/cert.pem"), "{e}");
     let garbage = dir.path().join("garbage.pem");
     std::fs::write(&garbage, "not a certificate\n").unwrap();
-    let e = start_error(root.path(), dir.path(), TlsFiles { cert: garbage.clone(), key: good.key.clone() }).await;
+    let e = TestDaemon::config_error(root.path(), |c| {
+        c.tls = Some(TlsFiles { cert: garbage.clone(), key: good.key.clone() })
+    })
+    .await;
     assert!(e.contains("garbage.pem"), "{e}");
-    let e = start_error(root.path(), dir.path(), TlsFiles { cert: good.cert.clone(), key: garbage }).await;
+    let e = TestDaemon::config_error(root.path(), |c| c.tls = Some(TlsFiles { cert: good.cert.clone(), key: garbage }))
+        .await;
     assert!(e.contains("garbage.pem"), "{e}");
     // A PEM block that is not valid base64 DER.
     let broken = dir.path().join("broken.pem");
     std::fs::write(&broken, "-----BEGIN CERTIFICATE-----\n!!!!\n-----END CERTIFICATE-----\n").unwrap();
-    let e = start_error(root.path(), dir.path(), TlsFiles { cert: broken, key: good.key.clone() }).await;
+    let e =
+        TestDaemon::config_error(root.path(), |c| c.tls = Some(TlsFiles { cert: broken, key: good.key.clone() })).await;
     assert!(e.contains("broken.pem"), "{e}");
     // The key of another certificate.
     let other = tempfile::tempdir().unwrap();
     let other = self_signed(other.path());
-    let e = start_error(root.path(), dir.path(), TlsFiles { cert: good.cert, key: other.key }).await;
+    let e = TestDaemon::config_error(root.path(), |c| c.tls = Some(TlsFiles { cert: good.cert, key: other.key })).await;
     assert!(e.contains("key.pem"), "{e}");
 }

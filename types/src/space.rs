@@ -1,4 +1,4 @@
-//! Action spaces and actions.
+//! Action spaces and actions: what environments take, policies give and the wire carries.
 use serde::{Deserialize, Serialize};
 
 /// The action space shared by every task of a stack.

@@ -4,6 +4,8 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+pub use prr_types::params::ParamError;
+
 use crate::error::{Error, Result};
 use crate::space::{Action, ActionSpace};
 
@@ -85,6 +87,14 @@ impl EnvSpec {
     pub fn with(mut self, name: &str, value: impl ToString) -> Self {
         self.params.insert(name.to_string(), value.to_string());
         self
+    }
+    /// Adds the `NAME=VALUE` parameters given to `flag` (e.g. `--param keys=3`); a later one
+    /// of the same name wins. The parameters are checked by [`make`](EnvSpec::make).
+    pub fn with_params<S: AsRef<str>>(mut self, flag: &str, args: &[S]) -> std::result::Result<Self, ParamError> {
+        for (k, v) in prr_types::params::name_values(flag, args)? {
+            self.params.insert(k, v);
+        }
+        Ok(self)
     }
     /// Builds the environment, checking every parameter.
     pub fn make(&self) -> Result<Box<dyn Environment>> {

@@ -1,4 +1,5 @@
 //! `prrd bench train`: PPO training throughput; `prrd bench pendulum`: continuous PPO's learning.
+//! (Remote games' throughput against a daemon is `prrctl bench remote`.)
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
@@ -13,9 +14,6 @@ use prr_engine::runner;
 pub enum BenchCommand {
     /// PPO training throughput on CartPole (CleanRL's batch shape and a wide one) and FetchTheKey key=3.
     Train(BenchTrainArgs),
-    /// PPO training throughput on CartPole stepped by remote games (1 x 8 and 4 x 8 instances)
-    /// next to in-process environments of the same shape.
-    Remote(super::bench_remote::BenchRemoteArgs),
     /// Continuous PPO on the engine's Pendulum-v1 with the continuous defaults, over seeds: the
     /// last-100-episode mean return of each and their mean and spread.
     Pendulum(BenchPendulumArgs),

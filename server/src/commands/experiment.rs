@@ -147,10 +147,7 @@ fn protocol(a: &ExperimentArgs) -> anyhow::Result<Protocol> {
         ("--param", &a.params, &mut p.env_params),
         ("--acquisition-param", &a.acquisition_params, &mut p.acquisition_params),
     ] {
-        for kv in list {
-            let (k, v) = kv.split_once('=').with_context(|| format!("{flag} {kv}: expected NAME=VALUE"))?;
-            into.insert(k.to_string(), v.to_string());
-        }
+        into.extend(prr_types::params::name_values(flag, list)?);
     }
     if let Some(n) = a.eval_episodes {
         p.eval_episodes = n;
@@ -287,7 +284,7 @@ mod tests {
         assert!((1..=3).all(|i| p.task(i).env.params["max_steps"] == "500"));
         assert!((1..=3).all(|i| p.task(i).env.params["torque_scale"] == "50"), "the experiment's default");
         let err = protocol(&parse(&["--acquisition-param", "inner_reward"])).unwrap_err().to_string();
-        assert!(err.contains("--acquisition-param inner_reward: expected NAME=VALUE"), "{err}");
+        assert!(err.contains("--acquisition-param `inner_reward`: expected NAME=VALUE"), "{err}");
         let err = format!("{:#}", protocol(&parse(&["--acquisition-param", "inner_reward=-2"])).unwrap_err());
         assert!(err.contains("inner_reward"), "{err}");
     }

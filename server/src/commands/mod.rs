@@ -1,12 +1,10 @@
 //! `prrd` subcommands that run engine work locally (no daemon): `experiment`, `env`, `bench`,
-//! `plot`, and `eval` (which asks a daemon through `prr_client`, or runs in-process).
-use anyhow::Context;
+//! `plot`, and `eval` of a model folder. What asks a running daemon is prrctl's.
 use clap::Subcommand;
 
 use prr_engine::env::EnvSpec;
 
 pub mod bench;
-pub mod bench_remote;
 pub mod env;
 pub mod eval;
 pub mod experiment;
@@ -23,12 +21,12 @@ pub enum EngineCommand {
     /// Environment tools: `prrd env render fetch-the-key --keys 3 --seed 1`.
     #[command(subcommand)]
     Env(env::EnvCommand),
-    /// Benchmarks: `prrd bench train` prints PPO training throughput, `prrd bench remote` the
-    /// same with remote games.
+    /// Benchmarks: `prrd bench train` prints PPO training throughput, `prrd bench pendulum`
+    /// continuous PPO's learning (remote games: `prrctl bench remote`).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
-    /// Plays episodes of an environment with a served task's actions (GetAction over gRPC) and
-    /// prints the mean return: `prrd eval --model fetch-the-key --task key3 --param keys=3`.
+    /// Plays episodes of a model folder's task in-process and prints the mean return:
+    /// `prrd eval --dir models/fetch-the-key/2 --task key2` (against a daemon: `prrctl eval`).
     Eval(eval::EvalArgs),
     /// Draws a PNG line chart from a CSV of series (`series,x,mean,spread`):
     /// `prrd plot --csv curves.csv --out curves.png --title T --x-label X --y-label Y`.
@@ -41,7 +39,6 @@ pub fn run(cmd: EngineCommand) -> anyhow::Result<i32> {
         EngineCommand::Experiment(a) => experiment::run(a),
         EngineCommand::Env(cmd) => env::run(cmd),
         EngineCommand::Bench(BenchCommand::Train(a)) => bench::train(a),
-        EngineCommand::Bench(BenchCommand::Remote(a)) => bench_remote::remote(a),
         EngineCommand::Bench(BenchCommand::Pendulum(a)) => bench::pendulum(a),
         EngineCommand::Eval(a) => eval::run(a),
         EngineCommand::Plot(a) => plot::run(a),
@@ -50,11 +47,7 @@ pub fn run(cmd: EngineCommand) -> anyhow::Result<i32> {
 
 /// An environment from its id and `name=value` parameters, checked.
 pub fn env_spec(id: &str, params: &[String]) -> anyhow::Result<EnvSpec> {
-    let mut spec = EnvSpec::new(id);
-    for p in params {
-        let (k, v) = p.split_once('=').with_context(|| format!("--param {p}: expected NAME=VALUE"))?;
-        spec = spec.with(k, v);
-    }
+    let spec = EnvSpec::new(id).with_params("--param", params)?;
     spec.make()?;
     Ok(spec)
 }

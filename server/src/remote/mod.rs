@@ -195,20 +195,8 @@ pub struct Reset {
     pub observations: Vec<f32>,
 }
 
-/// One instance's step (`InstanceStep`).
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct InstanceStep {
-    /// The next observation (the next episode's first when this one ended).
-    pub observation: Vec<f32>,
-    /// The reward.
-    pub reward: f32,
-    /// The episode ended in a terminal state.
-    pub terminated: bool,
-    /// The episode was cut off.
-    pub truncated: bool,
-    /// Where it was cut off (required when truncated).
-    pub final_observation: Vec<f32>,
-}
+/// One instance's step (`InstanceStep`), the type games and the daemon share.
+pub use prr_types::remote::InstanceStep;
 
 /// The answer to an action batch (`StepBatch`).
 #[derive(Clone, Debug, Default, PartialEq)]

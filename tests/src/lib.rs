@@ -104,11 +104,13 @@ impl TestDaemon {
         let mut config = ServeConfig::for_tests(models, data.path());
         tweak(&mut config);
         let admin_token_file = config.auth.admin_token_file.clone();
-        let tls = config.tls.as_ref().map(|t| TlsOptions {
-            ca_pem: Some(std::fs::read(&t.cert).expect("the TLS certificate reads")),
+        let cert = config.tls.as_ref().map(|t| t.cert.clone());
+        let daemon = Daemon::bind(config).await?;
+        // Read after the daemon accepted it: a test of a bad certificate expects the daemon's error.
+        let tls = cert.map(|cert| TlsOptions {
+            ca_pem: Some(std::fs::read(cert).expect("the TLS certificate reads")),
             domain: Some("localhost".into()),
         });
-        let daemon = Daemon::bind(config).await?;
         let (addr, metrics_addr, state) = (daemon.local_addr(), daemon.metrics_addr(), daemon.state());
         let admin_token = std::fs::read_to_string(&admin_token_file).expect("the admin token file").trim().to_string();
         let (stop, stopped) = oneshot::channel::<()>();

@@ -105,6 +105,9 @@ mod tests {
         let dir = shipped_models().join("swimmer-gather/3");
         let flags = ["--dir", dir.to_str().unwrap(), "--task", "g22-r0", "--episodes", "1", "--param", "max_steps=5"];
         assert_eq!(run(parse(&flags).unwrap()).unwrap(), 0);
+        // A recorded parameter given again (what failed when FetchTheKey was the default).
+        let flags = [&flags[..], &["--param", "green=22"]].concat();
+        assert_eq!(run(parse(&flags).unwrap()).unwrap(), 0);
     }
 
     /// The workspace's shipped `models/`.

@@ -2,10 +2,12 @@
 //! killed at random moments (while a job trains, while a model version is being saved, right
 //! after a submission), then restarted, again and again. After every kill and every start: no
 //! half-written version (every version folder loads), no leftover save of a dead writer after
-//! start, no lost job record, every FAILED job says why, every SUCCEEDED job's version is on disk
-//! and served, and no version is written that no job claims or that a job wrote twice. At the
-//! end every job has ended. The suite runs 5 kills; `scripts/kill-campaign.sh` runs 20 (the
-//! ignored test) and prints the figures.
+//! start, no lost job record, every FAILED job says why, every HELD job says why, every
+//! SUCCEEDED job's version is on disk and served, and no version is written that no job claims
+//! or that a job wrote twice. At the end held jobs are resumed, as an operator would, and every
+//! job has ended. The suite runs 5 kills; `scripts/kill-campaign.sh` runs 20 (the ignored test)
+//! and prints the figures. Then the crash loops: ten kills during one transfer hold it or let it
+//! succeed, never fail it; a job that checkpoints between kills is never held.
 use std::collections::{BTreeMap, BTreeSet, HashSet};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -35,6 +37,8 @@ struct Figures {
     finished_across_a_kill: usize,
     /// Failed jobs and why.
     failed: BTreeMap<String, String>,
+    /// Jobs found HELD at the end (then resumed), and why.
+    held: BTreeMap<String, String>,
     succeeded: usize,
     versions_written: usize,
     /// Everything that must not happen (each once); must stay empty.
@@ -219,6 +223,9 @@ impl Campaign {
             if state(j) == pb::JobState::Failed && j.error.is_empty() {
                 self.loss(format!("job {id} FAILED without a reason"));
             }
+            if state(j) == pb::JobState::Held && j.held_reason.is_empty() {
+                self.loss(format!("job {id} HELD without a reason"));
+            }
             if state(j) == pb::JobState::Succeeded {
                 self.check_served(r, j).await;
             }
@@ -307,6 +314,10 @@ impl Campaign {
         let until = Instant::now() + Duration::from_secs(300);
         let jobs = loop {
             let jobs = Campaign::jobs(&mut r).await;
+            for j in jobs.iter().filter(|j| state(j) == pb::JobState::Held) {
+                self.figures.held.insert(j.id.clone(), j.held_reason.clone());
+                r.training.resume_job(pb::ResumeJobRequest { id: j.id.clone() }).await.expect("ResumeJob");
+            }
             if jobs.iter().all(ended) || Instant::now() > until {
                 break jobs;
             }
@@ -362,14 +373,16 @@ async fn campaign(kills: usize, seed: u64) {
     c.finish().await;
     let f = &c.figures;
     println!(
-        "kill -9 campaign (seed {seed}, {:.0?}): {} kills ({} mid-save), {} jobs: {} succeeded, {} failed; \
-         {} resumes from a checkpoint, {} jobs found finished after a kill, {} versions written, {} losses",
+        "kill -9 campaign (seed {seed}, {:.0?}): {} kills ({} mid-save), {} jobs: {} succeeded, {} failed, \
+         {} held and resumed; {} resumes from a checkpoint, {} jobs found finished after a kill, \
+         {} versions written, {} losses",
         started.elapsed(),
         f.kills,
         f.kills_mid_save,
         c.submitted.len(),
         f.succeeded,
         f.failed.len(),
+        f.held.len(),
         f.resumes,
         f.finished_across_a_kill,
         f.versions_written,
@@ -377,6 +390,9 @@ async fn campaign(kills: usize, seed: u64) {
     );
     for (id, why) in &f.failed {
         println!("  job {id} failed: {why}");
+    }
+    for (id, why) in &f.held {
+        println!("  job {id} was held: {why}");
     }
     assert!(f.losses.is_empty(), "losses:\n{}", f.losses.iter().cloned().collect::<Vec<_>>().join("\n"));
     assert_eq!(f.succeeded + f.failed.len(), c.submitted.len(), "every job succeeded or failed (none was cancelled)");
@@ -495,7 +511,7 @@ async fn prrctl(addr: &str, data: &Path, args: &[&str]) -> (i32, String) {
 }
 
 /// Ten `kill -9`s of a real daemon at random moments 0.5-6 s apart while a transfer trains
-/// (checkpoints every second, the default `--job-max-restarts` and backoff): the job is never
+/// (checkpoints every 3 s, the default `--job-max-restarts` and backoff): the job is never
 /// FAILED; it ends HELD with its checkpoint, or SUCCEEDED; once resumed by `prrctl jobs resume`
 /// a held job succeeds, and exactly one new version is written.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -504,7 +520,7 @@ async fn ten_kills_during_a_transfer_hold_it_or_let_it_succeed_and_never_fail_it
     println!("crash-loop campaign: seed {seed} (PRR_KILL_SEED)");
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (root, data) = (root_with_test_model(), tempfile::tempdir().unwrap());
-    let env = [("PRRD_JOB_CHECKPOINT_SECS", "1")];
+    let env = [("PRRD_JOB_CHECKPOINT_SECS", "3")];
     let mut d = Daemon::start(root.path(), data.path(), &env).await;
     let id = d.training.submit_job(transfer(TEN_KILLS_EPISODES, seed)).await.expect("SubmitJob").into_inner().id;
     // Kills during the transfer: once it trains and has its first checkpoint.

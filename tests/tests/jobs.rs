@@ -287,8 +287,8 @@ async fn a_job_the_daemon_died_during_too_often_is_held_until_resumed() {
     assert_eq!(state(&j), pb::JobState::Held, "{j:?}");
     assert!(j.held_reason.contains("2 runs") && j.held_reason.contains("--job-max-restarts 2"), "{}", j.held_reason);
     assert!(j.error.is_empty() && j.finished.is_none(), "{j:?}");
-    let listed = training(&d).list_jobs(pb::ListJobsRequest { states: vec![pb::JobState::Held as i32], ..Default::default() });
-    let listed = listed.await.unwrap().into_inner().jobs;
+    let held = pb::ListJobsRequest { states: vec![pb::JobState::Held as i32], ..Default::default() };
+    let listed = training(&d).list_jobs(held).await.unwrap().into_inner().jobs;
     assert_eq!(listed.iter().map(|j| j.id.as_str()).collect::<Vec<_>>(), [poison.as_str()]);
     let mut watch = training(&d).watch_job(pb::WatchJobRequest { id: poison.clone() }).await.unwrap().into_inner();
     let first = watch.next().await.unwrap().unwrap();

@@ -121,8 +121,11 @@ fn a_batch_may_change_size_and_lose_environments_mid_rollout() {
     // Steps are the valid ones only, and the budget stops the run within one step.
     assert_eq!(outcome.steps, valid_steps);
     assert!((300..303).contains(&outcome.steps), "{}", outcome.steps);
-    // Each rollout is told how many updates came before it.
-    assert_eq!(updates, (0..updates.len() as u64).collect::<Vec<_>>());
+    // Each rollout is told how many updates came before it: a rollout that lost its only
+    // environment (a size of 1, cut at step 5) is collected again, after no update.
+    assert_eq!(updates[0], 0);
+    assert!(updates.windows(2).all(|w| w[1] == w[0] || w[1] == w[0] + 1), "{updates:?}");
+    assert!(updates.windows(2).any(|w| w[1] == w[0]), "{updates:?}");
     assert!(updates.len() > 5);
     // A batch of changing size checkpoints no slot and no observation.
     assert!(!checkpoints.is_empty());
@@ -277,7 +280,8 @@ fn reward_scaling_follows_each_environment_when_one_in_the_middle_leaves() {
 
 #[test]
 fn a_rollout_that_lost_every_environment_is_collected_again_and_makes_no_update() {
-    let cfg = PpoConfig { num_envs: 1, num_steps: 8, epochs: 1, minibatches: 1, hidden: vec![8], ..PpoConfig::default() };
+    let cfg =
+        PpoConfig { num_envs: 1, num_steps: 8, epochs: 1, minibatches: 1, hidden: vec![8], ..PpoConfig::default() };
     let setup = Setup { budget: Budget::Steps(3 + 8 * 3), ..setup(&cfg) };
     // The only environment leaves at step 3 of the first rollout; the next rollout has it again.
     let (envs, steps) = Scripted::new(vec![vec![0]], vec![Some((0, 3))]);

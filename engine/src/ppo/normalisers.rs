@@ -168,7 +168,7 @@ impl Normalisers {
     /// their standard deviation and clipped, and `G` restarts where an episode `ended`.
     pub fn scale_rewards(&mut self, rewards: &mut [f32], ended: &[bool], valid: &[bool], gamma: f32) {
         let Some(scale) = &mut self.rewards else { return };
-        // A batch of remote games may change size between rollouts: new environments start at 0.
+        // A batch that says nothing of its moves (`follow`) keeps its size; new ones start at 0.
         scale.returns.resize(rewards.len(), 0.0);
         for (g, r) in scale.returns.iter_mut().zip(rewards.iter()) {
             *g = *g * f64::from(gamma) + f64::from(*r);
@@ -182,6 +182,15 @@ impl Normalisers {
                 scale.returns[e] = 0.0;
             }
         }
+    }
+
+    /// The batch's environments moved between two rollouts (`from[e]`: where environment `e`
+    /// was before, `None` for a new one; see `EnvBatch::moved`): each running return follows its
+    /// environment, and a new one starts at 0.
+    pub fn follow(&mut self, from: &[Option<usize>]) {
+        let Some(scale) = &mut self.rewards else { return };
+        let before = std::mem::take(&mut scale.returns);
+        scale.returns = from.iter().map(|f| f.and_then(|i| before.get(i).copied()).unwrap_or(0.0)).collect();
     }
 
     /// Checks a checkpoint's state fits a run that normalises as `self` does, and takes it.

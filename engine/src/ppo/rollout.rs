@@ -277,24 +277,35 @@ impl Trainer {
     /// Collects up to `num_steps` steps of every environment with the current policy and
     /// weights `w_hat` into the buffer, stopping early once the budget is reached, and with
     /// [`Error::Cancelled`] (the buffer then half written) once `cancelled` says so.
+    /// A step that no environment took (every remote game left) ends the rollout: it is
+    /// collected again from [`EnvBatch::begin_rollout`], which waits for games, and no update is
+    /// made of rows that did not happen.
     pub(super) fn collect_rollout(&mut self, w_hat: &[f32], cancelled: &dyn Fn() -> bool) -> Result<Collected> {
         let t_len = self.setup.config.num_steps;
-        self.envs.begin_rollout(self.weight_curve.samples(), cancelled)?;
-        self.fit_buffer();
-        for t in 0..t_len {
-            super::stop_if(cancelled)?;
-            self.act(t, w_hat);
-            let step = self.envs.step(&self.work.actions)?;
-            let gamma = self.setup.config.gamma as f32;
-            record_step(&mut self.buf, t, step, &self.policy.critic, &mut self.norm, gamma);
-            let taken = self.episodes.add(&step.finished, self.setup.budget.episode_cap());
-            self.finished.extend_from_slice(&step.finished[..taken]);
-            self.steps += step.valid.iter().filter(|v| **v).count() as u64;
-            if self.setup.budget.reached(self.episodes.count(), self.steps) {
-                return Ok(Collected { filled: t + 1, budget_reached: true });
+        'rollout: loop {
+            self.envs.begin_rollout(self.weight_curve.samples(), cancelled)?;
+            if let Some(from) = self.envs.moved() {
+                self.norm.follow(&from);
             }
+            self.fit_buffer();
+            for t in 0..t_len {
+                super::stop_if(cancelled)?;
+                self.act(t, w_hat);
+                let step = self.envs.step(&self.work.actions)?;
+                if !step.valid.iter().any(|v| *v) {
+                    continue 'rollout;
+                }
+                let gamma = self.setup.config.gamma as f32;
+                record_step(&mut self.buf, t, step, &self.policy.critic, &mut self.norm, gamma);
+                let taken = self.episodes.add(&step.finished, self.setup.budget.episode_cap());
+                self.finished.extend_from_slice(&step.finished[..taken]);
+                self.steps += step.valid.iter().filter(|v| **v).count() as u64;
+                if self.setup.budget.reached(self.episodes.count(), self.steps) {
+                    return Ok(Collected { filled: t + 1, budget_reached: true });
+                }
+            }
+            return Ok(Collected { filled: t_len, budget_reached: false });
         }
-        Ok(Collected { filled: t_len, budget_reached: false })
     }
 
     /// A buffer of `num_envs * num_steps` rows for the rollout starting (the batch's size may

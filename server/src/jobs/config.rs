@@ -164,10 +164,8 @@ impl JobsConfig {
             return Err(ConfigError("job_max_restarts must be at least 1".into()));
         }
         let backoff = restart_backoff_secs.unwrap_or(DEFAULT_JOB_RESTART_BACKOFF_SECS);
-        let restart_backoff = Duration::try_from_secs_f64(backoff)
-            .ok()
-            .filter(|d| *d <= MAX_JOB_RESTART_BACKOFF)
-            .ok_or_else(|| {
+        let restart_backoff =
+            Duration::try_from_secs_f64(backoff).ok().filter(|d| *d <= MAX_JOB_RESTART_BACKOFF).ok_or_else(|| {
                 let max = MAX_JOB_RESTART_BACKOFF.as_secs();
                 ConfigError(format!("job_restart_backoff_secs is {backoff}, must be a number of seconds in [0, {max}]"))
             })?;

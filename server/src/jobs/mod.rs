@@ -149,7 +149,12 @@ impl Jobs {
                 inner.queue.push_back(record.id);
                 let delay = config.resume_delay(record.restarts);
                 if !delay.is_zero() {
-                    tracing::info!(job = record.id, restarts = record.restarts, delay_secs = delay.as_secs_f64(), "job resumes after a backoff");
+                    tracing::info!(
+                        job = record.id,
+                        restarts = record.restarts,
+                        delay_secs = delay.as_secs_f64(),
+                        "job resumes after a backoff"
+                    );
                     not_before = Some(now + delay);
                 }
             }
@@ -349,8 +354,7 @@ impl Jobs {
             )));
         }
         let mut record = entry.record.clone();
-        let store = lock(&self.store);
-        let checkpoint = store.checkpoint(id).map_err(Error::Store)?;
+        let checkpoint = lock(&self.store).checkpoint(id).map_err(Error::Store)?;
         record.state = State::Queued;
         record.restarts = 0;
         record.held_reason.clear();
@@ -359,7 +363,6 @@ impl Jobs {
             Some(c) => format!("resumed by an operator; continues from its checkpoint in phase {}", c.phase),
             None => "resumed by an operator; starts over (no checkpoint)".to_string(),
         };
-        drop(store);
         lock(&self.store).update(&record, Some(&event)).map_err(Error::Store)?;
         entry.record = record.clone();
         entry.not_before = None;

@@ -93,7 +93,11 @@ pub(super) fn recover(
             record.restarts, record.id
         );
         store.update(record, Some("held: the daemon stopped during too many runs in a row without progress"))?;
-        tracing::warn!(job = record.id, restarts = record.restarts, "job held: too many runs in a row without progress");
+        tracing::warn!(
+            job = record.id,
+            restarts = record.restarts,
+            "job held: too many runs in a row without progress"
+        );
         return Ok(());
     }
     let checkpoint = store.checkpoint(record.id)?;

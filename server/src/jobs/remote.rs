@@ -55,9 +55,12 @@ impl Jobs {
             }
         });
         let me = self.me.clone();
-        let shutting_down = Box::new(move || me.upgrade().is_none_or(|jobs| jobs.shutting_down.load(Ordering::SeqCst)));
+        let stop = lock(&self.inner).jobs.get(&id).map(|e| e.stop.clone()).unwrap_or_default();
+        let stopping = Box::new(move || {
+            stop.load(Ordering::SeqCst) || me.upgrade().is_none_or(|jobs| jobs.shutting_down.load(Ordering::SeqCst))
+        });
         let spaces = (envs.observation_size, envs.action_space);
-        Some(Box::new(RemoteEnvs::new(self.hub.clone(), (id, tasks), spaces, status, shutting_down)))
+        Some(Box::new(RemoteEnvs::new(self.hub.clone(), (id, tasks), spaces, status, stopping)))
     }
 
     /// Records the instances attached to job `id` and whether it waits for games, and tells

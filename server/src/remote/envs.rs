@@ -1,7 +1,10 @@
 //! [`RemoteEnvs`]: the engine's `EnvBatch` over the games attached to a job. Each rollout takes
 //! the games that joined since the last one (waiting for one game per task of the phase, at most
 //! `--remote-wait-secs`); each step sends every game its slice of the actions and waits for its
-//! answer (at most `--remote-step-timeout-ms`). A game that is too slow, malformed or gone is
+//! answer (at most `--remote-step-timeout-ms`; a cancel or a shutdown stops the wait within
+//! 50 ms). A rollout whose every game left stops, and the engine begins it again, waiting for
+//! games. Reward scaling's state follows each game's instances to their new places
+//! ([`EnvBatch::moved`]). A game that is too slow, malformed or gone is
 //! detached: from then on its rows are invalid for the rest of the rollout, its last valid step
 //! bootstraps as truncated, and its unfinished episodes never count.
 use std::sync::Arc;
@@ -11,7 +14,7 @@ use prr_engine::ppo::{EnvBatch, Episode, SlotState, StepBatch};
 use prr_engine::space::{Action, ActionSpace};
 
 use super::hub::Hub;
-use super::session::{Connection, Inbound};
+use super::session::{Connection, Inbound, OUTBOUND_CAPACITY, Unsent};
 use super::{Error, FromGame, StepReply, ToGame, check};
 
 /// How often a rollout that waits for games looks at its cancel flag.
@@ -26,7 +29,8 @@ struct Held {
     conn: Option<Connection>,
     instances: usize,
     task: usize,
-    offset: usize,
+    /// Where its instances sit, once laid out.
+    offset: Option<usize>,
 }
 
 /// The games attached to one job's phase, stepped as one batch.
@@ -40,26 +44,30 @@ pub struct RemoteEnvs {
     held: Vec<Held>,
     obs: Vec<f32>,
     out: StepBatch,
+    /// For each instance of the rollout begun last, where it was in the one before.
+    moved: Vec<Option<usize>>,
     updates: u64,
     status: StatusReport,
-    /// Whether the daemon shuts down: a rollout waiting for games stops then (the job resumes
-    /// from its last checkpoint at the next start).
-    shutting_down: Box<dyn Fn() -> bool + Send>,
+    /// Whether the job is cancelled or the daemon shuts down: a rollout waiting for games, or
+    /// for a game's answer, stops then (after a shutdown the job resumes from its last
+    /// checkpoint at the next start).
+    stopping: Box<dyn Fn() -> bool + Send>,
 }
 
 impl RemoteEnvs {
     /// The batch of job `job`'s phase over `tasks`; `status` hears of the games attached,
-    /// `shutting_down` says when to stop waiting for them.
+    /// `stopping` says when to stop waiting for games or for their answers (a cancel, a
+    /// shutdown).
     pub fn new(
         hub: Arc<Hub>,
         (job, tasks): (u64, Vec<String>),
         (observation_size, action_space): (usize, ActionSpace),
         status: StatusReport,
-        shutting_down: Box<dyn Fn() -> bool + Send>,
+        stopping: Box<dyn Fn() -> bool + Send>,
     ) -> Self {
         let out = StepBatch::new(0, observation_size);
-        let (held, obs, updates) = (Vec::new(), Vec::new(), 0);
-        RemoteEnvs { hub, job, tasks, observation_size, action_space, held, obs, out, updates, status, shutting_down }
+        let (held, obs, moved, updates) = (Vec::new(), Vec::new(), Vec::new(), 0);
+        RemoteEnvs { hub, job, tasks, observation_size, action_space, held, obs, out, moved, updates, status, stopping }
     }
 
     fn report(&self, waiting: bool) {
@@ -68,14 +76,11 @@ impl RemoteEnvs {
 
     /// Takes a game that joined, unless it left (or broke the protocol) while it waited.
     fn adopt(&mut self, conn: Connection) {
-        match conn.pending() {
-            Some(Inbound::Gone(why)) => tracing::info!(job = self.job, game = %conn.name(), %why, "game left"),
-            Some(Inbound::Message(_)) => {
-                conn.end(Err(Error::invalid("kind", "the game sent a message that no ActionBatch asked for")))
-            }
+        match conn.gone() {
+            Some(why) => tracing::info!(job = self.job, game = %conn.name(), %why, "game left"),
             None => {
                 let task = self.tasks.iter().position(|t| *t == conn.task).unwrap_or(0);
-                self.held.push(Held { instances: conn.instances(), conn: Some(conn), task, offset: 0 });
+                self.held.push(Held { instances: conn.instances(), conn: Some(conn), task, offset: None });
             }
         }
     }
@@ -91,19 +96,26 @@ impl RemoteEnvs {
         self.tasks.iter().enumerate().find(|(i, _)| !self.held.iter().any(|h| h.task == *i)).map(|(_, t)| t.as_str())
     }
 
-    /// Places every game's instances one after the other.
+    /// Places every game's instances one after the other, noting where they were before.
     fn lay_out(&mut self) {
         let size = self.observation_size;
         self.obs.clear();
+        self.moved.clear();
         let mut offset = 0;
         for h in &mut self.held {
-            h.offset = offset;
+            let before = h.offset.replace(offset);
+            self.moved.extend((0..h.instances).map(|i| before.map(|b| b + i)));
             offset += h.instances;
             if let Some(c) = &h.conn {
                 self.obs.extend_from_slice(&c.obs);
             }
         }
         self.out = StepBatch::new(offset, size);
+    }
+
+    /// Where game `k`'s instances sit (laid out at the rollout's start).
+    fn offset(&self, k: usize) -> usize {
+        self.held[k].offset.unwrap_or(0)
     }
 
     /// Detaches game `k`, ending its stream with `why` (`None`: it is gone already).
@@ -121,7 +133,7 @@ impl RemoteEnvs {
 
     /// Sends game `k` its actions.
     fn send_actions(&mut self, k: usize, actions: &[Action]) {
-        let (offset, n, updates) = (self.held[k].offset, self.held[k].instances, self.updates);
+        let (offset, n, updates) = (self.offset(k), self.held[k].instances, self.updates);
         let Some(conn) = self.held[k].conn.as_mut() else { return };
         conn.batch += 1;
         let m = ToGame::Actions {
@@ -129,16 +141,25 @@ impl RemoteEnvs {
             actions: actions[offset..offset + n].to_vec(),
             policy_version: updates,
         };
-        if !conn.send(m) {
-            self.detach(k, None);
+        match conn.send(m) {
+            Ok(()) => {}
+            Err(Unsent::Gone) => self.detach(k, None),
+            Err(Unsent::NotReading) => self.detach(
+                k,
+                Some(Error::DeadlineExceeded(format!(
+                    "the game does not read its stream: {OUTBOUND_CAPACITY} messages wait for it"
+                ))),
+            ),
         }
     }
 
-    /// Waits for game `k`'s answer until `deadline` and applies it, or detaches the game.
-    fn receive(&mut self, k: usize, deadline: Instant) {
-        let Some(conn) = self.held[k].conn.as_ref() else { return };
+    /// Waits for game `k`'s answer until `deadline` and applies it, or detaches the game;
+    /// false when the job stops meanwhile (a cancel, a shutdown).
+    fn receive(&mut self, k: usize, deadline: Instant) -> bool {
+        let Some(conn) = self.held[k].conn.as_ref() else { return true };
         let timeout = self.hub.config().step_timeout;
-        let why = match conn.receive(deadline.saturating_duration_since(Instant::now())) {
+        let why = match conn.receive(deadline, &*self.stopping) {
+            None if (self.stopping)() => return false,
             None => Some(Error::DeadlineExceeded(format!(
                 "no StepBatch for batch {} within {} ms (--remote-step-timeout-ms)",
                 conn.batch,
@@ -147,7 +168,10 @@ impl RemoteEnvs {
             Some(Inbound::Gone(_)) => None,
             Some(Inbound::Message(FromGame::Step(reply))) => {
                 match check::step_reply(&reply, conn.batch, conn.instances(), self.observation_size) {
-                    Ok(()) => return self.apply(k, reply),
+                    Ok(()) => {
+                        self.apply(k, reply);
+                        return true;
+                    }
                     Err(e) => Some(e),
                 }
             }
@@ -157,15 +181,17 @@ impl RemoteEnvs {
             Some(Inbound::Message(FromGame::Unexpected(e))) => Some(e),
         };
         self.detach(k, why);
+        true
     }
 
     /// Game `k`'s (checked) answer into the batch's step and observations.
     fn apply(&mut self, k: usize, reply: StepReply) {
         let size = self.observation_size;
-        let Held { conn, task, offset, .. } = &mut self.held[k];
+        let offset = self.offset(k);
+        let Held { conn, task, .. } = &mut self.held[k];
         let Some(conn) = conn.as_mut() else { return };
         for (i, s) in reply.steps.into_iter().enumerate() {
-            let e = *offset + i;
+            let e = offset + i;
             self.out.rewards[e] = s.reward;
             self.out.terminated[e] = s.terminated;
             self.out.truncated[e] = s.truncated;
@@ -210,7 +236,7 @@ impl EnvBatch for RemoteEnvs {
         let started = Instant::now();
         while let Some(missing) = self.missing_task().map(str::to_string) {
             self.report(true);
-            if cancelled() || (self.shutting_down)() {
+            if cancelled() || (self.stopping)() {
                 return Err(prr_engine::Error::Cancelled);
             }
             let wait = self.hub.config().wait;
@@ -232,6 +258,10 @@ impl EnvBatch for RemoteEnvs {
         false
     }
 
+    fn moved(&self) -> Option<Vec<Option<usize>>> {
+        Some(self.moved.clone())
+    }
+
     fn step(&mut self, actions: &[Action]) -> prr_engine::Result<&StepBatch> {
         self.out.finished.clear();
         self.out.valid.iter_mut().for_each(|v| *v = true);
@@ -242,11 +272,14 @@ impl EnvBatch for RemoteEnvs {
         }
         let deadline = Instant::now() + self.hub.config().step_timeout;
         for k in 0..self.held.len() {
-            self.receive(k, deadline);
+            if !self.receive(k, deadline) {
+                return Err(prr_engine::Error::Cancelled);
+            }
         }
-        for h in self.held.iter().filter(|h| h.conn.is_none()) {
-            self.out.valid[h.offset..h.offset + h.instances].iter_mut().for_each(|v| *v = false);
-            self.out.rewards[h.offset..h.offset + h.instances].iter_mut().for_each(|r| *r = 0.0);
+        for k in (0..self.held.len()).filter(|k| self.held[*k].conn.is_none()) {
+            let (offset, n) = (self.offset(k), self.held[k].instances);
+            self.out.valid[offset..offset + n].iter_mut().for_each(|v| *v = false);
+            self.out.rewards[offset..offset + n].iter_mut().for_each(|r| *r = 0.0);
         }
         Ok(&self.out)
     }

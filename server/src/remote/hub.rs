@@ -213,6 +213,20 @@ impl Hub {
         }
     }
 
+    /// A game of `job` left (its stream ended): if it is idle, it is dropped now, with its
+    /// reservation, its messages and its sender (a rollout that holds it drops it at once too:
+    /// its inbox is closed).
+    pub(super) fn leave(&self, job: u64, connection_id: u64) {
+        let left = {
+            let mut inner = self.lock();
+            let Some(r) = inner.jobs.get_mut(&job) else { return };
+            let at = r.idle.iter().position(|c| c.id() == connection_id);
+            at.map(|i| r.idle.swap_remove(i))
+        };
+        // Out of the lock: its ticket takes it to give the instances back.
+        drop(left);
+    }
+
     /// The idle games of `job` that feed one of `tasks`.
     pub(super) fn take(&self, job: u64, tasks: &[String]) -> Vec<Connection> {
         let mut inner = self.lock();

@@ -1,8 +1,19 @@
 //! One game's stream after the handshake: its `Attached`, its `Reset`, then the [`Connection`]
 //! a rollout steps, fed by the game's messages until either side ends.
-use std::sync::Arc;
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+//!
+//! What a game can make the daemon hold is bounded: its [`Inbox`] keeps at most one message,
+//! the answer a rollout asked for (a message nothing asked for ends the stream with
+//! INVALID_ARGUMENT at once, and an idle game has none waiting); the daemon's own messages wait
+//! in at most [`OUTBOUND_CAPACITY`] slots. So a connection holds at most one decoded message of
+//! at most `--max-message-bytes` (16 MiB by default) and the one tonic is decoding, whatever the
+//! game sends. When the game leaves (its stream ends or breaks), its stream's task closes the
+//! inbox (dropping what waits there) and takes the connection out of the hub when it is idle
+//! ([`Hub::leave`]): its instances (the [`Ticket`]), its messages and its sender are freed at
+//! once, whatever state its job is in; a rollout that holds it sees it gone at once.
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
+use tokio::sync::mpsc::error::TrySendError;
 use tokio::sync::{mpsc, oneshot};
 use tokio_stream::{Stream, StreamExt};
 
@@ -24,13 +35,92 @@ pub enum Inbound {
     Gone(String),
 }
 
+/// The game's messages on their way to the rollout that asked for them: at most one waits.
+#[derive(Default)]
+pub(super) struct Inbox {
+    state: Mutex<InboxState>,
+    changed: Condvar,
+}
+
+#[derive(Default)]
+struct InboxState {
+    /// Answers asked for (ActionBatches sent) that have not come.
+    asked: u32,
+    /// The answer that came and no rollout has read yet.
+    waiting: Option<FromGame>,
+    /// Why the game is gone, once it is (the inbox is then empty for good).
+    gone: Option<String>,
+}
+
+impl Inbox {
+    fn lock(&self) -> MutexGuard<'_, InboxState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// A rollout will wait for one more answer (called before its ActionBatch is sent).
+    fn ask(&self) {
+        self.lock().asked += 1;
+    }
+
+    /// A message from the game; false when nothing asked for it (the caller ends the stream).
+    fn put(&self, m: FromGame) -> bool {
+        let mut s = self.lock();
+        if s.gone.is_some() || s.asked == 0 || s.waiting.is_some() {
+            return false;
+        }
+        s.asked -= 1;
+        s.waiting = Some(m);
+        drop(s);
+        self.changed.notify_all();
+        true
+    }
+
+    /// The game is gone: what waits is dropped, and a rollout waiting is woken.
+    fn close(&self, why: String) {
+        let mut s = self.lock();
+        s.waiting = None;
+        s.gone.get_or_insert(why);
+        drop(s);
+        self.changed.notify_all();
+    }
+
+    /// Why the game is gone, if it is.
+    fn gone(&self) -> Option<String> {
+        self.lock().gone.clone()
+    }
+
+    /// The next message before `deadline`, `Gone` once the game is, `None` when the time ran
+    /// out or `stop` said so (it is asked every [`STOP_POLL`]).
+    fn take(&self, deadline: Instant, stop: &dyn Fn() -> bool) -> Option<Inbound> {
+        let mut s = self.lock();
+        loop {
+            if let Some(m) = s.waiting.take() {
+                return Some(Inbound::Message(m));
+            }
+            if let Some(why) = &s.gone {
+                return Some(Inbound::Gone(why.clone()));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() || stop() {
+                return None;
+            }
+            s = self.changed.wait_timeout(s, left.min(STOP_POLL)).unwrap_or_else(|e| e.into_inner()).0;
+        }
+    }
+}
+
+/// How often a rollout waiting for a game's answer asks whether the job stops.
+pub(super) const STOP_POLL: Duration = Duration::from_millis(50);
+
 /// A game attached to a job, as a rollout uses it: channels to and from its stream, its
 /// current observations and the state of its episodes.
 pub struct Connection {
     pub(super) ticket: Ticket,
     pub(super) task: String,
     to_game: Outbound,
-    from_game: Receiver<Inbound>,
+    inbox: Arc<Inbox>,
+    /// Where the last status is delivered from when the outbound queue is full.
+    runtime: tokio::runtime::Handle,
     /// `instances * observation_size` numbers.
     pub(super) obs: Vec<f32>,
     /// The last batch sent.
@@ -45,25 +135,41 @@ pub struct Connection {
 /// What the stream's task keeps of a [`Connection`]: where it puts the game's messages, and
 /// what tells it the connection was dropped.
 pub(super) struct Feed {
-    inbox: SyncSender<Inbound>,
+    inbox: Arc<Inbox>,
     ended: oneshot::Receiver<()>,
+}
+
+/// Why a message to a game was not sent.
+pub(super) enum Unsent {
+    /// The game is gone.
+    Gone,
+    /// The game does not read its stream: the outbound queue is full.
+    NotReading,
 }
 
 impl Connection {
     /// The connection of a game that passed the handshake (`ticket`) and sent its `Reset`
-    /// (`obs`), sending to it on `to_game`; and what its stream's task keeps.
+    /// (`obs`), sending to it on `to_game`; and what its stream's task keeps. Inside a tokio
+    /// runtime.
     pub(super) fn new(ticket: Ticket, obs: Vec<f32>, to_game: Outbound) -> (Connection, Feed) {
-        let (inbox, from_game) = sync_channel(OUTBOUND_CAPACITY);
+        let inbox = Arc::new(Inbox::default());
         let (alive, ended) = oneshot::channel();
         let task = ticket.task.clone();
         let episodes = vec![(0.0, 0, true); ticket.instances];
-        let conn = Connection { ticket, task, to_game, from_game, obs, batch: 0, episodes, _alive: alive };
+        let runtime = tokio::runtime::Handle::current();
+        let conn =
+            Connection { ticket, task, to_game, inbox: inbox.clone(), runtime, obs, batch: 0, episodes, _alive: alive };
         (conn, Feed { inbox, ended })
     }
 
     /// The job.
     pub(super) fn job(&self) -> u64 {
         self.ticket.job
+    }
+
+    /// This attachment's id.
+    pub(super) fn id(&self) -> u64 {
+        self.ticket.connection_id
     }
 
     /// Instances of the game.
@@ -76,29 +182,37 @@ impl Connection {
         format!("connection {} ({})", self.ticket.connection_id, self.ticket.client)
     }
 
-    /// Sends a message; false when the game cannot take it (gone, or not reading).
-    pub(super) fn send(&self, m: ToGame) -> bool {
-        self.to_game.try_send(Ok(m)).is_ok()
+    /// Sends an ActionBatch, whose answer the inbox then takes.
+    pub(super) fn send(&self, m: ToGame) -> Result<(), Unsent> {
+        self.inbox.ask();
+        self.to_game.try_send(Ok(m)).map_err(|e| match e {
+            TrySendError::Full(_) => Unsent::NotReading,
+            TrySendError::Closed(_) => Unsent::Gone,
+        })
     }
 
-    /// The game's next message within `timeout`, `Gone` when the stream broke, `None` when the
-    /// time ran out.
-    pub(super) fn receive(&self, timeout: std::time::Duration) -> Option<Inbound> {
-        match self.from_game.recv_timeout(timeout) {
-            Ok(m) => Some(m),
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => None,
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => Some(Inbound::Gone("the stream ended".into())),
-        }
+    /// The game's next message before `deadline`, `Gone` when it left, `None` when the time ran
+    /// out or `stop` said so.
+    pub(super) fn receive(&self, deadline: Instant, stop: &dyn Fn() -> bool) -> Option<Inbound> {
+        self.inbox.take(deadline, stop)
     }
 
-    /// A message that came while no rollout asked for one (the game left, or broke the protocol).
-    pub(super) fn pending(&self) -> Option<Inbound> {
-        self.from_game.try_recv().ok()
+    /// Why the game left while no rollout held it, if it did.
+    pub(super) fn gone(&self) -> Option<String> {
+        self.inbox.gone()
     }
 
     /// Ends the stream: `Ok` sends that message (then the stream ends with OK), `Err` that status.
+    /// Everything but the sender is freed now; the ending waits for room in the outbound queue
+    /// at most `--remote-step-timeout-ms`, so that a game behind in its reading still gets it.
     pub(super) fn end(self, ending: Result<ToGame>) {
-        let _ = self.to_game.try_send(ending);
+        let wait = self.ticket.hub.config().step_timeout;
+        let Connection { to_game, runtime, .. } = self;
+        if let Err(TrySendError::Full(ending)) = to_game.try_send(ending) {
+            runtime.spawn(async move {
+                let _ = tokio::time::timeout(wait, to_game.send(ending)).await;
+            });
+        }
     }
 }
 
@@ -138,36 +252,32 @@ pub async fn run(
     }
     // Only the connection holds the sender: once it is dropped, the stream ends.
     let weak = out.downgrade();
-    let (instances, task) = (ticket.instances, ticket.task.clone());
-    tracing::info!(job = ticket.job, connection = ticket.connection_id, client = %ticket.client, instances, %task, "game attached");
+    let (job, id, instances, task) = (ticket.job, ticket.connection_id, ticket.instances, ticket.task.clone());
+    tracing::info!(job, connection = id, client = %ticket.client, instances, %task, "game attached");
     let (conn, Feed { inbox, mut ended }) = Connection::new(ticket, reset.observations, out);
     hub.join(conn);
-    loop {
+    let why = loop {
         tokio::select! {
-            item = incoming.next() => {
-                if !forward(&inbox, item, &weak) {
-                    return;
+            item = incoming.next() => match item {
+                Some(Inbound::Message(m)) => {
+                    if !inbox.put(m) {
+                        break Err(Error::invalid("kind", "the game sent a message that no ActionBatch asked for"));
+                    }
                 }
-            }
+                Some(Inbound::Gone(why)) => break Ok(why),
+                None => break Ok("the game closed its stream".to_string()),
+            },
             _ = &mut ended => return,
         }
-    }
-}
-
-/// Hands one of the game's messages to its connection; false once the stream is done.
-fn forward(inbox: &SyncSender<Inbound>, item: Option<Inbound>, out: &mpsc::WeakSender<Result<ToGame>>) -> bool {
-    let item = item.unwrap_or_else(|| Inbound::Gone("the game closed its stream".into()));
-    let gone = matches!(item, Inbound::Gone(_));
-    match inbox.try_send(item) {
-        Ok(()) => !gone,
-        Err(TrySendError::Full(_)) => {
-            if let Some(out) = out.upgrade() {
-                let e = Error::invalid("kind", "the game sent messages that no ActionBatch asked for");
-                let _ = out.try_send(Err(e));
-            }
-            false
-        }
-        Err(TrySendError::Disconnected(_)) => false,
+    };
+    // The game is gone, or broke the protocol: everything it holds is freed now.
+    let status = weak.upgrade();
+    let reason = why.as_ref().map_or_else(ToString::to_string, Clone::clone);
+    tracing::info!(job, connection = id, %reason, "game left");
+    inbox.close(reason);
+    hub.leave(job, id);
+    if let (Err(e), Some(out)) = (why, status) {
+        let _ = tokio::time::timeout(timeout, out.send(Err(e))).await;
     }
 }
 

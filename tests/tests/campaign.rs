@@ -504,9 +504,9 @@ async fn prrctl(addr: &str, data: &Path, args: &[&str]) -> (i32, String) {
     let token_file = data.join(prr_server::api::auth::ADMIN_TOKEN_FILE).display().to_string();
     let mut argv = vec!["prrctl", "--addr", addr, "--token-file", token_file.as_str()];
     argv.extend_from_slice(args);
-    let cli = prr_client::Cli::try_parse_from(argv).expect("valid prrctl arguments");
+    let cli = prrctl::Cli::try_parse_from(argv).expect("valid prrctl arguments");
     let mut out = Vec::new();
-    let code = prr_client::run(cli, &mut out).await.expect("prrctl succeeds");
+    let code = prrctl::run(cli, &mut out).await.expect("prrctl succeeds");
     (code, String::from_utf8(out).expect("utf-8 output"))
 }
 

@@ -1,5 +1,6 @@
 //! The `prrd` command line: `serve` plus the engine subcommands (`commands`).
 use std::process::ExitCode;
+use std::sync::LazyLock;
 
 use clap::{Parser, Subcommand};
 
@@ -10,14 +11,22 @@ use crate::daemon::{Daemon, StartError};
 /// `EX_USAGE`: the exit code of configuration errors.
 pub const EXIT_CONFIG: u8 = 64;
 
+/// What `prrd --version` prints after the name: the version and the git revision of the build.
+pub static VERSION: LazyLock<String> =
+    LazyLock::new(|| format!("{} ({})", env!("CARGO_PKG_VERSION"), prr_engine::artifact::GIT_REVISION));
+
 /// prrd: the Policy Residual Representation daemon.
 #[derive(Debug, Parser)]
-#[command(name = "prrd", version, about)]
+#[command(name = "prrd", version = VERSION.as_str(), about)]
 pub struct Cli {
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
 }
+
+/// How duration options are written, under `prrd serve --help`.
+const DURATIONS: &str = "Options ending in _secs, _ms or _us take a plain number in that unit or a duration such as \
+                         500ms, 2m or 1h30m; --job-retention takes a duration such as 30d, or 0.";
 
 /// prrd's subcommands.
 // The engine commands' arguments (the experiments') are larger than `Serve`'s box: one value,
@@ -28,7 +37,11 @@ pub enum Command {
     /// Serves PRR models over gRPC (prr.v1.Policy, prr.v1.Models, health, reflection) and
     /// Prometheus metrics. Options come from flags, then PRRD_* variables, then --config.
     // Boxed: the options are far larger than the other variants (clippy::large_enum_variant).
+    #[command(after_help = DURATIONS)]
     Serve(Box<ServeArgs>),
+    /// Prints the configuration reference (docs/configuration.md) in Markdown.
+    #[command(hide = true)]
+    ConfigReference,
     /// Engine work run locally, without a daemon.
     #[command(flatten)]
     Engine(EngineCommand),
@@ -50,6 +63,10 @@ pub fn main() -> ExitCode {
     };
     match cli.command {
         Command::Serve(args) => serve(*args),
+        Command::ConfigReference => {
+            print!("{}", crate::config::reference::markdown());
+            ExitCode::SUCCESS
+        }
         Command::Engine(cmd) => match commands::run(cmd) {
             Ok(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
             Err(e) => {

@@ -3,6 +3,7 @@
 mod auth;
 mod campaign;
 mod cli;
+mod configuration;
 mod correctness;
 mod determinism;
 mod errors;

@@ -31,13 +31,13 @@ impl Prrd {
     /// [`Prrd::start`] with more environment variables.
     pub(crate) fn start_with(models: &Path, data: &Path, env: &[(&str, &str)]) -> Prrd {
         let mut child = prrd()
+            .env_remove("PRRD_CONFIG")
+            .env("PRRD_LOG", "info")
             .envs(env.iter().copied())
             .args(["serve", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0", "--models"])
             .arg(models)
             .arg("--data-dir")
             .arg(data)
-            .env("PRRD_LOG", "info")
-            .env_remove("PRRD_CONFIG")
             .stderr(Stdio::piped())
             .stdout(Stdio::null())
             .spawn()

@@ -1,19 +1,34 @@
-//! The options of `prrd serve` as given: flags and `PRRD_*` variables ([`ServeArgs`], merged by
-//! clap) and the TOML file ([`FileConfig`]), before [`super::ServeArgs::resolve`] checks them.
+//! The options of `prrd serve`, declared once: [`ServeArgs`] is both the clap arguments (flags,
+//! and `PRRD_*` variables through clap's `env`) and the serde form of the TOML file given with
+//! `--config`. [`ServeArgs::over`] lays the flags and variables over the file; then
+//! [`ServeArgs::resolve`](super::ServeArgs::resolve) checks the values and fills in defaults.
+//!
+//! Adding an option takes one field here: an `Option`, with a doc comment (the help text, ending
+//! in `[default: ...]` when it has one) and `#[arg(long, env = "PRRD_<NAME>", value_name = ...)]`.
+//! The field's name is the TOML key and, with `-` for `_`, the flag. A duration takes
+//! [`Secs`], [`Millis`] or [`Micros`] (plain numbers in that unit, or `500ms`, `2m`). Then read it
+//! in `resolve` (`config/mod.rs`), and regenerate the reference page:
+//! `prrd config-reference > docs/configuration.md` (a test compares the two).
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use clap::Args;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
+use super::check::ConfigError;
+use super::duration::{Micros, Millis, NeedsUnit, Secs};
 use crate::telemetry::logging::LogFormat;
 
 /// Options of `prrd serve`. Each is a flag, a `PRRD_*` variable or a key of the TOML file given
 /// with `--config` (the key is the flag's name with `_` for `-`), in that order of precedence.
-#[derive(Debug, Clone, Default, Args)]
+// `deny_unknown_fields`: a misspelt key in the file is refused, naming it.
+#[derive(Debug, Clone, Default, Args, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ServeArgs {
     /// TOML file with any of the options below (keys like `max_batch_rows`). Optional.
+    // Not a key of the file itself.
     #[arg(long, env = "PRRD_CONFIG", value_name = "FILE")]
+    #[serde(skip)]
     pub config: Option<PathBuf>,
     /// gRPC listen address [default: 127.0.0.1:50051].
     #[arg(long, env = "PRRD_LISTEN", value_name = "ADDR")]
@@ -43,11 +58,11 @@ pub struct ServeArgs {
     /// Milliseconds a game has to answer an ActionBatch (or to send its Reset) before it is
     /// detached with DEADLINE_EXCEEDED [default: 10000].
     #[arg(long, env = "PRRD_REMOTE_STEP_TIMEOUT_MS", value_name = "MS")]
-    pub remote_step_timeout_ms: Option<u64>,
+    pub remote_step_timeout_ms: Option<Millis>,
     /// Seconds a job on a remote environment waits for games (at its start, or once all left)
     /// before it fails [default: 600].
     #[arg(long, env = "PRRD_REMOTE_WAIT_SECS", value_name = "SECS")]
-    pub remote_wait_secs: Option<f64>,
+    pub remote_wait_secs: Option<Secs>,
     /// Most environment instances one attached game may step [default: 256].
     #[arg(long, env = "PRRD_MAX_REMOTE_INSTANCES_PER_CONNECTION", value_name = "N")]
     pub max_remote_instances_per_connection: Option<u32>,
@@ -69,7 +84,7 @@ pub struct ServeArgs {
     /// Longest time in microseconds a queued request waits for its batch to fill [default: 200].
     /// Only under heavy concurrent load: a request that finds the model idle runs at once.
     #[arg(long, env = "PRRD_MAX_QUEUE_DELAY_US", value_name = "US")]
-    pub max_queue_delay_us: Option<u64>,
+    pub max_queue_delay_us: Option<Micros>,
     /// Rows each model version's inference queue holds; past it calls get RESOURCE_EXHAUSTED
     /// [default: 65536].
     #[arg(long, env = "PRRD_QUEUE_CAPACITY_ROWS", value_name = "ROWS")]
@@ -82,14 +97,14 @@ pub struct ServeArgs {
     /// loop the thread's wake-up, tens of microseconds, at the cost of CPU while it runs
     /// [default: 1000].
     #[arg(long, env = "PRRD_INFERENCE_SPIN_US", value_name = "US")]
-    pub inference_spin_us: Option<u64>,
+    pub inference_spin_us: Option<Micros>,
     /// Largest gRPC message in bytes, received or sent; larger ones are refused with
     /// RESOURCE_EXHAUSTED [default: 16777216].
     #[arg(long, env = "PRRD_MAX_MESSAGE_BYTES", value_name = "BYTES")]
     pub max_message_bytes: Option<usize>,
     /// Seconds that calls in flight get to finish after SIGTERM or SIGINT [default: 10].
     #[arg(long, env = "PRRD_GRACE_PERIOD_SECS", value_name = "SECS")]
-    pub grace_period_secs: Option<f64>,
+    pub grace_period_secs: Option<Secs>,
     /// Log filter, in `tracing` EnvFilter syntax (e.g. `info,prr_server=debug`) [default: info].
     #[arg(long, env = "PRRD_LOG", value_name = "FILTER")]
     pub log: Option<String>,
@@ -108,7 +123,7 @@ pub struct ServeArgs {
     /// Seconds between checkpoints of a running job; a restart loses at most this much training
     /// [default: 10].
     #[arg(long, env = "PRRD_JOB_CHECKPOINT_SECS", value_name = "SECS")]
-    pub job_checkpoint_secs: Option<f64>,
+    pub job_checkpoint_secs: Option<Secs>,
     /// Nice value (0-19) of job threads, so that serving threads come first [default: 10].
     #[arg(long, env = "PRRD_JOB_NICE", value_name = "NICE")]
     pub job_nice: Option<i32>,
@@ -131,7 +146,7 @@ pub struct ServeArgs {
     /// then they are deleted with their history (at the start and hourly); 0 keeps them for
     /// ever [default: 30d].
     #[arg(long, env = "PRRD_JOB_RETENTION", value_name = "DURATION")]
-    pub job_retention: Option<String>,
+    pub job_retention: Option<NeedsUnit>,
 
     // Transport limits and model loading.
     /// HTTP/2 streams (calls) that one connection may have open at once; a client's further
@@ -140,18 +155,18 @@ pub struct ServeArgs {
     pub http2_max_concurrent_streams: Option<u32>,
     /// Seconds between HTTP/2 keepalive pings on each connection; 0 sends none [default: 60].
     #[arg(long, env = "PRRD_HTTP2_KEEPALIVE_SECS", value_name = "SECS")]
-    pub http2_keepalive_secs: Option<f64>,
+    pub http2_keepalive_secs: Option<Secs>,
     /// Seconds a keepalive ping may go unanswered before the connection is closed [default: 20].
     #[arg(long, env = "PRRD_HTTP2_KEEPALIVE_TIMEOUT_SECS", value_name = "SECS")]
-    pub http2_keepalive_timeout_secs: Option<f64>,
+    pub http2_keepalive_timeout_secs: Option<Secs>,
     /// Seconds a connection is idle before the kernel's TCP keepalive probes start; 0 turns
     /// them off [default: 60].
     #[arg(long, env = "PRRD_TCP_KEEPALIVE_SECS", value_name = "SECS")]
-    pub tcp_keepalive_secs: Option<u64>,
+    pub tcp_keepalive_secs: Option<Secs>,
     /// Seconds a connection with no call in flight stays open (an open stream is a call); 0
     /// keeps idle connections for ever [default: 300].
     #[arg(long, env = "PRRD_IDLE_TIMEOUT_SECS", value_name = "SECS")]
-    pub idle_timeout_secs: Option<f64>,
+    pub idle_timeout_secs: Option<Secs>,
     /// StreamActions streams that one connection may have open; beyond, RESOURCE_EXHAUSTED.
     /// At most --http2-max-concurrent-streams [default: 128].
     #[arg(long, env = "PRRD_MAX_ACTION_STREAMS_PER_CONNECTION", value_name = "N")]
@@ -171,49 +186,28 @@ pub struct ServeArgs {
     pub keep_versions: Option<usize>,
 }
 
-/// The optional TOML file: the same options as the flags.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub(super) struct FileConfig {
-    pub(super) listen: Option<SocketAddr>,
-    pub(super) models: Option<PathBuf>,
-    pub(super) data_dir: Option<PathBuf>,
-    pub(super) metrics_listen: Option<String>,
-    pub(super) admin_token_file: Option<PathBuf>,
-    pub(super) policy_token_file: Option<PathBuf>,
-    pub(super) env_token_file: Option<PathBuf>,
-    pub(super) remote_step_timeout_ms: Option<u64>,
-    pub(super) remote_wait_secs: Option<f64>,
-    pub(super) max_remote_instances_per_connection: Option<u32>,
-    pub(super) max_remote_instances_per_job: Option<u32>,
-    pub(super) tls_cert: Option<PathBuf>,
-    pub(super) tls_key: Option<PathBuf>,
-    pub(super) max_batch_rows: Option<usize>,
-    pub(super) max_queue_delay_us: Option<u64>,
-    pub(super) queue_capacity_rows: Option<usize>,
-    pub(super) inference_threads: Option<usize>,
-    pub(super) inference_spin_us: Option<u64>,
-    pub(super) max_message_bytes: Option<usize>,
-    pub(super) grace_period_secs: Option<f64>,
-    pub(super) log: Option<String>,
-    pub(super) log_format: Option<LogFormat>,
-    pub(super) max_concurrent_jobs: Option<usize>,
-    pub(super) max_queued_jobs: Option<usize>,
-    pub(super) max_job_episodes: Option<u64>,
-    pub(super) job_checkpoint_secs: Option<f64>,
-    pub(super) job_nice: Option<i32>,
-    pub(super) job_duty_while_serving: Option<f64>,
-    pub(super) job_max_restarts: Option<u32>,
-    pub(super) max_job_memory_mb: Option<u64>,
-    pub(super) job_retention: Option<String>,
-    // Transport limits and model loading.
-    pub(super) http2_max_concurrent_streams: Option<u32>,
-    pub(super) http2_keepalive_secs: Option<f64>,
-    pub(super) http2_keepalive_timeout_secs: Option<f64>,
-    pub(super) tcp_keepalive_secs: Option<u64>,
-    pub(super) idle_timeout_secs: Option<f64>,
-    pub(super) max_action_streams_per_connection: Option<usize>,
-    pub(super) max_action_streams: Option<usize>,
-    pub(super) max_model_file_mb: Option<u64>,
-    pub(super) keep_versions: Option<usize>,
+impl ServeArgs {
+    /// These options (flags and variables) over `file`'s: each option given here wins, the
+    /// others come from the file. One generic merge through the TOML form, so that a new option
+    /// needs no line here.
+    pub fn over(self, file: ServeArgs) -> Result<ServeArgs, ConfigError> {
+        let table = |args: &ServeArgs| match toml::Value::try_from(args) {
+            Ok(toml::Value::Table(t)) => Ok(t),
+            Ok(other) => Err(ConfigError(format!("options became {other}, not a table"))),
+            Err(e) => Err(ConfigError(format!("options: {e}"))),
+        };
+        let mut merged = table(&file)?;
+        // Options that are not set are left out of the table, so they do not hide the file's.
+        merged.extend(table(&self)?);
+        let config = self.config;
+        let args: ServeArgs =
+            toml::Value::Table(merged).try_into().map_err(|e| ConfigError(format!("options: {e}")))?;
+        Ok(ServeArgs { config, ..args })
+    }
+
+    /// The options of the TOML file `text` (read from `path`); an unknown key or a bad value is
+    /// refused, naming it.
+    pub fn from_toml(path: &std::path::Path, text: &str) -> Result<ServeArgs, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError(format!("{}: {e}", path.display())))
+    }
 }

@@ -1,6 +1,8 @@
 //! `prrd serve` configuration: flags, then `PRRD_*` environment variables, then an optional TOML
-//! file, then built-in defaults that need no file. Every option is documented on [`ServeArgs`],
-//! which is also what `prrd serve --help` prints. Each component checks its own options
+//! file, then built-in defaults that need no file. Every option is declared once, on
+//! [`ServeArgs`] (see [`args`] for how to add one), which is also what `prrd serve --help` and
+//! `docs/configuration.md` ([`reference`]) print. Duration options take a plain number in their
+//! unit or a humantime duration ([`duration`]). Each component checks its own options
 //! ([`BatchConfig::new`], [`JobsConfig::new`], [`AuthConfig`], [`TlsFiles::from_options`]); this
 //! module only assembles them.
 use std::net::SocketAddr;
@@ -9,10 +11,12 @@ use std::time::Duration;
 
 pub mod args;
 pub mod check;
+pub mod duration;
+pub mod reference;
 
-use args::FileConfig;
 pub use args::ServeArgs;
 pub use check::{ConfigError, DEFAULT_MAX_MESSAGE_BYTES};
+use duration::Secs;
 
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
@@ -22,7 +26,7 @@ use crate::remote::{RemoteConfig, RemoteOptions};
 use crate::serving::batcher::BatchConfig;
 use crate::serving::registry::LoadingConfig;
 use crate::telemetry::logging::{DEFAULT_LOG, LogFormat};
-use check::{duration_or_never, positive};
+use check::positive;
 
 /// Default gRPC listen address.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
@@ -97,91 +101,79 @@ impl ServeConfig {
 }
 
 impl ServeArgs {
-    /// Resolves flags and environment (already merged by clap), the TOML file and defaults.
+    /// Resolves the options: flags and `PRRD_*` variables (already merged by clap) over the TOML
+    /// file, then defaults; each component checks its own.
     pub fn resolve(self) -> Result<ServeConfig, ConfigError> {
-        let file = match &self.config {
+        let o = match &self.config {
             Some(path) => {
                 let text = std::fs::read_to_string(path)
                     .map_err(|e| ConfigError(format!("cannot read {}: {e}", path.display())))?;
-                toml::from_str::<FileConfig>(&text).map_err(|e| ConfigError(format!("{}: {e}", path.display())))?
+                let file = ServeArgs::from_toml(path, &text)?;
+                self.over(file)?
             }
-            None => FileConfig::default(),
+            None => self,
         };
-        let listen = match self.listen.or(file.listen) {
+        let listen = match o.listen {
             Some(a) => a,
             None => DEFAULT_LISTEN.parse().map_err(|e| ConfigError(format!("default listen address: {e}")))?,
         };
-        let metrics_listen = parse_metrics_listen(
-            &self.metrics_listen.or(file.metrics_listen).unwrap_or(DEFAULT_METRICS_LISTEN.into()),
-        )?;
+        let metrics_listen = parse_metrics_listen(o.metrics_listen.as_deref().unwrap_or(DEFAULT_METRICS_LISTEN))?;
         let batch = BatchConfig::new(
-            self.max_batch_rows.or(file.max_batch_rows),
-            self.max_queue_delay_us.or(file.max_queue_delay_us),
-            self.queue_capacity_rows.or(file.queue_capacity_rows),
-            self.inference_threads.or(file.inference_threads),
-            self.inference_spin_us.or(file.inference_spin_us),
+            o.max_batch_rows,
+            o.max_queue_delay_us.map(|d| d.whole_units("max_queue_delay_us")).transpose()?,
+            o.queue_capacity_rows,
+            o.inference_threads,
+            o.inference_spin_us.map(|d| d.whole_units("inference_spin_us")).transpose()?,
         )?;
-        let max_message_bytes = positive(
-            "max_message_bytes",
-            self.max_message_bytes.or(file.max_message_bytes),
-            DEFAULT_MAX_MESSAGE_BYTES,
-        )?;
-        let grace = self.grace_period_secs.or(file.grace_period_secs).unwrap_or(DEFAULT_GRACE_PERIOD_SECS);
-        let grace_period = Duration::try_from_secs_f64(grace)
-            .map_err(|_| ConfigError(format!("grace_period_secs is {grace}, must be a number of seconds >= 0")))?;
-        let data_dir = match self.data_dir.or(file.data_dir) {
+        let max_message_bytes = positive("max_message_bytes", o.max_message_bytes, DEFAULT_MAX_MESSAGE_BYTES)?;
+        let grace_period = o.grace_period_secs.map_or(Duration::from_secs_f64(DEFAULT_GRACE_PERIOD_SECS), |d| d.0);
+        let data_dir = match o.data_dir {
             Some(d) => d,
             None => default_data_dir()?,
         };
         let auth = AuthConfig {
-            admin_token_file: self
-                .admin_token_file
-                .or(file.admin_token_file)
-                .unwrap_or_else(|| data_dir.join(ADMIN_TOKEN_FILE)),
-            policy_token_file: self.policy_token_file.or(file.policy_token_file),
-            env_token_file: self.env_token_file.or(file.env_token_file),
+            admin_token_file: o.admin_token_file.unwrap_or_else(|| data_dir.join(ADMIN_TOKEN_FILE)),
+            policy_token_file: o.policy_token_file,
+            env_token_file: o.env_token_file,
         };
         let remote = RemoteConfig::new(
             RemoteOptions {
-                step_timeout_ms: self.remote_step_timeout_ms.or(file.remote_step_timeout_ms),
-                wait_secs: self.remote_wait_secs.or(file.remote_wait_secs),
-                per_connection: self.max_remote_instances_per_connection.or(file.max_remote_instances_per_connection),
-                per_job: self.max_remote_instances_per_job.or(file.max_remote_instances_per_job),
+                step_timeout_ms: o
+                    .remote_step_timeout_ms
+                    .map(|d| d.whole_units("remote_step_timeout_ms"))
+                    .transpose()?,
+                wait_secs: o.remote_wait_secs.map(Secs::secs_f64),
+                per_connection: o.max_remote_instances_per_connection,
+                per_job: o.max_remote_instances_per_job,
             },
             max_message_bytes,
         )?;
-        let tls = TlsFiles::from_options(self.tls_cert.or(file.tls_cert), self.tls_key.or(file.tls_key))?;
-        let retention = self.job_retention.or(file.job_retention);
-        let retention = retention.map(|r| duration_or_never("job_retention", &r)).transpose()?;
+        let tls = TlsFiles::from_options(o.tls_cert, o.tls_key)?;
         let jobs = JobsConfig::new(JobsOptions {
-            concurrent: self.max_concurrent_jobs.or(file.max_concurrent_jobs),
-            queued: self.max_queued_jobs.or(file.max_queued_jobs),
-            episodes: self.max_job_episodes.or(file.max_job_episodes),
-            checkpoint_secs: self.job_checkpoint_secs.or(file.job_checkpoint_secs),
-            nice: self.job_nice.or(file.job_nice),
-            duty: self.job_duty_while_serving.or(file.job_duty_while_serving),
-            max_restarts: self.job_max_restarts.or(file.job_max_restarts),
-            max_memory_mb: self.max_job_memory_mb.or(file.max_job_memory_mb),
-            retention,
+            concurrent: o.max_concurrent_jobs,
+            queued: o.max_queued_jobs,
+            episodes: o.max_job_episodes,
+            checkpoint_secs: o.job_checkpoint_secs.map(Secs::secs_f64),
+            nice: o.job_nice,
+            duty: o.job_duty_while_serving,
+            max_restarts: o.job_max_restarts,
+            max_memory_mb: o.max_job_memory_mb,
+            // 0 keeps finished jobs for ever.
+            retention: o.job_retention.map(|d| Some(d.0).filter(|d| !d.is_zero())),
         })?;
         let transport = TransportConfig::new(TransportOptions {
-            http2_max_concurrent_streams: self.http2_max_concurrent_streams.or(file.http2_max_concurrent_streams),
-            http2_keepalive_secs: self.http2_keepalive_secs.or(file.http2_keepalive_secs),
-            http2_keepalive_timeout_secs: self.http2_keepalive_timeout_secs.or(file.http2_keepalive_timeout_secs),
-            tcp_keepalive_secs: self.tcp_keepalive_secs.or(file.tcp_keepalive_secs),
-            idle_timeout_secs: self.idle_timeout_secs.or(file.idle_timeout_secs),
-            max_action_streams_per_connection: self
-                .max_action_streams_per_connection
-                .or(file.max_action_streams_per_connection),
-            max_action_streams: self.max_action_streams.or(file.max_action_streams),
+            http2_max_concurrent_streams: o.http2_max_concurrent_streams,
+            http2_keepalive_secs: o.http2_keepalive_secs.map(Secs::secs_f64),
+            http2_keepalive_timeout_secs: o.http2_keepalive_timeout_secs.map(Secs::secs_f64),
+            tcp_keepalive_secs: o.tcp_keepalive_secs.map(|d| d.whole_units("tcp_keepalive_secs")).transpose()?,
+            idle_timeout_secs: o.idle_timeout_secs.map(Secs::secs_f64),
+            max_action_streams_per_connection: o.max_action_streams_per_connection,
+            max_action_streams: o.max_action_streams,
         })?;
-        let loading = LoadingConfig::new(
-            self.max_model_file_mb.or(file.max_model_file_mb),
-            self.keep_versions.or(file.keep_versions),
-        )?;
+        let loading = LoadingConfig::new(o.max_model_file_mb, o.keep_versions)?;
         Ok(ServeConfig {
             listen,
-            models: self.models.or(file.models).unwrap_or_else(|| PathBuf::from(DEFAULT_MODELS)),
+            models: o.models.unwrap_or_else(|| PathBuf::from(DEFAULT_MODELS)),
             data_dir,
             metrics_listen,
             auth,
@@ -189,8 +181,8 @@ impl ServeArgs {
             batch,
             max_message_bytes,
             grace_period,
-            log: self.log.or(file.log).unwrap_or_else(|| DEFAULT_LOG.to_string()),
-            log_format: self.log_format.or(file.log_format).unwrap_or_default(),
+            log: o.log.unwrap_or_else(|| DEFAULT_LOG.to_string()),
+            log_format: o.log_format.unwrap_or_default(),
             jobs,
             remote,
             transport,
@@ -262,7 +254,7 @@ mod tests {
             data_dir: Some(dir.clone()),
             max_action_streams: Some(10),
             max_action_streams_per_connection: Some(4),
-            tcp_keepalive_secs: Some(0),
+            tcp_keepalive_secs: Some(duration::Dur(Duration::ZERO)),
             ..ServeArgs::default()
         };
         let c = args.resolve().unwrap();
@@ -277,6 +269,35 @@ mod tests {
         let err =
             ServeArgs { data_dir: Some(dir.clone()), max_model_file_mb: Some(0), ..ServeArgs::default() }.resolve();
         assert!(err.unwrap_err().0.contains("max_model_file_mb"));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn durations_in_either_form_and_flags_beat_the_file() {
+        let dir = std::env::temp_dir().join(format!("prrd-config-durations-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("prrd.toml");
+        let text = "grace_period_secs = \"1m\"\njob_checkpoint_secs = 0.5\nremote_step_timeout_ms = \"2s\"\n\
+                    job_retention = \"12h\"\nmax_queue_delay_us = 50\nidle_timeout_secs = 5\n";
+        std::fs::write(&file, text).unwrap();
+        let args = ServeArgs {
+            config: Some(file.clone()),
+            data_dir: Some(dir.clone()),
+            idle_timeout_secs: Some("90s".parse().unwrap()),
+            job_retention: Some("0".parse().unwrap()),
+            ..ServeArgs::default()
+        };
+        let c = args.resolve().unwrap();
+        assert_eq!(c.grace_period, Duration::from_secs(60));
+        assert_eq!(c.jobs.checkpoint_every, Duration::from_millis(500));
+        assert_eq!(c.remote.step_timeout, Duration::from_secs(2));
+        assert_eq!(c.batch.max_queue_delay, Duration::from_micros(50));
+        // The flags' values, not the file's.
+        assert_eq!((c.transport.idle_timeout, c.jobs.retention), (Some(Duration::from_secs(90)), None));
+        // `config` names the file and is no key of it.
+        std::fs::write(&file, "config = \"other.toml\"\n").unwrap();
+        let err = ServeArgs { config: Some(file), data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve();
+        assert!(err.unwrap_err().0.contains("unknown field `config`"));
         std::fs::remove_dir_all(dir).unwrap();
     }
 

@@ -1,6 +1,6 @@
 //! Logging through `tracing`: one filter (EnvFilter syntax) and a plain or JSON format. h2,
 //! hyper, tower and tonic's transport stay at `warn` unless the filter names them.
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use tracing_subscriber::EnvFilter;
 
 use crate::config::check::ConfigError;
@@ -9,7 +9,7 @@ use crate::config::check::ConfigError;
 pub const DEFAULT_LOG: &str = "info";
 
 /// How log lines are written.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum LogFormat {
     /// Human-readable lines.

@@ -192,10 +192,12 @@ def test_continuous_actions_and_truncations_reach_the_job(remote_daemon: Daemon)
                 time.sleep(0.1)
             returns: list[float] = []
             stats = attach(
-                d.addr, env, job=job, token=d.admin_token, seed=2, max_steps=4 * 450,
+                d.addr, env, job=job, token=d.admin_token, seed=2, max_steps=4 * 560,
                 on_episode=lambda i, r, e: returns.append(r),
             )
-            assert stats.steps == 4 * 450 and stats.episodes == 4 * 2  # 2 truncations per instance
+            # Two whole rollouts of 1024 rows and 48 steps more: a rollout that the last game cuts by
+            # leaving is collected again when a game comes, so only whole rollouts are counted.
+            assert stats.steps == 4 * 560 and stats.episodes == 4 * 2  # 2 truncations per instance
             assert all(-200 * 16.3 <= r <= 0 for r in returns), returns  # Pendulum's reward range
             # The job counted them: its progress reports at least those episodes, soon.
             deadline = time.monotonic() + 30

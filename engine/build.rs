@@ -22,8 +22,8 @@ fn git_revision() {
         println!("cargo:rustc-env=VERGEN_GIT_SHA=unknown");
         return;
     }
-    // vergen watches `<git dir>/HEAD` and the branch's ref inside the git dir, but in a linked
-    // worktree the ref lives in the common dir; HEAD's reflog moves with every commit, checkout
+    // vergen watches `<git dir>/HEAD` and the ref file beside it, which a checkout whose refs
+    // live in a shared common dir does not have; HEAD's reflog moves with every commit, checkout
     // and reset in either layout.
     let reflog = std::process::Command::new("git").args(["rev-parse", "--git-path", "logs/HEAD"]).output();
     if let Some(out) = reflog.ok().filter(|o| o.status.success()) {

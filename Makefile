@@ -18,7 +18,7 @@ export MUJOCO_DYNAMIC_LINK_DIR ?= $(PRR_CACHE)/mujoco/mujoco
 TARGET_DIR = $(or $(CARGO_TARGET_DIR),$(CURDIR)/target)
 PRRD_UNDER_TEST = $(TARGET_DIR)/debug/prrd-under-test
 
-.PHONY: setup run build test bench bench-jobs bench-remote experiment
+.PHONY: setup run build test bench bench-jobs bench-remote experiment images
 
 setup:
 	@bash scripts/setup.sh
@@ -33,6 +33,7 @@ run: build
 test: setup
 	$(CARGO) fmt --all --check
 	python3 scripts/check-links.py --self-test
+	$(PRR_CACHE)/kubernetes-validate/bin/python scripts/check-manifests.py --self-test
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
 	$(CARGO) test --workspace --locked
 	PRR_REQUIRE_DAEMON=1 PRR_PRRD=$(PRRD_UNDER_TEST) bash client/python/run-tests.sh
@@ -57,3 +58,8 @@ bench-jobs: build
 
 experiment: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd experiment fetch-the-key --seeds 10 --out runs/fetch-the-key
+
+# The serving (lean) and trainer container images, built with buildah and checked inside
+# themselves (scripts/images.sh; needs root). Not part of `make test`.
+images: setup
+	bash scripts/images.sh

@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
 """Checks the Kubernetes manifests offline: renders deploy/kubernetes/base and every overlay with
-`kubectl kustomize`, validates each object against the Kubernetes JSON schemas that
-kubernetes-validate carries (strict: an unknown field is an error), at the oldest Kubernetes the
-manifests support (1.27: gRPC probes) and the newest the package has, then asserts the facts the
-deployment relies on (docs/deployment.md): probes, one trainer, the lean serving image, grace
-periods, and every prrd flag, variable and config key in docs/configuration.md.
+`kubectl kustomize` (the kubectl that scripts/setup.sh installs beside kubernetes-validate),
+validates each object against the Kubernetes JSON schemas that kubernetes-validate carries
+(strict: an unknown field is an error) at the oldest Kubernetes the manifests support (1.27: gRPC
+probes) and the newest the package has, then asserts the facts the deployment relies on
+(docs/deployment.md): probes, one trainer, the lean serving image, grace periods, placeholders,
+and every prrd flag, variable and config key in docs/configuration.md.
 
 Run with the Python of scripts/setup.sh's venv: `$PRR_CACHE/kubernetes-validate/bin/python
 scripts/check-manifests.py [--self-test]`. `--self-test` first plants broken manifests in a copy
@@ -28,7 +29,6 @@ import yaml
 # Each object reads the same schema files again: read each once (the self-test checks 12 copies).
 kubernetes_validate.utils.schema_contents = functools.lru_cache(maxsize=None)(kubernetes_validate.utils.schema_contents)
 VERSIONS = ["1.27.0", kubernetes_validate.utils.latest_version()]
-PRESTOP_FALLBACK = 0.0
 
 
 class Problems(list):
@@ -37,9 +37,11 @@ class Problems(list):
 
 
 def render(kdir):
-    kubectl = os.environ.get("KUBECTL", "kubectl")
+    # The venv's own kubectl (setup.sh installs it next to this Python), else $KUBECTL or PATH's.
+    venv_kubectl = Path(sys.executable).parent / "kubectl"
+    kubectl = os.environ.get("KUBECTL") or (str(venv_kubectl) if venv_kubectl.exists() else "kubectl")
     if shutil.which(kubectl) is None:
-        sys.exit(f"check-manifests: {kubectl} is not on PATH (it renders the kustomizations)")
+        sys.exit(f"check-manifests: no {kubectl} (it renders the kustomizations): run scripts/setup.sh")
     out = subprocess.run([kubectl, "kustomize", str(kdir)], capture_output=True, text=True)
     if out.returncode != 0:
         return None, out.stderr.strip()
@@ -91,196 +93,217 @@ def seconds(value):
     return float(m.group(1)) * {"ms": 0.001, "s": 1, "m": 60, None: 1}[m.group(2)]
 
 
-def check_rendered(name, objs, table, containerfile, p):
-    flags, variables, keys = table
-    by_kind = {}
-    for o in objs:
-        by_kind.setdefault(o["kind"], []).append(o)
-        where = f"{name}: {o['kind']} {o['metadata'].get('name')}"
-        for v in VERSIONS:
-            try:
-                kubernetes_validate.validate(o, v, strict=True)
-            except kubernetes_validate.ValidationError as e:
-                path = ".".join(str(x) for x in e.path)
-                p.add(where, f"does not validate against Kubernetes {v}: {path}: {e.message}")
-            except (kubernetes_validate.SchemaNotFoundError, kubernetes_validate.InvalidSchemaError) as e:
-                p.add(where, f"no schema for Kubernetes {v}: {e}")
-    configs = {}
-    for cm in by_kind.get("ConfigMap", []):
-        for key, text in (cm.get("data") or {}).items():
-            if key.endswith(".toml"):
-                where = f"{name}: ConfigMap {cm['metadata']['name']} {key}"
+def check_objects(name, by_kind, keys, p):
+    """Schemas, config files and Secrets; returns the TOML files and the ConfigMaps' data."""
+    for objs in by_kind.values():
+        for o in objs:
+            where = f"{name}: {o['kind']} {o['metadata'].get('name')}"
+            for v in VERSIONS:
                 try:
-                    configs[(cm["metadata"]["name"], key)] = tomllib.loads(text)
-                except tomllib.TOMLDecodeError as e:
-                    p.add(where, f"is not TOML: {e}")
-                    continue
-                for k in configs[(cm["metadata"]["name"], key)]:
-                    if k not in keys:
-                        p.add(where, f"key `{k}` is not a key of docs/configuration.md's table")
+                    kubernetes_validate.validate(o, v, strict=True)
+                except kubernetes_validate.ValidationError as e:
+                    path = ".".join(str(x) for x in e.path)
+                    p.add(where, f"does not validate against Kubernetes {v}: {path}: {e.message}")
+                except (kubernetes_validate.SchemaNotFoundError, kubernetes_validate.InvalidSchemaError) as e:
+                    p.add(where, f"no schema for Kubernetes {v}: {e}")
+    configs, cm_data = {}, {}
+    for cm in by_kind.get("ConfigMap", []):
+        cm_data[cm["metadata"]["name"]] = cm.get("data") or {}
+        for key, text in cm_data[cm["metadata"]["name"]].items():
+            if not key.endswith(".toml"):
+                continue
+            where = f"{name}: ConfigMap {cm['metadata']['name']} {key}"
+            try:
+                config = configs[(cm["metadata"]["name"], key)] = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as e:
+                p.add(where, f"is not TOML: {e}")
+                continue
+            for k in config:
+                if k not in keys:
+                    p.add(where, f"key `{k}` is not a key of docs/configuration.md's table")
     # No real key in the repository: every Secret value is a placeholder.
     for s in by_kind.get("Secret", []):
         for key, value in (s.get("data") or {}).items():
             if b"placeholder" not in base64.b64decode(value):
                 p.add(f"{name}: Secret {s['metadata']['name']}", f"`{key}` is not a placeholder")
-    cm_env = {}
-    for cm in by_kind.get("ConfigMap", []):
-        cm_env[cm["metadata"]["name"]] = cm.get("data") or {}
+    return configs, cm_data
 
-    workloads = by_kind.get("Deployment", []) + by_kind.get("StatefulSet", [])
-    serve = [w for w in workloads if component(w) == "serve"]
-    train = [w for w in workloads if component(w) == "train"]
-    if len(serve) != 1 or serve[0]["kind"] != "Deployment":
-        p.add(name, f"wants one serving Deployment, has {[(w['kind'], w['metadata']['name']) for w in serve]}")
-    if len(train) != 1 or train[0]["kind"] != "StatefulSet":
-        p.add(name, f"wants one trainer StatefulSet, has {[(w['kind'], w['metadata']['name']) for w in train]}")
-    for w in workloads:
-        where = f"{name}: {w['kind']} {w['metadata']['name']}"
-        spec = pod_spec(w)
-        role = "serve" if w in serve else "train"
-        prrd = [c for c in spec.get("containers", []) if c.get("name") == "prrd"]
-        if len(prrd) != 1:
-            p.add(where, "has no container `prrd`")
+
+def check_probes(where, c, ports, tls, p):
+    """gRPC probes on grpc.health.v1, or with TLS on, /readyz and /livez on the metrics port."""
+    for kind in ("startupProbe", "readinessProbe", "livenessProbe"):
+        probe = c.get(kind)
+        if probe is None:
+            if kind != "startupProbe":
+                p.add(where, f"container prrd has no {kind}")
             continue
-        c = prrd[0]
-        args = c.get("args", [])
-        if opt(args, "--role") != role:
-            p.add(where, f"container prrd runs `--role {opt(args, '--role')}`, not `--role {role}`")
-        for a in args:
-            if a.startswith("--") and a.split("=", 1)[0] not in flags:
-                p.add(where, f"flag `{a.split('=', 1)[0]}` is not in docs/configuration.md's table")
-        env = {}
-        for e in c.get("env", []):
-            env[e["name"]] = e.get("value")
-        for ef in c.get("envFrom", []):
-            ref = ef.get("configMapRef", {}).get("name")
-            if ref is not None:
-                if ref not in cm_env:
-                    p.add(where, f"envFrom names ConfigMap {ref}, which is not rendered")
-                env.update(cm_env.get(ref, {}))
-        for var in env:
-            if var.startswith("PRRD_") and var not in variables:
-                p.add(where, f"variable `{var}` is not in docs/configuration.md's table")
-        # The config file prrd reads, from its mounted ConfigMap.
-        config = {}
-        path = opt(args, "--config")
-        if path:
-            found = False
-            for m in c.get("volumeMounts", []):
-                vol = next((v for v in spec.get("volumes", []) if v["name"] == m["name"]), {})
-                cmname = vol.get("configMap", {}).get("name")
-                if cmname and path.startswith(m["mountPath"].rstrip("/") + "/"):
-                    key = path[len(m["mountPath"].rstrip("/")) + 1 :]
-                    if (cmname, key) in configs:
-                        config, found = configs[(cmname, key)], True
-            if not found:
-                p.add(where, f"--config {path} is not a TOML key of a mounted ConfigMap")
-        ports = {pt.get("name"): pt["containerPort"] for pt in c.get("ports", [])}
-        tls = bool(opt(args, "--tls-cert") or env.get("PRRD_TLS_CERT") or config.get("tls_cert"))
-        for kind in ("startupProbe", "readinessProbe", "livenessProbe"):
-            probe = c.get(kind)
-            if probe is None:
-                if kind != "startupProbe":
-                    p.add(where, f"container prrd has no {kind}")
-                continue
-            handlers = [h for h in ("grpc", "httpGet", "tcpSocket", "exec") if h in probe]
-            if len(handlers) != 1:
-                p.add(where, f"{kind} has {len(handlers)} handlers {handlers}; a probe takes one")
-                continue
-            if tls:
-                # Kubelet's gRPC probe speaks plaintext: against a TLS listener it always fails.
-                want = "/livez" if kind == "livenessProbe" else "/readyz"
-                h = probe.get("httpGet")
-                if h is None:
-                    p.add(where, f"{kind} is {handlers[0]}, but the gRPC port serves TLS: use httpGet {want} on the metrics port")
-                elif h.get("path") != want or h.get("port") not in ("metrics", ports.get("metrics")):
-                    p.add(where, f"{kind} gets {h.get('path')} on port {h.get('port')}, not {want} on the metrics port")
-            else:
-                g = probe.get("grpc")
-                if g is None:
-                    p.add(where, f"{kind} is {handlers[0]}, not kubelet's gRPC probe on grpc.health.v1")
-                elif g.get("port") != ports.get("grpc") or g.get("service", None) != "":
-                    p.add(where, f"{kind} probes port {g.get('port')} service {g.get('service')!r}, not the grpc port {ports.get('grpc')} service ''")
-        listen = config.get("metrics_listen") or env.get("PRRD_METRICS_LISTEN")
-        if listen and ports.get("metrics") and not str(listen).endswith(f":{ports['metrics']}"):
-            p.add(where, f"metrics_listen {listen} is not the metrics port {ports['metrics']}")
-        ann = w["spec"]["template"].get("metadata", {}).get("annotations", {})
-        if ann.get("prometheus.io/scrape") != "true" or ann.get("prometheus.io/port") != str(ports.get("metrics")):
-            p.add(where, "the pod template lacks prometheus.io/scrape and prometheus.io/port of the metrics port")
-        # SIGTERM comes after the preStop; the calls in flight then get prrd's grace period.
-        grace = seconds(env.get("PRRD_GRACE_PERIOD_SECS") or config.get("grace_period_secs", 10))
-        pre = c.get("lifecycle", {}).get("preStop", {}).get("exec", {}).get("command", [])
-        pause = seconds(pre[1]) if len(pre) == 2 and pre[0] == "sleep" else PRESTOP_FALLBACK
-        total = spec.get("terminationGracePeriodSeconds", 30)
-        if grace is None or total <= pause + grace:
-            p.add(where, f"terminationGracePeriodSeconds {total} is not above the preStop {pause} s plus grace_period_secs {grace}")
-        want_image = "prrd-serve" if role == "serve" else "prrd-train"
-        for cc in spec.get("containers", []) + spec.get("initContainers", []):
-            if image_name(cc.get("image", "")) != want_image:
-                p.add(where, f"container {cc['name']} runs {cc.get('image')}, not the {want_image} image")
-        res = c.get("resources", {})
-        if not res.get("requests", {}).get("cpu") or not res.get("limits", {}).get("memory"):
-            p.add(where, "container prrd lacks a CPU request or a memory limit")
-        # Every token file the config names is on a mounted volume.
-        mounts = [m["mountPath"].rstrip("/") + "/" for m in c.get("volumeMounts", [])]
-        for k in ("admin_token_file", "policy_token_file", "env_token_file", "tls_cert", "tls_key"):
-            f = config.get(k) or env.get("PRRD_" + k.upper())
-            if f and not any(f.startswith(m) for m in mounts):
-                p.add(where, f"{k} {f} is on no mounted volume")
-
-    for d in serve:
-        where = f"{name}: Deployment {d['metadata']['name']}"
-        ru = d["spec"].get("strategy", {}).get("rollingUpdate", {})
-        if d["spec"].get("strategy", {}).get("type") != "RollingUpdate" or ru.get("maxUnavailable") != 0:
-            p.add(where, "the rollout must be RollingUpdate with maxUnavailable 0")
-        hpas = [h for h in by_kind.get("HorizontalPodAutoscaler", [])
-                if h["spec"]["scaleTargetRef"].get("kind") == "Deployment"
-                and h["spec"]["scaleTargetRef"].get("name") == d["metadata"]["name"]]
-        if len(hpas) != 1:
-            p.add(where, f"wants one HorizontalPodAutoscaler, has {len(hpas)}")
+        handlers = [h for h in ("grpc", "httpGet", "tcpSocket", "exec") if h in probe]
+        if len(handlers) != 1:
+            p.add(where, f"{kind} has {len(handlers)} handlers {handlers}; a probe takes one")
+        elif tls:
+            # Kubelet's gRPC probe speaks plaintext: against a TLS listener it always fails.
+            want = "/livez" if kind == "livenessProbe" else "/readyz"
+            h = probe.get("httpGet")
+            if h is None:
+                p.add(where, f"{kind} is {handlers[0]}, but the gRPC port serves TLS: use httpGet {want} on the metrics port")
+            elif h.get("path") != want or h.get("port") not in ("metrics", ports.get("metrics")):
+                p.add(where, f"{kind} gets {h.get('path')} on port {h.get('port')}, not {want} on the metrics port")
         else:
-            h = hpas[0]
-            if h["apiVersion"] != "autoscaling/v2" or not any(
-                m.get("type") == "Resource" and m.get("resource", {}).get("name") == "cpu" for m in h["spec"].get("metrics", [])
-            ):
-                p.add(f"{name}: HorizontalPodAutoscaler {h['metadata']['name']}", "does not scale on CPU (autoscaling/v2)")
-            if "replicas" in d["spec"]:
-                p.add(where, "sets spec.replicas, which every apply would reset under its HPA")
-        labels = d["spec"]["template"]["metadata"]["labels"]
-        selects = lambda sel: sel and all(labels.get(k) == v for k, v in sel.items())
-        if not any(selects(b["spec"]["selector"].get("matchLabels")) for b in by_kind.get("PodDisruptionBudget", [])):
-            p.add(where, "no PodDisruptionBudget selects its pods")
-        services = [s for s in by_kind.get("Service", []) if selects(s["spec"].get("selector"))]
-        if not any(s["spec"].get("clusterIP") == "None" for s in services):
-            p.add(where, "no headless Service (clusterIP: None) selects its pods")
-        if not any(s["spec"].get("clusterIP") != "None" for s in services):
-            p.add(where, "no ClusterIP Service selects its pods")
-    for s in train:
-        where = f"{name}: StatefulSet {s['metadata']['name']}"
-        if s["spec"].get("replicas") != 1:
-            p.add(where, f"has {s['spec'].get('replicas')} replicas: the trainer owns its data folder, exactly 1")
-        c = next((c for c in pod_spec(s).get("containers", []) if c.get("name") == "prrd"), {})
-        data = opt(c.get("args", []), "--data-dir")
-        claims = {t["metadata"]["name"] for t in s["spec"].get("volumeClaimTemplates", [])}
-        if not any(m["name"] in claims and m["mountPath"].rstrip("/") == str(data).rstrip("/") for m in c.get("volumeMounts", [])):
-            p.add(where, f"--data-dir {data} is not a volumeClaimTemplate's mount")
+            g = probe.get("grpc")
+            if g is None:
+                p.add(where, f"{kind} is {handlers[0]}, not kubelet's gRPC probe on grpc.health.v1")
+            elif g.get("port") != ports.get("grpc") or g.get("service") != "":
+                p.add(where, f"{kind} probes port {g.get('port')} service {g.get('service')!r}, not the grpc port {ports.get('grpc')} service ''")
 
-    # The serving image is the lean build: its stage copies the prrd that the builder built with
-    # the `train` feature off, and no libtorch or MuJoCo.
-    stages, current = {}, None
+
+def check_workload(where, w, role, table, configs, cm_data, p):
+    """The prrd container of a serving Deployment or the trainer's StatefulSet."""
+    flags, variables, _ = table
+    spec = pod_spec(w)
+    prrd = [c for c in spec.get("containers", []) if c.get("name") == "prrd"]
+    if len(prrd) != 1:
+        p.add(where, "has no container `prrd`")
+        return
+    c = prrd[0]
+    args = c.get("args", [])
+    if opt(args, "--role") != role:
+        p.add(where, f"container prrd runs `--role {opt(args, '--role')}`, not `--role {role}`")
+    for a in args:
+        if a.startswith("--") and a.split("=", 1)[0] not in flags:
+            p.add(where, f"flag `{a.split('=', 1)[0]}` is not in docs/configuration.md's table")
+    env = {e["name"]: e.get("value") for e in c.get("env", [])}
+    for ef in c.get("envFrom", []):
+        ref = ef.get("configMapRef", {}).get("name")
+        if ref is not None:
+            if ref not in cm_data:
+                p.add(where, f"envFrom names ConfigMap {ref}, which is not rendered")
+            env.update(cm_data.get(ref, {}))
+    for var in env:
+        if var.startswith("PRRD_") and var not in variables:
+            p.add(where, f"variable `{var}` is not in docs/configuration.md's table")
+    # The config file prrd reads, from its mounted ConfigMap.
+    config, path = None, opt(args, "--config")
+    for m in c.get("volumeMounts", []) if path else []:
+        vol = next((v for v in spec.get("volumes", []) if v["name"] == m["name"]), {})
+        mount = m["mountPath"].rstrip("/") + "/"
+        if vol.get("configMap") and path.startswith(mount):
+            config = configs.get((vol["configMap"]["name"], path[len(mount) :]))
+    if path and config is None:
+        p.add(where, f"--config {path} is not a TOML key of a mounted ConfigMap")
+    config = config or {}
+    ports = {pt.get("name"): pt["containerPort"] for pt in c.get("ports", [])}
+    tls = bool(opt(args, "--tls-cert") or env.get("PRRD_TLS_CERT") or config.get("tls_cert"))
+    check_probes(where, c, ports, tls, p)
+    listen = config.get("metrics_listen") or env.get("PRRD_METRICS_LISTEN")
+    if listen and ports.get("metrics") and not str(listen).endswith(f":{ports['metrics']}"):
+        p.add(where, f"metrics_listen {listen} is not the metrics port {ports['metrics']}")
+    ann = w["spec"]["template"].get("metadata", {}).get("annotations", {})
+    if ann.get("prometheus.io/scrape") != "true" or ann.get("prometheus.io/port") != str(ports.get("metrics")):
+        p.add(where, "the pod template lacks prometheus.io/scrape and prometheus.io/port of the metrics port")
+    # SIGTERM comes after the preStop; the calls in flight then get prrd's grace period.
+    grace = seconds(env.get("PRRD_GRACE_PERIOD_SECS") or config.get("grace_period_secs", 10))
+    pre = c.get("lifecycle", {}).get("preStop", {}).get("exec", {}).get("command", [])
+    pause = seconds(pre[1]) if len(pre) == 2 and pre[0] == "sleep" else 0.0
+    total = spec.get("terminationGracePeriodSeconds", 30)
+    if grace is None or pause is None or total <= pause + grace:
+        p.add(where, f"terminationGracePeriodSeconds {total} is not above the preStop {pause} s plus grace_period_secs {grace}")
+    want_image = f"prrd-{role}"
+    for cc in spec.get("containers", []) + spec.get("initContainers", []):
+        if image_name(cc.get("image", "")) != want_image:
+            p.add(where, f"container {cc['name']} runs {cc.get('image')}, not the {want_image} image")
+    res = c.get("resources", {})
+    if not res.get("requests", {}).get("cpu") or not res.get("limits", {}).get("memory"):
+        p.add(where, "container prrd lacks a CPU request or a memory limit")
+    # Every file the config names is on a mounted volume.
+    mounts = [m["mountPath"].rstrip("/") + "/" for m in c.get("volumeMounts", [])]
+    for k in ("admin_token_file", "policy_token_file", "env_token_file", "tls_cert", "tls_key"):
+        f = config.get(k) or env.get("PRRD_" + k.upper())
+        if f and not any(f.startswith(m) for m in mounts):
+            p.add(where, f"{k} {f} is on no mounted volume")
+
+
+def check_serving(where, d, by_kind, p):
+    """Rollout, HPA, PDB and Services of the serving Deployment."""
+    strategy = d["spec"].get("strategy", {})
+    if strategy.get("type") != "RollingUpdate" or strategy.get("rollingUpdate", {}).get("maxUnavailable") != 0:
+        p.add(where, "the rollout must be RollingUpdate with maxUnavailable 0")
+    target = {"kind": "Deployment", "name": d["metadata"]["name"]}
+    hpas = [h for h in by_kind.get("HorizontalPodAutoscaler", [])
+            if all(h["spec"]["scaleTargetRef"].get(k) == v for k, v in target.items())]
+    if len(hpas) != 1:
+        p.add(where, f"wants one HorizontalPodAutoscaler, has {len(hpas)}")
+    else:
+        metrics = hpas[0]["spec"].get("metrics", [])
+        if hpas[0]["apiVersion"] != "autoscaling/v2" or not any(
+            m.get("type") == "Resource" and m.get("resource", {}).get("name") == "cpu" for m in metrics
+        ):
+            p.add(f"{where}: its HorizontalPodAutoscaler", "does not scale on CPU (autoscaling/v2)")
+        if "replicas" in d["spec"]:
+            p.add(where, "sets spec.replicas, which every apply would reset under its HPA")
+    labels = d["spec"]["template"]["metadata"]["labels"]
+
+    def selects(sel):
+        return bool(sel) and all(labels.get(k) == v for k, v in sel.items())
+
+    if not any(selects(b["spec"]["selector"].get("matchLabels")) for b in by_kind.get("PodDisruptionBudget", [])):
+        p.add(where, "no PodDisruptionBudget selects its pods")
+    services = [s for s in by_kind.get("Service", []) if selects(s["spec"].get("selector"))]
+    if not any(s["spec"].get("clusterIP") == "None" for s in services):
+        p.add(where, "no headless Service (clusterIP: None) selects its pods")
+    if not any(s["spec"].get("clusterIP") != "None" for s in services):
+        p.add(where, "no ClusterIP Service selects its pods")
+
+
+def check_trainer(where, s, p):
+    """One trainer, its data folder on a volumeClaimTemplate."""
+    if s["spec"].get("replicas") != 1:
+        p.add(where, f"has {s['spec'].get('replicas')} replicas: the trainer owns its data folder, exactly 1")
+    c = next((c for c in pod_spec(s).get("containers", []) if c.get("name") == "prrd"), {})
+    data = str(opt(c.get("args", []), "--data-dir")).rstrip("/")
+    claims = {t["metadata"]["name"] for t in s["spec"].get("volumeClaimTemplates", [])}
+    if not any(m["name"] in claims and m["mountPath"].rstrip("/") == data for m in c.get("volumeMounts", [])):
+        p.add(where, f"--data-dir {data} is not a volumeClaimTemplate's mount")
+
+
+def check_rendered(name, objs, table, p):
+    by_kind = {}
+    for o in objs:
+        by_kind.setdefault(o["kind"], []).append(o)
+    configs, cm_data = check_objects(name, by_kind, table[2], p)
+    workloads = by_kind.get("Deployment", []) + by_kind.get("StatefulSet", [])
+    for role, kind in (("serve", "Deployment"), ("train", "StatefulSet")):
+        found = [w for w in workloads if component(w) == role]
+        if len(found) != 1 or found[0]["kind"] != kind:
+            p.add(name, f"wants one {kind} of component {role}, has {[(w['kind'], w['metadata']['name']) for w in found]}")
+        for w in found:
+            where = f"{name}: {w['kind']} {w['metadata']['name']}"
+            check_workload(where, w, role, table, configs, cm_data, p)
+            if w["kind"] == "Deployment":
+                check_serving(where, w, by_kind, p)
+            else:
+                check_trainer(where, w, p)
+
+
+def check_containerfile(containerfile, p):
+    """The serving image is the lean build: its stages copy the prrd that the builder built with
+    the `train` feature off, and no libtorch or MuJoCo."""
+    stages, parent, current = {}, {}, None
     for line in containerfile.read_text().splitlines():
-        m = re.match(r"\s*FROM\s+\S+(?:\s+AS\s+(\S+))?", line, re.I)
+        m = re.match(r"\s*FROM\s+(\S+)(?:\s+AS\s+(\S+))?", line, re.I)
         if m:
-            current = (m.group(1) or "").lower()
-            stages[current] = []
+            current = (m.group(2) or "").lower()
+            stages[current], parent[current] = [], m.group(1).lower()
         elif current is not None:
             stages[current].append(line)
-    builder = "\n".join(stages.get("builder", []))
-    serve_stage = "\n".join(stages.get("serve", []))
+    serve, stage = [], "serve"
+    while stage in stages:
+        serve += stages[stage]
+        stage = parent[stage]
+    serve, builder = "\n".join(serve), "\n".join(stages.get("builder", []))
     if "--no-default-features" not in builder or "/out/serve/" not in builder:
         p.add(containerfile.name, "the builder stage does not build the lean prrd (--no-default-features) into /out/serve/")
-    if "/out/serve/" not in serve_stage or re.search(r"libtorch|mujoco", serve_stage, re.I):
-        p.add(containerfile.name, "the serve stage does not take the lean prrd from /out/serve/, or carries libtorch or MuJoCo")
+    if "/out/serve/" not in serve or re.search(r"libtorch|mujoco", serve, re.I):
+        p.add(containerfile.name, "the serve image does not take the lean prrd from /out/serve/, or carries libtorch or MuJoCo")
 
 
 def check(root, only=None):
@@ -297,7 +320,8 @@ def check(root, only=None):
         if objs is None:
             p.add(name, f"kubectl kustomize failed: {err}")
             continue
-        check_rendered(name, objs, table, root / "deploy" / "Containerfile", p)
+        check_rendered(name, objs, table, p)
+    check_containerfile(root / "deploy" / "Containerfile", p)
     return dirs, p
 
 
@@ -320,6 +344,9 @@ PLANTS = [
      "readinessProbe is grpc, but the gRPC port serves TLS"),
     ("deploy/kubernetes/overlays/production/tls.yaml", "          livenessProbe:\n            grpc: null\n",
      "          livenessProbe:\n", "livenessProbe has 2 handlers"),
+    ("deploy/kubernetes/base/serve-deployment.yaml", "  revisionHistoryLimit: 5\n", "  revisionHistoryLimit: 5\n  replicas: 3\n",
+     "sets spec.replicas"),
+    ("deploy/kubernetes/base/serve-services.yaml", "  clusterIP: None\n", "", "no headless Service"),
     ("deploy/kubernetes/base/secrets/env.token", "placeholder", "d2f1c0ffee", "`env.token` is not a placeholder"),
     ("deploy/Containerfile", "--no-default-features", "--features train", "does not build the lean prrd"),
 ]

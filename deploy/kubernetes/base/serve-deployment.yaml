@@ -117,6 +117,9 @@ spec:
             - {name: config, mountPath: /etc/prrd/config, readOnly: true}
             - {name: tokens, mountPath: /run/prrd/tokens, readOnly: true}
             - {name: cache, mountPath: /var/cache/prrd}
+            # HOME, where prrd's default state folder is: writable under the read-only root, and
+            # nothing in it outlives the pod (a serving replica keeps no state).
+            - {name: home, mountPath: /var/lib/prrd}
       volumes:
         - name: config
           configMap:
@@ -129,3 +132,5 @@ spec:
           emptyDir: {medium: Memory, sizeLimit: 1Mi}
         - name: cache
           emptyDir: {sizeLimit: 1Gi}
+        - name: home
+          emptyDir: {sizeLimit: 64Mi}

@@ -74,7 +74,10 @@ spec:
           imagePullPolicy: IfNotPresent
           args: ["serve", "--role", "serve", "--config", "/etc/prrd/config/prrd.toml"]
           env:
-            # The repository's fetched versions and any scratch files go to the cache volume.
+            # The local mirror of the repository: each version is fetched here, checked against
+            # its manifest's sha256 and served from here. It is rebuilt from the store at start.
+            - {name: PRRD_MODELS_CACHE, value: /var/cache/prrd/models}
+            # Scratch files, under the read-only root.
             - {name: TMPDIR, value: /var/cache/prrd}
           envFrom:
             - configMapRef: {name: prrd-repository}

@@ -64,6 +64,9 @@ spec:
           imagePullPolicy: IfNotPresent
           args: ["serve", "--role", "train", "--config", "/etc/prrd/config/prrd.toml", "--data-dir", "/var/lib/prrd"]
           env:
+            # The trainer sweeps the repository at start and then this often: version folders that
+            # never got their manifest (an upload a kill interrupted), older than this, go.
+            - {name: PRRD_REPOSITORY_SWEEP_AFTER, value: 1h}
             - {name: TMPDIR, value: /var/cache/prrd}
           envFrom:
             - configMapRef: {name: prrd-repository}

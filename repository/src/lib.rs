@@ -207,6 +207,20 @@ impl Repository {
         })
     }
 
+    /// The manifest of `model` version `version` as stored, unchecked, or `None` when the version
+    /// has none (not committed, or gone): one GET. For a writer looking for its own version.
+    pub async fn manifest(&self, model: &str, version: u32) -> Result<Option<Bytes>> {
+        validate_name(model).map_err(|reason| Error::InvalidName { name: model.into(), reason })?;
+        let v = VersionRef { model: model.into(), version };
+        let max = self.options.max_file_bytes;
+        match self.store.get(&v.path(MANIFEST), max).await? {
+            Got::Missing => Ok(None),
+            got => got.bytes("the manifest", max).map(Some).map_err(|reason| {
+                Error::Refused(Refusal { model: model.into(), version, object: self.store.url(&v.path(MANIFEST)), reason })
+            }),
+        }
+    }
+
     /// Downloads `model` version `version` into the new folder `dest`: everything goes into a
     /// temporary sibling `.tmp-fetch-*`, every module file is checked against the manifest's
     /// SHA-256, and the folder is renamed to `dest` only then. A version that is not committed or

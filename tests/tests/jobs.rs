@@ -32,7 +32,7 @@ fn key_env(keys: u32) -> pb::Environment {
 }
 
 /// A residual transfer of the test model to key=3.
-fn transfer(episodes: u64, seed: u64) -> pb::SubmitJobRequest {
+pub(crate) fn transfer(episodes: u64, seed: u64) -> pb::SubmitJobRequest {
     pb::SubmitJobRequest {
         kind: pb::JobKind::TransferResidual as i32,
         base_model: SHIPPED.into(),
@@ -51,11 +51,11 @@ fn transfer_as(task: &str, episodes: u64, seed: u64) -> pb::SubmitJobRequest {
     pb::SubmitJobRequest { task: task.into(), ..transfer(episodes, seed) }
 }
 
-fn training(d: &TestDaemon) -> TrainingClient<AuthedChannel> {
+pub(crate) fn training(d: &TestDaemon) -> TrainingClient<AuthedChannel> {
     TrainingClient::new(d.admin_channel())
 }
 
-fn config(data: &Path) -> impl FnOnce(&mut ServeConfig) {
+pub(crate) fn config(data: &Path) -> impl FnOnce(&mut ServeConfig) {
     let data = data.to_path_buf();
     move |c: &mut ServeConfig| {
         c.auth.admin_token_file = data.join(prr_server::api::auth::ADMIN_TOKEN_FILE);
@@ -63,12 +63,12 @@ fn config(data: &Path) -> impl FnOnce(&mut ServeConfig) {
     }
 }
 
-async fn submit(d: &TestDaemon, r: pb::SubmitJobRequest) -> Result<String, tonic::Status> {
+pub(crate) async fn submit(d: &TestDaemon, r: pb::SubmitJobRequest) -> Result<String, tonic::Status> {
     Ok(training(d).submit_job(r).await?.into_inner().id)
 }
 
 /// Waits (at most a minute) until the job satisfies `done`.
-async fn wait_until(d: &TestDaemon, id: &str, done: impl Fn(&pb::Job) -> bool) -> pb::Job {
+pub(crate) async fn wait_until(d: &TestDaemon, id: &str, done: impl Fn(&pb::Job) -> bool) -> pb::Job {
     let until = Instant::now() + Duration::from_secs(120);
     loop {
         let j = training(d).get_job(pb::GetJobRequest { id: id.into() }).await.expect("GetJob").into_inner();
@@ -80,11 +80,11 @@ async fn wait_until(d: &TestDaemon, id: &str, done: impl Fn(&pb::Job) -> bool) -
     }
 }
 
-fn state(j: &pb::Job) -> pb::JobState {
+pub(crate) fn state(j: &pb::Job) -> pb::JobState {
     pb::JobState::try_from(j.state).unwrap_or(pb::JobState::Unspecified)
 }
 
-fn ended(j: &pb::Job) -> bool {
+pub(crate) fn ended(j: &pb::Job) -> bool {
     matches!(state(j), pb::JobState::Succeeded | pb::JobState::Failed | pb::JobState::Cancelled)
 }
 
@@ -175,7 +175,7 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     }
     // The store has the history.
     let id: u64 = r.id.parse().unwrap();
-    let events: Vec<String> = d.state.jobs.events(id).unwrap().into_iter().map(|e| e.1).collect();
+    let events: Vec<String> = d.state.jobs.as_ref().expect("role all runs jobs").events(id).unwrap().into_iter().map(|e| e.1).collect();
     let name = job_state::name;
     assert_eq!(events.first().map(String::as_str), Some(name(pb::JobState::Queued)));
     assert!(events.iter().any(|s| s == name(pb::JobState::Running)), "{events:?}");
@@ -213,7 +213,7 @@ async fn a_restart_resumes_the_job_from_its_checkpoint_exactly() {
     // Past a few checkpoints (every 200 ms in tests), then a clean shutdown mid-job.
     wait_until(&d, &id, |j| j.progress.as_ref().is_some_and(|p| p.episodes >= 60)).await;
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let mid = d.state.jobs.get(n).unwrap();
+    let mid = d.state.jobs.as_ref().expect("role all runs jobs").get(n).unwrap();
     assert_eq!(mid.state, State::Running, "still running when the daemon stops: make the budget larger");
     d.stop().await.unwrap();
     let d = TestDaemon::start(root.path(), config(data.path())).await;
@@ -221,7 +221,7 @@ async fn a_restart_resumes_the_job_from_its_checkpoint_exactly() {
     assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
     assert_eq!(j.resumes, 1);
     assert_eq!(j.result_version, 2);
-    let events: Vec<String> = d.state.jobs.events(n).unwrap().into_iter().map(|e| e.2).collect();
+    let events: Vec<String> = d.state.jobs.as_ref().expect("role all runs jobs").events(n).unwrap().into_iter().map(|e| e.2).collect();
     assert!(events.iter().any(|e| e.contains("interrupted by shutdown")), "{events:?}");
     assert!(events.iter().any(|e| e.contains("resumes from its checkpoint")), "{events:?}");
     // The same job without interruption trains the very same residual and weights. (Its base,
@@ -298,7 +298,7 @@ async fn a_job_the_daemon_died_during_too_often_is_held_until_resumed() {
     let j = wait_until(&d, &other, ended).await;
     assert_eq!(state(&j), pb::JobState::Succeeded, "below the limit it runs again: {j:?}");
     assert!(started.elapsed() >= Duration::from_secs(1), "no backoff");
-    let events = |id: &str| d.state.jobs.events(id.parse().unwrap()).unwrap();
+    let events = |id: &str| d.state.jobs.as_ref().expect("role all runs jobs").events(id.parse().unwrap()).unwrap();
     assert!(events(&other).iter().any(|e| e.2.contains("queued after a restart")), "{:?}", events(&other));
     // Not resumed by itself; ResumeJob refuses a job that is not held.
     tokio::time::sleep(Duration::from_millis(500)).await;
@@ -734,7 +734,7 @@ async fn an_acquisition_resumes_in_its_phase_after_a_restart() {
     // Stop in the second phase (L1.1), after its first checkpoints.
     wait_until(&d, &id, |j| j.progress.as_ref().is_some_and(|p| p.phase == 1 && p.episodes >= 40)).await;
     tokio::time::sleep(Duration::from_millis(400)).await;
-    assert_eq!(d.state.jobs.get(id.parse().unwrap()).unwrap().state, State::Running);
+    assert_eq!(d.state.jobs.as_ref().expect("role all runs jobs").get(id.parse().unwrap()).unwrap().state, State::Running);
     d.stop().await.unwrap();
     let d = TestDaemon::start(root.path(), config(data.path())).await;
     let j = wait_until(&d, &id, ended).await;

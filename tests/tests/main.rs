@@ -15,6 +15,7 @@ mod models;
 mod policy;
 mod process;
 mod reload;
+mod repository;
 mod remote;
 mod remote_recovery;
 mod shutdown;

@@ -134,7 +134,7 @@ impl Drop for Prrd {
     }
 }
 
-fn http_get(addr: &str, path: &str) -> String {
+pub(crate) fn http_get(addr: &str, path: &str) -> String {
     let mut s = TcpStream::connect(addr).expect("metrics endpoint connects");
     s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
     write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").unwrap();
@@ -224,6 +224,10 @@ fn configuration_errors_exit_64() {
         ["serve", "--models", &models, "--max-action-streams", "0"].map(String::from).to_vec(),
         ["serve", "--models", &models, "--max-action-streams-per-connection", "300"].map(String::from).to_vec(),
         ["serve", "--models", &models, "--max-model-file-mb", "0"].map(String::from).to_vec(),
+        // Object-store repositories: no bucket, an unknown scheme.
+        ["serve", "--models", "s3://"].map(String::from).to_vec(),
+        ["serve", "--models", "ftp://host/models", "--role", "serve"].map(String::from).to_vec(),
+        ["serve", "--role", "replica"].map(String::from).to_vec(),
     ];
     for args in cases {
         let out = prrd()
@@ -234,8 +238,14 @@ fn configuration_errors_exit_64() {
             .env_remove("PRRD_CONFIG")
             .output()
             .expect("prrd runs");
-        assert_eq!(out.status.code(), Some(64), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(64), "{args:?}: {stderr}");
         assert!(!out.stderr.is_empty(), "{args:?} says nothing");
+        // A repository URL's fault is named.
+        for (url, says) in [("s3://", "no bucket"), ("ftp://host/models", "unknown scheme `ftp://`")] {
+            let named = stderr.contains(url) && stderr.contains(says);
+            assert!(!args.iter().any(|a| a == url) || named, "{url}: {stderr}");
+        }
     }
     // PRRD_* variables are read, and beat the file.
     let good_toml = data.path().join("good.toml");

@@ -1,7 +1,8 @@
 //! A tower layer around every gRPC call: counts calls by method and status code (also those
 //! tonic answers itself, like oversize messages), times unary calls, tracks the calls in flight
 //! for draining, refuses new application calls while the daemon shuts down, and refuses calls
-//! without the token they need (`api::auth`) with UNAUTHENTICATED. It also counts each call on
+//! without the token they need (`api::auth`) with UNAUTHENTICATED, and calls to a service the
+//! daemon's role does not run with UNIMPLEMENTED naming the role. It also counts each call on
 //! its connection (`api::transport`), which is not idle while a call lasts. Refusals are answered
 //! through `api::status`, like every other error.
 use std::future::Future;
@@ -18,6 +19,7 @@ use tonic::codegen::Bytes;
 use crate::api::auth::Auth;
 use crate::api::status::ApiError;
 use crate::api::transport::{CallGuard, ConnInfo};
+use crate::config::Role;
 use crate::telemetry::metrics::{Metrics, STREAM_ACTIONS};
 
 /// The job-watching stream.
@@ -213,12 +215,18 @@ pub struct RpcLayer {
     metrics: Arc<Metrics>,
     calls: Arc<Calls>,
     auth: Option<Arc<Auth>>,
+    role: Role,
 }
 
 impl RpcLayer {
     /// A layer recording into `metrics` and tracking `calls`; every call is open.
     pub fn new(metrics: Arc<Metrics>, calls: Arc<Calls>) -> Self {
-        RpcLayer { metrics, calls, auth: None }
+        RpcLayer { metrics, calls, auth: None, role: Role::All }
+    }
+
+    /// Answers calls to the services `role` does not run with UNIMPLEMENTED, naming the role.
+    pub fn with_role(self, role: Role) -> Self {
+        RpcLayer { role, ..self }
     }
 
     /// Checks every call's token with `auth`.
@@ -230,7 +238,13 @@ impl RpcLayer {
 impl<S> tower::Layer<S> for RpcLayer {
     type Service = Rpc<S>;
     fn layer(&self, inner: S) -> Rpc<S> {
-        Rpc { inner, metrics: self.metrics.clone(), calls: self.calls.clone(), auth: self.auth.clone() }
+        Rpc {
+            inner,
+            metrics: self.metrics.clone(),
+            calls: self.calls.clone(),
+            auth: self.auth.clone(),
+            role: self.role,
+        }
     }
 }
 
@@ -241,6 +255,7 @@ pub struct Rpc<S> {
     metrics: Arc<Metrics>,
     calls: Arc<Calls>,
     auth: Option<Arc<Auth>>,
+    role: Role,
 }
 
 type BoxFuture<T> = Pin<Box<dyn Future<Output = T> + Send>>;
@@ -273,15 +288,17 @@ where
             _in_flight: None,
             _on_connection: ConnInfo::of(req.extensions()).map(|c| c.call()),
         };
-        let refusal = match &self.auth {
-            Some(auth) => auth.check_http(path, req.headers()).err().map(ApiError::from),
+        let service = path.split('/').next().unwrap_or_default();
+        let refusal = self.role.refusal(service).map(Status::unimplemented);
+        let refusal = refusal.or_else(|| match &self.auth {
+            Some(auth) => auth.check_http(path, req.headers()).err().map(|e| Status::from(ApiError::from(e))),
             None => None,
-        };
-        let refusal = refusal.or_else(|| {
-            (application && self.calls.draining.load(Ordering::SeqCst)).then_some(ApiError::ShuttingDown { hint: "" })
         });
-        if let Some(refusal) = refusal {
-            let status = Status::from(refusal);
+        let refusal = refusal.or_else(|| {
+            (application && self.calls.draining.load(Ordering::SeqCst))
+                .then(|| Status::from(ApiError::ShuttingDown { hint: "" }))
+        });
+        if let Some(status) = refusal {
             recorder.code = CODE_NAMES.get(status.code() as usize).copied();
             let response = status.into_http::<tonic::body::Body>();
             let (parts, body) = response.into_parts();

@@ -8,11 +8,15 @@ use tonic::{Request, Response, Status};
 use crate::api::convert::models::Manifest;
 use crate::api::convert::required;
 use crate::serving::registry::Registry;
+use crate::serving::repository::Mirror;
 
-/// The Models service.
+/// The Models service. Its calls act on this daemon alone: each serving replica of a shared
+/// repository loads and unloads on its own.
 pub struct ModelsApi {
     /// The served models.
     pub registry: Arc<Registry>,
+    /// The mirror of an object-store repository, which ReloadModel polls first.
+    pub mirror: Option<Arc<Mirror>>,
 }
 
 fn name_of(name: String) -> Result<String, Status> {
@@ -58,6 +62,12 @@ impl Models for ModelsApi {
     ) -> Result<Response<pb::ReloadModelResponse>, Status> {
         let r = request.into_inner();
         let name = (!r.name.is_empty()).then_some(r.name);
+        if let Some(mirror) = &self.mirror {
+            mirror
+                .sync()
+                .await
+                .map_err(|e| Status::unavailable(format!("cannot poll the model repository: {e}")))?;
+        }
         let statuses = self.registry.rescan(name.as_deref()).await?;
         Ok(Response::new(pb::ReloadModelResponse { models: statuses.into_iter().map(Into::into).collect() }))
     }

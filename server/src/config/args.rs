@@ -15,6 +15,7 @@ use std::path::PathBuf;
 use clap::Args;
 use serde::{Deserialize, Serialize};
 
+use super::Role;
 use super::check::ConfigError;
 use super::duration::{Micros, Millis, NeedsUnit, Secs};
 use crate::telemetry::logging::LogFormat;
@@ -33,9 +34,31 @@ pub struct ServeArgs {
     /// gRPC listen address [default: 127.0.0.1:50051].
     #[arg(long, env = "PRRD_LISTEN", value_name = "ADDR")]
     pub listen: Option<SocketAddr>,
-    /// Models root, laid out as `<name>/<version>/` [default: models].
-    #[arg(long, env = "PRRD_MODELS", value_name = "DIR")]
-    pub models: Option<PathBuf>,
+    /// Which services this prrd runs: `all` (every service), `serve` (Policy and Models; no job
+    /// store, no data folder) or `train` (Training and Environments; writes versions to the
+    /// repository). A call to a service the role does not run gets UNIMPLEMENTED [default: all].
+    #[arg(long, env = "PRRD_ROLE", value_name = "ROLE")]
+    pub role: Option<Role>,
+    /// Models root: a folder laid out as `<name>/<version>/`, or a model repository in object
+    /// storage, `s3://bucket/prefix` (`gs://`, `az://` with prr-server's `gcp`, `azure`
+    /// features), whose credentials and endpoint come from the standard variables (`AWS_*`)
+    /// [default: models].
+    #[arg(long, env = "PRRD_MODELS", value_name = "DIR|URL")]
+    pub models: Option<String>,
+    /// The local mirror of an object-store `--models`: versions are fetched into it, checked,
+    /// and served from it [default: <data_dir>/models-cache; with `--role serve` a fresh folder
+    /// in the system's temporary folder, removed at exit].
+    #[arg(long, env = "PRRD_MODELS_CACHE", value_name = "DIR")]
+    pub models_cache: Option<PathBuf>,
+    /// How often the models root is polled for new versions (an object store: one LIST when
+    /// nothing changed; a folder: a rescan, as SIGHUP does) [default: 5s].
+    #[arg(long, env = "PRRD_REPOSITORY_POLL_SECS", value_name = "SECS")]
+    pub repository_poll_secs: Option<Secs>,
+    /// How old an uncommitted version folder of an object-store repository (an interrupted
+    /// upload: no manifest) must be before the trainer's sweep removes it; the sweep runs at the
+    /// start and then every this long; 0 never sweeps [default: 1h].
+    #[arg(long, env = "PRRD_REPOSITORY_SWEEP_AFTER", value_name = "DURATION")]
+    pub repository_sweep_after: Option<NeedsUnit>,
     /// Folder for state the daemon writes (tokens, job store)
     /// [default: $XDG_STATE_HOME/prrd, else ~/.local/state/prrd].
     #[arg(long, env = "PRRD_DATA_DIR", value_name = "DIR")]

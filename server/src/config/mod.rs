@@ -9,6 +9,8 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use serde::{Deserialize, Serialize};
+
 pub mod args;
 pub mod check;
 pub mod duration;
@@ -36,14 +38,102 @@ pub const DEFAULT_MODELS: &str = "models";
 pub const DEFAULT_METRICS_LISTEN: &str = "127.0.0.1:9090";
 /// Default grace period for calls in flight at shutdown, in seconds.
 pub const DEFAULT_GRACE_PERIOD_SECS: f64 = 10.0;
+/// Default interval between polls of the models root (docs/serving.md gives the LIST cost).
+pub const DEFAULT_REPOSITORY_POLL: Duration = Duration::from_secs(5);
+/// Default age past which the trainer sweeps an uncommitted version folder.
+pub const DEFAULT_REPOSITORY_SWEEP_AFTER: Duration = Duration::from_secs(3600);
+/// The mirror's folder in the data folder, for roles `all` and `train`.
+pub const MODELS_CACHE: &str = "models-cache";
+
+/// Which services a prrd runs (`--role`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Every service: serving and training, as one daemon.
+    #[default]
+    All,
+    /// Policy and Models (and health): a serving replica, with no job store and no data folder.
+    Serve,
+    /// Training and Environments: runs jobs and writes their versions to the repository.
+    Train,
+}
+
+impl Role {
+    /// The flag's value: `all`, `serve` or `train`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::All => "all",
+            Role::Serve => "serve",
+            Role::Train => "train",
+        }
+    }
+
+    /// Whether this role serves Policy and Models.
+    pub fn serves(self) -> bool {
+        self != Role::Train
+    }
+
+    /// Whether this role runs jobs (Training and Environments).
+    pub fn trains(self) -> bool {
+        self != Role::Serve
+    }
+
+    /// Why a call to the gRPC service `service` (`prr.v1.Training`, ...) is not answered by this
+    /// role, or `None` when the role runs it. Health and reflection run in every role.
+    pub fn refusal(self, service: &str) -> Option<String> {
+        let (runs, elsewhere) = match service {
+            "prr.v1.Policy" | "prr.v1.Models" => (self.serves(), "serve or all"),
+            "prr.v1.Training" | "prr.v1.Environments" => (self.trains(), "train or all"),
+            _ => return None,
+        };
+        let name = service.trim_start_matches("prr.v1.");
+        (!runs).then(|| {
+            format!("this prrd runs --role {}: {name} is run by a prrd with --role {elsewhere}", self.as_str())
+        })
+    }
+}
+
+/// Where the models come from and how they are watched.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RepositoryConfig {
+    /// The object-store URL of `--models` (`s3://bucket/prefix`); `None`: the models root is a
+    /// plain folder, served in place.
+    pub url: Option<String>,
+    /// Interval between polls.
+    pub poll: Duration,
+    /// Age past which the trainer sweeps an uncommitted version; `None`: never.
+    pub sweep_after: Option<Duration>,
+    /// object_store options (`aws_endpoint`, ...) over the environment's, for embedding and
+    /// tests; no flag sets them (the `AWS_*` variables do).
+    pub store_options: Vec<(String, String)>,
+}
+
+impl Default for RepositoryConfig {
+    fn default() -> Self {
+        RepositoryConfig {
+            url: None,
+            poll: DEFAULT_REPOSITORY_POLL,
+            sweep_after: Some(DEFAULT_REPOSITORY_SWEEP_AFTER),
+            store_options: Vec::new(),
+        }
+    }
+}
 
 /// The resolved configuration of `prrd serve`.
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
+    /// The services this daemon runs.
+    pub role: Role,
     /// gRPC listen address.
     pub listen: SocketAddr,
-    /// Models root.
+    /// Models root the registry serves from: the folder of `--models`, or the mirror of its
+    /// object-store repository.
     pub models: PathBuf,
+    /// The repository behind the models root, and its polling.
+    pub repository: RepositoryConfig,
+    /// A folder the daemon creates and removes at exit, for what a `serve` replica writes (the
+    /// default mirror, the admin token when the data folder has none).
+    pub scratch: Option<PathBuf>,
     /// Folder for state the daemon writes.
     pub data_dir: PathBuf,
     /// Metrics address, or `None` when disabled.
@@ -77,8 +167,11 @@ impl ServeConfig {
     /// an ephemeral gRPC port and no metrics endpoint.
     pub fn for_tests(models: &Path, data_dir: &Path) -> Self {
         ServeConfig {
+            role: Role::All,
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             models: models.to_path_buf(),
+            repository: RepositoryConfig::default(),
+            scratch: None,
             data_dir: data_dir.to_path_buf(),
             metrics_listen: None,
             auth: AuthConfig {
@@ -131,8 +224,20 @@ impl ServeArgs {
             Some(d) => d,
             None => default_data_dir()?,
         };
+        let role = o.role.unwrap_or_default();
+        // A serving replica needs no data folder: what it must write goes into a fresh temporary
+        // folder instead, removed at exit.
+        let scratch = (role == Role::Serve).then(|| {
+            let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+            std::env::temp_dir().join(format!("prrd-serve-{}-{nanos}", std::process::id()))
+        });
+        let admin_token_file = match (o.admin_token_file, &scratch) {
+            (Some(f), _) => f,
+            (None, Some(scratch)) if !data_dir.join(ADMIN_TOKEN_FILE).exists() => scratch.join(ADMIN_TOKEN_FILE),
+            (None, _) => data_dir.join(ADMIN_TOKEN_FILE),
+        };
         let auth = AuthConfig {
-            admin_token_file: o.admin_token_file.unwrap_or_else(|| data_dir.join(ADMIN_TOKEN_FILE)),
+            admin_token_file,
             policy_token_file: o.policy_token_file,
             env_token_file: o.env_token_file,
         };
@@ -172,9 +277,20 @@ impl ServeArgs {
             max_action_streams: o.max_action_streams,
         })?;
         let loading = LoadingConfig::new(o.max_model_file_mb, o.keep_versions)?;
+        let (models, repository) = resolve_models(
+            scratch.as_deref(),
+            o.models.as_deref().unwrap_or(DEFAULT_MODELS),
+            o.models_cache,
+            &data_dir,
+            o.repository_poll_secs.map(|d| d.0),
+            o.repository_sweep_after.map(|d| d.0),
+        )?;
         Ok(ServeConfig {
+            role,
             listen,
-            models: o.models.unwrap_or_else(|| PathBuf::from(DEFAULT_MODELS)),
+            models,
+            repository,
+            scratch,
             data_dir,
             metrics_listen,
             auth,
@@ -190,6 +306,41 @@ impl ServeArgs {
             loading,
         })
     }
+}
+
+/// The models root and its repository from `--models` (a folder or an object-store URL),
+/// `--models-cache` and the polling options. The URL's scheme and bucket are checked here; the
+/// store is first asked at start.
+fn resolve_models(
+    scratch: Option<&Path>,
+    models: &str,
+    cache: Option<PathBuf>,
+    data_dir: &Path,
+    poll: Option<Duration>,
+    sweep_after: Option<Duration>,
+) -> Result<(PathBuf, RepositoryConfig), ConfigError> {
+    let poll = poll.unwrap_or(DEFAULT_REPOSITORY_POLL);
+    if poll.is_zero() {
+        return Err(ConfigError("repository_poll_secs must be more than 0".into()));
+    }
+    let sweep_after = sweep_after.map_or(Some(DEFAULT_REPOSITORY_SWEEP_AFTER), |d| Some(d).filter(|d| !d.is_zero()));
+    let mut repository = RepositoryConfig { url: None, poll, sweep_after, store_options: Vec::new() };
+    if !models.contains("://") {
+        if cache.is_some() {
+            return Err(ConfigError(format!(
+                "models_cache applies to an object-store --models (s3://...), not to the folder `{models}`"
+            )));
+        }
+        return Ok((PathBuf::from(models), repository));
+    }
+    crate::serving::repository::check_location(models)?;
+    repository.url = Some(models.trim_end_matches('/').to_string());
+    let root = match (cache, scratch) {
+        (Some(dir), _) => dir,
+        (None, Some(scratch)) => scratch.join(MODELS_CACHE),
+        (None, None) => data_dir.join(MODELS_CACHE),
+    };
+    Ok((root, repository))
 }
 
 /// `$XDG_STATE_HOME/prrd`, else `$HOME/.local/state/prrd`.
@@ -300,6 +451,51 @@ mod tests {
         let err = ServeArgs { config: Some(file), data_dir: Some(dir.clone()), ..ServeArgs::default() }.resolve();
         assert!(err.unwrap_err().0.contains("unknown field `config`"));
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn models_take_a_folder_or_an_object_store_url() {
+        let dir = PathBuf::from("/nonexistent/prrd-data");
+        let with = |role: Option<Role>, models: &str| {
+            ServeArgs { data_dir: Some(dir.clone()), role, models: Some(models.into()), ..ServeArgs::default() }
+                .resolve()
+        };
+        let c = with(None, "models").unwrap();
+        assert_eq!((c.role, c.models.as_path(), c.repository.url.as_deref()), (Role::All, Path::new("models"), None));
+        assert_eq!(c.repository.poll, DEFAULT_REPOSITORY_POLL);
+        let c = with(Some(Role::Train), "s3://studio/prod/").unwrap();
+        assert_eq!((c.repository.url.as_deref(), c.models), (Some("s3://studio/prod"), dir.join(MODELS_CACHE)));
+        // A serving replica mirrors into a temporary folder of its own, with its admin token.
+        let c = with(Some(Role::Serve), "s3://studio/prod").unwrap();
+        let scratch = c.scratch.clone().unwrap();
+        assert!(scratch.starts_with(std::env::temp_dir()), "{}", scratch.display());
+        assert_eq!((c.models, c.auth.admin_token_file), (scratch.join(MODELS_CACHE), scratch.join(ADMIN_TOKEN_FILE)));
+        let err = |models: &str| with(None, models).unwrap_err().0;
+        assert!(err("s3://").contains("no bucket"), "{}", err("s3://"));
+        assert!(err("s3:///prefix").contains("no bucket"), "{}", err("s3:///prefix"));
+        assert!(err("ftp://host/models").contains("unknown scheme `ftp://`"), "{}", err("ftp://host/models"));
+        let cache = ServeArgs {
+            data_dir: Some(dir.clone()),
+            models_cache: Some("cache".into()),
+            ..ServeArgs::default()
+        };
+        assert!(cache.resolve().unwrap_err().0.contains("models_cache applies to an object-store"));
+        let poll = ServeArgs { data_dir: Some(dir), repository_poll_secs: Some("0".parse().unwrap()), ..ServeArgs::default() };
+        assert!(poll.resolve().unwrap_err().0.contains("repository_poll_secs"));
+    }
+
+    #[test]
+    fn roles_refuse_the_services_they_do_not_run_naming_the_role() {
+        assert_eq!(Role::All.refusal("prr.v1.Training"), None);
+        assert_eq!(
+            Role::Serve.refusal("prr.v1.Training").unwrap(),
+            "this prrd runs --role serve: Training is run by a prrd with --role train or all"
+        );
+        assert!(Role::Serve.refusal("prr.v1.Environments").unwrap().contains("Environments"));
+        assert_eq!(Role::Serve.refusal("prr.v1.Policy"), None);
+        assert!(Role::Train.refusal("prr.v1.Policy").unwrap().contains("--role serve or all"));
+        assert!(Role::Train.refusal("prr.v1.Models").is_some());
+        assert_eq!(Role::Train.refusal("grpc.health.v1.Health"), None);
     }
 
     #[test]

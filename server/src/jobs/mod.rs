@@ -10,7 +10,9 @@
 //! SUCCEEDED drops a job's checkpoint. The model
 //! version is written atomically (a `.tmp-*` folder renamed into place); the version it will have
 //! is stored first, so that a restart between the rename and the final state change finds the
-//! version and marks the job done instead of training it again.
+//! version and marks the job done instead of training it again. With an object-store repository
+//! the version is published instead (`train`), which may give it a later number; a restart finds
+//! it in the synced mirror by the job's note, from the stored number on ([`recovery`]).
 //!
 //! Modules: [`spec`] (what a job is asked, validated), [`hyperparameters`] (resolved at
 //! submission and stored with the job), [`store`] (SQLite), [`progress`] (reports
@@ -50,6 +52,8 @@ use crate::telemetry::metrics::{JobStateLabels, Metrics};
 
 /// File name of the job store in the data folder.
 pub const STORE_FILE: &str = "jobs.sqlite3";
+/// Folder of the data folder where versions are saved before they are published.
+pub const STAGING: &str = "publishing";
 
 struct Entry {
     record: JobRecord,
@@ -95,6 +99,11 @@ pub struct Jobs {
     metrics: Arc<Metrics>,
     /// The remote environments: games attach to the jobs registered there.
     hub: Arc<Hub>,
+    /// The object-store repository new versions are published to (`None`: they are saved into
+    /// the models folder).
+    repository: Option<prr_repository::Repository>,
+    /// Where a version is saved before it is published.
+    staging: PathBuf,
 }
 
 /// Why a job's training stopped early.
@@ -126,14 +135,16 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 impl Jobs {
     /// Opens the job store in `data_dir`, recovers the jobs that were running, and starts the
-    /// pool; jobs on remote environments wait for games at `hub`. Must be called inside a tokio
-    /// runtime (new versions are registered through it).
+    /// pool; jobs on remote environments wait for games at `hub`; with a `repository`, new
+    /// versions are published to it (the registry's root is then its mirror, synced before).
+    /// Must be called inside a tokio runtime (new versions are registered through it).
     pub fn open(
         data_dir: &Path,
         registry: Arc<Registry>,
         metrics: Arc<Metrics>,
         config: JobsConfig,
         hub: Arc<Hub>,
+        repository: Option<prr_repository::Repository>,
     ) -> anyhow::Result<Arc<Jobs>> {
         let mut store = Store::open(&data_dir.join(STORE_FILE))?;
         let models_root = registry.root().to_path_buf();
@@ -181,6 +192,8 @@ impl Jobs {
             writing: Mutex::new(()),
             metrics,
             hub,
+            repository,
+            staging: data_dir.join(STAGING),
         });
         jobs.count_states(&lock(&jobs.inner));
         for i in 0..config.max_concurrent.max(1) {

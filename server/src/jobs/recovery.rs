@@ -72,10 +72,19 @@ pub(super) fn recover(
     // The games of the run before are gone with it.
     super::remote::no_games(record);
     if record.result_version > 0 {
-        let dir = artifact::version_dir(models_root, &record.result_model, record.result_version);
-        let written =
-            artifact::read_manifest(&dir).is_ok_and(|m| m.provenance.notes == job_note(record.id, &record.spec));
-        if written {
+        // The number stored is the one the job meant to write; a publish to a repository may
+        // have taken a later one (another writer had it), which the mirror holds after its sync.
+        let note = job_note(record.id, &record.spec);
+        let written = artifact::versions(models_root, &record.result_model)
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|v| *v >= record.result_version)
+            .find(|v| {
+                let dir = artifact::version_dir(models_root, &record.result_model, *v);
+                artifact::read_manifest(&dir).is_ok_and(|m| m.provenance.notes == note)
+            });
+        if let Some(version) = written {
+            record.result_version = version;
             record.state = State::Succeeded;
             record.finished_ms = Some(now_ms());
             store.update(record, Some("succeeded (its model version was written before the restart)"))?;

@@ -59,7 +59,7 @@ async fn a_panicking_job_fails_with_the_message_and_the_next_job_still_runs() {
     std::fs::create_dir_all(&data).unwrap();
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
-    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()))
+    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()), None)
         .unwrap();
     // Chosen before the submission: job ids start at 1 in a new store.
     PANICKING_JOB.store(1, Ordering::SeqCst);
@@ -197,7 +197,7 @@ async fn finished_jobs_are_deleted_with_their_history_after_the_retention() {
         let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
         let every = Duration::from_millis(50);
         let config = JobsConfig { retention, retention_check_every: every, ..JobsConfig::default() };
-        Jobs::open(&data, registry, metrics, config, crate::remote::Hub::new(Default::default())).unwrap()
+        Jobs::open(&data, registry, metrics, config, crate::remote::Hub::new(Default::default()), None).unwrap()
     };
     // Kept for ever (0): a finished job stays, also across a restart.
     let jobs = open(None);
@@ -253,7 +253,7 @@ fn interrupted_job(name: &str, overrides: serde_json::Value, edit: impl Fn(&mut 
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
     let config = JobsConfig { checkpoint_every: Duration::from_millis(20), ..JobsConfig::default() };
-    let jobs = Jobs::open(&data, registry, metrics, config, crate::remote::Hub::new(Default::default())).unwrap();
+    let jobs = Jobs::open(&data, registry, metrics, config, crate::remote::Hub::new(Default::default()), None).unwrap();
     // Job 1 may be made to panic by the test that runs in parallel: ours is job 2.
     let first = jobs.submit(jobs.validate(&scratch(&format!("{name}-first"))).unwrap()).unwrap();
     wait_final(&jobs, first.id);
@@ -284,7 +284,7 @@ fn reopened(dir: &Path, id: u64) -> (JobRecord, Option<f64>) {
     let (models, data) = (dir.join("models"), dir.join("data"));
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
-    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()))
+    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()), None)
         .unwrap();
     let record = wait_final(&jobs, id);
     jobs.shutdown(Duration::from_secs(10));

@@ -1,6 +1,7 @@
 //! What a job thread does with a job: trains it with the engine's algorithms (from its
 //! checkpoint, if it has one) and writes and serves its model version.
 use std::sync::atomic::AtomicBool;
+use std::time::Duration;
 
 use prr_engine::algo::{self, AcquireObserver, AcquireStart, PhaseTraining};
 use prr_engine::artifact::{self, Model, Provenance};
@@ -8,11 +9,16 @@ use prr_engine::evaluate;
 use prr_engine::ppo::{self, Budget, PpoConfig, TaskEnv};
 use prr_engine::stack::Stack;
 
+use crate::serving::repository::find_published;
+
 use super::progress::{JobProgress, RunningJob};
 use super::recovery::job_note;
 use super::spec::{JobSpec, Kind};
 use super::store::{Checkpoint, TaskEvaluation, now_ms};
 use super::{Jobs, Stop, lock};
+
+/// Publishes of a version tried before its job fails (1, 2, 4, 8 s apart).
+const PUBLISH_ATTEMPTS: u32 = 5;
 
 /// What a job's training returns: the stack to write and the final mean return.
 type Trained = (Stack, f32);
@@ -137,7 +143,21 @@ impl Jobs {
         })?;
         let provenance = self.provenance(id, spec, cfg, extended)?;
         let model = Model { name: name.clone(), version, stack, provenance };
-        artifact::save(&model, &self.models_root)?;
+        let version = match &self.repository {
+            None => {
+                artifact::save(&model, &self.models_root)?;
+                version
+            }
+            Some(repository) => {
+                let published = self.publish(repository, &model)?;
+                if published != version {
+                    self.change(id, Some(&format!("published as {name} version {published}")), |r| {
+                        r.result_version = published;
+                    })?;
+                }
+                published
+            }
+        };
         let status = self.runtime.block_on(self.registry.load(&name, version));
         match status {
             Ok(s) if s.versions.contains(&version) => Ok(version),
@@ -147,6 +167,50 @@ impl Jobs {
             ))),
             Err(e) => Err(Stop::Failed(format!("{name} version {version} was written but not served: {e}"))),
         }
+    }
+
+    /// Publishes `model` to `repository`, which picks its number (another writer may have taken
+    /// `model.version`), and fetches it into the mirror: saved into the staging folder first, as
+    /// the repository publishes a version folder. A publish that fails for the store is tried
+    /// again, after a look for the version by its note: the answer lost may have been the one to
+    /// the commit, and a job never publishes two versions.
+    fn publish(&self, repository: &prr_repository::Repository, model: &Model) -> Result<u32, Stop> {
+        let name = &model.name;
+        let staged = artifact::version_dir(&self.staging, name, model.version);
+        // Left by a crash during an earlier run.
+        if staged.exists() {
+            std::fs::remove_dir_all(&staged).map_err(|e| Stop::Failed(format!("{}: {e}", staged.display())))?;
+        }
+        let dir = artifact::save(model, &self.staging)?;
+        let note = &model.provenance.notes;
+        let mut attempt = 0;
+        let published = loop {
+            let e = match self.runtime.block_on(repository.publish(name, &dir)) {
+                Ok(n) => break n,
+                Err(e) => e,
+            };
+            let lookup = self.runtime.block_on(find_published(repository, name, model.version, note));
+            if let Some(n) = lookup {
+                break n;
+            }
+            attempt += 1;
+            if !matches!(e, prr_repository::Error::Store { .. }) || attempt >= PUBLISH_ATTEMPTS {
+                return Err(Stop::Failed(format!("cannot publish {name} to {}: {e}", repository.location())));
+            }
+            tracing::warn!(model = %name, attempt, error = %e, "cannot publish; trying again");
+            std::thread::sleep(Duration::from_secs(1 << attempt));
+        };
+        tracing::info!(model = %name, version = published, repository = repository.location(), "published");
+        let dest = artifact::version_dir(&self.models_root, name, published);
+        match self.runtime.block_on(repository.fetch(name, published, &dest)) {
+            // The mirror's poll may have fetched it first.
+            Ok(_) | Err(prr_repository::Error::DestinationExists { .. }) => {}
+            Err(e) => {
+                return Err(Stop::Failed(format!("{name} version {published} was published but cannot be fetched: {e}")));
+            }
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(published)
     }
 
     /// The provenance of the job's version: that of version `extended` of the base model (the

@@ -227,6 +227,11 @@ impl Registry {
         &self.root
     }
 
+    /// How versions are loaded and how many stay loaded.
+    pub fn loading(&self) -> LoadingConfig {
+        self.loading
+    }
+
     /// The current served set.
     pub fn snapshot(&self) -> Arc<Snapshot> {
         self.served.read().unwrap_or_else(|p| p.into_inner()).clone()
@@ -403,6 +408,17 @@ impl Registry {
             out.insert(n, status);
         }
         Ok(out.into_values().collect())
+    }
+
+    /// Loads the new versions of `name` on disk, after any load of it in progress, unless the
+    /// model was unloaded on purpose (`None` then): what a repository's poll does for a model it
+    /// fetched versions of.
+    pub async fn refresh(&self, name: &str) -> Option<ModelStatus> {
+        if self.snapshot().unloaded.names.contains(name) {
+            return None;
+        }
+        let lock = self.model_lock(name).lock_owned().await;
+        Some(self.rescan_one(name, lock).await)
     }
 
     /// Loads `name` (every new version, or just `version`), also after an unload. Fails when

@@ -12,6 +12,8 @@ use prometheus_client::registry::Registry;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
+use super::readiness::Readiness;
+
 /// Labels of a finished RPC.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct RequestLabels {
@@ -61,6 +63,17 @@ pub struct Metrics {
     pub job_checkpoints: Counter,
     /// Inference batches run (jobs read it to see whether serving is busy).
     pub inference_batches: Counter,
+    /// 1 when the last poll of the models root (folder or object store) succeeded, else 0.
+    pub repository_up: Gauge,
+    /// Polls of the models root that failed (the store did not answer, the folder is unreadable).
+    pub repository_poll_errors: Counter,
+    /// Unix time in seconds of the last successful poll.
+    pub repository_last_success: Gauge,
+    /// Versions of the repository refused (a bad manifest, a file that does not match it) or that
+    /// failed to load after their fetch.
+    pub repository_versions_refused: Counter,
+    /// Versions fetched from an object-store repository into the local mirror.
+    pub repository_versions_fetched: Counter,
 }
 
 fn latency_histogram() -> Histogram {
@@ -94,7 +107,40 @@ impl Metrics {
         registry.register("job_checkpoints", "Checkpoints written by training jobs", job_checkpoints.clone());
         let inference_batches = Counter::default();
         registry.register("inference_batches", "Inference batches run", inference_batches.clone());
+        let (repository_up, repository_last_success) = (Gauge::default(), Gauge::default());
+        let (repository_poll_errors, repository_versions_refused, repository_versions_fetched) =
+            (Counter::default(), Counter::default(), Counter::default());
+        registry.register(
+            "repository_up",
+            "1 when the last poll of the models root or repository succeeded, else 0",
+            repository_up.clone(),
+        );
+        registry.register(
+            "repository_poll_errors",
+            "Polls of the models root or repository that failed",
+            repository_poll_errors.clone(),
+        );
+        registry.register(
+            "repository_last_success_timestamp_seconds",
+            "Unix time of the last successful poll of the models root or repository",
+            repository_last_success.clone(),
+        );
+        registry.register(
+            "repository_versions_refused",
+            "Versions refused (bad manifest, file not matching it) or that failed to load after their fetch",
+            repository_versions_refused.clone(),
+        );
+        registry.register(
+            "repository_versions_fetched",
+            "Versions fetched from an object-store repository into the local mirror",
+            repository_versions_fetched.clone(),
+        );
         Arc::new(Metrics {
+            repository_up,
+            repository_poll_errors,
+            repository_last_success,
+            repository_versions_refused,
+            repository_versions_fetched,
             registry,
             requests,
             latency,
@@ -130,10 +176,31 @@ impl Metrics {
     }
 }
 
-/// Serves `GET /metrics` on `listener` until `stop` is cancelled.
-pub async fn serve(listener: TcpListener, metrics: Arc<Metrics>, stop: CancellationToken) -> std::io::Result<()> {
+/// Serves `GET /metrics`, `/readyz` (200 when ready, else 503 with the reason) and `/livez`
+/// (200 while the process serves) on `listener` until `stop` is cancelled.
+pub async fn serve(
+    listener: TcpListener,
+    metrics: Arc<Metrics>,
+    readiness: Arc<Readiness>,
+    stop: CancellationToken,
+) -> std::io::Result<()> {
     use axum::routing::get;
-    let app = axum::Router::new().route(
+    let plain = [(http::header::CONTENT_TYPE, "text/plain; charset=utf-8")];
+    let app = axum::Router::new()
+        .route("/livez", get(move || async move { (plain, "alive\n") }))
+        .route(
+            "/readyz",
+            get(move || {
+                let reason = readiness.reason();
+                async move {
+                    match reason {
+                        None => (http::StatusCode::OK, plain, "ready\n".to_string()),
+                        Some(r) => (http::StatusCode::SERVICE_UNAVAILABLE, plain, format!("not ready: {r}\n")),
+                    }
+                }
+            }),
+        )
+        .route(
         "/metrics",
         get(move || {
             let metrics = metrics.clone();

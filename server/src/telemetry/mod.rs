@@ -1,3 +1,5 @@
-//! What the daemon tells its operators: Prometheus [`metrics`] and [`logging`].
+//! What the daemon tells its operators: Prometheus [`metrics`], [`logging`], and its
+//! [`readiness`].
 pub mod logging;
 pub mod metrics;
+pub mod readiness;

@@ -216,7 +216,12 @@ impl Repository {
         match self.store.get(&v.path(MANIFEST), max).await? {
             Got::Missing => Ok(None),
             got => got.bytes("the manifest", max).map(Some).map_err(|reason| {
-                Error::Refused(Refusal { model: model.into(), version, object: self.store.url(&v.path(MANIFEST)), reason })
+                Error::Refused(Refusal {
+                    model: model.into(),
+                    version,
+                    object: self.store.url(&v.path(MANIFEST)),
+                    reason,
+                })
             }),
         }
     }

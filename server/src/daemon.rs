@@ -104,9 +104,8 @@ impl Daemon {
                 .map_err(|e| ConfigError(format!("cannot create the folder {}: {e}", scratch.display())))?;
         }
         if repository.is_some() {
-            std::fs::create_dir_all(&config.models).map_err(|e| {
-                ConfigError(format!("cannot create the models cache {}: {e}", config.models.display()))
-            })?;
+            std::fs::create_dir_all(&config.models)
+                .map_err(|e| ConfigError(format!("cannot create the models cache {}: {e}", config.models.display())))?;
         } else if !config.models.is_dir() {
             return Err(ConfigError(format!("the models root {} is not a folder", config.models.display())).into());
         }
@@ -387,7 +386,9 @@ fn poll_repository(state: &Arc<AppState>) -> Vec<tokio::task::JoinHandle<()>> {
             }
             tasks
         }
-        None => vec![tokio::spawn(repository::rescan_every(state.registry.clone(), state.metrics.clone(), config.poll))],
+        None => {
+            vec![tokio::spawn(repository::rescan_every(state.registry.clone(), state.metrics.clone(), config.poll))]
+        }
     }
 }
 

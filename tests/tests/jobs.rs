@@ -175,7 +175,8 @@ async fn a_transfer_job_is_watched_to_completion_and_its_version_served() {
     }
     // The store has the history.
     let id: u64 = r.id.parse().unwrap();
-    let events: Vec<String> = d.state.jobs.as_ref().expect("role all runs jobs").events(id).unwrap().into_iter().map(|e| e.1).collect();
+    let events: Vec<String> =
+        d.state.jobs.as_ref().expect("role all runs jobs").events(id).unwrap().into_iter().map(|e| e.1).collect();
     let name = job_state::name;
     assert_eq!(events.first().map(String::as_str), Some(name(pb::JobState::Queued)));
     assert!(events.iter().any(|s| s == name(pb::JobState::Running)), "{events:?}");
@@ -221,7 +222,8 @@ async fn a_restart_resumes_the_job_from_its_checkpoint_exactly() {
     assert_eq!(state(&j), pb::JobState::Succeeded, "{j:?}");
     assert_eq!(j.resumes, 1);
     assert_eq!(j.result_version, 2);
-    let events: Vec<String> = d.state.jobs.as_ref().expect("role all runs jobs").events(n).unwrap().into_iter().map(|e| e.2).collect();
+    let events: Vec<String> =
+        d.state.jobs.as_ref().expect("role all runs jobs").events(n).unwrap().into_iter().map(|e| e.2).collect();
     assert!(events.iter().any(|e| e.contains("interrupted by shutdown")), "{events:?}");
     assert!(events.iter().any(|e| e.contains("resumes from its checkpoint")), "{events:?}");
     // The same job without interruption trains the very same residual and weights. (Its base,
@@ -734,7 +736,10 @@ async fn an_acquisition_resumes_in_its_phase_after_a_restart() {
     // Stop in the second phase (L1.1), after its first checkpoints.
     wait_until(&d, &id, |j| j.progress.as_ref().is_some_and(|p| p.phase == 1 && p.episodes >= 40)).await;
     tokio::time::sleep(Duration::from_millis(400)).await;
-    assert_eq!(d.state.jobs.as_ref().expect("role all runs jobs").get(id.parse().unwrap()).unwrap().state, State::Running);
+    assert_eq!(
+        d.state.jobs.as_ref().expect("role all runs jobs").get(id.parse().unwrap()).unwrap().state,
+        State::Running
+    );
     d.stop().await.unwrap();
     let d = TestDaemon::start(root.path(), config(data.path())).await;
     let j = wait_until(&d, &id, ended).await;

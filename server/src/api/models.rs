@@ -63,10 +63,7 @@ impl Models for ModelsApi {
         let r = request.into_inner();
         let name = (!r.name.is_empty()).then_some(r.name);
         if let Some(mirror) = &self.mirror {
-            mirror
-                .sync()
-                .await
-                .map_err(|e| Status::unavailable(format!("cannot poll the model repository: {e}")))?;
+            mirror.sync().await.map_err(|e| Status::unavailable(format!("cannot poll the model repository: {e}")))?;
         }
         let statuses = self.registry.rescan(name.as_deref()).await?;
         Ok(Response::new(pb::ReloadModelResponse { models: statuses.into_iter().map(Into::into).collect() }))

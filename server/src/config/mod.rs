@@ -236,11 +236,8 @@ impl ServeArgs {
             (None, Some(scratch)) if !data_dir.join(ADMIN_TOKEN_FILE).exists() => scratch.join(ADMIN_TOKEN_FILE),
             (None, _) => data_dir.join(ADMIN_TOKEN_FILE),
         };
-        let auth = AuthConfig {
-            admin_token_file,
-            policy_token_file: o.policy_token_file,
-            env_token_file: o.env_token_file,
-        };
+        let auth =
+            AuthConfig { admin_token_file, policy_token_file: o.policy_token_file, env_token_file: o.env_token_file };
         let remote = RemoteConfig::new(
             RemoteOptions {
                 step_timeout_ms: o
@@ -474,13 +471,11 @@ mod tests {
         assert!(err("s3://").contains("no bucket"), "{}", err("s3://"));
         assert!(err("s3:///prefix").contains("no bucket"), "{}", err("s3:///prefix"));
         assert!(err("ftp://host/models").contains("unknown scheme `ftp://`"), "{}", err("ftp://host/models"));
-        let cache = ServeArgs {
-            data_dir: Some(dir.clone()),
-            models_cache: Some("cache".into()),
-            ..ServeArgs::default()
-        };
+        let cache =
+            ServeArgs { data_dir: Some(dir.clone()), models_cache: Some("cache".into()), ..ServeArgs::default() };
         assert!(cache.resolve().unwrap_err().0.contains("models_cache applies to an object-store"));
-        let poll = ServeArgs { data_dir: Some(dir), repository_poll_secs: Some("0".parse().unwrap()), ..ServeArgs::default() };
+        let poll =
+            ServeArgs { data_dir: Some(dir), repository_poll_secs: Some("0".parse().unwrap()), ..ServeArgs::default() };
         assert!(poll.resolve().unwrap_err().0.contains("repository_poll_secs"));
     }
 

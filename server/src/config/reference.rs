@@ -95,7 +95,10 @@ mod tests {
         for arg in ServeArgs::augment_args(clap::Command::new("serve")).get_arguments() {
             let (long, (_, default)) = (arg.get_long().unwrap_or_default(), split_default(&help(arg)));
             // Defaults derived from other options or the environment, not values.
-            let Some(default) = default.filter(|_| !["data-dir", "admin-token-file"].contains(&long)) else { continue };
+            let Some(default) = default.filter(|_| !["data-dir", "admin-token-file", "models-cache"].contains(&long))
+            else {
+                continue;
+            };
             let flag = format!("--{long}");
             assert_eq!(resolve(&["serve", &flag, &default]), baseline, "{flag}'s documented default {default}");
             checked += 1;

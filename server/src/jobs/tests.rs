@@ -59,8 +59,9 @@ async fn a_panicking_job_fails_with_the_message_and_the_next_job_still_runs() {
     std::fs::create_dir_all(&data).unwrap();
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
-    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()), None)
-        .unwrap();
+    let jobs =
+        Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()), None)
+            .unwrap();
     // Chosen before the submission: job ids start at 1 in a new store.
     PANICKING_JOB.store(1, Ordering::SeqCst);
     let first = jobs.submit(jobs.validate(&scratch("first")).unwrap()).unwrap();
@@ -284,8 +285,9 @@ fn reopened(dir: &Path, id: u64) -> (JobRecord, Option<f64>) {
     let (models, data) = (dir.join("models"), dir.join("data"));
     let metrics = Metrics::new();
     let registry = Arc::new(Registry::new(&models, BatchConfig::default(), metrics.clone()));
-    let jobs = Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()), None)
-        .unwrap();
+    let jobs =
+        Jobs::open(&data, registry, metrics, JobsConfig::default(), crate::remote::Hub::new(Default::default()), None)
+            .unwrap();
     let record = wait_final(&jobs, id);
     jobs.shutdown(Duration::from_secs(10));
     let lr = (record.state == State::Succeeded).then(|| {

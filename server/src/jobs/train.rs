@@ -206,7 +206,9 @@ impl Jobs {
             // The mirror's poll may have fetched it first.
             Ok(_) | Err(prr_repository::Error::DestinationExists { .. }) => {}
             Err(e) => {
-                return Err(Stop::Failed(format!("{name} version {published} was published but cannot be fetched: {e}")));
+                return Err(Stop::Failed(format!(
+                    "{name} version {published} was published but cannot be fetched: {e}"
+                )));
             }
         }
         let _ = std::fs::remove_dir_all(&dir);

@@ -201,17 +201,17 @@ pub async fn serve(
             }),
         )
         .route(
-        "/metrics",
-        get(move || {
-            let metrics = metrics.clone();
-            async move {
-                (
-                    [(http::header::CONTENT_TYPE, prometheus_client::encoding::prometheus_text::CONTENT_TYPE)],
-                    metrics.encode(),
-                )
-            }
-        }),
-    );
+            "/metrics",
+            get(move || {
+                let metrics = metrics.clone();
+                async move {
+                    (
+                        [(http::header::CONTENT_TYPE, prometheus_client::encoding::prometheus_text::CONTENT_TYPE)],
+                        metrics.encode(),
+                    )
+                }
+            }),
+        );
     axum::serve(listener, app).with_graceful_shutdown(stop.cancelled_owned()).await
 }
 

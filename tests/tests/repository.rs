@@ -216,7 +216,7 @@ async fn a_trainer_publishes_its_version_and_finds_it_after_a_restart() {
     let note =
         |bytes: &[u8]| serde_json::from_slice::<serde_json::Value>(bytes).unwrap()["provenance"]["notes"].clone();
     let published = repo.manifest(SHIPPED, 2).await.unwrap().unwrap();
-    assert!(note(&published).as_str().unwrap().starts_with(&format!("prrd job {id}:")), "{}", note(&published));
+    assert!(note(&published[..]).as_str().unwrap().starts_with(&format!("prrd job {id}:")), "{}", note(&published[..]));
     assert_eq!(latest(&d), Some(2), "the trainer serves what it published");
     d.stop().await.unwrap();
 

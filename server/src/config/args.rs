@@ -68,7 +68,8 @@ pub struct ServeArgs {
     pub metrics_listen: Option<String>,
     /// The admin token, needed by LoadModel, UnloadModel, ReloadModel and Training calls; written
     /// with a fresh random token (mode 0600) when the file does not exist
-    /// [default: <data_dir>/admin.token].
+    /// [default: <data_dir>/admin.token; with `--role serve` and no such file, one in a fresh
+    /// temporary folder, removed at exit].
     #[arg(long, env = "PRRD_ADMIN_TOKEN_FILE", value_name = "FILE")]
     pub admin_token_file: Option<PathBuf>,
     /// A token that Policy calls then need (the admin token works too); without it Policy is open.

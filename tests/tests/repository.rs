@@ -34,7 +34,7 @@ async fn eventually(what: &str, mut done: impl FnMut() -> bool) {
 
 /// A daemon of `role` on the bucket prefix `prefix` of `moto`, mirrored into `cache`, polling
 /// every 100 ms, with its metrics endpoint.
-fn on_s3(moto: &Moto, prefix: &str, role: Role, cache: &Path) -> impl FnOnce(&mut ServeConfig) {
+fn on_s3(moto: &Moto, prefix: &str, role: Role, cache: &Path) -> impl FnOnce(&mut ServeConfig) + use<> {
     let (url, options, cache) = (format!("s3://models/{prefix}"), moto.store_options(), cache.to_path_buf());
     move |c: &mut ServeConfig| {
         c.role = role;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use prr_repository::{Options, Repository};
 
 mod moto;
-pub use moto::{BUCKET, Moto};
+pub use moto::Moto;
 
 /// Where a test's repository lives.
 pub enum Backend {

@@ -185,17 +185,17 @@ pub async fn serve(
     stop: CancellationToken,
 ) -> std::io::Result<()> {
     use axum::routing::get;
-    let plain = [(http::header::CONTENT_TYPE, "text/plain; charset=utf-8")];
+    const PLAIN: [(http::HeaderName, &str); 1] = [(http::header::CONTENT_TYPE, "text/plain; charset=utf-8")];
     let app = axum::Router::new()
-        .route("/livez", get(move || async move { (plain, "alive\n") }))
+        .route("/livez", get(move || async move { (PLAIN, "alive\n") }))
         .route(
             "/readyz",
             get(move || {
                 let reason = readiness.reason();
                 async move {
                     match reason {
-                        None => (http::StatusCode::OK, plain, "ready\n".to_string()),
-                        Some(r) => (http::StatusCode::SERVICE_UNAVAILABLE, plain, format!("not ready: {r}\n")),
+                        None => (http::StatusCode::OK, PLAIN, "ready\n".to_string()),
+                        Some(r) => (http::StatusCode::SERVICE_UNAVAILABLE, PLAIN, format!("not ready: {r}\n")),
                     }
                 }
             }),

@@ -17,6 +17,7 @@ mod process;
 mod reload;
 mod remote;
 mod remote_recovery;
+mod repository;
 mod shutdown;
 mod tls;
 mod transport;

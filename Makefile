@@ -34,6 +34,9 @@ test: setup
 	$(CARGO) fmt --all --check
 	python3 scripts/check-links.py --self-test
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
+	# The serving build (prr-server without feature `train`: no libtorch, no MuJoCo).
+	$(CARGO) clippy -p prr-server --no-default-features --all-targets --locked -- -D warnings
+	$(CARGO) test -p prr-server --no-default-features --lib --locked
 	$(CARGO) test --workspace --locked
 	PRR_REQUIRE_DAEMON=1 PRR_PRRD=$(PRRD_UNDER_TEST) bash client/python/run-tests.sh
 	PRRD=$(PRRD_UNDER_TEST) bash client/cpp/run-tests.sh

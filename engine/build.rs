@@ -47,18 +47,21 @@ fn onnx_schema() {
     config.compile_protos(&[&proto], &[&root]).unwrap_or_else(|e| panic!("compiling {}: {e}", proto.display()));
 }
 
-/// rpath for libtorch and MuJoCo and a compile-time default for the ONNX Runtime library, so the built
-/// binaries run without any environment variable.
+/// rpath for libtorch and MuJoCo (with feature `train`) and a compile-time default for the ONNX
+/// Runtime library, so the built binaries run without any environment variable.
 fn native_paths() {
     println!("cargo:rerun-if-env-changed=LIBTORCH");
     println!("cargo:rerun-if-env-changed=ORT_DYLIB_PATH");
     println!("cargo:rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
-    if let Ok(libtorch) = std::env::var("LIBTORCH") {
-        let lib = canonical(PathBuf::from(libtorch).join("lib"));
-        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
-    }
-    if let Ok(mujoco) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
-        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", canonical(PathBuf::from(mujoco)).display());
+    // Without feature `train` nothing links libtorch or MuJoCo.
+    if std::env::var_os("CARGO_FEATURE_TRAIN").is_some() {
+        if let Ok(libtorch) = std::env::var("LIBTORCH") {
+            let lib = canonical(PathBuf::from(libtorch).join("lib"));
+            println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
+        }
+        if let Ok(mujoco) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
+            println!("cargo:rustc-link-arg=-Wl,-rpath,{}", canonical(PathBuf::from(mujoco)).display());
+        }
     }
     if let Ok(ort) = std::env::var("ORT_DYLIB_PATH") {
         println!("cargo:rustc-env=PRR_ORT_DYLIB_DEFAULT={}", canonical(PathBuf::from(ort)).display());

@@ -1,4 +1,7 @@
-//! rpath for libtorch and MuJoCo: see [`prr_build::rpath`].
+//! rpath for libtorch and MuJoCo: see [`prr_build::rpath`]. A build without feature `train` links
+//! neither.
 fn main() {
-    prr_build::rpath();
+    if std::env::var_os("CARGO_FEATURE_TRAIN").is_some() {
+        prr_build::rpath();
+    }
 }

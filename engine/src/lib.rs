@@ -13,10 +13,18 @@
 //!   [`bench`]: training throughput; [`plot`]: PNG line charts.
 //! - [`rng`]: every random stream and sub-run seed, named; [`files`]: durable writes;
 //!   [`error`]: the engine's errors.
+//!
+//! Feature `train` (on by default) brings libtorch (tch) and MuJoCo and what needs them: [`torch`],
+//! [`ppo`], [`algo`], [`baselines`], [`runner`], [`bench`], [`plot`] and SwimmerGather. Without
+//! it the engine keeps what serving needs: [`artifact`], [`onnx`], [`runtime`], [`stack`],
+//! [`mlp`], the other environments and [`evaluate`].
 
+#[cfg(feature = "train")]
 pub mod algo;
 pub mod artifact;
+#[cfg(feature = "train")]
 pub mod baselines;
+#[cfg(feature = "train")]
 pub mod bench;
 pub mod env;
 pub mod error;
@@ -24,14 +32,18 @@ pub mod evaluate;
 pub mod files;
 pub mod mlp;
 pub mod onnx;
+#[cfg(feature = "train")]
 pub mod plot;
+#[cfg(feature = "train")]
 pub mod ppo;
 pub mod rng;
+#[cfg(feature = "train")]
 pub mod runner;
 pub mod runtime;
 /// Action spaces and actions (defined in prr-types, which the client shares without the engine).
 pub use prr_types::space;
 pub mod stack;
+#[cfg(feature = "train")]
 pub mod torch;
 
 pub use error::{Error, Result};

@@ -4,6 +4,7 @@ use std::sync::LazyLock;
 
 use clap::{Parser, Subcommand};
 
+#[cfg(feature = "train")]
 use crate::commands::{self, EngineCommand};
 use crate::config::ServeArgs;
 use crate::daemon::{Daemon, StartError};
@@ -11,9 +12,18 @@ use crate::daemon::{Daemon, StartError};
 /// `EX_USAGE`: the exit code of configuration errors.
 pub const EXIT_CONFIG: u8 = 64;
 
-/// What `prrd --version` prints after the name: the version and the git revision of the build.
-pub static VERSION: LazyLock<String> =
-    LazyLock::new(|| format!("{} ({})", env!("CARGO_PKG_VERSION"), prr_engine::artifact::GIT_REVISION));
+/// The cargo features of prr-server this binary was built with.
+pub const FEATURES: &[&str] = &[
+    #[cfg(feature = "train")]
+    "train",
+];
+
+/// What `prrd --version` prints after the name: the version, the git revision of the build and
+/// its features (`none: serving only` for a build without `train`).
+pub static VERSION: LazyLock<String> = LazyLock::new(|| {
+    let features = if FEATURES.is_empty() { "none: serving only".to_string() } else { FEATURES.join(",") };
+    format!("{} ({}; features: {features})", env!("CARGO_PKG_VERSION"), prr_engine::artifact::GIT_REVISION)
+});
 
 /// prrd: the Policy Residual Representation daemon.
 #[derive(Debug, Parser)]
@@ -43,6 +53,7 @@ pub enum Command {
     #[command(hide = true)]
     ConfigReference,
     /// Engine work run locally, without a daemon.
+    #[cfg(feature = "train")]
     #[command(flatten)]
     Engine(EngineCommand),
 }
@@ -67,6 +78,7 @@ pub fn main() -> ExitCode {
             print!("{}", crate::config::reference::markdown());
             ExitCode::SUCCESS
         }
+        #[cfg(feature = "train")]
         Command::Engine(cmd) => match commands::run(cmd) {
             Ok(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
             Err(e) => {

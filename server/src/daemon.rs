@@ -1,5 +1,6 @@
 //! `prrd serve`: binds the listeners, loads the registry, serves Policy, Models, health and
-//! reflection (and the metrics endpoint), rescans on SIGHUP and drains on shutdown.
+//! reflection (and the metrics endpoint), Training and Environments where the build has feature
+//! `train` ([`training_services`]), rescans on SIGHUP and drains on shutdown.
 //!
 //! [`AppState`] holds every part of the running daemon; each service gets only the parts it
 //! uses.
@@ -18,15 +19,19 @@ use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use crate::api::auth::Auth;
+#[cfg(feature = "train")]
 use crate::api::environments::EnvironmentsApi;
 use crate::api::layer::{Calls, RpcLayer};
 use crate::api::models::ModelsApi;
 use crate::api::policy::PolicyApi;
+#[cfg(feature = "train")]
 use crate::api::training::TrainingApi;
 use crate::api::transport::{self, ActionStreams};
 use crate::config::{ConfigError, ServeConfig};
 use crate::datadir::DataDirLock;
+#[cfg(feature = "train")]
 use crate::jobs::Jobs;
+#[cfg(feature = "train")]
 use crate::remote::Hub;
 use crate::serving::registry::Registry;
 use crate::telemetry::metrics::{self, Metrics};
@@ -44,6 +49,7 @@ pub struct AppState {
     /// Application calls in flight, and the draining flag.
     pub calls: Arc<Calls>,
     /// The training jobs.
+    #[cfg(feature = "train")]
     pub jobs: Arc<Jobs>,
     /// The tokens; the call layer checks them before any service sees a call.
     pub auth: Arc<Auth>,
@@ -65,7 +71,11 @@ pub enum StartError {
 }
 
 /// Names of the services whose health is reported (besides the overall `""`).
-const SERVICES: [&str; 4] = ["prr.v1.Policy", "prr.v1.Models", "prr.v1.Training", "prr.v1.Environments"];
+#[cfg(feature = "train")]
+const SERVICES: &[&str] = &["prr.v1.Policy", "prr.v1.Models", "prr.v1.Training", "prr.v1.Environments"];
+/// Names of the services whose health is reported (besides the overall `""`).
+#[cfg(not(feature = "train"))]
+const SERVICES: &[&str] = &["prr.v1.Policy", "prr.v1.Models"];
 
 /// A daemon with its listeners bound and its models loaded, ready to run.
 pub struct Daemon {
@@ -112,9 +122,10 @@ impl Daemon {
             None => None,
         };
         // Last: the pool's threads start here, and nothing after this may fail.
-        let hub = Hub::new(config.remote);
-        let jobs = Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs, hub)
-            .map_err(|e| anyhow::anyhow!("the job store in {}: {e:#}", config.data_dir.display()))?;
+        #[cfg(feature = "train")]
+        let jobs =
+            Jobs::open(&config.data_dir, registry.clone(), metrics.clone(), config.jobs, Hub::new(config.remote))
+                .map_err(|e| anyhow::anyhow!("the job store in {}: {e:#}", config.data_dir.display()))?;
         let action_streams = ActionStreams::new(&config.transport);
         let state = Arc::new(AppState {
             action_streams,
@@ -124,6 +135,7 @@ impl Daemon {
             shutdown: CancellationToken::new(),
             calls: Arc::new(Calls::default()),
             auth,
+            #[cfg(feature = "train")]
             jobs,
             data_lock,
         });
@@ -154,12 +166,8 @@ impl Daemon {
         let (health, health_service) = tonic_health::server::health_reporter();
         set_health(&health, ServingStatus::Serving).await;
         let (reflection, reflection_alpha) = reflection()?;
-        let (policy, models, training) = services(&state);
-        let limit = state.config.max_message_bytes;
-        let environments =
-            EnvironmentsServer::new(EnvironmentsApi { hub: state.jobs.hub().clone(), jobs: state.jobs.clone() })
-                .max_decoding_message_size(limit)
-                .max_encoding_message_size(limit);
+        let (policy, models) = services(&state);
+        let (training, environments) = training_services(&state);
         let calls = state.calls.clone();
         let stop = CancellationToken::new();
         let limits = &config.transport;
@@ -208,9 +216,12 @@ impl Daemon {
             tracing::warn!(abandoned = calls.in_flight(), "grace period over; abandoning calls in flight");
         }
         // Running jobs checkpoint and stop; they resume at the next start.
-        let jobs = state.jobs.clone();
-        let left = grace.saturating_duration_since(tokio::time::Instant::now()).max(Duration::from_secs(2));
-        let _ = tokio::task::spawn_blocking(move || jobs.shutdown(left)).await;
+        #[cfg(feature = "train")]
+        {
+            let jobs = state.jobs.clone();
+            let left = grace.saturating_duration_since(tokio::time::Instant::now()).max(Duration::from_secs(2));
+            let _ = tokio::task::spawn_blocking(move || jobs.shutdown(left)).await;
+        }
         // Only health watches and reflection streams can remain: give them a moment, no more.
         stop.cancel();
         let last = grace.min(tokio::time::Instant::now() + Duration::from_secs(1));
@@ -243,8 +254,8 @@ fn reflection() -> anyhow::Result<(
     Ok((builder().build_v1()?, builder().build_v1alpha()?))
 }
 
-/// The application services, each with the parts of the state it uses and the message limit.
-fn services(state: &AppState) -> (PolicyServer<PolicyApi>, ModelsServer<ModelsApi>, TrainingServer<TrainingApi>) {
+/// The serving services, each with the parts of the state it uses and the message limit.
+fn services(state: &AppState) -> (PolicyServer<PolicyApi>, ModelsServer<ModelsApi>) {
     let limit = state.config.max_message_bytes;
     let policy = PolicyApi {
         registry: state.registry.clone(),
@@ -253,12 +264,78 @@ fn services(state: &AppState) -> (PolicyServer<PolicyApi>, ModelsServer<ModelsAp
         streams: state.action_streams.clone(),
     };
     let models = ModelsApi { registry: state.registry.clone() };
-    let training = TrainingApi { jobs: state.jobs.clone(), shutdown: state.shutdown.clone() };
     (
         PolicyServer::new(policy).max_decoding_message_size(limit).max_encoding_message_size(limit),
         ModelsServer::new(models).max_decoding_message_size(limit).max_encoding_message_size(limit),
-        TrainingServer::new(training).max_decoding_message_size(limit).max_encoding_message_size(limit),
     )
+}
+
+/// Training and Environments over the job pool and the hub of remote environments.
+#[cfg(feature = "train")]
+fn training_services(state: &AppState) -> (TrainingServer<TrainingApi>, EnvironmentsServer<EnvironmentsApi>) {
+    let limit = state.config.max_message_bytes;
+    let training = TrainingApi { jobs: state.jobs.clone(), shutdown: state.shutdown.clone() };
+    let environments = EnvironmentsApi { hub: state.jobs.hub().clone(), jobs: state.jobs.clone() };
+    (
+        TrainingServer::new(training).max_decoding_message_size(limit).max_encoding_message_size(limit),
+        EnvironmentsServer::new(environments).max_decoding_message_size(limit).max_encoding_message_size(limit),
+    )
+}
+
+/// Training and Environments in a build without `train`: stand-ins that answer every call with
+/// UNIMPLEMENTED, naming the build that runs them.
+#[cfg(not(feature = "train"))]
+fn training_services(_: &AppState) -> (Absent<TrainingServer<()>>, Absent<EnvironmentsServer<()>>) {
+    let why = |service: &str| {
+        format!(
+            "this prrd was built without the `train` feature: {service} is run by a prrd built with it (--role train or all)"
+        )
+    };
+    (Absent::new(why("Training")), Absent::new(why("Environments")))
+}
+
+/// Stands in for the service `S`, under its name, where this prrd does not run it: every call
+/// gets UNIMPLEMENTED with a message that says why, rather than the bare UNIMPLEMENTED of an
+/// unknown service.
+#[cfg(not(feature = "train"))]
+pub struct Absent<S> {
+    why: Arc<str>,
+    service: std::marker::PhantomData<fn() -> S>,
+}
+
+#[cfg(not(feature = "train"))]
+impl<S> Absent<S> {
+    /// A stand-in whose calls fail with `why`.
+    pub fn new(why: impl Into<Arc<str>>) -> Self {
+        Absent { why: why.into(), service: std::marker::PhantomData }
+    }
+}
+
+#[cfg(not(feature = "train"))]
+impl<S> Clone for Absent<S> {
+    fn clone(&self) -> Self {
+        Absent::new(self.why.clone())
+    }
+}
+
+#[cfg(not(feature = "train"))]
+impl<S: tonic::server::NamedService> tonic::server::NamedService for Absent<S> {
+    const NAME: &'static str = S::NAME;
+}
+
+#[cfg(not(feature = "train"))]
+impl<S, B> tower::Service<http::Request<B>> for Absent<S> {
+    type Response = http::Response<tonic::body::Body>;
+    type Error = std::convert::Infallible;
+    type Future = std::future::Ready<Result<Self::Response, Self::Error>>;
+
+    fn poll_ready(&mut self, _: &mut std::task::Context<'_>) -> std::task::Poll<Result<(), Self::Error>> {
+        std::task::Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, _: http::Request<B>) -> Self::Future {
+        std::future::ready(Ok(tonic::Status::unimplemented(self.why.as_ref()).into_http()))
+    }
 }
 
 async fn set_health(health: &HealthReporter, status: ServingStatus) {
@@ -287,5 +364,64 @@ async fn rescan_on_hangup(state: Arc<AppState>) {
             }
             Err(e) => tracing::warn!(error = %e, "rescan failed"),
         }
+    }
+}
+
+#[cfg(all(test, not(feature = "train")))]
+mod tests {
+    use prr_proto::v1 as pb;
+    use prr_proto::v1::environments_client::EnvironmentsClient;
+    use prr_proto::v1::training_client::TrainingClient;
+    use tonic::Code;
+    use tonic::metadata::MetadataValue;
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus as Health};
+
+    use super::*;
+
+    #[tokio::test]
+    async fn a_serving_build_answers_training_and_environments_with_unimplemented() {
+        let dir = std::env::temp_dir().join(format!("prrd-serving-build-{}", std::process::id()));
+        let models = dir.join("models");
+        std::fs::create_dir_all(&models).unwrap();
+        let config = ServeConfig::for_tests(&models, &dir.join("data"));
+        let token_file = config.auth.admin_token_file.clone();
+        let daemon = Daemon::bind(config).await.unwrap();
+        let addr = daemon.local_addr();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let run = tokio::spawn(daemon.run(async move {
+            let _ = stopped.await;
+        }));
+        let channel =
+            tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+        let bearer: MetadataValue<_> =
+            format!("Bearer {}", std::fs::read_to_string(token_file).unwrap().trim()).parse().unwrap();
+        let admin = move |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert("authorization", bearer.clone());
+            Ok(r)
+        };
+        let mut training = TrainingClient::with_interceptor(channel.clone(), admin.clone());
+        let refused = training.list_jobs(pb::ListJobsRequest::default()).await.unwrap_err();
+        let why = "this prrd was built without the `train` feature: Training is run by a prrd built with it (--role \
+                   train or all)";
+        assert_eq!((refused.code(), refused.message()), (Code::Unimplemented, why));
+        let refused = training.submit_job(pb::SubmitJobRequest::default()).await.unwrap_err();
+        assert_eq!(refused.code(), Code::Unimplemented);
+        let mut environments = EnvironmentsClient::with_interceptor(channel.clone(), admin);
+        let refused = environments.attach(tokio_stream::iter(Vec::<pb::GameMessage>::new())).await.unwrap_err();
+        assert_eq!(refused.code(), Code::Unimplemented);
+        assert!(refused.message().contains(": Environments is run by a prrd built with it"), "{}", refused.message());
+
+        // Health names only what this build serves.
+        let mut health = HealthClient::new(channel);
+        let check = |service: &str| HealthCheckRequest { service: service.into() };
+        let policy = health.check(check("prr.v1.Policy")).await.unwrap().into_inner();
+        assert_eq!(policy.status, Health::Serving as i32);
+        let training = health.check(check("prr.v1.Training")).await.unwrap_err();
+        assert_eq!(training.code(), Code::NotFound);
+
+        stop.send(()).unwrap();
+        run.await.unwrap().unwrap();
+        std::fs::remove_dir_all(dir).unwrap();
     }
 }

@@ -16,13 +16,20 @@
 //!   `eval` and `plot`.
 //! - [`datadir`]: the lock that keeps one daemon per data folder.
 //! - [`daemon`]: the wiring of `prrd serve`; [`cli`]: the command line.
+//!
+//! Feature `train` (on by default) brings [`jobs`], [`remote`], the Training and Environments
+//! services and [`commands`], on libtorch and MuJoCo. Without it `prrd` is a serving build on
+//! ONNX Runtime alone: Policy, Models, health, reflection and metrics.
 pub mod api;
 pub mod cli;
+#[cfg(feature = "train")]
 pub mod commands;
 pub mod config;
 pub mod daemon;
 pub mod datadir;
+#[cfg(feature = "train")]
 pub mod jobs;
+#[cfg(feature = "train")]
 pub mod remote;
 pub mod serving;
 pub mod telemetry;

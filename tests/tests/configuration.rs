@@ -1,6 +1,6 @@
 //! `docs/configuration.md` against the binary: the page is what `prrd config-reference` prints,
 //! every option of `prrd serve --help` is in it; duration options through flags, variables and
-//! the file; `prrd --version` names the build's revision.
+//! the file; `prrd --version` names the build's revision and features.
 use std::process::Command;
 use std::time::Duration;
 
@@ -62,11 +62,11 @@ fn every_option_of_serve_help_is_in_the_page() {
 }
 
 #[test]
-fn version_prints_the_revision_of_the_build() {
+fn version_prints_the_revision_and_the_features_of_the_build() {
     let (code, out, _) = prrd(&["--version"]);
     assert_eq!(code, 0);
     let revision = prr_engine::artifact::GIT_REVISION;
-    assert_eq!(out.trim(), format!("prrd {} ({revision})", env!("CARGO_PKG_VERSION")));
+    assert_eq!(out.trim(), format!("prrd {} ({revision}; features: train)", env!("CARGO_PKG_VERSION")));
     let hex = revision.len() == 40 && revision.chars().all(|c| c.is_ascii_hexdigit());
     assert!(hex || revision == "unknown", "{revision}");
 }

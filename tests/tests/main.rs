@@ -17,6 +17,7 @@ mod process;
 mod reload;
 mod remote;
 mod remote_recovery;
+mod serving_build;
 mod shutdown;
 mod tls;
 mod transport;

@@ -13,6 +13,7 @@ pub mod cartpole;
 pub mod fetch_the_key;
 pub mod pendulum;
 pub mod remote;
+#[cfg(feature = "train")]
 pub mod swimmer_gather;
 
 pub use crate::rng::Rng;
@@ -104,6 +105,7 @@ impl EnvSpec {
             }
             cartpole::ID => Ok(Box::new(cartpole::CartPole::new(cartpole::Config::from_params(&self.params)?))),
             pendulum::ID => Ok(Box::new(pendulum::Pendulum::new(pendulum::Config::from_params(&self.params)?))),
+            #[cfg(feature = "train")]
             swimmer_gather::ID => {
                 Ok(Box::new(swimmer_gather::SwimmerGather::new(swimmer_gather::Config::from_params(&self.params)?)?))
             }

@@ -5,11 +5,13 @@
 pub mod auth;
 pub mod convert;
 pub mod deadline;
+#[cfg(feature = "train")]
 pub mod environments;
 pub mod layer;
 pub mod models;
 pub mod policy;
 pub mod status;
 pub mod tls;
+#[cfg(feature = "train")]
 pub mod training;
 pub mod transport;

@@ -7,7 +7,9 @@ use tonic::{Code, Status};
 
 use crate::api::auth::AuthError;
 use crate::api::transport::StreamRefused;
+#[cfg(feature = "train")]
 use crate::jobs;
+#[cfg(feature = "train")]
 use crate::remote;
 use crate::serving;
 
@@ -18,12 +20,14 @@ pub enum ApiError {
     #[error(transparent)]
     Serving(#[from] serving::Error),
     /// Training jobs.
+    #[cfg(feature = "train")]
     #[error(transparent)]
     Jobs(#[from] jobs::Error),
     /// A refused token (the call layer).
     #[error(transparent)]
     Auth(#[from] AuthError),
     /// Remote environments: a refused or detached game.
+    #[cfg(feature = "train")]
     #[error(transparent)]
     Remote(#[from] remote::Error),
     /// A request field that the conversions refuse.
@@ -59,8 +63,10 @@ impl From<ApiError> for Status {
     fn from(e: ApiError) -> Status {
         let s = match e {
             ApiError::Serving(e) => serving_status(e),
+            #[cfg(feature = "train")]
             ApiError::Jobs(e) => jobs_status(e),
             ApiError::Auth(e) => Status::unauthenticated(e.to_string()),
+            #[cfg(feature = "train")]
             ApiError::Remote(e) => remote_status(e),
             e @ ApiError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
             e @ ApiError::ShuttingDown { .. } => Status::unavailable(e.to_string()),
@@ -121,7 +127,9 @@ macro_rules! status_from {
         }
     )*};
 }
-status_from!(serving::Error, jobs::Error, AuthError, remote::Error, StreamRefused);
+status_from!(serving::Error, AuthError, StreamRefused);
+#[cfg(feature = "train")]
+status_from!(jobs::Error, remote::Error);
 
 /// Logs an internal error's detail and answers with `message`.
 fn internal(detail: &str, message: &str) -> Status {
@@ -147,6 +155,7 @@ fn serving_status(e: serving::Error) -> Status {
     Status::new(code, e.to_string())
 }
 
+#[cfg(feature = "train")]
 fn jobs_status(e: jobs::Error) -> Status {
     use jobs::Error as E;
     let code = match &e {
@@ -168,6 +177,7 @@ fn jobs_status(e: jobs::Error) -> Status {
     }
 }
 
+#[cfg(feature = "train")]
 fn remote_status(e: remote::Error) -> Status {
     use remote::Error as E;
     let code = match &e {
@@ -189,9 +199,9 @@ fn engine_code(e: &EngineError) -> Code {
         EngineError::FailedPrecondition(_) | EngineError::Artifact { .. } => Code::FailedPrecondition,
         EngineError::Cancelled => Code::Cancelled,
         EngineError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => Code::NotFound,
-        EngineError::Io { .. } | EngineError::Torch(_) | EngineError::Runtime(_) | EngineError::Physics(_) => {
-            Code::Internal
-        }
+        EngineError::Io { .. } | EngineError::Runtime(_) | EngineError::Physics(_) => Code::Internal,
+        #[cfg(feature = "train")]
+        EngineError::Torch(_) => Code::Internal,
     }
 }
 
@@ -218,6 +228,7 @@ mod tests {
         assert_eq!(Status::from(ServeError::DeadlineExceeded("in queue")).code(), Code::DeadlineExceeded);
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn job_errors_keep_their_codes_and_messages() {
         let s = Status::from(jobs::Error::BaseModel(ServeError::UnknownModel("nope".into())));
@@ -231,6 +242,7 @@ mod tests {
         assert_eq!((s.code(), s.message()), (Code::Unavailable, "prrd is shutting down"));
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn echoed_names_are_cut_to_64_characters() {
         let long = "é".repeat(10_000);

@@ -21,7 +21,9 @@ use duration::Secs;
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
 use crate::api::transport::{TransportConfig, TransportOptions};
+#[cfg(feature = "train")]
 use crate::jobs::config::{JobsConfig, JobsOptions};
+#[cfg(feature = "train")]
 use crate::remote::{RemoteConfig, RemoteOptions};
 use crate::serving::batcher::BatchConfig;
 use crate::serving::registry::LoadingConfig;
@@ -63,8 +65,10 @@ pub struct ServeConfig {
     /// Log format.
     pub log_format: LogFormat,
     /// Training jobs.
+    #[cfg(feature = "train")]
     pub jobs: JobsConfig,
     /// Remote environments.
+    #[cfg(feature = "train")]
     pub remote: RemoteConfig,
     /// Transport limits of the gRPC listener.
     pub transport: TransportConfig,
@@ -92,7 +96,9 @@ impl ServeConfig {
             grace_period: Duration::from_secs_f64(DEFAULT_GRACE_PERIOD_SECS),
             log: DEFAULT_LOG.to_string(),
             log_format: LogFormat::Plain,
+            #[cfg(feature = "train")]
             jobs: JobsConfig { checkpoint_every: Duration::from_millis(200), ..Default::default() },
+            #[cfg(feature = "train")]
             remote: RemoteConfig::default(),
             transport: TransportConfig::default(),
             loading: LoadingConfig::default(),
@@ -136,6 +142,9 @@ impl ServeArgs {
             policy_token_file: o.policy_token_file,
             env_token_file: o.env_token_file,
         };
+        // A build without `train` takes the training options (one file serves every build) and
+        // leaves them to the prrd that trains.
+        #[cfg(feature = "train")]
         let remote = RemoteConfig::new(
             RemoteOptions {
                 step_timeout_ms: o
@@ -149,6 +158,7 @@ impl ServeArgs {
             max_message_bytes,
         )?;
         let tls = TlsFiles::from_options(o.tls_cert, o.tls_key)?;
+        #[cfg(feature = "train")]
         let jobs = JobsConfig::new(JobsOptions {
             concurrent: o.max_concurrent_jobs,
             queued: o.max_queued_jobs,
@@ -184,7 +194,9 @@ impl ServeArgs {
             grace_period,
             log: o.log.unwrap_or_else(|| DEFAULT_LOG.to_string()),
             log_format: o.log_format.unwrap_or_default(),
+            #[cfg(feature = "train")]
             jobs,
+            #[cfg(feature = "train")]
             remote,
             transport,
             loading,
@@ -273,6 +285,7 @@ mod tests {
         std::fs::remove_dir_all(dir).unwrap();
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn durations_in_either_form_and_flags_beat_the_file() {
         let dir = std::env::temp_dir().join(format!("prrd-config-durations-{}", std::process::id()));

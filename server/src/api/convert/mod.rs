@@ -1,9 +1,11 @@
 //! Conversions between `prr.v1` messages and domain types, one file per service: `TryFrom` for
 //! requests (checking what needs no model or job), `From` for answers. Engine and proto types
 //! are both foreign here, so conversions between them are functions.
+#[cfg(feature = "train")]
 pub mod environments;
 pub mod models;
 pub mod policy;
+#[cfg(feature = "train")]
 pub mod training;
 
 use crate::serving::error::{Error, Result};

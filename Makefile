@@ -35,6 +35,9 @@ test: setup
 	python3 scripts/check-links.py --self-test
 	$(PRR_CACHE)/kubernetes-validate/bin/python scripts/check-manifests.py --self-test
 	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
+	# The serving build (prr-server without feature `train`: no libtorch, no MuJoCo).
+	$(CARGO) clippy -p prr-server --no-default-features --all-targets --locked -- -D warnings
+	$(CARGO) test -p prr-server --no-default-features --lib --locked
 	$(CARGO) test --workspace --locked
 	PRR_REQUIRE_DAEMON=1 PRR_PRRD=$(PRRD_UNDER_TEST) bash client/python/run-tests.sh
 	PRRD=$(PRRD_UNDER_TEST) bash client/cpp/run-tests.sh

@@ -1,7 +1,7 @@
 //! `prrd serve`: binds the listeners, loads the registry, serves the services of its role
 //! (Policy and Models; Training and Environments), health and reflection (and the metrics
 //! endpoint with `/readyz` and `/livez`), polls the models root, rescans on SIGHUP and drains on
-//! shutdown.
+//! shutdown. Training and Environments exist only where the build has feature `train`.
 //!
 //! [`AppState`] holds every part of the running daemon; each service gets only the parts it
 //! uses.
@@ -10,9 +10,11 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
+#[cfg(feature = "train")]
 use prr_proto::v1::environments_server::EnvironmentsServer;
 use prr_proto::v1::models_server::ModelsServer;
 use prr_proto::v1::policy_server::PolicyServer;
+#[cfg(feature = "train")]
 use prr_proto::v1::training_server::TrainingServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -21,15 +23,19 @@ use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use crate::api::auth::Auth;
+#[cfg(feature = "train")]
 use crate::api::environments::EnvironmentsApi;
 use crate::api::layer::{Calls, RpcLayer};
 use crate::api::models::ModelsApi;
 use crate::api::policy::PolicyApi;
+#[cfg(feature = "train")]
 use crate::api::training::TrainingApi;
 use crate::api::transport::{self, ActionStreams};
 use crate::config::{ConfigError, Role, ServeConfig};
 use crate::datadir::DataDirLock;
+#[cfg(feature = "train")]
 use crate::jobs::Jobs;
+#[cfg(feature = "train")]
 use crate::remote::Hub;
 use crate::serving::registry::Registry;
 use crate::serving::repository::{self, Mirror};
@@ -53,6 +59,7 @@ pub struct AppState {
     /// Application calls in flight, and the draining flag.
     pub calls: Arc<Calls>,
     /// The training jobs (`None` in role `serve`).
+    #[cfg(feature = "train")]
     pub jobs: Option<Arc<Jobs>>,
     /// The tokens; the call layer checks them before any service sees a call.
     pub auth: Arc<Auth>,
@@ -156,6 +163,7 @@ impl Daemon {
             None => None,
         };
         // Last: the pool's threads start here, and nothing after this may fail.
+        #[cfg(feature = "train")]
         let jobs = match role.trains() {
             true => {
                 let hub = Hub::new(config.remote);
@@ -178,6 +186,7 @@ impl Daemon {
             shutdown: CancellationToken::new(),
             calls: Arc::new(Calls::default()),
             auth,
+            #[cfg(feature = "train")]
             jobs,
             data_lock,
         });
@@ -227,10 +236,10 @@ impl Daemon {
             .add_service(reflection)
             .add_service(reflection_alpha)
             .add_optional_service(services.policy)
-            .add_optional_service(services.models)
-            .add_optional_service(services.training)
-            .add_optional_service(services.environments)
-            .serve_with_incoming_shutdown(transport::incoming(listener, limits), stop.clone().cancelled_owned());
+            .add_optional_service(services.models);
+        #[cfg(feature = "train")]
+        let server = server.add_optional_service(services.training).add_optional_service(services.environments);
+        let server = server.serve_with_incoming_shutdown(transport::incoming(listener, limits), stop.clone().cancelled_owned());
         let mut server = tokio::spawn(server);
         let metrics_task = metrics_listener.map(|l| {
             tracing::info!(endpoint = %metrics::describe(l.local_addr().ok()), "metrics");
@@ -271,6 +280,7 @@ impl Daemon {
             tracing::warn!(abandoned = calls.in_flight(), "grace period over; abandoning calls in flight");
         }
         // Running jobs checkpoint and stop; they resume at the next start.
+        #[cfg(feature = "train")]
         if let Some(jobs) = state.jobs.clone() {
             let left = grace.saturating_duration_since(tokio::time::Instant::now()).max(Duration::from_secs(2));
             let _ = tokio::task::spawn_blocking(move || jobs.shutdown(left)).await;
@@ -317,7 +327,9 @@ fn reflection() -> anyhow::Result<(
 struct Services {
     policy: Option<PolicyServer<PolicyApi>>,
     models: Option<ModelsServer<ModelsApi>>,
+    #[cfg(feature = "train")]
     training: Option<TrainingServer<TrainingApi>>,
+    #[cfg(feature = "train")]
     environments: Option<EnvironmentsServer<EnvironmentsApi>>,
 }
 
@@ -332,14 +344,19 @@ fn services(state: &AppState) -> Services {
         streams: state.action_streams.clone(),
     });
     let models = serves.then(|| ModelsApi { registry: state.registry.clone(), mirror: state.mirror.clone() });
+    #[cfg(feature = "train")]
     let jobs = state.jobs.as_ref().filter(|_| state.config.role.trains());
+    #[cfg(feature = "train")]
     let training = jobs.map(|jobs| TrainingApi { jobs: jobs.clone(), shutdown: state.shutdown.clone() });
+    #[cfg(feature = "train")]
     let environments = jobs.map(|jobs| EnvironmentsApi { hub: jobs.hub().clone(), jobs: jobs.clone() });
     Services {
         policy: policy.map(|s| PolicyServer::new(s).max_decoding_message_size(limit).max_encoding_message_size(limit)),
         models: models.map(|s| ModelsServer::new(s).max_decoding_message_size(limit).max_encoding_message_size(limit)),
+        #[cfg(feature = "train")]
         training: training
             .map(|s| TrainingServer::new(s).max_decoding_message_size(limit).max_encoding_message_size(limit)),
+        #[cfg(feature = "train")]
         environments: environments
             .map(|s| EnvironmentsServer::new(s).max_decoding_message_size(limit).max_encoding_message_size(limit)),
     }
@@ -416,5 +433,64 @@ async fn rescan_on_hangup(state: Arc<AppState>) {
             }
             Err(e) => tracing::warn!(error = %e, "rescan failed"),
         }
+    }
+}
+
+#[cfg(all(test, not(feature = "train")))]
+mod tests {
+    use prr_proto::v1 as pb;
+    use prr_proto::v1::environments_client::EnvironmentsClient;
+    use prr_proto::v1::training_client::TrainingClient;
+    use tonic::Code;
+    use tonic::metadata::MetadataValue;
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus as Health};
+
+    use super::*;
+
+    #[tokio::test]
+    async fn a_serving_build_answers_training_and_environments_with_unimplemented() {
+        let dir = std::env::temp_dir().join(format!("prrd-serving-build-{}", std::process::id()));
+        let models = dir.join("models");
+        std::fs::create_dir_all(&models).unwrap();
+        let config = ServeConfig::for_tests(&models, &dir.join("data"));
+        let token_file = config.auth.admin_token_file.clone();
+        let daemon = Daemon::bind(config).await.unwrap();
+        let addr = daemon.local_addr();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let run = tokio::spawn(daemon.run(async move {
+            let _ = stopped.await;
+        }));
+        let channel =
+            tonic::transport::Channel::from_shared(format!("http://{addr}")).unwrap().connect().await.unwrap();
+        let bearer: MetadataValue<_> =
+            format!("Bearer {}", std::fs::read_to_string(token_file).unwrap().trim()).parse().unwrap();
+        let admin = move |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert("authorization", bearer.clone());
+            Ok(r)
+        };
+        let mut training = TrainingClient::with_interceptor(channel.clone(), admin.clone());
+        let refused = training.list_jobs(pb::ListJobsRequest::default()).await.unwrap_err();
+        let why = "this prrd was built without the `train` feature: Training is run by a prrd built with it (--role \
+                   train or all)";
+        assert_eq!((refused.code(), refused.message()), (Code::Unimplemented, why));
+        let refused = training.submit_job(pb::SubmitJobRequest::default()).await.unwrap_err();
+        assert_eq!(refused.code(), Code::Unimplemented);
+        let mut environments = EnvironmentsClient::with_interceptor(channel.clone(), admin);
+        let refused = environments.attach(tokio_stream::iter(Vec::<pb::GameMessage>::new())).await.unwrap_err();
+        assert_eq!(refused.code(), Code::Unimplemented);
+        assert!(refused.message().contains(": Environments is run by a prrd built with it"), "{}", refused.message());
+
+        // Health names only what this build serves.
+        let mut health = HealthClient::new(channel);
+        let check = |service: &str| HealthCheckRequest { service: service.into() };
+        let policy = health.check(check("prr.v1.Policy")).await.unwrap().into_inner();
+        assert_eq!(policy.status, Health::Serving as i32);
+        let training = health.check(check("prr.v1.Training")).await.unwrap_err();
+        assert_eq!(training.code(), Code::NotFound);
+
+        stop.send(()).unwrap();
+        run.await.unwrap().unwrap();
+        std::fs::remove_dir_all(dir).unwrap();
     }
 }

@@ -18,6 +18,7 @@ mod reload;
 mod remote;
 mod remote_recovery;
 mod repository;
+mod serving_build;
 mod shutdown;
 mod tls;
 mod transport;

@@ -23,7 +23,9 @@ use duration::Secs;
 use crate::api::auth::{ADMIN_TOKEN_FILE, AuthConfig};
 use crate::api::tls::TlsFiles;
 use crate::api::transport::{TransportConfig, TransportOptions};
+#[cfg(feature = "train")]
 use crate::jobs::config::{JobsConfig, JobsOptions};
+#[cfg(feature = "train")]
 use crate::remote::{RemoteConfig, RemoteOptions};
 use crate::serving::batcher::BatchConfig;
 use crate::serving::registry::LoadingConfig;
@@ -49,10 +51,13 @@ pub const MODELS_CACHE: &str = "models-cache";
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Role {
-    /// Every service: serving and training, as one daemon.
-    #[default]
+    /// Every service: serving and training, as one daemon (the default where the build has
+    /// feature `train`).
+    #[cfg_attr(feature = "train", default)]
     All,
-    /// Policy and Models (and health): a serving replica, with no job store and no data folder.
+    /// Policy and Models (and health): a serving replica, with no job store and no data folder
+    /// (the default and only role of a build without `train`).
+    #[cfg_attr(not(feature = "train"), default)]
     Serve,
     /// Training and Environments: runs jobs and writes their versions to the repository.
     Train,
@@ -87,6 +92,11 @@ impl Role {
             _ => return None,
         };
         let name = service.trim_start_matches("prr.v1.");
+        if !cfg!(feature = "train") && elsewhere == "train or all" {
+            return Some(format!(
+                "this prrd was built without the `train` feature: {name} is run by a prrd built with it (--role train or all)"
+            ));
+        }
         (!runs).then(|| {
             format!("this prrd runs --role {}: {name} is run by a prrd with --role {elsewhere}", self.as_str())
         })
@@ -153,8 +163,10 @@ pub struct ServeConfig {
     /// Log format.
     pub log_format: LogFormat,
     /// Training jobs.
+    #[cfg(feature = "train")]
     pub jobs: JobsConfig,
     /// Remote environments.
+    #[cfg(feature = "train")]
     pub remote: RemoteConfig,
     /// Transport limits of the gRPC listener.
     pub transport: TransportConfig,
@@ -185,7 +197,9 @@ impl ServeConfig {
             grace_period: Duration::from_secs_f64(DEFAULT_GRACE_PERIOD_SECS),
             log: DEFAULT_LOG.to_string(),
             log_format: LogFormat::Plain,
+            #[cfg(feature = "train")]
             jobs: JobsConfig { checkpoint_every: Duration::from_millis(200), ..Default::default() },
+            #[cfg(feature = "train")]
             remote: RemoteConfig::default(),
             transport: TransportConfig::default(),
             loading: LoadingConfig::default(),
@@ -225,6 +239,12 @@ impl ServeArgs {
             None => default_data_dir()?,
         };
         let role = o.role.unwrap_or_default();
+        if !cfg!(feature = "train") && role.trains() {
+            return Err(ConfigError(format!(
+                "role is {}, but this prrd was built without the `train` feature: it runs only --role serve",
+                role.as_str()
+            )));
+        }
         // A serving replica needs no data folder: what it must write goes into a fresh temporary
         // folder instead, removed at exit.
         let scratch = (role == Role::Serve).then(|| {
@@ -238,6 +258,9 @@ impl ServeArgs {
         };
         let auth =
             AuthConfig { admin_token_file, policy_token_file: o.policy_token_file, env_token_file: o.env_token_file };
+        // A build without `train` takes the training options (one file serves every build) and
+        // leaves them to the prrd that trains.
+        #[cfg(feature = "train")]
         let remote = RemoteConfig::new(
             RemoteOptions {
                 step_timeout_ms: o
@@ -251,6 +274,7 @@ impl ServeArgs {
             max_message_bytes,
         )?;
         let tls = TlsFiles::from_options(o.tls_cert, o.tls_key)?;
+        #[cfg(feature = "train")]
         let jobs = JobsConfig::new(JobsOptions {
             concurrent: o.max_concurrent_jobs,
             queued: o.max_queued_jobs,
@@ -297,7 +321,9 @@ impl ServeArgs {
             grace_period,
             log: o.log.unwrap_or_else(|| DEFAULT_LOG.to_string()),
             log_format: o.log_format.unwrap_or_default(),
+            #[cfg(feature = "train")]
             jobs,
+            #[cfg(feature = "train")]
             remote,
             transport,
             loading,
@@ -421,6 +447,7 @@ mod tests {
         std::fs::remove_dir_all(dir).unwrap();
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn durations_in_either_form_and_flags_beat_the_file() {
         let dir = std::env::temp_dir().join(format!("prrd-config-durations-{}", std::process::id()));
@@ -479,6 +506,7 @@ mod tests {
         assert!(poll.resolve().unwrap_err().0.contains("repository_poll_secs"));
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn roles_refuse_the_services_they_do_not_run_naming_the_role() {
         assert_eq!(Role::All.refusal("prr.v1.Training"), None);

@@ -18,7 +18,7 @@ export MUJOCO_DYNAMIC_LINK_DIR ?= $(PRR_CACHE)/mujoco/mujoco
 TARGET_DIR = $(or $(CARGO_TARGET_DIR),$(CURDIR)/target)
 PRRD_UNDER_TEST = $(TARGET_DIR)/debug/prrd-under-test
 
-.PHONY: setup run build test bench bench-jobs bench-remote experiment
+.PHONY: setup run build test bench bench-jobs bench-remote bench-propagation experiment
 
 setup:
 	@bash scripts/setup.sh
@@ -54,6 +54,12 @@ bench-remote: build
 
 bench-jobs: build
 	bash scripts/bench-jobs.sh $(or $(CARGO_TARGET_DIR),target)
+
+# The repository poll's cost (idle, 1 and 100 versions), then version propagation over one trainer
+# and three serving replicas on moto: job end to served by every replica, 10 versions.
+bench-propagation: setup
+	$(CARGO) build --release --locked -p prr-tests --bin prrd-under-test --bin bench-propagation
+	$(TARGET_DIR)/release/bench-propagation
 
 experiment: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd experiment fetch-the-key --seeds 10 --out runs/fetch-the-key

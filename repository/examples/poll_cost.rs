@@ -41,8 +41,9 @@ async fn measure(repo: Repository, versions: u32, src: &std::path::Path) -> (Dur
     (times[times.len() / 2], times[times.len() - 1], per_poll)
 }
 
+// Public: tests/src/bin/bench-propagation.rs prints this table too.
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
-async fn main() {
+pub async fn main() {
     let moto = support::Moto::start();
     let local = tempfile::tempdir().unwrap();
     let src = tempfile::tempdir().unwrap();

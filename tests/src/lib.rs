@@ -20,10 +20,12 @@ use tokio::sync::oneshot;
 use tonic::transport::Channel;
 use tonic_health::pb::health_client::HealthClient;
 
+pub mod cluster;
 pub mod fuzz;
 /// moto's S3 server, the fixture prr-repository's own tests use.
 #[path = "../../repository/tests/support/moto.rs"]
 pub mod moto;
+pub mod process;
 
 /// The shipped model's name.
 pub const SHIPPED: &str = "fetch-the-key";

@@ -18,6 +18,7 @@ mod reload;
 mod repository;
 mod remote;
 mod remote_recovery;
+mod replicas;
 mod shutdown;
 mod tls;
 mod transport;

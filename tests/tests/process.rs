@@ -1,10 +1,9 @@
 //! The real `prrd serve` process: address from its log, metrics endpoint, resident memory, SIGHUP
 //! rescans, SIGTERM exiting 0, and configuration errors exiting 64.
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use prr_proto::v1 as pb;
@@ -16,131 +15,10 @@ fn prrd() -> Command {
     Command::new(env!("CARGO_BIN_EXE_prrd-under-test"))
 }
 
-/// A running `prrd serve` and its log lines.
-pub(crate) struct Prrd {
-    child: Child,
-    lines: mpsc::Receiver<String>,
-    log: Vec<String>,
-}
-
-impl Prrd {
-    pub(crate) fn start(models: &Path, data: &Path) -> Prrd {
-        Prrd::start_with(models, data, &[])
-    }
-
-    /// [`Prrd::start`] with more environment variables.
-    pub(crate) fn start_with(models: &Path, data: &Path, env: &[(&str, &str)]) -> Prrd {
-        let mut child = prrd()
-            .env_remove("PRRD_CONFIG")
-            .env("PRRD_LOG", "info")
-            .envs(env.iter().copied())
-            .args(["serve", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0", "--models"])
-            .arg(models)
-            .arg("--data-dir")
-            .arg(data)
-            .stderr(Stdio::piped())
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("prrd starts");
-        let stderr = child.stderr.take().expect("piped stderr");
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                let _ = tx.send(line);
-            }
-        });
-        Prrd { child, lines, log: Vec::new() }
-    }
-
-    /// Waits for a log line containing `what` and returns the value of `key=` on it.
-    pub(crate) fn wait_for(&mut self, what: &str, key: &str) -> String {
-        let value = |line: &str| {
-            let at = line.find(&format!("{key}=")).unwrap_or_else(|| panic!("no {key}= in {line}"));
-            line[at + key.len() + 1..].split_whitespace().next().unwrap_or_default().to_string()
-        };
-        if let Some(line) = self.log.iter().find(|l| l.contains(what)) {
-            return value(line);
-        }
-        let until = Instant::now() + Duration::from_secs(60);
-        while Instant::now() < until {
-            let Ok(line) = self.lines.recv_timeout(Duration::from_millis(100)) else { continue };
-            self.log.push(line.clone());
-            if line.contains(what) {
-                return value(&line);
-            }
-        }
-        panic!("no `{what}` in the log:\n{}", self.log.join("\n"));
-    }
-
-    /// Whether a log line read so far, or arriving within 100 ms, contains `what`.
-    pub(crate) fn log_contains(&mut self, what: &str) -> bool {
-        while let Ok(line) = self.lines.recv_timeout(Duration::from_millis(100)) {
-            self.log.push(line);
-        }
-        self.log.iter().any(|l| l.contains(what))
-    }
-
-    pub(crate) fn signal(&self, name: &str) {
-        let ok = Command::new("kill").args(["-s", name, &self.child.id().to_string()]).status().expect("kill runs");
-        assert!(ok.success());
-    }
-
-    pub(crate) fn wait_exit(&mut self, limit: Duration) -> i32 {
-        let until = Instant::now() + limit;
-        loop {
-            if let Some(s) = self.child.try_wait().expect("waitpid") {
-                return s.code().unwrap_or(-1);
-            }
-            assert!(Instant::now() < until, "prrd did not exit in {limit:?}");
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    /// Whether the process is still running (not exited, not killed).
-    pub(crate) fn is_alive(&mut self) -> bool {
-        matches!(self.child.try_wait(), Ok(None))
-    }
-
-    /// Sends SIGKILL at once (no `kill` process in between: a save lasts milliseconds).
-    pub(crate) fn kill_9(&mut self) {
-        self.child.kill().expect("SIGKILL is sent");
-    }
-
-    /// The process id.
-    pub(crate) fn pid(&self) -> u32 {
-        self.child.id()
-    }
-
-    /// The log lines read so far.
-    pub(crate) fn log(&mut self) -> &[String] {
-        while let Ok(line) = self.lines.try_recv() {
-            self.log.push(line);
-        }
-        &self.log
-    }
-
-    pub(crate) fn rss_mb(&self) -> f64 {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).expect("/proc status");
-        let line = status.lines().find(|l| l.starts_with("VmRSS:")).expect("VmRSS");
-        let kb: f64 = line.split_whitespace().nth(1).and_then(|v| v.parse().ok()).expect("a number");
-        kb / 1024.0
-    }
-}
-
-impl Drop for Prrd {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
+pub(crate) use prr_tests::process::Prrd;
 
 pub(crate) fn http_get(addr: &str, path: &str) -> String {
-    let mut s = TcpStream::connect(addr).expect("metrics endpoint connects");
-    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    out
+    prr_tests::process::http_get(addr, path).expect("metrics endpoint answers")
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -155,7 +33,7 @@ async fn prrd_serves_exports_metrics_rescans_on_sighup_and_exits_0_on_sigterm() 
     let token_file = d.wait_for("wrote a new admin token", "file");
     assert_eq!(Path::new(&token_file), data.path().join("state/admin.token"));
     let token = std::fs::read_to_string(&token_file).expect("the token file").trim().to_string();
-    assert!(!d.log.iter().any(|l| l.contains(&token)), "the log shows the token");
+    assert!(!d.log().iter().any(|l| l.contains(&token)), "the log shows the token");
     let channel = prr_client::connect(&addr.to_string()).await.unwrap();
     let mut p = prr_proto::v1::policy_client::PolicyClient::new(channel.clone());
     let obs = observations(1, 1, OBS);
@@ -192,7 +70,7 @@ async fn prrd_serves_exports_metrics_rescans_on_sighup_and_exits_0_on_sigterm() 
     }
     d.signal("TERM");
     let code = tokio::task::block_in_place(|| d.wait_exit(Duration::from_secs(20)));
-    assert_eq!(code, 0, "log:\n{}", d.log.join("\n"));
+    assert_eq!(code, 0, "log:\n{}", d.log().join("\n"));
 }
 
 #[test]
@@ -278,7 +156,7 @@ fn a_second_daemon_on_one_data_folder_exits_64_naming_the_first() {
         .expect("prrd runs");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(64), "{stderr}");
-    assert!(stderr.contains(&format!("pid {}", first.child.id())), "{stderr}");
+    assert!(stderr.contains(&format!("pid {}", first.pid())), "{stderr}");
     first.signal("TERM");
     assert_eq!(first.wait_exit(Duration::from_secs(20)), 0);
     // The lock goes with the process: a new daemon starts.

@@ -54,6 +54,23 @@ impl Moto {
         }
     }
 
+    /// Freezes the server (SIGSTOP): the kernel still accepts connections, nothing answers them,
+    /// and its objects are kept for [`Moto::resume`].
+    pub fn pause(&self) {
+        self.signal("STOP");
+    }
+
+    /// Lets a paused server go on (SIGCONT), with the objects it had.
+    pub fn resume(&self) {
+        self.signal("CONT");
+    }
+
+    fn signal(&self, name: &str) {
+        let pid = self.child.as_ref().expect("moto_server runs").id().to_string();
+        let status = Command::new("kill").args(["-s", name, &pid]).status().expect("kill runs");
+        assert!(status.success(), "kill -s {name} {pid}");
+    }
+
     /// Starts the server again on the same port (moto keeps no state: the bucket is created
     /// again, empty) and waits until it answers.
     pub fn restart(&mut self) {

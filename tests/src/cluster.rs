@@ -5,8 +5,8 @@
 //! already fill two cores.
 use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use prr_client::{AuthedChannel, BearerToken};
@@ -189,10 +189,12 @@ pub async fn served_version(policy: &mut PolicyClient<Channel>) -> Result<u32, t
     Ok(policy.get_action(request).await?.into_inner().version)
 }
 
-/// The environment that points object_store at `endpoint` with moto's dummy credentials.
+/// The environment that points object_store at `endpoint` with moto's dummy credentials, and a
+/// request timeout of 5 s rather than 60 s, so that a frozen server is seen within seconds.
 fn s3_env(endpoint: &str) -> Vec<(&str, &str)> {
     vec![
         ("AWS_ENDPOINT_URL", endpoint),
+        ("AWS_TIMEOUT", "5s"),
         ("AWS_ALLOW_HTTP", "true"),
         ("AWS_REGION", "us-east-1"),
         ("AWS_ACCESS_KEY_ID", "test"),
@@ -365,7 +367,8 @@ impl Proxy {
             for client in listener.incoming().map_while(Result::ok) {
                 let Ok(server) = TcpStream::connect(("127.0.0.1", upstream)) else { continue };
                 let (h, seen, pattern) = (h.clone(), seen.clone(), pattern.clone());
-                let (client_r, server_w) = (client.try_clone().expect("a socket"), server.try_clone().expect("a socket"));
+                let (client_r, server_w) =
+                    (client.try_clone().expect("a socket"), server.try_clone().expect("a socket"));
                 std::thread::spawn(move || forward_until(client_r, server_w, &pattern, after, &seen, &h));
                 std::thread::spawn(move || {
                     let (mut server, mut client) = (server, client);

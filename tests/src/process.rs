@@ -37,10 +37,8 @@ impl Prrd {
 
     /// [`Prrd::start`] with more environment variables.
     pub fn start_with(models: &Path, data: &Path, env: &[(&str, &str)]) -> Prrd {
-        let mut args: Vec<&OsStr> = ["serve", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"]
-            .iter()
-            .map(OsStr::new)
-            .collect();
+        let mut args: Vec<&OsStr> =
+            ["serve", "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"].iter().map(OsStr::new).collect();
         args.extend([OsStr::new("--models"), models.as_os_str(), OsStr::new("--data-dir"), data.as_os_str()]);
         Prrd::spawn(&args, env)
     }

@@ -173,7 +173,8 @@ impl Node {
 
     /// The versions of the shipped model's name it has loaded (ListModels).
     pub async fn loaded_versions(&self) -> Vec<u32> {
-        let list = self.models().await.list_models(pb::ListModelsRequest {}).await.expect("ListModels answers");
+        let mut models = ModelsClient::new(self.channel().await);
+        let list = models.list_models(pb::ListModelsRequest {}).await.expect("ListModels answers");
         list.into_inner().models.into_iter().find(|m| m.name == SHIPPED).map(|m| m.versions).unwrap_or_default()
     }
 }

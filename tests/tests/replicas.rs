@@ -112,7 +112,7 @@ async fn a_module_file_that_does_not_match_its_sha256_is_refused_and_the_old_ver
     let files: Vec<String> =
         manifest["modules"].as_array().unwrap().iter().map(|m| m["file"].as_str().unwrap().to_string()).collect();
     let store = cluster.repository().object_store().clone();
-    let key = |file: &str| object_store::path::Path::from(format!("{PREFIX}/{SHIPPED}/2/{file}"));
+    let key = |file: &str| object_store::path::Path::from(format!("{SHIPPED}/2/{file}"));
     for (i, file) in files.iter().enumerate() {
         let mut bytes = std::fs::read(dir.join(file)).unwrap();
         if i == 1 {

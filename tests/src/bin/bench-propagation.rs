@@ -8,6 +8,8 @@ use std::time::Duration;
 use clap::Parser;
 use prr_tests::cluster::{Cluster, Options, small_transfer};
 
+// Its fixture exports more than the example uses.
+#[allow(unused_imports)]
 #[path = "../../../repository/examples/poll_cost.rs"]
 mod poll_cost;
 

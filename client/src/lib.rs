@@ -1,14 +1,19 @@
 //! prr-client: the Rust client library of prrd, with no engine and no native library. It holds
-//! the connection ([`Remote`]: the address, TLS and the bearer token), the policy calls
-//! ([`Policy`]), [`attach`] (a game's environments feeding a training job) and the protocol's
+//! the connection ([`Remote`]: the address or the replicas, TLS and the bearer token; [`balance`]),
+//! the policy calls ([`Policy`], retried on another replica: [`retry`]; [`ActionStream`]), [`attach`] (a game's environments feeding a training job) and the protocol's
 //! domain types (re-exported from prr-types). prrctl, the command line, is built on it.
 use tonic::transport::Channel;
 
 pub mod attach;
+pub mod balance;
 pub mod policy;
 pub mod remote;
+pub mod retry;
+pub mod stream;
 
 pub use policy::Policy;
+pub use retry::{Counters, RetryPolicy};
+pub use stream::ActionStream;
 pub use prr_types::remote::InstanceStep;
 pub use prr_types::space::{Action, ActionSpace};
 pub use remote::{AuthedChannel, BearerToken, Remote, RemoteOptions, TlsOptions};

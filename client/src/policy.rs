@@ -1,8 +1,14 @@
-//! The policy calls (`prr.v1.Policy`): an action of a served task for an observation.
+//! The policy calls (`prr.v1.Policy`): an action of a served task for an observation. The action
+//! calls are retried on another replica ([`crate::retry`]); a `StreamActions` session is an
+//! [`ActionStream`], which re-opens on another replica.
+use std::sync::Arc;
+
 use prr_proto::v1 as pb;
 use prr_proto::v1::policy_client::PolicyClient;
 use prr_types::space::Action;
 
+use crate::retry::{Counters, RetryPolicy};
+use crate::stream::ActionStream;
 use crate::{AuthedChannel, Remote, status_error};
 
 /// The served policy a call asks: a model, its version (0: the latest) and a task.
@@ -27,10 +33,13 @@ pub struct Answer {
     pub version: u32,
 }
 
-/// A client of `prr.v1.Policy` that sends the token.
+/// A client of `prr.v1.Policy` that sends the token and retries action calls; its clones share
+/// the retry counters.
 #[derive(Clone, Debug)]
 pub struct Policy {
     client: PolicyClient<AuthedChannel>,
+    retry: RetryPolicy,
+    counters: Arc<Counters>,
 }
 
 impl Policy {
@@ -41,12 +50,62 @@ impl Policy {
 
     /// A client over `channel`.
     pub fn new(channel: AuthedChannel) -> Policy {
-        Policy { client: PolicyClient::new(channel).max_decoding_message_size(64 << 20) }
+        Policy {
+            client: PolicyClient::new(channel).max_decoding_message_size(64 << 20),
+            retry: RetryPolicy::default(),
+            counters: Arc::default(),
+        }
     }
 
-    /// The generated client, for the calls this type does not wrap (GetActions, StreamActions).
+    /// The same client with another retry policy.
+    pub fn with_retry(mut self, retry: RetryPolicy) -> Policy {
+        self.retry = retry;
+        self
+    }
+
+    /// The same client counting into `counters` (e.g. one set shared by several channels).
+    pub fn with_counters(mut self, counters: Arc<Counters>) -> Policy {
+        self.counters = counters;
+        self
+    }
+
+    /// What the retries did so far.
+    pub fn counters(&self) -> &Arc<Counters> {
+        &self.counters
+    }
+
+    /// The generated client, without retries.
     pub fn client(&mut self) -> &mut PolicyClient<AuthedChannel> {
         &mut self.client
+    }
+
+    /// `GetAction`, retried on another replica when one is unavailable.
+    pub async fn get_action(&self, request: pb::GetActionRequest) -> Result<pb::GetActionResponse, tonic::Status> {
+        self.retry
+            .run(&self.counters, |left| {
+                let mut client = self.client.clone();
+                let mut request = tonic::Request::new(request.clone());
+                request.set_timeout(left);
+                async move { client.get_action(request).await.map(tonic::Response::into_inner) }
+            })
+            .await
+    }
+
+    /// `GetActions`, retried on another replica when one is unavailable.
+    pub async fn get_actions(&self, request: pb::GetActionsRequest) -> Result<pb::GetActionsResponse, tonic::Status> {
+        self.retry
+            .run(&self.counters, |left| {
+                let mut client = self.client.clone();
+                let mut request = tonic::Request::new(request.clone());
+                request.set_timeout(left);
+                async move { client.get_actions(request).await.map(tonic::Response::into_inner) }
+            })
+            .await
+    }
+
+    /// A `StreamActions` session, opened by its first request.
+    pub fn stream(&self) -> ActionStream {
+        ActionStream::new(self.client.clone(), self.retry, self.counters.clone())
     }
 
     /// `GetAction`: the most likely action (`greedy`) or a sample (seeded by `seed`, if given).
@@ -66,7 +125,7 @@ impl Policy {
             seed,
             include_distribution: false,
         };
-        let r = self.client.get_action(request).await.map_err(|s| status_error("GetAction", s))?.into_inner();
+        let r = self.get_action(request).await.map_err(|s| status_error("GetAction", s))?;
         let action =
             r.action.as_ref().and_then(action).ok_or_else(|| anyhow::anyhow!("GetAction returned no action"))?;
         Ok(Answer { action, log_prob: r.log_prob, version: r.version })

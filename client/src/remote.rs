@@ -1,6 +1,7 @@
-//! How a client reaches prrd: the address, TLS and the bearer token. Every command connects
-//! through [`Remote::connect`], which returns a channel that adds `authorization: Bearer <token>`
-//! to every call when a token is known.
+//! How a client reaches prrd: the address (one, a comma-separated list of replicas, or
+//! `dns:///host:port`), TLS and the bearer token. Every command connects through
+//! [`Remote::connect`], which returns a channel that adds `authorization: Bearer <token>` to every
+//! call when a token is known; several replicas make it a balanced channel ([`crate::balance`]).
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -70,15 +71,34 @@ pub type AuthedChannel = InterceptedService<Channel, BearerToken>;
 pub struct Remote {
     /// The address as given.
     pub addr: String,
-    url: String,
+    targets: Targets,
     tls: Option<ClientTlsConfig>,
     token: BearerToken,
+}
+
+/// The replicas an address names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) enum Targets {
+    /// One prrd, by URL.
+    One(String),
+    /// Several replicas, by URL, in the order given.
+    List(Vec<String>),
+    /// Every address a DNS name resolves to (e.g. a headless Service), re-resolved periodically.
+    Dns {
+        /// The name.
+        host: String,
+        /// The port of every replica.
+        port: u16,
+        /// Whether the replicas speak TLS (the name is then the certificate's, unless set).
+        https: bool,
+    },
 }
 
 /// Where prrd is and how to authenticate, as flags give it: see [`Remote::from_options`].
 #[derive(Debug, Clone, Default)]
 pub struct RemoteOptions {
-    /// `host:port`, `http://host:port` or `https://host:port`.
+    /// `host:port`, `http://host:port` or `https://host:port`; several of them separated by commas;
+    /// or `dns:///host:port`.
     pub addr: String,
     /// The bearer token.
     pub token: Option<String>,
@@ -107,32 +127,62 @@ impl Remote {
         Remote::with(addr, None, BearerToken::none())
     }
 
-    /// `addr` with TLS options (a bare `host:port` then means `https://`) and a token.
+    /// `addr` with TLS options (a bare `host:port` then means `https://`) and a token. `addr` may
+    /// be a comma-separated list of replicas or `dns:///host:port`: see [`crate::balance`].
     pub fn with(addr: &str, tls: Option<TlsOptions>, token: BearerToken) -> anyhow::Result<Remote> {
-        let url = match (addr.split_once("://").map(|(s, _)| s), &tls) {
-            (None, None) => format!("http://{addr}"),
-            (None, Some(_)) => format!("https://{addr}"),
-            (Some("http"), Some(_)) => {
-                anyhow::bail!("--tls-ca and --tls-domain are for https:// addresses, and `{addr}` is http://")
-            }
-            (Some("http" | "https"), _) => addr.to_string(),
-            (Some(scheme), _) => anyhow::bail!("bad address `{addr}`: the scheme `{scheme}` is neither http nor https"),
+        let with_tls = tls.is_some();
+        let targets = if let Some(rest) = addr.strip_prefix("dns:///") {
+            let (host, port) = rest
+                .rsplit_once(':')
+                .filter(|(h, _)| !h.is_empty())
+                .ok_or_else(|| anyhow::anyhow!("bad address `{addr}`: dns:/// takes host:port"))?;
+            let port = port.parse().map_err(|_| anyhow::anyhow!("bad address `{addr}`: the port `{port}` is not a number"))?;
+            let host = host.trim_start_matches('[').trim_end_matches(']').to_string();
+            Targets::Dns { host, port, https: with_tls }
+        } else if addr.contains(',') {
+            let urls = addr
+                .split(',')
+                .map(|a| match a.trim() {
+                    "" => anyhow::bail!("bad address list `{addr}`: an address is empty"),
+                    a => url_of(a, with_tls),
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let https = urls.iter().filter(|u| u.starts_with("https://")).count();
+            anyhow::ensure!(
+                https == 0 || https == urls.len(),
+                "bad address list `{addr}`: it mixes http:// and https:// replicas"
+            );
+            let distinct: std::collections::BTreeSet<_> = urls.iter().collect();
+            anyhow::ensure!(distinct.len() == urls.len(), "bad address list `{addr}`: an address is there twice");
+            Targets::List(urls)
+        } else {
+            Targets::One(url_of(addr, with_tls)?)
         };
-        let tls = if url.starts_with("https://") {
+        let https = match &targets {
+            Targets::One(url) => url.starts_with("https://"),
+            Targets::List(urls) => urls[0].starts_with("https://"),
+            Targets::Dns { https, .. } => *https,
+        };
+        let tls = if https {
             let o = tls.unwrap_or_default();
             let mut c = ClientTlsConfig::new();
             c = match o.ca_pem {
                 Some(pem) => c.ca_certificate(Certificate::from_pem(pem)),
                 None => c.with_native_roots(),
             };
-            if let Some(d) = o.domain {
+            // A DNS name's replicas are reached by IP address; their certificate names the name.
+            let domain = match &targets {
+                Targets::Dns { host, .. } => o.domain.or_else(|| Some(host.clone())),
+                _ => o.domain,
+            };
+            if let Some(d) = domain {
                 c = c.domain_name(d);
             }
             Some(c)
         } else {
             None
         };
-        Ok(Remote { addr: addr.to_string(), url, tls, token })
+        Ok(Remote { addr: addr.to_string(), targets, tls, token })
     }
 
     /// From [`RemoteOptions`] (prrctl's global flags): the address, TLS, and the token from
@@ -166,16 +216,70 @@ impl Remote {
         &self.token
     }
 
-    /// Opens a plain channel (no token).
-    pub async fn channel(&self) -> anyhow::Result<Channel> {
-        let mut endpoint = Endpoint::from_shared(self.url.clone())
-            .with_context(|| format!("bad address `{}`", self.addr))?
+    /// Whether the address names several replicas (a list or a DNS name).
+    pub fn is_several(&self) -> bool {
+        !matches!(self.targets, Targets::One(_))
+    }
+
+    /// An error unless the address names one prrd: for the commands whose effect is that one
+    /// daemon's (loading models, training jobs, attaching a game).
+    pub fn require_one(&self, what: &str) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            !self.is_several(),
+            "{what} acts on one prrd, and the address `{}` names several replicas: give the address of the one to act on",
+            self.addr
+        );
+        Ok(())
+    }
+
+    /// Each replica the address names, as a remote of its own (a `dns:///` name is resolved now).
+    pub async fn replicas(&self) -> anyhow::Result<Vec<Remote>> {
+        let urls = match &self.targets {
+            Targets::One(url) => vec![url.clone()],
+            Targets::List(urls) => urls.clone(),
+            Targets::Dns { host, port, https } => {
+                let scheme = if *https { "https" } else { "http" };
+                let found = tokio::net::lookup_host((host.as_str(), *port))
+                    .await
+                    .with_context(|| format!("cannot resolve `{}`", self.addr))?;
+                found.map(|a| format!("{scheme}://{a}")).collect()
+            }
+        };
+        Ok(urls
+            .into_iter()
+            .map(|url| Remote {
+                addr: url.clone(),
+                targets: Targets::One(url),
+                tls: self.tls.clone(),
+                token: self.token.clone(),
+            })
+            .collect())
+    }
+
+    pub(crate) fn targets(&self) -> &Targets {
+        &self.targets
+    }
+
+    /// The endpoint of one replica's URL, with this remote's TLS.
+    pub(crate) fn endpoint(&self, url: &str) -> anyhow::Result<Endpoint> {
+        let mut endpoint = Endpoint::from_shared(url.to_string())
+            .with_context(|| format!("bad address `{url}`"))?
             .connect_timeout(Duration::from_secs(5))
             .tcp_nodelay(true);
         if let Some(tls) = &self.tls {
             endpoint = endpoint.tls_config(tls.clone()).context("TLS configuration")?;
         }
-        endpoint.connect().await.with_context(|| format!("cannot connect to prrd at {}", self.url))
+        Ok(endpoint)
+    }
+
+    /// Opens a plain channel (no token): to the one prrd, or balanced over the replicas.
+    pub async fn channel(&self) -> anyhow::Result<Channel> {
+        match &self.targets {
+            Targets::One(url) => {
+                self.endpoint(url)?.connect().await.with_context(|| format!("cannot connect to prrd at {url}"))
+            }
+            _ => crate::balance::connect(self).await,
+        }
     }
 
     /// Opens a channel that sends the token with every call.
@@ -189,6 +293,19 @@ impl Remote {
     }
 }
 
+/// The URL of one address: `host:port` (http, or https with TLS options), `http://` or `https://`.
+fn url_of(addr: &str, with_tls: bool) -> anyhow::Result<String> {
+    match (addr.split_once("://").map(|(s, _)| s), with_tls) {
+        (None, false) => Ok(format!("http://{addr}")),
+        (None, true) => Ok(format!("https://{addr}")),
+        (Some("http"), true) => {
+            anyhow::bail!("--tls-ca and --tls-domain are for https:// addresses, and `{addr}` is http://")
+        }
+        (Some("http" | "https"), _) => Ok(addr.to_string()),
+        (Some(scheme), _) => anyhow::bail!("bad address `{addr}`: the scheme `{scheme}` is neither http nor https"),
+    }
+}
+
 /// The daemon's default admin token file: `$XDG_STATE_HOME/prrd/admin.token`, else
 /// `~/.local/state/prrd/admin.token`.
 pub fn default_token_file() -> Option<PathBuf> {
@@ -199,8 +316,14 @@ pub fn default_token_file() -> Option<PathBuf> {
     Some(dir.join("admin.token"))
 }
 
-/// Whether `addr`'s host is `localhost` or a loopback IP address.
+/// Whether `addr`'s host is `localhost` or a loopback IP address (every host, for a list).
 fn is_loopback(addr: &str) -> bool {
+    if let Some(rest) = addr.strip_prefix("dns:///") {
+        return rest.rsplit_once(':').is_some_and(|(h, _)| h.eq_ignore_ascii_case("localhost"));
+    }
+    if addr.contains(',') {
+        return addr.split(',').all(|a| is_loopback(a.trim()));
+    }
     let rest = addr.split_once("://").map_or(addr, |(_, r)| r);
     let authority = rest.split('/').next().unwrap_or_default();
     let host = match authority.strip_prefix('[') {
@@ -218,12 +341,27 @@ mod tests {
     fn addresses_and_tokens() {
         assert!(is_loopback("127.0.0.1:50051") && is_loopback("http://localhost:1") && is_loopback("https://[::1]:5"));
         assert!(!is_loopback("10.0.0.1:50051") && !is_loopback("https://prrd.example:443"));
-        assert_eq!(Remote::new("127.0.0.1:1").unwrap().url, "http://127.0.0.1:1");
+        assert_eq!(Remote::new("127.0.0.1:1").unwrap().targets, Targets::One("http://127.0.0.1:1".into()));
         assert!(Remote::new("https://h:1").unwrap().tls.is_some());
         let tls = TlsOptions { ca_pem: None, domain: Some("localhost".into()) };
-        assert_eq!(Remote::with("h:1", Some(tls.clone()), BearerToken::none()).unwrap().url, "https://h:1");
+        assert_eq!(
+            Remote::with("h:1", Some(tls.clone()), BearerToken::none()).unwrap().targets,
+            Targets::One("https://h:1".into())
+        );
         assert!(Remote::with("http://h:1", Some(tls), BearerToken::none()).is_err());
         assert!(Remote::new("ftp://h:1").is_err());
+        let list = Remote::new("a:1, http://b:2").unwrap();
+        assert_eq!(list.targets, Targets::List(vec!["http://a:1".into(), "http://b:2".into()]));
+        assert!(list.is_several() && list.require_one("models load").unwrap_err().to_string().contains("models load"));
+        for bad in ["a:1,,b:2", "a:1,a:1", "http://a:1,https://b:2", "dns:///h", "dns:///h:x", "dns:///:1"] {
+            assert!(Remote::new(bad).is_err(), "{bad}");
+        }
+        let dns = Remote::new("dns:///prrd.example:50051").unwrap();
+        assert_eq!(dns.targets, Targets::Dns { host: "prrd.example".into(), port: 50051, https: false });
+        let tls = TlsOptions::default();
+        assert!(Remote::with("dns:///h:1", Some(tls), BearerToken::none()).unwrap().tls.is_some());
+        assert!(is_loopback("127.0.0.1:1,localhost:2") && !is_loopback("127.0.0.1:1,10.0.0.1:2"));
+        assert!(is_loopback("dns:///localhost:1") && !is_loopback("dns:///prrd.example:1"));
         assert!(BearerToken::new(" abc\n").unwrap().is_set());
         assert!(BearerToken::new("").is_err() && BearerToken::new("a b").is_err());
         let mut req = tonic::Request::new(());

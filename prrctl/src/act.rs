@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use clap::Args;
 use prr_proto::v1 as pb;
-use prr_proto::v1::policy_client::PolicyClient;
 
 use crate::{Remote, json, parse_numbers, read_observations, status_error};
 
@@ -53,7 +52,7 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
         (None, Some(f)) => read_observations(f)?,
         (None, None) => anyhow::bail!("give --obs or --obs-file"),
     };
-    let mut client = PolicyClient::new(remote.connect().await?);
+    let client = prr_client::Policy::new(remote.connect().await?);
     if rows.len() == 1 {
         let request = pb::GetActionRequest {
             model: a.target.model,
@@ -64,7 +63,7 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
             seed: a.seed,
             include_distribution: a.distribution,
         };
-        let r = client.get_action(request).await.map_err(|s| status_error("GetAction", s))?.into_inner();
+        let r = client.get_action(request).await.map_err(|s| status_error("GetAction", s))?;
         if as_json {
             let mut v = serde_json::json!({
                 "action": json::action(&r.action), "log_prob": r.log_prob, "version": r.version, "weights": r.weights,
@@ -97,7 +96,7 @@ pub async fn run(remote: &Remote, as_json: bool, a: ActArgs, out: &mut dyn Write
         seed: a.seed,
         include_distribution: a.distribution,
     };
-    let r = client.get_actions(request).await.map_err(|s| status_error("GetActions", s))?.into_inner();
+    let r = client.get_actions(request).await.map_err(|s| status_error("GetActions", s))?;
     if as_json {
         let v = serde_json::json!({
             "actions": r.actions.iter().map(|x| json::action(&Some(x.clone()))).collect::<Vec<_>>(),

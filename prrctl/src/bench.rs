@@ -3,7 +3,9 @@
 //! run: the action calls, and a bare `grpc.health.v1.Health/Check` (the floor: a gRPC round trip
 //! with no work). They alternate in short slices, so that both see the same machine: on shared
 //! cores the floor itself moves by a factor of two from one second to the next. A warm-up comes
-//! first and is not counted. A benchmark, not a test: it asserts nothing.
+//! first and is not counted. A benchmark, not a test: it asserts nothing. With several replicas
+//! (`--addr a,b,c` or `dns:///`) each connection is a balanced channel over all of them, and the
+//! report counts the action calls retried on another replica and the streams re-opened.
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::time::{Duration, Instant};
@@ -12,11 +14,8 @@ use anyhow::Context as _;
 use clap::{Args, Subcommand};
 use prr_proto::v1 as pb;
 use prr_proto::v1::models_client::ModelsClient;
-use prr_proto::v1::policy_client::PolicyClient;
 use prr_proto::v1::training_client::TrainingClient;
 use rand::{Rng as _, SeedableRng};
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_client::HealthClient;
 
@@ -193,6 +192,8 @@ struct Tally {
 #[derive(Clone)]
 struct Target {
     channels: Vec<AuthedChannel>,
+    /// The retries of every worker's calls.
+    counters: std::sync::Arc<prr_client::Counters>,
     model: String,
     task: String,
     observations: std::sync::Arc<Vec<Vec<f32>>>,
@@ -214,6 +215,9 @@ pub async fn run(remote: &Remote, as_json: bool, args: BenchArgs, out: &mut dyn 
         (None, true) => Load::Stream,
         (None, false) => Load::Unary,
     };
+    if args.job_task.is_some() {
+        remote.require_one("prrctl bench --job-task")?;
+    }
     let (target, version) = target(remote, &args).await?;
     let (floor, main) = measure(&target, load, &args).await?;
     let with_job = match &args.job_task {
@@ -259,7 +263,14 @@ async fn target(remote: &Remote, args: &BenchArgs) -> anyhow::Result<(Target, u3
     let observations: Vec<Vec<f32>> = (0..64)
         .map(|_| (0..rows * manifest.observation_size as usize).map(|_| rng.random_range(-1.0f32..1.0)).collect())
         .collect();
-    let target = Target { channels, model, task, observations: std::sync::Arc::new(observations), greedy: args.greedy };
+    let target = Target {
+        channels,
+        counters: Default::default(),
+        model,
+        task,
+        observations: std::sync::Arc::new(observations),
+        greedy: args.greedy,
+    };
     Ok((target, manifest.version))
 }
 
@@ -287,6 +298,7 @@ impl Report<'_> {
             "addr": self.addr, "model": target.model, "version": self.version, "task": target.task,
             "concurrency": args.concurrency, "connections": target.channels.len(),
             "floor": self.floor.json(), "load": self.main.json(), "p50_ratio": self.ratio(),
+            "retries": target.counters.retries(), "stream_reopens": target.counters.reopens(),
         });
         if let Some((f, m, job)) = &self.with_job {
             v["with_job"] = serde_json::json!({
@@ -321,6 +333,12 @@ impl Report<'_> {
             p.write_row(out)?;
         }
         writeln!(out, "p50 {} / p50 health floor = {:.2}", main.name, self.ratio())?;
+        writeln!(
+            out,
+            "retries on another replica: {}, stream re-opens: {}",
+            target.counters.retries(),
+            target.counters.reopens()
+        )?;
         if let Some((f, m, job)) = &self.with_job {
             writeln!(out, "with transfer job {job} training:")?;
             for p in [f, m] {
@@ -504,27 +522,12 @@ impl Tally {
     }
 }
 
-/// One open `StreamActions` call.
-struct Stream {
-    tx: mpsc::Sender<pb::GetActionRequest>,
-    responses: tonic::Streaming<pb::GetActionResponse>,
-}
-
 async fn worker(t: Target, load: Load, index: usize, schedule: Schedule) -> anyhow::Result<(Tally, Tally)> {
     let channel = t.channels[index % t.channels.len()].clone();
     let (mut floor, mut main) = (Tally::default(), Tally::default());
     let mut health = HealthClient::new(channel.clone());
-    let mut policy = PolicyClient::new(channel).max_decoding_message_size(64 << 20);
-    let mut stream = None;
-    if load == Load::Stream {
-        let (tx, rx) = mpsc::channel(4);
-        let responses = policy
-            .stream_actions(ReceiverStream::new(rx))
-            .await
-            .map_err(|s| status_error("StreamActions", s))?
-            .into_inner();
-        stream = Some(Stream { tx, responses });
-    }
+    let policy = prr_client::Policy::new(channel).with_counters(t.counters.clone());
+    let mut stream = (load == Load::Stream).then(|| policy.stream());
     let mut k = index;
     while let Some((kind, counted)) = schedule.at(Instant::now()) {
         k = k.wrapping_add(1);
@@ -563,14 +566,7 @@ async fn worker(t: Target, load: Load, index: usize, schedule: Schedule) -> anyh
                     greedy: t.greedy,
                     ..Default::default()
                 };
-                if s.tx.send(r).await.is_err() {
-                    break;
-                }
-                match s.responses.message().await {
-                    Ok(Some(_)) => Ok(()),
-                    Ok(None) => Err(tonic::Status::unavailable("the stream ended")),
-                    Err(e) => Err(e),
-                }
+                s.act(r).await.map(|_| ())
             }
         };
         let stream_broke = load == Load::Stream && kind == Kind::Action && result.is_err();

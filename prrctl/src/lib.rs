@@ -27,7 +27,11 @@ pub mod models;
 #[derive(Debug, Parser)]
 #[command(name = "prrctl", version, about)]
 pub struct Cli {
-    /// The daemon's gRPC address (`host:port` or `http://host:port`).
+    /// The daemon's gRPC address (`host:port`, `http://host:port`, `https://host:port`); for
+    /// serving replicas, several separated by commas or `dns:///host:port` (every address the
+    /// name resolves to): act, eval and bench balance over them and retry on another replica,
+    /// health checks each, models ls/show ask one; the commands that change one daemon (models
+    /// load/unload/reload, jobs, attach) take one address.
     #[arg(long, global = true, env = "PRRCTL_ADDR", default_value = DEFAULT_ADDR)]
     pub addr: String,
     /// Prints JSON instead of readable text.
@@ -171,30 +175,61 @@ pub async fn run(cli: Cli, out: &mut dyn Write) -> anyhow::Result<i32> {
     match cli.command {
         Command::Models(cmd) => models::run(&remote, cli.json, cmd, out).await,
         Command::Act(args) => act::run(&remote, cli.json, args, out).await,
-        Command::Health { service } => {
-            let channel = remote.connect().await?;
-            let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
-            let r = health
-                .check(tonic_health::pb::HealthCheckRequest { service: service.clone() })
-                .await
-                .map_err(|s| status_error("Health/Check", s))?
-                .into_inner();
-            let status = r.status().as_str_name();
-            if cli.json {
-                writeln!(out, "{}", serde_json::json!({ "service": service, "status": status }))?;
-            } else {
-                writeln!(out, "{status}")?;
-            }
-            Ok(if r.status() == tonic_health::pb::health_check_response::ServingStatus::Serving { 0 } else { 1 })
-        }
+        Command::Health { service } => health(&remote, cli.json, &service, out).await,
         Command::Bench(bench::BenchArgs { what: Some(bench::BenchCommand::Remote(a)), .. }) => {
+            remote.require_one("prrctl bench remote")?;
             remote_bench(&remote, cli.json, a, out).await
         }
         Command::Bench(args) => bench::run(&remote, cli.json, args, out).await,
-        Command::Jobs(cmd) => jobs::run(&remote, cli.json, cmd, out).await,
-        Command::Attach(args) => attach(&remote, cli.json, args, out).await,
+        Command::Jobs(cmd) => {
+            remote.require_one("prrctl jobs")?;
+            jobs::run(&remote, cli.json, cmd, out).await
+        }
+        Command::Attach(args) => {
+            remote.require_one("prrctl attach")?;
+            attach(&remote, cli.json, args, out).await
+        }
         Command::Eval(args) => eval::run(&remote, args, out).await,
     }
+}
+
+/// `prrctl health`: grpc.health.v1 of the daemon, or of each replica the address names (one line
+/// each, `addr STATUS`); exits 0 when every one is SERVING.
+async fn health(remote: &Remote, as_json: bool, service: &str, out: &mut dyn Write) -> anyhow::Result<i32> {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let several = remote.is_several();
+    let mut all_serving = true;
+    for replica in remote.replicas().await? {
+        let checked = async {
+            let mut health = tonic_health::pb::health_client::HealthClient::new(replica.connect().await?);
+            let r = health
+                .check(tonic_health::pb::HealthCheckRequest { service: service.to_string() })
+                .await
+                .map_err(|s| status_error("Health/Check", s))?;
+            anyhow::Ok(r.into_inner().status())
+        };
+        let status = match checked.await {
+            Ok(s) => s,
+            // One replica down is that replica's line; with one address it is the error.
+            Err(e) if several => {
+                all_serving = false;
+                writeln!(out, "{} UNREACHABLE {e:#}", replica.addr)?;
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
+        all_serving &= status == ServingStatus::Serving;
+        let name = status.as_str_name();
+        match (as_json, several) {
+            (true, false) => writeln!(out, "{}", serde_json::json!({ "service": service, "status": name }))?,
+            (true, true) => {
+                writeln!(out, "{}", serde_json::json!({ "addr": replica.addr, "service": service, "status": name }))?
+            }
+            (false, false) => writeln!(out, "{name}")?,
+            (false, true) => writeln!(out, "{} {name}", replica.addr)?,
+        }
+    }
+    Ok(if all_serving { 0 } else { 1 })
 }
 
 #[cfg(feature = "builtin-envs")]

@@ -8,6 +8,13 @@ use crate::{ModelsCommand, Remote, json, status_error};
 
 /// Runs a `models` command.
 pub async fn run(remote: &Remote, as_json: bool, cmd: ModelsCommand, out: &mut dyn Write) -> anyhow::Result<i32> {
+    // ls and show read what one replica serves; the others change what that replica serves.
+    match &cmd {
+        ModelsCommand::Ls | ModelsCommand::Show(_) => {}
+        ModelsCommand::Load(_) => remote.require_one("prrctl models load")?,
+        ModelsCommand::Unload(_) => remote.require_one("prrctl models unload")?,
+        ModelsCommand::Reload { .. } => remote.require_one("prrctl models reload")?,
+    }
     let mut client = ModelsClient::new(remote.connect().await?);
     match cmd {
         ModelsCommand::Ls => {

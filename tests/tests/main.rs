@@ -7,6 +7,7 @@ mod configuration;
 mod correctness;
 mod determinism;
 mod errors;
+mod failover;
 mod fuzz;
 mod grpcurl;
 mod jobs;

@@ -1,9 +1,16 @@
 #include "prr/client.h"
 
+#include <arpa/inet.h>
+#include <netdb.h>
+#include <sys/socket.h>
+
+#include <algorithm>
 #include <condition_variable>
 #include <fstream>
 #include <mutex>
+#include <set>
 #include <sstream>
+#include <thread>
 
 namespace prr {
 namespace {
@@ -30,7 +37,74 @@ void check_token(const std::string& token, const std::string& where) {
   }
 }
 
+std::string without_scheme(const std::string& address) {
+  for (const char* scheme : {"http://", "https://"}) {
+    const std::string s(scheme);
+    if (address.compare(0, s.size(), s) == 0) return address.substr(s.size());
+  }
+  return address;
+}
+
+// `host:port` as the numeric address gRPC's ipv4:/ipv6: targets take (`[v6]:port`), resolving a
+// name; whether it is IPv6.
+std::pair<std::string, bool> numeric(const std::string& part, const std::string& list) {
+  const auto colon = part.rfind(':');
+  if (colon == std::string::npos || colon == 0 || colon + 1 == part.size()) {
+    throw std::invalid_argument("address " + part + " in " + list + ": host:port");
+  }
+  std::string host = part.substr(0, colon);
+  const std::string port = part.substr(colon + 1);
+  if (host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
+  addrinfo hints{};
+  hints.ai_socktype = SOCK_STREAM;
+  addrinfo* found = nullptr;
+  if (getaddrinfo(host.c_str(), port.c_str(), &hints, &found) != 0 || found == nullptr) {
+    throw std::invalid_argument("address " + part + " in " + list + ": " + host + " does not resolve");
+  }
+  char text[INET6_ADDRSTRLEN] = {};
+  const bool v6 = found->ai_family == AF_INET6;
+  const void* ip = v6 ? static_cast<const void*>(&reinterpret_cast<sockaddr_in6*>(found->ai_addr)->sin6_addr)
+                      : static_cast<const void*>(&reinterpret_cast<sockaddr_in*>(found->ai_addr)->sin_addr);
+  inet_ntop(found->ai_family, ip, text, sizeof text);
+  freeaddrinfo(found);
+  return {v6 ? "[" + std::string(text) + "]:" + port : std::string(text) + ":" + port, v6};
+}
+
 }  // namespace
+
+std::string channel_target(const std::string& address) {
+  if (address.find(',') == std::string::npos) return without_scheme(address);
+  std::string target;
+  std::set<std::string> seen;
+  int v6 = 0, n = 0;
+  std::stringstream parts(address);
+  for (std::string part; std::getline(parts, part, ',');) {
+    const auto first = part.find_first_not_of(' ');
+    part = first == std::string::npos ? "" : without_scheme(part.substr(first, part.find_last_not_of(' ') - first + 1));
+    if (part.empty()) throw std::invalid_argument("address list " + address + ": an address is empty");
+    if (!seen.insert(part).second) throw std::invalid_argument("address list " + address + ": " + part + " is there twice");
+    const auto [ip, is_v6] = numeric(part, address);
+    v6 += is_v6;
+    ++n;
+    target += (target.empty() ? "" : ",") + ip;
+  }
+  if (v6 != 0 && v6 != n) throw std::invalid_argument("address list " + address + ": it mixes IPv4 and IPv6");
+  return (v6 ? "ipv6:" : "ipv4:") + target;
+}
+
+const std::string& service_config() {
+  static const std::string config = R"({
+    "loadBalancingConfig": [{"round_robin": {}}],
+    "methodConfig": [{
+      "name": [{"service": "prr.v1.Policy", "method": "GetAction"},
+               {"service": "prr.v1.Policy", "method": "GetActions"}],
+      "retryPolicy": {"maxAttempts": )" + std::to_string(kRetryAttempts) + R"(, "initialBackoff": "0.025s",
+                      "maxBackoff": "0.1s", "backoffMultiplier": 2,
+                      "retryableStatusCodes": ["UNAVAILABLE"]}
+    }]
+  })";
+  return config;
+}
 
 StatusError::StatusError(const std::string& call, const grpc::Status& status)
     : std::runtime_error(call + ": " + status_name(status.error_code()) + ": " + status.error_message()),
@@ -72,8 +146,11 @@ const char* status_name(grpc::StatusCode code) {
 std::shared_ptr<grpc::Channel> make_channel(const ChannelOptions& options, bool own_connection) {
   if (options.address.empty()) throw std::invalid_argument("ChannelOptions.address is empty");
   check_token(options.token, "ChannelOptions.token");
+  const std::string target = channel_target(options.address);
   grpc::ChannelArguments args;
   if (own_connection) args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+  args.SetServiceConfigJSON(service_config());
+  args.SetInt(GRPC_ARG_ENABLE_RETRIES, 1);
   std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::InsecureChannelCredentials();
   if (options.tls || !options.tls_ca_file.empty()) {
     grpc::SslCredentialsOptions ssl;
@@ -83,7 +160,7 @@ std::shared_ptr<grpc::Channel> make_channel(const ChannelOptions& options, bool 
       args.SetString(GRPC_SSL_TARGET_NAME_OVERRIDE_ARG, options.tls_server_name);
     }
   }
-  return grpc::CreateCustomChannel(options.address, credentials, args);
+  return grpc::CreateCustomChannel(target, credentials, args);
 }
 
 void authorize(grpc::ClientContext* context, const ChannelOptions& options) {
@@ -171,6 +248,19 @@ class ActionStream::Reactor : public grpc::ClientBidiReactor<v1::GetActionReques
     std::lock_guard<std::mutex> lock(mu_);
     return done_;
   }
+  // Ended between requests, not by the game: a replica draining, or its connection gone.
+  bool ended_idle() {
+    std::lock_guard<std::mutex> lock(mu_);
+    return done_ && !waiting_ && !closing_ &&
+           (status_.ok() || status_.error_code() == grpc::StatusCode::UNAVAILABLE);
+  }
+  // Ended, with a request out, in a way another replica may answer: UNAVAILABLE, or an end the
+  // game did not ask for.
+  bool broken() {
+    std::lock_guard<std::mutex> lock(mu_);
+    return done_ && !closing_ && !answered_ &&
+           (status_.error_code() == grpc::StatusCode::UNAVAILABLE || (waiting_ && status_.ok()));
+  }
   grpc::Status finish(std::chrono::milliseconds timeout) {
     std::unique_lock<std::mutex> lock(mu_);
     if (!done_ && !closing_) {
@@ -225,18 +315,52 @@ class ActionStream::Reactor : public grpc::ClientBidiReactor<v1::GetActionReques
 };
 
 std::unique_ptr<ActionStream> Policy::stream_actions() {
-  return std::unique_ptr<ActionStream>(new ActionStream(std::make_unique<ActionStream::Reactor>(stub_.get(), options_)));
+  return std::unique_ptr<ActionStream>(new ActionStream(channel_, options_));
 }
 
-ActionStream::ActionStream(std::unique_ptr<Reactor> reactor) : reactor_(std::move(reactor)) {}
+ActionStream::ActionStream(std::shared_ptr<grpc::Channel> channel, ChannelOptions options)
+    : stub_(v1::Policy::NewStub(channel)),
+      options_(std::move(options)),
+      reactor_(std::make_unique<Reactor>(stub_.get(), options_)) {}
 ActionStream::~ActionStream() { reactor_->cancel_and_wait(); }
-bool ActionStream::send(const v1::GetActionRequest& request) { return reactor_->send(request); }
+
+bool ActionStream::reopen_if_broken() {
+  if (streams_for_request_ >= kRetryAttempts || !reactor_->broken()) return false;
+  ++streams_for_request_;
+  ++reopens_;
+  reactor_->cancel_and_wait();
+  // The same short backoff as the unary retries: the channel takes the dead replica out of its
+  // rotation in the meantime.
+  std::this_thread::sleep_for(std::chrono::milliseconds(25 << (streams_for_request_ - 2)));
+  reactor_ = std::make_unique<Reactor>(stub_.get(), options_);
+  return reactor_->send(unanswered_);
+}
+
+bool ActionStream::send(const v1::GetActionRequest& request) {
+  if (reactor_->ended_idle()) {
+    // A stream the daemon ended between requests (a replica draining): open another.
+    reactor_->cancel_and_wait();
+    reactor_ = std::make_unique<Reactor>(stub_.get(), options_);
+    ++reopens_;
+  }
+  if (!reactor_->send(request)) return false;
+  unanswered_ = request;
+  streams_for_request_ = 1;
+  return true;
+}
 bool ActionStream::poll(v1::GetActionResponse* response, double* latency_seconds) {
-  return reactor_->poll(response, latency_seconds);
+  if (reactor_->poll(response, latency_seconds)) return true;
+  reopen_if_broken();
+  return false;
 }
 bool ActionStream::wait(v1::GetActionResponse* response, std::chrono::milliseconds timeout,
                         double* latency_seconds) {
-  return reactor_->wait(response, timeout, latency_seconds);
+  const auto until = Clock::now() + timeout;
+  while (true) {
+    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(until - Clock::now());
+    if (reactor_->wait(response, std::max(left, std::chrono::milliseconds(0)), latency_seconds)) return true;
+    if (Clock::now() >= until || !reopen_if_broken()) return false;
+  }
 }
 bool ActionStream::waiting() const { return reactor_->waiting(); }
 bool ActionStream::ended() const { return reactor_->ended(); }

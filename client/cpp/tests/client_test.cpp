@@ -182,6 +182,72 @@ void test_stream_actions(const Setup& s) {
   CHECK(refused.error_code() == grpc::StatusCode::NOT_FOUND && contains(refused.error_message(), "no-such-model"));
 }
 
+// Two replicas told apart by what they serve: `a` has version 1 of the model only, `b` also
+// version 2, so the latest version in an answer names the replica that gave it.
+void test_replicas_balance_and_fail_over(const Setup& s) {
+  const fs::path dir = s.work / "replicas";
+  const fs::path only_v1 = dir / "models-v1";
+  fs::create_directories(dir / "a");
+  fs::create_directories(dir / "b");
+  fs::copy(s.models, only_v1, fs::copy_options::recursive);
+  fs::remove_all(only_v1 / kModel / "2");
+  Daemon a(s.prrd, only_v1, dir / "a");
+  Daemon b(s.prrd, s.models, dir / "b");
+  prr::ChannelOptions options;
+  options.address = a.address() + ",http://" + b.address();
+  prr::Policy policy(options);
+  const std::vector<float> obs(kObs, 0.1f);
+  std::map<int, int> by_replica;
+  for (int i = 0; i < 40; ++i) by_replica[policy.get_action(kModel, "key1", obs).version()]++;
+  std::printf("  40 GetAction calls: %d from replica a, %d from replica b\n", by_replica[1], by_replica[2]);
+  CHECK(by_replica[1] > 0 && by_replica[2] > 0);
+
+  // A stream, then its replica killed: unary calls and the stream go on on the other one.
+  auto stream = policy.stream_actions();
+  prr::v1::GetActionRequest request;
+  request.set_model(kModel);
+  request.set_task("key1");
+  for (int k = 0; k < kObs; ++k) request.add_observation(0.1f);
+  prr::v1::GetActionResponse r;
+  CHECK(stream->send(request) && stream->wait(&r, std::chrono::seconds(20)));
+  const int on = static_cast<int>(r.version()), other = on == 1 ? 2 : 1;
+  (on == 1 ? a : b).kill_9();
+  int failed = 0, from_other = 0;
+  for (int i = 0; i < 20; ++i) {
+    try {
+      from_other += static_cast<int>(policy.get_action(kModel, "key1", obs).version()) == other;
+    } catch (const prr::StatusError& e) {
+      std::printf("  GetAction after the kill: %s\n", e.what());
+      ++failed;
+    }
+  }
+  CHECK(failed == 0 && from_other == 20);
+  int answered = 0;
+  for (int step = 0; step < 5; ++step) {
+    CHECK(stream->send(request));
+    if (stream->wait(&r, std::chrono::seconds(20))) answered += static_cast<int>(r.version()) == other;
+  }
+  std::printf("  stream on replica %s, killed: %d of 5 answered by the other after %d re-open(s)\n",
+              on == 1 ? "a" : "b", answered, stream->reopens());
+  CHECK(answered == 5 && stream->reopens() >= 1);
+  CHECK(stream->finish().ok());
+
+  // Malformed lists are refused before anything is dialled.
+  for (const char* bad : {"127.0.0.1:1,,127.0.0.1:2", "127.0.0.1:1,127.0.0.1:1", "127.0.0.1:1,nohost"}) {
+    prr::ChannelOptions o;
+    o.address = bad;
+    bool refused = false;
+    try {
+      prr::make_channel(o);
+    } catch (const std::invalid_argument&) {
+      refused = true;
+    }
+    CHECK(refused);
+  }
+  CHECK(prr::channel_target("http://127.0.0.1:1, 127.0.0.1:2") == "ipv4:127.0.0.1:1,127.0.0.1:2");
+  CHECK(prr::channel_target("dns:///prrd.example:50051") == "dns:///prrd.example:50051");
+}
+
 void test_tls(const Setup& s) {
   if (s.tls_cert.empty()) {
     std::printf("  no --tls-cert given: TLS not tested\n");
@@ -495,6 +561,7 @@ int main(int argc, char** argv) {
   const std::vector<std::pair<std::string, void (*)(const Setup&)>> tests = {
       {"policy", test_policy},
       {"stream_actions", test_stream_actions},
+      {"replicas_balance_and_fail_over", test_replicas_balance_and_fail_over},
       {"tls", test_tls},
       {"attach_feeds_a_transfer", test_attach_feeds_a_transfer},
       {"attach_survives_a_restart", test_attach_survives_a_restart},

@@ -119,6 +119,17 @@ bool Daemon::stop() {
   return exited && WIFEXITED(status) && WEXITSTATUS(status) == 0;
 }
 
+void Daemon::kill_9() {
+  if (pid_ < 0) return;
+  kill(pid_, SIGKILL);
+  int status = 0;
+  waitpid(pid_, &status, 0);
+  pid_ = -1;
+  if (reader_.joinable()) reader_.join();
+  close(out_);
+  out_ = -1;
+}
+
 void Daemon::restart() {
   stop();
   start(address_);

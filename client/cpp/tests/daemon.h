@@ -27,6 +27,8 @@ class Daemon {
   std::string admin_token() const;
   /// SIGTERM and the exit status (SIGKILL after 30 s); true when it exited with 0.
   bool stop();
+  /// SIGKILL at once (a crash: no drain, connections dropped).
+  void kill_9();
   /// Starts it again with the same port, data and models.
   void restart();
   /// Its log so far.

@@ -16,7 +16,11 @@ namespace prr {
 
 /// Where prrd is and how to reach it.
 struct ChannelOptions {
-  /// `host:port` of prrd's gRPC listener.
+  /// `host:port` of prrd's gRPC listener (`http://` or `https://` in front is accepted); for
+  /// serving replicas, several of them separated by commas (names resolved once, when the
+  /// channel is made) or `dns:///host:port` (every address the name resolves to, re-resolved by
+  /// gRPC). Calls are balanced round-robin, and GetAction and GetActions are retried by gRPC on
+  /// the next replica when one is UNAVAILABLE (kRetryAttempts attempts in all).
   std::string address;
   /// The bearer token sent as `authorization: Bearer <token>` (empty: none).
   std::string token;
@@ -31,6 +35,19 @@ struct ChannelOptions {
   /// The deadline of each unary call (GetAction, GetActions); streams have none.
   std::chrono::milliseconds call_timeout{30000};
 };
+
+/// Attempts of an action call (the first included) and of a StreamActions request (one per
+/// stream it is sent on).
+constexpr int kRetryAttempts = 3;
+
+/// The gRPC target of `address` (see ChannelOptions.address): `ipv4:a:1,b:2` for a list, the
+/// address itself otherwise; std::invalid_argument for a malformed list or a name that does not
+/// resolve.
+std::string channel_target(const std::string& address);
+
+/// The service config every channel carries: round_robin, and the retry policy of GetAction and
+/// GetActions (UNAVAILABLE, kRetryAttempts attempts, 25 ms backoff doubling to 100 ms).
+const std::string& service_config();
 
 /// A call that prrd (or gRPC) ended with a status other than OK: the code and the daemon's
 /// message. `what()` reads `Policy.GetAction: NOT_FOUND: model ...`.
@@ -97,6 +114,10 @@ class Policy {
 /// One StreamActions stream driven from a game loop that must never block: `send` a request,
 /// `poll` for its answer at the next frame (gRPC's threads deliver it), or `wait` for it.
 /// One request is out at a time. A request the daemon refuses ends the stream with its status.
+/// When the stream breaks with UNAVAILABLE (its replica died) or the daemon ends it while a
+/// request is out (a replica draining), `poll`, `wait` and `send` open another stream, which the
+/// channel puts on another replica, and send the unanswered request again: up to
+/// kRetryAttempts streams per request, counted by `reopens()`.
 class ActionStream {
  public:
   ~ActionStream();
@@ -119,12 +140,23 @@ class ActionStream {
   /// Closes the sending side and waits up to `timeout` for the stream to end (then cancels
   /// it); the stream's final status (OK after a clean close).
   grpc::Status finish(std::chrono::milliseconds timeout = std::chrono::seconds(10));
+  /// Streams opened again after one broke.
+  int reopens() const { return reopens_; }
 
  private:
   friend class Policy;
   class Reactor;
-  explicit ActionStream(std::unique_ptr<Reactor> reactor);
+  ActionStream(std::shared_ptr<grpc::Channel> channel, ChannelOptions options);
+  // Opens another stream and resends the unanswered request when the stream broke in a way
+  // another replica may not; false when it did not (or the attempts are spent).
+  bool reopen_if_broken();
+
+  std::unique_ptr<v1::Policy::Stub> stub_;
+  ChannelOptions options_;
   std::unique_ptr<Reactor> reactor_;
+  v1::GetActionRequest unanswered_;
+  int streams_for_request_ = 1;
+  int reopens_ = 0;
 };
 
 }  // namespace prr

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import ipaddress
+import json
 import os
 import queue
+import socket
 import threading
 import time
 from collections.abc import AsyncIterator, Iterator
@@ -22,12 +25,40 @@ TlsOption = Union[bool, str, "os.PathLike[str]"]
 # Large enough for a batch of many instances; the daemon states its own limit in `Attached`.
 _MESSAGE_BYTES = 64 * 1024 * 1024
 
+RETRY_ATTEMPTS = 3
+"""Attempts of an action call in all (the first included), as the service config asks gRPC."""
+
+# round_robin over every address of the target, and gRPC's own retries of the idempotent action
+# calls on UNAVAILABLE (a replica that is down or draining): the next attempt goes to the next
+# replica in the rotation.
+SERVICE_CONFIG = json.dumps(
+    {
+        "loadBalancingConfig": [{"round_robin": {}}],
+        "methodConfig": [
+            {
+                "name": [
+                    {"service": "prr.v1.Policy", "method": "GetAction"},
+                    {"service": "prr.v1.Policy", "method": "GetActions"},
+                ],
+                "retryPolicy": {
+                    "maxAttempts": RETRY_ATTEMPTS,
+                    "initialBackoff": "0.025s",
+                    "maxBackoff": "0.1s",
+                    "backoffMultiplier": 2,
+                    "retryableStatusCodes": ["UNAVAILABLE"],
+                },
+            }
+        ],
+    }
+)
+
 M = TypeVar("M")
 R = TypeVar("R")
 
 
 def open_channel(addr: str, tls: TlsOption = False, tls_domain: str | None = None) -> grpc.Channel:
-    """A channel to `addr` (`host:port`, `http://host:port` or `https://host:port`)."""
+    """A channel to `addr` (`host:port`, `http://host:port` or `https://host:port`), or balanced
+    over several replicas: a comma-separated list of them, or `dns:///host:port`."""
     target, options, credentials = _channel_args(addr, tls, tls_domain)
     if credentials is None:
         return grpc.insecure_channel(target, options=options)
@@ -46,19 +77,25 @@ def _channel_args(
     addr: str, tls: TlsOption, tls_domain: str | None
 ) -> tuple[str, list[tuple[str, int | str]], grpc.ChannelCredentials | None]:
     """The target, channel options and credentials (None: plaintext) of `open_channel`."""
-    target = addr
-    if target.startswith("https://"):
-        target = target[len("https://") :]
+    parts = [_strip_scheme(a.strip(), addr) for a in addr.split(",")] if "," in addr else [_strip_scheme(addr, addr)]
+    if any(https for _, https in parts):
+        if not all(https for _, https in parts):
+            raise PrrError(f"bad address list {addr!r}: it mixes http:// and https:// replicas")
         if tls is False:
             tls = True
-    elif target.startswith("http://"):
-        target = target[len("http://") :]
-    target = target.rstrip("/")
-    if not target:
-        raise PrrError(f"empty daemon address {addr!r}")
+    hosts = [h for h, _ in parts]
+    if len(hosts) > 1:
+        target, first_name = _address_list(hosts, addr)
+        # The replicas are reached by IP address; their certificate names the name given.
+        if tls is not False and not tls_domain and first_name:
+            tls_domain = first_name
+    else:
+        target = hosts[0]
     options: list[tuple[str, int | str]] = [
         ("grpc.max_send_message_length", _MESSAGE_BYTES),
         ("grpc.max_receive_message_length", _MESSAGE_BYTES),
+        ("grpc.service_config", SERVICE_CONFIG),
+        ("grpc.enable_retries", 1),
     ]
     if tls_domain:
         options.append(("grpc.ssl_target_name_override", tls_domain))
@@ -71,6 +108,48 @@ def _channel_args(
         except OSError as e:
             raise PrrError(f"cannot read the TLS CA file {os.fspath(tls)}: {e}") from e
     return target, options, grpc.ssl_channel_credentials(root)
+
+
+def _strip_scheme(part: str, addr: str) -> tuple[str, bool]:
+    """`part` without `http://`/`https://` and a trailing slash, and whether it was https."""
+    https = part.startswith("https://")
+    if https:
+        part = part[len("https://") :]
+    elif part.startswith("http://"):
+        part = part[len("http://") :]
+    part = part.rstrip("/")
+    if not part:
+        raise PrrError(f"empty daemon address in {addr!r}")
+    return part, https
+
+
+def _address_list(hosts: list[str], addr: str) -> tuple[str, str | None]:
+    """gRPC's static target of several replicas (`ipv4:a:1,b:2` or `ipv6:[a]:1,[b]:2`), each
+    name resolved once, now; and the first name given (None if only IP addresses were)."""
+    if any(h.startswith("dns:") for h in hosts):
+        raise PrrError(f"bad address list {addr!r}: a dns:/// name stands alone, not in a list")
+    if len(set(hosts)) != len(hosts):
+        raise PrrError(f"bad address list {addr!r}: an address is there twice")
+    resolved: list[str] = []
+    first_name: str | None = None
+    for h in hosts:
+        host, sep, port = h.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise PrrError(f"bad address {h!r} in {addr!r}: host:port")
+        host = host.strip("[]")
+        try:
+            ip = ipaddress.ip_address(host)
+        except ValueError:
+            first_name = first_name or host
+            try:
+                ip = ipaddress.ip_address(socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)[0][4][0])
+            except OSError as e:
+                raise PrrError(f"cannot resolve {host!r} in {addr!r}: {e}") from e
+        resolved.append(f"[{ip}]:{port}" if ip.version == 6 else f"{ip}:{port}")
+    v6 = [r.startswith("[") for r in resolved]
+    if any(v6) and not all(v6):
+        raise PrrError(f"bad address list {addr!r}: it mixes IPv4 and IPv6 replicas (gRPC takes one kind a list)")
+    return ("ipv6:" if all(v6) else "ipv4:") + ",".join(resolved), first_name
 
 
 def read_token(token: str | None, token_file: str | os.PathLike[str] | None) -> str | None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -12,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import _convert
-from ._grpc import BidiStream, StreamEnded, StreamTimeout, TlsOption, metadata, open_channel, read_token
+from ._grpc import RETRY_ATTEMPTS, BidiStream, StreamEnded, StreamTimeout, TlsOption, metadata, open_channel, read_token
 from ._proto.prr.v1 import models_pb2, models_pb2_grpc, policy_pb2, policy_pb2_grpc
 from .errors import InputError, PrrError, ProtocolError, StatusError
 
@@ -51,9 +53,14 @@ def _result(response: policy_pb2.GetActionResponse) -> ActionResult:
 
 
 class Policy:
-    """A client of one daemon's Policy service.
+    """A client of a daemon's Policy service, or of several serving replicas.
 
-    `addr` is `host:port` (or `http://`/`https://host:port`); `token` (or `token_file`) is sent
+    `addr` is `host:port` (or `http://`/`https://host:port`); for replicas, several of them
+    separated by commas (names resolved once, here) or `dns:///host:port` (gRPC's resolver: every
+    address the name resolves to, re-resolved as gRPC does). Calls are balanced round-robin; gRPC
+    retries GetAction and GetActions on the next replica when one is UNAVAILABLE (up to
+    RETRY_ATTEMPTS attempts; these retries are gRPC's own and not visible here), and a session
+    re-opens on another replica (counted in `stream_reopens`). `token` (or `token_file`) is sent
     as `authorization: Bearer`; `tls` is False, True (system roots) or a CA PEM path. With
     `check_input` (the default) observations are checked before sending: shape, finite values
     and the model's observation size (read once per model and version with Models.GetModel).
@@ -77,6 +84,8 @@ class Policy:
         self._timeout = timeout
         self._check_input = check_input
         self._sizes: dict[tuple[str, int], int] = {}
+        self.stream_reopens = 0
+        """StreamActions sessions of this Policy opened again after they broke."""
 
     def __enter__(self) -> Policy:
         return self
@@ -185,26 +194,40 @@ class Policy:
         """A StreamActions stream for a game loop (one per match): `with p.session(...) as s`."""
         _check_common(model, task, None, version)
         size = self._size(model, version)
-        stream: BidiStream[policy_pb2.GetActionRequest, policy_pb2.GetActionResponse] = BidiStream(
-            self._policy.StreamActions, self._meta
+        return Session(
+            self._open_stream, model, task, greedy, version, size, timeout if timeout is not None else self._timeout, self
         )
-        return Session(stream, model, task, greedy, version, size, timeout if timeout is not None else self._timeout)
+
+    def _open_stream(self) -> BidiStream[policy_pb2.GetActionRequest, policy_pb2.GetActionResponse]:
+        return BidiStream(self._policy.StreamActions, self._meta)
+
+
+Stream = BidiStream[policy_pb2.GetActionRequest, policy_pb2.GetActionResponse]
 
 
 class Session:
-    """One StreamActions stream: `act` sends a request and waits for its answer, in order."""
+    """One StreamActions session: `act` sends a request and waits for its answer, in order.
+
+    When the stream breaks with UNAVAILABLE (its replica died or drains) or ends before the
+    answer, the session opens another stream (the channel puts it on another replica) and sends
+    the unanswered request again: an action for an observation may be asked twice. At most
+    RETRY_ATTEMPTS streams per request, counted in the Policy's `stream_reopens`.
+    """
 
     def __init__(
         self,
-        stream: BidiStream[policy_pb2.GetActionRequest, policy_pb2.GetActionResponse],
+        open_stream: Callable[[], Stream],
         model: str,
         task: str,
         greedy: bool,
         version: int,
         size: int | None,
         timeout: float | None,
+        policy: Policy,
     ) -> None:
-        self._stream = stream
+        self._open = open_stream
+        self._stream = open_stream()
+        self._policy = policy
         self._model = model
         self._task = task
         self._greedy = greedy
@@ -229,25 +252,32 @@ class Session:
             row = _convert.observation_row(observation, self._size)
         else:
             row = np.asarray(observation, dtype=np.float32).ravel()
-        self._stream.send(
-            policy_pb2.GetActionRequest(
-                model=self._model,
-                version=self._version,
-                task=self._task,
-                observation=row.tolist(),
-                greedy=self._greedy,
-                seed=seed,
-            )
+        request = policy_pb2.GetActionRequest(
+            model=self._model,
+            version=self._version,
+            task=self._task,
+            observation=row.tolist(),
+            greedy=self._greedy,
+            seed=seed,
         )
-        try:
-            return _result(self._stream.recv(self._timeout))
-        except StatusError as e:
-            raise StatusError(e.code, e.details, "StreamActions") from None
-        except StreamEnded:
-            raise ProtocolError("StreamActions: the daemon ended the stream before answering") from None
-        except StreamTimeout as e:
-            self.close()
-            raise StatusError(grpc.StatusCode.DEADLINE_EXCEEDED, str(e), "StreamActions") from None
+        for attempt in range(1, RETRY_ATTEMPTS + 1):
+            self._stream.send(request)
+            try:
+                return _result(self._stream.recv(self._timeout))
+            except StatusError as e:
+                if e.code != grpc.StatusCode.UNAVAILABLE or attempt == RETRY_ATTEMPTS:
+                    raise StatusError(e.code, e.details, "StreamActions") from None
+            except StreamEnded:
+                if attempt == RETRY_ATTEMPTS:
+                    raise ProtocolError("StreamActions: the daemon ended the stream before answering") from None
+            except StreamTimeout as e:
+                self.close()
+                raise StatusError(grpc.StatusCode.DEADLINE_EXCEEDED, str(e), "StreamActions") from None
+            self._stream.close()
+            time.sleep(0.025 * 2 ** (attempt - 1))
+            self._stream = self._open()
+            self._policy.stream_reopens += 1
+        raise AssertionError("unreachable: the last attempt returns or raises")
 
     def close(self) -> None:
         """Ends the stream."""
@@ -265,4 +295,4 @@ def _check_common(model: str, task: str, seed: int | None, version: int) -> None
         raise InputError(f"version must be in [0, 2^32), got {version}")
 
 
-__all__ = ["ActionResult", "ActionsResult", "Policy", "PrrError", "Session"]
+__all__ = ["RETRY_ATTEMPTS", "ActionResult", "ActionsResult", "Policy", "PrrError", "Session"]

@@ -18,7 +18,7 @@ export MUJOCO_DYNAMIC_LINK_DIR ?= $(PRR_CACHE)/mujoco/mujoco
 TARGET_DIR = $(or $(CARGO_TARGET_DIR),$(CURDIR)/target)
 PRRD_UNDER_TEST = $(TARGET_DIR)/debug/prrd-under-test
 
-.PHONY: setup run build test bench bench-jobs bench-remote experiment
+.PHONY: setup run build test bench bench-jobs bench-remote bench-replicas experiment
 
 setup:
 	@bash scripts/setup.sh
@@ -54,6 +54,11 @@ bench-remote: build
 
 bench-jobs: build
 	bash scripts/bench-jobs.sh $(or $(CARGO_TARGET_DIR),target)
+
+# Serving replicas of the shipped models: aggregate actions/s through client-side balancing over
+# 1, 2 and 3 replicas against a single prrd, in one run.
+bench-replicas: build
+	bash scripts/bench-replicas.sh $(or $(CARGO_TARGET_DIR),target)
 
 experiment: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd experiment fetch-the-key --seeds 10 --out runs/fetch-the-key

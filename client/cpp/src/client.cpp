@@ -150,6 +150,12 @@ std::shared_ptr<grpc::Channel> make_channel(const ChannelOptions& options, bool 
   grpc::ChannelArguments args;
   if (own_connection) args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
   args.SetServiceConfigJSON(service_config());
+  if (target.compare(0, 5, "ipv4:") == 0 || target.compare(0, 5, "ipv6:") == 0) {
+    // gRPC's default authority of a list target is the whole list, commas and all, which HTTP/2
+    // servers refuse (RST_STREAM PROTOCOL_ERROR): the first replica as given stands in.
+    const std::string first = options.address.substr(0, options.address.find(','));
+    args.SetString(GRPC_ARG_DEFAULT_AUTHORITY, without_scheme(first.substr(first.find_first_not_of(' '))));
+  }
   args.SetInt(GRPC_ARG_ENABLE_RETRIES, 1);
   std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::InsecureChannelCredentials();
   if (options.tls || !options.tls_ca_file.empty()) {

@@ -97,6 +97,10 @@ def _channel_args(
         ("grpc.service_config", SERVICE_CONFIG),
         ("grpc.enable_retries", 1),
     ]
+    if len(hosts) > 1:
+        # gRPC's default authority of a list target is the whole list, commas and all, which
+        # HTTP/2 servers refuse (RST_STREAM PROTOCOL_ERROR): the first replica's name stands in.
+        options.append(("grpc.default_authority", hosts[0]))
     if tls_domain:
         options.append(("grpc.ssl_target_name_override", tls_domain))
     if tls is False:

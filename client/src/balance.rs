@@ -20,9 +20,9 @@ use tokio::sync::{mpsc, watch};
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::channel::Change;
 use tonic::transport::{Channel, Endpoint};
+use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
-use tonic_health::pb::HealthCheckRequest;
 
 use crate::remote::Targets;
 use crate::{BearerToken, Remote};
@@ -80,7 +80,12 @@ pub(crate) async fn connect(remote: &Remote) -> anyhow::Result<Channel> {
 }
 
 /// Starts the watcher of the replica at `url`.
-fn spawn_watcher(remote: &Remote, url: String, changes: Changes, rotation: watch::Sender<Rotation>) -> anyhow::Result<()> {
+fn spawn_watcher(
+    remote: &Remote,
+    url: String,
+    changes: Changes,
+    rotation: watch::Sender<Rotation>,
+) -> anyhow::Result<()> {
     let endpoint = remote.endpoint(&url)?;
     tokio::spawn(watch_replica(url, endpoint, remote.token().clone(), changes, rotation));
     Ok(())
@@ -143,8 +148,8 @@ impl Member {
                 if self.set(Ok(())).await.is_err() {
                     return "the channel is closed".into();
                 }
-                std::future::pending::<()>().await;
-                unreachable!("pending never resolves")
+                // Nothing to watch: it stays in rotation until the channel is dropped.
+                return std::future::pending().await;
             }
             Err(s) => return format!("health: {} ({:?})", s.message(), s.code()),
         };

@@ -12,11 +12,11 @@ pub mod retry;
 pub mod stream;
 
 pub use policy::Policy;
-pub use retry::{Counters, RetryPolicy};
-pub use stream::ActionStream;
 pub use prr_types::remote::InstanceStep;
 pub use prr_types::space::{Action, ActionSpace};
 pub use remote::{AuthedChannel, BearerToken, Remote, RemoteOptions, TlsOptions};
+pub use retry::{Counters, RetryPolicy};
+pub use stream::ActionStream;
 
 /// The daemon's default address.
 pub const DEFAULT_ADDR: &str = "http://127.0.0.1:50051";

@@ -136,7 +136,8 @@ impl Remote {
                 .rsplit_once(':')
                 .filter(|(h, _)| !h.is_empty())
                 .ok_or_else(|| anyhow::anyhow!("bad address `{addr}`: dns:/// takes host:port"))?;
-            let port = port.parse().map_err(|_| anyhow::anyhow!("bad address `{addr}`: the port `{port}` is not a number"))?;
+            let port =
+                port.parse().map_err(|_| anyhow::anyhow!("bad address `{addr}`: the port `{port}` is not a number"))?;
             let host = host.trim_start_matches('[').trim_end_matches(']').to_string();
             Targets::Dns { host, port, https: with_tls }
         } else if addr.contains(',') {

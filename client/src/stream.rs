@@ -98,9 +98,15 @@ impl ActionStream {
                 let _ = requests.send(r.clone());
             }
             let mut client = self.client.clone();
-            let opened = tokio::time::timeout(self.retry.deadline, client.stream_actions(UnboundedReceiverStream::new(rx)))
-                .await
-                .map_err(|_| Status::deadline_exceeded(format!("StreamActions did not open within {:?}", self.retry.deadline)))??;
+            let opened =
+                tokio::time::timeout(self.retry.deadline, client.stream_actions(UnboundedReceiverStream::new(rx)))
+                    .await
+                    .map_err(|_| {
+                        Status::deadline_exceeded(format!(
+                            "StreamActions did not open within {:?}",
+                            self.retry.deadline
+                        ))
+                    })??;
             self.open = Some(Open { requests, responses: opened.into_inner() });
         }
         let open = self.open.as_mut().expect("opened above");

@@ -81,8 +81,10 @@ async fn unary_load_over_three_replicas_survives_kill_9_of_one_with_no_failed_ca
                 let mut calls: Vec<(u64, bool, Option<String>)> = Vec::new();
                 while !stop.load(Ordering::Relaxed) {
                     let started = Instant::now();
-                    let near_kill =
-                        killed_at.lock().unwrap().is_some_and(|k| started.saturating_duration_since(k) < Duration::from_secs(1));
+                    let near_kill = killed_at
+                        .lock()
+                        .unwrap()
+                        .is_some_and(|k| started.saturating_duration_since(k) < Duration::from_secs(1));
                     let r = policy.get_action(request("key1", &obs)).await;
                     calls.push((started.elapsed().as_nanos() as u64, near_kill, r.err().map(|s| format!("{s:?}"))));
                     done.fetch_add(1, Ordering::Relaxed);
@@ -196,8 +198,14 @@ async fn a_list_with_no_replica_up_fails_naming_each_and_admin_commands_refuse_a
     let remote = Remote::new("127.0.0.1:9,127.0.0.1:1").unwrap();
     let err = format!("{:#}", remote.connect().await.expect_err("nothing is up"));
     assert!(err.contains("http://127.0.0.1:9") && err.contains("http://127.0.0.1:1"), "{err}");
-    let cli = <prrctl::Cli as clap::Parser>::try_parse_from(["prrctl", "--addr", "127.0.0.1:9,127.0.0.1:1", "models", "reload"])
-        .unwrap();
+    let cli = <prrctl::Cli as clap::Parser>::try_parse_from([
+        "prrctl",
+        "--addr",
+        "127.0.0.1:9,127.0.0.1:1",
+        "models",
+        "reload",
+    ])
+    .unwrap();
     let err = prrctl::run(cli, &mut Vec::new()).await.expect_err("refused").to_string();
     assert!(err.contains("models reload") && err.contains("several replicas"), "{err}");
 }

@@ -65,6 +65,11 @@ bench-propagation: setup
 	$(CARGO) build --release --locked -p prr-tests --bin prrd-under-test --bin bench-propagation
 	$(TARGET_DIR)/release/bench-propagation
 
+# Serving replicas of the shipped models: aggregate actions/s through client-side balancing over
+# 1, 2 and 3 replicas against a single prrd, in one run.
+bench-replicas: build
+	bash scripts/bench-replicas.sh $(or $(CARGO_TARGET_DIR),target)
+
 experiment: build
 	$(or $(CARGO_TARGET_DIR),target)/release/prrd experiment fetch-the-key --seeds 10 --out runs/fetch-the-key
 

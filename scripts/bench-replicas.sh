@@ -29,7 +29,7 @@ trap cleanup EXIT
 addrs=()
 for i in 1 2 3; do
   addr="127.0.0.1:$((base_port + i - 1))"
-  "$bin/prrd" serve --models models --data-dir "$work/data$i" --listen "$addr" --metrics-listen off \
+  "$bin/prrd" serve --role serve --models models --data-dir "$work/data$i" --listen "$addr" --metrics-listen off \
     --log warn 2>"$work/prrd$i.log" &
   pids+=($!)
   addrs+=("$addr")

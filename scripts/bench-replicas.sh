@@ -7,12 +7,13 @@
 # Per-replica efficiency = aggregate actions/s / (n x the single prrd's). Client and replicas share
 # this machine's cores, so on a small machine the figures show the balancing's overhead, not
 # scale. The last lines give the arithmetic for 1M actions/s at the measured single-prrd rates.
-# Usage: scripts/bench-replicas.sh [TARGET_DIR]   (default: target)
+# Usage: scripts/bench-replicas.sh [TARGET_DIR]   (default: target; PRR_BENCH_PROFILE=debug runs
+# the dev-profile binaries instead of the release ones)
 # Each section is a function called at the end: another measurement over the same replicas is
 # one more function there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bin="${1:-${CARGO_TARGET_DIR:-target}}/release"
+bin="${1:-${CARGO_TARGET_DIR:-target}}/${PRR_BENCH_PROFILE:-release}"
 concurrency="${PRR_BENCH_CONCURRENCY:-64}"
 secs="${PRR_BENCH_SECS:-5}"
 batch="${PRR_BENCH_BATCH:-256}"

@@ -239,7 +239,8 @@ impl Daemon {
             .add_optional_service(services.models);
         #[cfg(feature = "train")]
         let server = server.add_optional_service(services.training).add_optional_service(services.environments);
-        let server = server.serve_with_incoming_shutdown(transport::incoming(listener, limits), stop.clone().cancelled_owned());
+        let server =
+            server.serve_with_incoming_shutdown(transport::incoming(listener, limits), stop.clone().cancelled_owned());
         let mut server = tokio::spawn(server);
         let metrics_task = metrics_listener.map(|l| {
             tracing::info!(endpoint = %metrics::describe(l.local_addr().ok()), "metrics");

@@ -66,7 +66,7 @@ async fn propagation(args: Args) {
     }
     all.sort();
     // Nearest rank.
-    let p50 = all[(all.len() + 1) / 2 - 1];
+    let p50 = all[all.len().div_ceil(2) - 1];
     println!(
         "version propagation, job end to served by every replica, over {} versions: p50 {}, max {}",
         all.len(),

@@ -477,6 +477,8 @@ mod tests {
         std::fs::remove_dir_all(dir).unwrap();
     }
 
+    // The default build's defaults (role `all`); a build without `train` defaults to `serve`.
+    #[cfg(feature = "train")]
     #[test]
     fn models_take_a_folder_or_an_object_store_url() {
         let dir = PathBuf::from("/nonexistent/prrd-data");
@@ -521,6 +523,8 @@ mod tests {
         assert_eq!(Role::Train.refusal("grpc.health.v1.Health"), None);
     }
 
+    // The default build's defaults (role `all`); a build without `train` defaults to `serve`.
+    #[cfg(feature = "train")]
     #[test]
     fn token_files_default_to_the_data_dir_and_tls_needs_both_files() {
         let dir = PathBuf::from("/nonexistent/prrd-data");

@@ -76,6 +76,8 @@ mod tests {
     }
 
     /// Each option given its documented default resolves as when it is not given.
+    // The default build's defaults (role `all`); a build without `train` defaults to `serve`.
+    #[cfg(feature = "train")]
     #[test]
     fn the_documented_defaults_are_the_defaults() {
         #[derive(clap::Parser)]

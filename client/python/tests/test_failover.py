@@ -104,11 +104,15 @@ def test_unary_load_survives_kill_9_of_a_replica_with_no_failed_call(
 
 def test_a_session_reopens_on_another_replica_when_its_own_is_killed(replicas: list[Daemon]) -> None:
     with Policy(_addresses(replicas)) as policy:
-        # round_robin puts successive streams on successive replicas: one of three is on `a`.
-        sessions = [policy.session(MODEL, "key1", greedy=True) for _ in range(3)]
-        on_a = [s for s in sessions if s.act(OBS).version == 1]
-        assert on_a, "no session landed on replica a"
-        session = on_a[0]
+        # round_robin puts successive streams on successive READY replicas; until every
+        # subchannel has connected it may skip `a`, so open streams until one is on `a`.
+        sessions = []
+        for _ in range(30):
+            sessions.append(policy.session(MODEL, "key1", greedy=True))
+            if sessions[-1].act(OBS).version == 1:
+                break
+        assert sessions[-1].act(OBS).version == 1, f"none of {len(sessions)} sessions landed on replica a"
+        session = sessions[-1]
         replicas[0].process.kill()
         replicas[0].process.wait(10)
         versions = [session.act(OBS).version for _ in range(50)]
